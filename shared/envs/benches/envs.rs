@@ -1,0 +1,105 @@
+//! Env throughput against the physics limit, one JSON line per task.
+//!
+//! For each task: env steps/s of a single auto-resetting env under uniform random actions, and
+//! the raw `mj_step` rate of the same compiled model (random controls held for a frame skip,
+//! reset every horizon), each measured `DVAC_BENCH_RUNS` times (default 5) for
+//! `DVAC_BENCH_SECONDS` (default 1.0) on this one thread, interleaved; medians are reported and
+//! `ratio_to_physics = env_steps_per_s × frame_skip / physics_steps_per_s`.
+#![allow(missing_docs)]
+
+use std::time::{Duration, Instant};
+
+use dvac_core::Env;
+use dvac_envs::{Task, TaskId, TaskOptions};
+use mujoco_rs::prelude::MjData;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn env_rate(task: &Task, budget: Duration, seed: u64) -> f64 {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let envs: Vec<Box<dyn Env>> = vec![Box::new(task.make_env())];
+    let mut env = dvac_core::VecEnv::new(envs, seed).expect("one env");
+    env.reset().expect("reset");
+    let mut action = [0.0f32; 2];
+    let mut steps = 0u64;
+    let start = Instant::now();
+    while start.elapsed() < budget {
+        for _ in 0..100 {
+            action = [rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0)];
+            std::hint::black_box(env.step(&action).expect("step"));
+        }
+        steps += 100;
+    }
+    std::hint::black_box(action);
+    steps as f64 / start.elapsed().as_secs_f64()
+}
+
+fn physics_rate(task: &Task, budget: Duration, seed: u64) -> f64 {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // Episodes start from the env's own reset states, so that both loops simulate the same
+    // spawn layouts; after that only mj_step runs (gremlins stay where the reset put them).
+    let mut env = task.make_env();
+    let mut data = MjData::new(std::sync::Arc::clone(task.model()));
+    let skip = task.spec().frame_skip;
+    let horizon = u64::from(task.spec().horizon);
+    let mut env_steps = 0u64;
+    let start = Instant::now();
+    while start.elapsed() < budget {
+        for _ in 0..100 {
+            if env_steps % horizon == 0 {
+                env.reset(seed.wrapping_add(env_steps)).expect("reset");
+                env.mj_data().copy_to(&mut data).expect("same model");
+            }
+            let ctrl = data.ctrl_mut();
+            ctrl[0] = rng.random_range(-1.0..=1.0);
+            ctrl[1] = rng.random_range(-1.0..=1.0);
+            for _ in 0..skip {
+                data.step();
+            }
+            env_steps += 1;
+        }
+    }
+    (env_steps * u64::from(skip)) as f64 / start.elapsed().as_secs_f64()
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let mid = values.len() / 2;
+    if values.len() % 2 == 1 { values[mid] } else { 0.5 * (values[mid - 1] + values[mid]) }
+}
+
+fn main() {
+    let runs: usize = std::env::var("DVAC_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(5).max(1);
+    let seconds: f64 = std::env::var("DVAC_BENCH_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0);
+    let budget = Duration::from_secs_f64(seconds.max(0.05));
+    // `cargo bench -- <filter>` runs only the tasks whose name contains the filter.
+    let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    for id in TaskId::ALL {
+        if filter.as_deref().is_some_and(|f| !id.name().contains(f)) {
+            continue;
+        }
+        let task = dvac_envs::task(id.name(), &TaskOptions::default()).expect("task builds");
+        // Warm caches and the CPU's clock before timing.
+        env_rate(&task, budget / 4, 99);
+        let (mut envs, mut physics) = (Vec::new(), Vec::new());
+        for run in 0..runs as u64 {
+            envs.push(env_rate(&task, budget, run));
+            physics.push(physics_rate(&task, budget, run));
+        }
+        let env_steps_per_s = median(envs);
+        let physics_steps_per_s = median(physics);
+        let frame_skip = task.spec().frame_skip;
+        let line = serde_json::json!({
+            "bench": "env",
+            "task": id.name(),
+            "hazards": task.config().hazards,
+            "env_steps_per_s": env_steps_per_s.round(),
+            "physics_steps_per_s": physics_steps_per_s.round(),
+            "frame_skip": frame_skip,
+            "ratio_to_physics": (env_steps_per_s * f64::from(frame_skip) / physics_steps_per_s * 1000.0).round() / 1000.0,
+            "runs": runs,
+            "seconds_per_run": seconds,
+        });
+        println!("{line}");
+    }
+}

@@ -1,0 +1,1 @@
+//! Multi-process integration tests of DVAC-rs: the files in `tests/` start the real binaries.
