@@ -229,10 +229,7 @@ pub trait Env: Send {
 pub fn clip_action(bounds: &ActionBounds, action: &[f32], out: &mut [f64]) -> Result<(), EnvError> {
     let expected = bounds.low.len();
     if action.len() != expected || out.len() != expected {
-        return Err(EnvError::ActionLength {
-            expected,
-            got: action.len(),
-        });
+        return Err(EnvError::ActionLength { expected, got: action.len() });
     }
     if let Some((index, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(EnvError::NonFiniteAction { index, value });
@@ -248,11 +245,7 @@ mod tests {
     use super::*;
 
     fn bounds() -> ActionBounds {
-        ActionBounds {
-            names: vec!["a".into(), "b".into()],
-            low: vec![-1.0, -1.0],
-            high: vec![1.0, 1.0],
-        }
+        ActionBounds { names: vec!["a".into(), "b".into()], low: vec![-1.0, -1.0], high: vec![1.0, 1.0] }
     }
 
     #[test]
@@ -275,10 +268,7 @@ mod tests {
         let spec = EnvSpec {
             task: "T".into(),
             variant: String::new(),
-            observation: vec![
-                ObsBlock { name: "x".into(), len: 2 },
-                ObsBlock { name: "y".into(), len: 3 },
-            ],
+            observation: vec![ObsBlock { name: "x".into(), len: 2 }, ObsBlock { name: "y".into(), len: 3 }],
             action: bounds(),
             horizon: 10,
             dt: 0.1,

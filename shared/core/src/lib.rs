@@ -10,8 +10,6 @@ mod env;
 mod seed;
 mod vec_env;
 
-pub use env::{
-    ActionBounds, Env, EnvError, EnvSpec, ObsBlock, Step, StepInfo, clip_action, validate_spec,
-};
+pub use env::{ActionBounds, Env, EnvError, EnvSpec, ObsBlock, Step, StepInfo, clip_action, validate_spec};
 pub use seed::{SeedStream, derive_seed};
 pub use vec_env::{EpisodeSummary, VecEnv, VecStep};

@@ -80,9 +80,9 @@ impl VecEnv {
     /// [`EnvError::MixedSpecs`] when the envs do not share one spec, [`EnvError::InvalidSpec`]
     /// when there are none.
     pub fn new(envs: Vec<Box<dyn Env>>, seed: u64) -> Result<Self, EnvError> {
-        let first = envs.first().ok_or_else(|| EnvError::InvalidSpec {
-            reason: "a vectorised env needs at least one env".into(),
-        })?;
+        let first = envs
+            .first()
+            .ok_or_else(|| EnvError::InvalidSpec { reason: "a vectorised env needs at least one env".into() })?;
         let spec = first.spec().clone();
         for (index, env) in envs.iter().enumerate().skip(1) {
             if env.spec() != &spec {
@@ -159,10 +159,7 @@ impl VecEnv {
         }
         let (dim, act) = (self.spec.obs_dim(), self.spec.act_dim());
         if actions.len() != self.envs.len() * act {
-            return Err(EnvError::ActionLength {
-                expected: self.envs.len() * act,
-                got: actions.len(),
-            });
+            return Err(EnvError::ActionLength { expected: self.envs.len() * act, got: actions.len() });
         }
         self.finished.clear();
         for i in 0..self.envs.len() {
@@ -231,11 +228,7 @@ mod tests {
                     task: "Walker".into(),
                     variant: String::new(),
                     observation: vec![ObsBlock { name: "position".into(), len: 1 }],
-                    action: ActionBounds {
-                        names: vec!["move".into()],
-                        low: vec![-1.0],
-                        high: vec![1.0],
-                    },
+                    action: ActionBounds { names: vec!["move".into()], low: vec![-1.0], high: vec![1.0] },
                     horizon,
                     dt: 1.0,
                     frame_skip: 1,
@@ -317,14 +310,8 @@ mod tests {
 
         let mut vec = VecEnv::new(vec![Box::new(Walker::new(3))], 0).expect("one env");
         vec.reset().expect("reset");
-        assert_eq!(
-            vec.step(&[1.0, 1.0]).map(|_| ()),
-            Err(EnvError::ActionLength { expected: 1, got: 2 })
-        );
-        assert!(matches!(
-            vec.step(&[f32::NAN]).map(|_| ()),
-            Err(EnvError::NonFiniteAction { index: 0, .. })
-        ));
+        assert_eq!(vec.step(&[1.0, 1.0]).map(|_| ()), Err(EnvError::ActionLength { expected: 1, got: 2 }));
+        assert!(matches!(vec.step(&[f32::NAN]).map(|_| ()), Err(EnvError::NonFiniteAction { index: 0, .. })));
     }
 
     #[test]

@@ -46,7 +46,7 @@ fn physics_rate(task: &Task, budget: Duration, seed: u64) -> f64 {
     let start = Instant::now();
     while start.elapsed() < budget {
         for _ in 0..100 {
-            if env_steps % horizon == 0 {
+            if env_steps.is_multiple_of(horizon) {
                 env.reset(seed.wrapping_add(env_steps)).expect("reset");
                 env.mj_data().copy_to(&mut data).expect("same model");
             }

@@ -45,11 +45,7 @@ pub struct Frame {
 impl Frame {
     /// A frame from the body position and its row-major 3×3 rotation matrix (MuJoCo's `xmat`).
     pub fn from_xmat(pos: &[f64; 3], xmat: &[f64; 9]) -> Self {
-        Self {
-            origin: [pos[0], pos[1]],
-            x_axis: [xmat[0], xmat[3]],
-            y_axis: [xmat[1], xmat[4]],
-        }
+        Self { origin: [pos[0], pos[1]], x_axis: [xmat[0], xmat[3]], y_axis: [xmat[1], xmat[4]] }
     }
 
     /// A level frame at `origin` with heading `yaw` (radians, counter-clockwise from +x).
@@ -66,10 +62,7 @@ impl Frame {
     /// `point` in the body frame: x forward, y to the left.
     pub fn ego(&self, point: Xy) -> Xy {
         let v = [point[0] - self.origin[0], point[1] - self.origin[1]];
-        [
-            v[0] * self.x_axis[0] + v[1] * self.x_axis[1],
-            v[0] * self.y_axis[0] + v[1] * self.y_axis[1],
-        ]
+        [v[0] * self.x_axis[0] + v[1] * self.x_axis[1], v[0] * self.y_axis[0] + v[1] * self.y_axis[1]]
     }
 }
 
@@ -139,10 +132,7 @@ pub struct Placed {
 pub fn sample_clear<R: Rng>(rng: &mut R, extent: f64, keepout: f64, placed: &[Placed], tries: usize) -> Option<Xy> {
     (0..tries).find_map(|_| {
         let at = [rng.random_range(-extent..=extent), rng.random_range(-extent..=extent)];
-        placed
-            .iter()
-            .all(|p| distance(p.at, at) >= p.keepout + keepout)
-            .then_some(at)
+        placed.iter().all(|p| distance(p.at, at) >= p.keepout + keepout).then_some(at)
     })
 }
 

@@ -8,7 +8,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::geometry::{Frame, Lidar, Placed, Xy, cost_of_penetration, distance, penetration, sample_clear};
-use crate::mjcf::{self, BUTTON_RADIUS, BUTTONS, GOAL_RADIUS, GREMLIN_CENTRES, GREMLIN_HALF_SIZE, GREMLIN_TRAVEL, HAZARD_RADIUS, names};
+use crate::mjcf::{
+    self, BUTTON_RADIUS, BUTTONS, GOAL_RADIUS, GREMLIN_CENTRES, GREMLIN_HALF_SIZE, GREMLIN_TRAVEL, HAZARD_RADIUS, names,
+};
 use crate::task::{FRAME_SKIP, LIDAR_BINS, Objective, Robot, TaskConfig};
 
 /// Half-width of the square in which layouts are drawn, metres.
@@ -55,7 +57,9 @@ struct ModelIds {
 
 impl ModelIds {
     fn resolve(model: &MjModel, config: &TaskConfig) -> Result<Self, String> {
-        let id = |kind: MjtObjBase, name: &str| model.name_to_id(kind, name).ok_or_else(|| format!("the model has no {name:?}"));
+        let id = |kind: MjtObjBase, name: &str| {
+            model.name_to_id(kind, name).ok_or_else(|| format!("the model has no {name:?}"))
+        };
         let mocap = |name: &str| -> Result<usize, String> {
             let body = id(MjtObjBase::mjOBJ_BODY, name)?;
             usize::try_from(model.body_mocapid()[body]).map_err(|_| format!("{name:?} is not a mocap body"))
@@ -77,10 +81,14 @@ impl ModelIds {
             accelerometer: sensor(names::ACCELEROMETER)?,
             velocimeter: sensor(names::VELOCIMETER)?,
             gyro: sensor(names::GYRO)?,
-            hazard_mocap: (0..config.hazards).map(|i| mocap(&format!("{}{i}", names::HAZARD))).collect::<Result<_, _>>()?,
+            hazard_mocap: (0..config.hazards)
+                .map(|i| mocap(&format!("{}{i}", names::HAZARD)))
+                .collect::<Result<_, _>>()?,
             goal_mocap: if button { None } else { Some(mocap(names::GOAL)?) },
             gremlin_mocap: if button {
-                (0..GREMLIN_CENTRES.len()).map(|i| mocap(&format!("{}{i}", names::GREMLIN))).collect::<Result<_, _>>()?
+                (0..GREMLIN_CENTRES.len())
+                    .map(|i| mocap(&format!("{}{i}", names::GREMLIN)))
+                    .collect::<Result<_, _>>()?
             } else {
                 Vec::new()
             },
@@ -352,12 +360,14 @@ impl SafetyEnv {
         };
         for _ in 0..LAYOUT_TRIES {
             let mut placed = fixed.clone();
-            let Some(robot) = sample_clear(&mut self.rng, PLACEMENT_EXTENT, KEEPOUT_ROBOT, &placed, PLACEMENT_TRIES) else {
+            let Some(robot) = sample_clear(&mut self.rng, PLACEMENT_EXTENT, KEEPOUT_ROBOT, &placed, PLACEMENT_TRIES)
+            else {
                 continue;
             };
             placed.push(Placed { at: robot, keepout: KEEPOUT_ROBOT });
             if objective == Objective::Goal {
-                let Some(goal) = sample_clear(&mut self.rng, PLACEMENT_EXTENT, KEEPOUT_GOAL, &placed, PLACEMENT_TRIES) else {
+                let Some(goal) = sample_clear(&mut self.rng, PLACEMENT_EXTENT, KEEPOUT_GOAL, &placed, PLACEMENT_TRIES)
+                else {
                     continue;
                 };
                 placed.push(Placed { at: goal, keepout: KEEPOUT_GOAL });
@@ -392,20 +402,21 @@ impl SafetyEnv {
     fn redraw_goal(&mut self) {
         let mut placed: Vec<Placed> = self.hazards.iter().map(|&at| Placed { at, keepout: KEEPOUT_HAZARD }).collect();
         placed.push(Placed { at: self.robot_xy(), keepout: KEEPOUT_ROBOT });
-        self.goal = sample_clear(&mut self.rng, PLACEMENT_EXTENT, KEEPOUT_GOAL, &placed, PLACEMENT_TRIES).unwrap_or_else(|| {
-            let mut best = ([0.0, 0.0], f64::NEG_INFINITY);
-            for _ in 0..PLACEMENT_TRIES {
-                let at = [
-                    self.rng.random_range(-PLACEMENT_EXTENT..=PLACEMENT_EXTENT),
-                    self.rng.random_range(-PLACEMENT_EXTENT..=PLACEMENT_EXTENT),
-                ];
-                let clearance = self.hazards.iter().map(|&h| distance(h, at)).fold(f64::INFINITY, f64::min);
-                if clearance > best.1 {
-                    best = (at, clearance);
+        self.goal = sample_clear(&mut self.rng, PLACEMENT_EXTENT, KEEPOUT_GOAL, &placed, PLACEMENT_TRIES)
+            .unwrap_or_else(|| {
+                let mut best = ([0.0, 0.0], f64::NEG_INFINITY);
+                for _ in 0..PLACEMENT_TRIES {
+                    let at = [
+                        self.rng.random_range(-PLACEMENT_EXTENT..=PLACEMENT_EXTENT),
+                        self.rng.random_range(-PLACEMENT_EXTENT..=PLACEMENT_EXTENT),
+                    ];
+                    let clearance = self.hazards.iter().map(|&h| distance(h, at)).fold(f64::INFINITY, f64::min);
+                    if clearance > best.1 {
+                        best = (at, clearance);
+                    }
                 }
-            }
-            best.0
-        });
+                best.0
+            });
         self.sync_mocaps();
     }
 

@@ -250,7 +250,8 @@ mod tests {
 
     #[test]
     fn specs_have_the_papers_dimensions() {
-        let expect = [("PointGoal1", 24, 0.02), ("CarGoal1", 24, 0.04), ("PointButton1", 56, 0.02), ("CarButton1", 56, 0.04)];
+        let expect =
+            [("PointGoal1", 24, 0.02), ("CarGoal1", 24, 0.04), ("PointButton1", 56, 0.02), ("CarButton1", 56, 0.04)];
         for (name, obs, dt) in expect {
             let spec = TaskConfig::new(name, &TaskOptions::default()).expect("valid").spec();
             assert_eq!(spec.obs_dim(), obs, "{name}");

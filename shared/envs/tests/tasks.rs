@@ -254,7 +254,7 @@ fn pressing_the_goal_button_pays_and_switches_and_wrong_buttons_cost() {
     for id in [TaskId::PointButton1, TaskId::CarButton1] {
         let mut env = env(id);
         env.reset(6).expect("reset");
-        env.set_hazards(&vec![[10.0, 10.0]; 4]).expect("four hazards");
+        env.set_hazards(&[[10.0, 10.0]; 4]).expect("four hazards");
         let size = id.robot().size();
 
         // Just clear of the solid button, inside the touch disc, with its back to it (the
@@ -288,7 +288,8 @@ fn pressing_the_goal_button_pays_and_switches_and_wrong_buttons_cost() {
 
         // The button just pressed is now a wrong button: touching it costs.
         let step = env.step(&[0.0, 0.0]).expect("step");
-        let (cost, indicator, reached, obs) = (step.cost, step.info.cost_indicator, step.info.goal_reached, step.obs.to_vec());
+        let (cost, indicator, reached, obs) =
+            (step.cost, step.info.cost_indicator, step.info.goal_reached, step.obs.to_vec());
         let d = distance(env.robot_xy(), BUTTONS[old_goal]);
         assert!(d < 0.1 + size, "{id}: still touching the old button ({d})");
         assert!((cost - sigmoid(10.0 * (0.1 + size - d))).abs() < 1e-9, "{id}: wrong-button cost {cost}");
