@@ -6,6 +6,7 @@
 //! transport: the learner links it without linking a physics engine, and the analytic test tasks
 //! implement the same trait as the MuJoCo ones.
 
+pub mod analytic;
 mod env;
 mod seed;
 mod vec_env;

@@ -1,0 +1,193 @@
+//! Every hyperparameter of DVAC in one typed, documented struct, loadable from TOML.
+
+use serde::{Deserialize, Serialize};
+
+use crate::prior::LambdaPrior;
+
+/// How the entropy temperature α is set.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AlphaMode {
+    /// Tuned so that the policy's entropy tracks `target_entropy` (SAC's automatic tuning).
+    Auto,
+    /// Held at `alpha_init`.
+    Fixed,
+}
+
+/// DVAC hyperparameters. Defaults follow the paper and SAC; unknown keys are refused.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DvacConfig {
+    /// Discount factor γ.
+    pub gamma: f64,
+    /// Polyak rate τ of the target critics.
+    pub tau: f64,
+    /// Adam learning rate of the policy.
+    pub actor_lr: f64,
+    /// Adam learning rate of the critics (twin Q and cost Q).
+    pub critic_lr: f64,
+    /// Adam learning rate of log α.
+    pub alpha_lr: f64,
+    /// Transitions per update.
+    pub batch_size: usize,
+    /// Hidden layer widths of every network (ReLU).
+    pub hidden: Vec<usize>,
+    /// Temperature mode.
+    pub alpha_mode: AlphaMode,
+    /// Initial (or fixed) temperature α.
+    pub alpha_init: f64,
+    /// Entropy target of automatic tuning; `None` means `−|A|`.
+    pub target_entropy: Option<f64>,
+    /// Weight of the conservative term of the cost critic (eq. 32).
+    pub conservative_weight: f64,
+    /// Env steps with uniform random actions before the policy acts and updates start.
+    pub warmup_steps: u64,
+    /// Gradient updates per env step once warm-up is over.
+    pub updates_per_env_step: f64,
+    /// Replay capacity in transitions.
+    pub replay_capacity: usize,
+    /// Lower clamp of the policy's log standard deviation.
+    pub log_std_min: f64,
+    /// Upper clamp of the policy's log standard deviation.
+    pub log_std_max: f64,
+    /// The prior Λ over λ.
+    pub lambda_prior: LambdaPrior,
+    /// Seed of initialisation, noise, λ draws and replay sampling.
+    pub seed: u64,
+}
+
+impl Default for DvacConfig {
+    fn default() -> Self {
+        Self {
+            gamma: 0.99,
+            tau: 0.005,
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            alpha_lr: 3e-4,
+            batch_size: 256,
+            hidden: vec![256, 256],
+            alpha_mode: AlphaMode::Auto,
+            alpha_init: 1.0,
+            target_entropy: None,
+            conservative_weight: 1.0,
+            warmup_steps: 5_000,
+            updates_per_env_step: 1.0,
+            replay_capacity: 1_000_000,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+            lambda_prior: LambdaPrior::default(),
+            seed: 0,
+        }
+    }
+}
+
+/// A configuration that cannot be used, with the key at fault.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ConfigError {
+    /// The TOML did not parse or named an unknown key.
+    #[error("invalid DVAC config: {0}")]
+    Parse(String),
+    /// A value is out of range.
+    #[error("invalid DVAC config: {key}: {reason}")]
+    Value {
+        /// The key.
+        key: String,
+        /// Why it was refused.
+        reason: String,
+    },
+}
+
+impl DvacConfig {
+    /// Parses TOML (every key optional, unknown keys refused) and validates it.
+    ///
+    /// # Errors
+    /// [`ConfigError`] naming the key.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let config: Self = toml::from_str(text).map_err(|e| ConfigError::Parse(e.message().to_owned()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The config as TOML, as saved beside every checkpoint.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# config not serialisable: {e}\n"))
+    }
+
+    /// Checks every value's range.
+    ///
+    /// # Errors
+    /// [`ConfigError::Value`] for the first bad key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |key: &str, reason: String| Err(ConfigError::Value { key: key.into(), reason });
+        let unit = |key: &str, v: f64, low_open: bool| -> Result<(), ConfigError> {
+            let ok = v.is_finite() && v <= 1.0 && if low_open { v > 0.0 } else { v >= 0.0 };
+            if ok { Ok(()) } else { bad(key, format!("must be in {}0, 1], got {v}", if low_open { "(" } else { "[" })) }
+        };
+        unit("gamma", self.gamma, false)?;
+        if self.gamma >= 1.0 {
+            return bad("gamma", "must be below 1 (discounted returns)".into());
+        }
+        unit("tau", self.tau, true)?;
+        for (key, lr) in [("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr), ("alpha_lr", self.alpha_lr)] {
+            if !(lr.is_finite() && lr > 0.0) {
+                return bad(key, format!("must be positive, got {lr}"));
+            }
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "must be at least 1".into());
+        }
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return bad("hidden", format!("needs at least one layer and no zero widths, got {:?}", self.hidden));
+        }
+        if !(self.alpha_init.is_finite() && self.alpha_init > 0.0) {
+            return bad("alpha_init", format!("must be positive, got {}", self.alpha_init));
+        }
+        if self.target_entropy.is_some_and(|h| !h.is_finite()) {
+            return bad("target_entropy", "must be finite".into());
+        }
+        if !(self.conservative_weight.is_finite() && self.conservative_weight >= 0.0) {
+            return bad("conservative_weight", format!("must be ≥ 0, got {}", self.conservative_weight));
+        }
+        if !(self.updates_per_env_step.is_finite() && self.updates_per_env_step >= 0.0) {
+            return bad("updates_per_env_step", format!("must be ≥ 0, got {}", self.updates_per_env_step));
+        }
+        if self.replay_capacity < self.batch_size {
+            return bad("replay_capacity", format!("must hold at least one batch ({})", self.batch_size));
+        }
+        if !(self.log_std_min.is_finite() && self.log_std_max.is_finite() && self.log_std_min < self.log_std_max) {
+            return bad("log_std_min", "log_std_min must be below log_std_max".into());
+        }
+        self.lambda_prior.validate().map_err(|reason| ConfigError::Value { key: "lambda_prior".into(), reason })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_round_trips_and_defaults_fill_gaps() {
+        let config = DvacConfig::from_toml(
+            "batch_size = 64\nhidden = [32, 32]\n[lambda_prior]\nkind = \"fixed\"\nlambda = 0.6\n",
+        )
+        .expect("valid");
+        assert_eq!(config.batch_size, 64);
+        assert_eq!(config.gamma, 0.99);
+        assert_eq!(config.lambda_prior, LambdaPrior::Fixed { lambda: 0.6 });
+        assert_eq!(DvacConfig::from_toml(&config.to_toml()), Ok(config));
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_name_the_key() {
+        let err = DvacConfig::from_toml("batchsize = 64").expect_err("unknown key");
+        assert!(err.to_string().contains("batchsize"), "{err}");
+        let err = DvacConfig::from_toml("gamma = 1.5").expect_err("gamma");
+        assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "gamma"), "{err}");
+        let err = DvacConfig::from_toml("hidden = []").expect_err("hidden");
+        assert!(err.to_string().contains("hidden"));
+        let err = DvacConfig::from_toml("[lambda_prior]\nkind = \"uniform-w\"\nlambda_max = -3.0").expect_err("prior");
+        assert!(err.to_string().contains("lambda_max"), "{err}");
+        let err = DvacConfig::from_toml("replay_capacity = 10").expect_err("capacity");
+        assert!(err.to_string().contains("replay_capacity"));
+    }
+}

@@ -1,0 +1,47 @@
+//! Floating-point work of one DVAC update, counted from the layer shapes, for the learner
+//! benchmark's ratio to the machine's matmul rate.
+
+/// Multiply-accumulates of one forward pass of one MLP with layer widths `sizes`, per sample.
+pub fn mlp_macs(sizes: &[usize]) -> u64 {
+    sizes.windows(2).map(|p| (p[0] * p[1]) as u64).sum()
+}
+
+/// FLOPs (2 per multiply-accumulate) of the matmuls in one [`crate::Dvac::update`] with batch
+/// `batch`, as the implementation runs them:
+///
+/// | pass | MLP forwards `F`, backwards `B` (2F: input and weight gradients) |
+/// |---|---|
+/// | targets: π at s′, 3 target critics | `F_π + 3 F_Q` |
+/// | π at s (kept for the actor loss) | `F_π` |
+/// | critic loss: 3 critics at (s, a), Q_c at (s, a_π) | `4 F_Q`, backward `8 F_Q` |
+/// | actor: twin Q at (s, a_π), manual ∂Q/∂a | `2 F_Q + 2 F_Q` |
+/// | actor backward through π | `2 F_π` |
+///
+/// In all `4 F_π + 19 F_Q` per sample. Elementwise work (activations, losses, Adam, Polyak) is
+/// not counted: it is memory-bound and small next to the matmuls.
+pub fn dvac_update_flops(obs_dim: usize, act_dim: usize, hidden: &[usize], batch: usize) -> u64 {
+    let with_ends = |input: usize, output: usize| {
+        let mut s = vec![input];
+        s.extend_from_slice(hidden);
+        s.push(output);
+        s
+    };
+    let policy = mlp_macs(&with_ends(obs_dim + 1, 2 * act_dim));
+    let critic = mlp_macs(&with_ends(obs_dim + act_dim + 1, 1));
+    2 * batch as u64 * (4 * policy + 19 * critic)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counts_the_benchmark_shapes() {
+        assert_eq!(mlp_macs(&[27, 256, 256, 1]), 27 * 256 + 256 * 256 + 256);
+        let policy = 25 * 256 + 256 * 256 + 256 * 4;
+        let critic = 27 * 256 + 256 * 256 + 256;
+        assert_eq!(dvac_update_flops(24, 2, &[256, 256], 256), 2 * 256 * (4 * policy + 19 * critic));
+        // About 0.86 GFLOP per update at the benchmark's shapes.
+        assert_eq!(dvac_update_flops(24, 2, &[256, 256], 256) / 1_000_000, 856);
+    }
+}

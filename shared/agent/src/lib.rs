@@ -1,0 +1,23 @@
+//! The DVAC algorithm (paper §IV) on candle, shared by the learner and the serial trainer.
+//!
+//! This crate owns the universal policy π(a|s,λ) and critics Q(s,a,λ), Q_c(s,a,λ)
+//! ([`nets`]), the update of Algorithm 1 ([`Dvac::update`]), the λ prior Λ ([`LambdaPrior`]),
+//! the replay buffer, hyperparameters, checkpoints and a single-process trainer. It knows
+//! nothing of transport or MuJoCo: environments reach it only through [`dvac_core::Env`].
+//!
+//! Networks see λ through the bounded feature `w = λ/(1+λ)`; actions live in [-1, 1].
+
+pub mod checkpoint;
+pub mod config;
+mod dvac;
+pub mod flops;
+pub mod nets;
+pub mod optim;
+pub mod prior;
+pub mod replay;
+pub mod serial;
+
+pub use config::{AlphaMode, ConfigError, DvacConfig};
+pub use dvac::{ActMode, AgentError, Dvac, Inputs, Targets, UpdateStats};
+pub use prior::{LambdaPrior, lambda_of_w, w_of_lambda};
+pub use replay::{Batch, Replay, ReplayError, Transition};

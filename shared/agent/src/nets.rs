@@ -1,0 +1,310 @@
+//! The universal networks: batched MLP ensembles on candle, the tanh-squashed Gaussian policy
+//! head, and the input-gradient of the twin critics that the actor loss needs.
+//!
+//! Every network is stored as an ensemble of `E` MLPs of one shape: layer `i` has weights
+//! `[E, in_i, out_i]` and biases `[E, 1, out_i]`, so the twin Q and the cost Q (`E = 3`) run as
+//! one batched matmul per layer; the policy is the `E = 1` case.
+
+use candle_core::{D, DType, Device, Tensor, Var};
+use rand::Rng;
+
+/// Index of the cost critic Q_c in the critic ensemble; 0 and 1 are the twin Q.
+pub const COST_CRITIC: usize = 2;
+/// Members of the critic ensemble: twin Q and Q_c.
+pub const CRITIC_MEMBERS: usize = 3;
+
+/// Trainable parameters of an ensemble of MLPs.
+pub struct Ensemble {
+    members: usize,
+    sizes: Vec<usize>,
+    weights: Vec<Var>,
+    biases: Vec<Var>,
+}
+
+/// The tensors of an ensemble's layers, either tracked (gradients flow into the [`Var`]s) or
+/// detached (constants: targets, acting, the critic inside the actor loss).
+#[derive(Clone)]
+pub struct Layers {
+    /// `[E, in_i, out_i]` per layer.
+    pub weights: Vec<Tensor>,
+    /// `[E, 1, out_i]` per layer.
+    pub biases: Vec<Tensor>,
+}
+
+impl Ensemble {
+    /// `members` MLPs with layer widths `sizes` (input first, output last), initialised like
+    /// PyTorch's `Linear`: weights and biases uniform in `±1/√fan_in`.
+    ///
+    /// # Errors
+    /// Candle errors (allocation).
+    pub fn new<R: Rng>(members: usize, sizes: &[usize], rng: &mut R) -> candle_core::Result<Self> {
+        let mut weights = Vec::new();
+        let mut biases = Vec::new();
+        for pair in sizes.windows(2) {
+            let (fan_in, fan_out) = (pair[0], pair[1]);
+            let bound = 1.0 / (fan_in as f32).sqrt();
+            let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
+            let w = Tensor::from_vec(draw(members * fan_in * fan_out), (members, fan_in, fan_out), &Device::Cpu)?;
+            let b = Tensor::from_vec(draw(members * fan_out), (members, 1, fan_out), &Device::Cpu)?;
+            weights.push(Var::from_tensor(&w)?);
+            biases.push(Var::from_tensor(&b)?);
+        }
+        Ok(Self { members, sizes: sizes.to_vec(), weights, biases })
+    }
+
+    /// Number of MLPs.
+    pub fn members(&self) -> usize {
+        self.members
+    }
+
+    /// Layer widths, input first.
+    pub fn sizes(&self) -> &[usize] {
+        &self.sizes
+    }
+
+    /// Parameters in a stable order with their names (`w0`, `b0`, `w1`, …).
+    pub fn named_params(&self) -> Vec<(String, &Var)> {
+        let mut out = Vec::with_capacity(2 * self.weights.len());
+        for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
+            out.push((format!("w{i}"), w));
+            out.push((format!("b{i}"), b));
+        }
+        out
+    }
+
+    /// Layers whose gradients reach the parameters.
+    pub fn tracked(&self) -> Layers {
+        Layers {
+            weights: self.weights.iter().map(|v| v.as_tensor().clone()).collect(),
+            biases: self.biases.iter().map(|v| v.as_tensor().clone()).collect(),
+        }
+    }
+
+    /// Layers as constants sharing the parameters' storage.
+    pub fn detached(&self) -> Layers {
+        Layers {
+            weights: self.weights.iter().map(Var::as_detached_tensor).collect(),
+            biases: self.biases.iter().map(Var::as_detached_tensor).collect(),
+        }
+    }
+
+    /// Independent copies of the current parameters (for target networks).
+    ///
+    /// # Errors
+    /// Candle errors (allocation).
+    pub fn snapshot(&self) -> candle_core::Result<Layers> {
+        Ok(Layers {
+            weights: self.weights.iter().map(|v| v.as_tensor().copy()).collect::<candle_core::Result<_>>()?,
+            biases: self.biases.iter().map(|v| v.as_tensor().copy()).collect::<candle_core::Result<_>>()?,
+        })
+    }
+}
+
+/// Pre-activations of the hidden layers of one forward pass, for a manual backward.
+pub struct Activations {
+    hidden: Vec<Tensor>,
+}
+
+impl Layers {
+    /// Members `start..start + len` of the ensemble (a view; gradients still reach the whole
+    /// parameter when tracked).
+    ///
+    /// # Errors
+    /// Candle errors (out of range).
+    pub fn members(&self, start: usize, len: usize) -> candle_core::Result<Layers> {
+        Ok(Layers {
+            weights: self.weights.iter().map(|w| w.narrow(0, start, len)).collect::<candle_core::Result<_>>()?,
+            biases: self.biases.iter().map(|b| b.narrow(0, start, len)).collect::<candle_core::Result<_>>()?,
+        })
+    }
+
+    fn ensemble_size(&self) -> usize {
+        self.weights.first().map_or(0, |w| w.dims()[0])
+    }
+
+    /// Forward pass of input `x: [B, in]` (shared by every member) to `[E, B, out]`; ReLU
+    /// between layers, linear output.
+    ///
+    /// # Errors
+    /// Candle errors (shape mismatch).
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward_cached(x, false).map(|(out, _)| out)
+    }
+
+    /// [`Layers::forward`] that also returns the hidden pre-activations when `keep` is set.
+    ///
+    /// # Errors
+    /// Candle errors (shape mismatch).
+    pub fn forward_cached(&self, x: &Tensor, keep: bool) -> candle_core::Result<(Tensor, Activations)> {
+        let (batch, width) = x.dims2()?;
+        let e = self.ensemble_size();
+        // A stride-0 batch dimension: every member reads the same rows, nothing is copied.
+        let mut h = x.unsqueeze(0)?.broadcast_as((e, batch, width))?;
+        let mut hidden = Vec::new();
+        let last = self.weights.len() - 1;
+        for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
+            let z = h.matmul(w)?.broadcast_add(b)?;
+            if i == last {
+                h = z;
+            } else {
+                h = z.relu()?;
+                if keep {
+                    hidden.push(z);
+                }
+            }
+        }
+        Ok((h, Activations { hidden }))
+    }
+
+    /// Gradient of `Σ_e Σ_b grad_out[e, b, :] · out[e, b, :]` with respect to the shared input
+    /// `x`, by a manual backward through the cached pass: `[B, in]`. No parameter gradient is
+    /// formed, which is what keeps the critic weights out of the actor loss's backward pass.
+    ///
+    /// # Errors
+    /// Candle errors (shape mismatch).
+    pub fn input_gradient(&self, cache: &Activations, grad_out: &Tensor) -> candle_core::Result<Tensor> {
+        let mut g = grad_out.clone();
+        for (i, w) in self.weights.iter().enumerate().rev() {
+            g = g.matmul(&w.transpose(1, 2)?)?;
+            if i > 0 {
+                let mask = cache.hidden[i - 1].gt(0f64)?.to_dtype(DType::F32)?;
+                g = g.mul(&mask)?;
+            }
+        }
+        g.sum(0)
+    }
+}
+
+/// Bounds of the policy's log standard deviation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LogStdBounds {
+    /// Lower bound.
+    pub min: f64,
+    /// Upper bound.
+    pub max: f64,
+}
+
+/// Actions and their log-densities drawn from the tanh-squashed Gaussian.
+pub struct PolicySample {
+    /// `tanh(μ + σ ε)`, `[B, A]`.
+    pub action: Tensor,
+    /// `log π(a | s, λ)` with the exact tanh correction, `[B, 1]`.
+    pub log_prob: Tensor,
+}
+
+/// Splits the policy output `[1, B, 2A]` into `μ` and `log σ` (`[B, A]` each); `log σ` is
+/// squashed smoothly into its bounds (no dead gradient at the clamp).
+fn policy_head(layers: &Layers, obs_w: &Tensor, bounds: LogStdBounds) -> candle_core::Result<(Tensor, Tensor)> {
+    let out = layers.forward(obs_w)?.squeeze(0)?;
+    let act = out.dim(D::Minus1)? / 2;
+    let mean = out.narrow(1, 0, act)?;
+    let raw = out.narrow(1, act, act)?;
+    let log_std = ((raw.tanh()? + 1.0)? * (0.5 * (bounds.max - bounds.min)))? + bounds.min;
+    Ok((mean, log_std?))
+}
+
+/// `softplus(x) = log(1 + eˣ)`, computed without overflow.
+fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+/// Draws `a = tanh(μ + σ ε)` for the standard normal noise `eps: [B, A]` and its log-density
+/// `Σ_j [log N(ε_j) − log σ_j − log(1 − a_j²)]`, with `log(1 − tanh² u) = 2(log 2 − u −
+/// softplus(−2u))` for numerical stability.
+///
+/// # Errors
+/// Candle errors (shape mismatch).
+pub fn sample_policy(
+    layers: &Layers,
+    obs_w: &Tensor,
+    eps: &Tensor,
+    bounds: LogStdBounds,
+) -> candle_core::Result<PolicySample> {
+    let (mean, log_std) = policy_head(layers, obs_w, bounds)?;
+    let u = (mean + log_std.exp()?.mul(eps)?)?;
+    let action = u.tanh()?;
+    let gaussian = ((eps.sqr()? * -0.5)? - &log_std)? - 0.5 * (2.0 * std::f64::consts::PI).ln();
+    let squash = ((u.neg()? + std::f64::consts::LN_2)? - softplus(&(u.clone() * -2.0)?)?)? * 2.0;
+    let log_prob = (gaussian? - squash?)?.sum_keepdim(1)?;
+    Ok(PolicySample { action, log_prob })
+}
+
+/// The deterministic action `tanh(μ)` used for evaluation, `[B, A]`.
+///
+/// # Errors
+/// Candle errors (shape mismatch).
+pub fn mean_action(layers: &Layers, obs_w: &Tensor, bounds: LogStdBounds) -> candle_core::Result<Tensor> {
+    policy_head(layers, obs_w, bounds)?.0.tanh()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn policy(obs: usize, act: usize) -> (Ensemble, Tensor) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let net = Ensemble::new(1, &[obs + 1, 16, 2 * act], &mut rng).expect("net");
+        let x = Tensor::from_vec(vec![0.3f32, -0.2, 0.5], (1, 3), &Device::Cpu).expect("x");
+        (net, x)
+    }
+
+    #[test]
+    fn tanh_gaussian_log_prob_matches_the_change_of_variables_density() {
+        let bounds = LogStdBounds { min: -5.0, max: 2.0 };
+        let (net, x) = policy(2, 1);
+        let layers = net.detached();
+        let (mean, log_std) = policy_head(&layers, &x, bounds).expect("head");
+        let (mu, sigma) = (
+            mean.to_vec2::<f32>().expect("mu")[0][0] as f64,
+            log_std.exp().expect("exp").to_vec2::<f32>().expect("s")[0][0] as f64,
+        );
+
+        // Density of a = tanh(u), u ~ N(μ, σ²): p(a) = N(atanh a; μ, σ) / (1 − a²).
+        let density = |a: f64| {
+            let u = a.atanh();
+            (-(u - mu).powi(2) / (2.0 * sigma * sigma)).exp()
+                / (sigma * (2.0 * std::f64::consts::PI).sqrt())
+                / (1.0 - a * a)
+        };
+        for e in [-2.0f32, -0.7, 0.0, 0.4, 1.9] {
+            let eps = Tensor::from_vec(vec![e], (1, 1), &Device::Cpu).expect("eps");
+            let s = sample_policy(&layers, &x, &eps, bounds).expect("sample");
+            let a = f64::from(s.action.to_vec2::<f32>().expect("a")[0][0]);
+            let lp = f64::from(s.log_prob.to_vec2::<f32>().expect("lp")[0][0]);
+            assert!((lp - density(a).ln()).abs() < 1e-4, "ε {e}: log π {lp} vs {}", density(a).ln());
+        }
+        // exp(log π) integrates to one over (−1, 1) (midpoint rule on a fine grid).
+        let n = 200_000;
+        let integral: f64 = (0..n).map(|k| density(-1.0 + (k as f64 + 0.5) * 2.0 / n as f64) * 2.0 / n as f64).sum();
+        assert!((integral - 1.0).abs() < 1e-3, "∫ p = {integral}");
+
+        let det = mean_action(&layers, &x, bounds).expect("mean").to_vec2::<f32>().expect("v")[0][0];
+        assert!((f64::from(det) - mu.tanh()).abs() < 1e-6, "the deterministic action is tanh(μ)");
+    }
+
+    #[test]
+    fn input_gradient_matches_finite_differences() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let net = Ensemble::new(2, &[3, 8, 8, 1], &mut rng).expect("net");
+        let layers = net.detached();
+        let x0 = vec![0.2f32, -0.4, 0.7, -0.1, 0.3, 0.05];
+        let x = Tensor::from_vec(x0.clone(), (2, 3), &Device::Cpu).expect("x");
+        let (_, cache) = layers.forward_cached(&x, true).expect("fwd");
+        let ones = Tensor::ones((2, 2, 1), DType::F32, &Device::Cpu).expect("ones");
+        let grad = layers.input_gradient(&cache, &ones).expect("grad").to_vec2::<f32>().expect("g");
+        let total = |v: &[f32]| -> f64 {
+            let t = Tensor::from_vec(v.to_vec(), (2, 3), &Device::Cpu).expect("t");
+            f64::from(layers.forward(&t).expect("f").sum_all().expect("s").to_scalar::<f32>().expect("v"))
+        };
+        for i in 0..x0.len() {
+            let h = 1e-2f32;
+            let (mut up, mut down) = (x0.clone(), x0.clone());
+            up[i] += h;
+            down[i] -= h;
+            let fd = (total(&up) - total(&down)) / (2.0 * f64::from(h));
+            let g = f64::from(grad[i / 3][i % 3]);
+            assert!((fd - g).abs() < 2e-3, "x[{i}]: {g} vs finite difference {fd}");
+        }
+    }
+}

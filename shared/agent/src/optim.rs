@@ -1,0 +1,204 @@
+//! Fused, in-place parameter updates: Adam and Polyak averaging.
+//!
+//! Each runs as one pass over a parameter's storage (candle's in-place custom ops), instead of
+//! the dozen allocating tensor ops per parameter that a tensor-level optimizer costs.
+
+use std::cell::RefCell;
+
+use candle_core::{CpuStorage, InplaceOp2, Layout, Tensor, Var, backprop::GradStore};
+
+/// Adam's first and second moments of one parameter.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Moments {
+    /// First moment `m`.
+    pub m: Vec<f32>,
+    /// Second moment `v`.
+    pub v: Vec<f32>,
+}
+
+/// Adam over a fixed list of parameters.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Adam {
+    /// Learning rate.
+    pub lr: f64,
+    /// Moments of each parameter, in the order of the parameter list.
+    pub moments: Vec<Moments>,
+    /// Steps taken (for bias correction).
+    pub steps: u64,
+}
+
+const BETA1: f64 = 0.9;
+const BETA2: f64 = 0.999;
+const EPSILON: f64 = 1e-8;
+
+/// Storage of a contiguous f32 tensor, or an error naming the op.
+fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
+        _ => candle_core::bail!("{op}: expects a contiguous f32 tensor"),
+    }
+}
+
+fn f32_slice_mut<'a>(storage: &'a mut CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a mut [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((start, end))) => Ok(&mut data[start..end]),
+        _ => candle_core::bail!("{op}: expects a contiguous f32 parameter"),
+    }
+}
+
+struct AdamStep<'a> {
+    moments: RefCell<&'a mut Moments>,
+    lr: f32,
+    correction1: f32,
+    correction2: f32,
+}
+
+impl InplaceOp2 for AdamStep<'_> {
+    fn name(&self) -> &'static str {
+        "adam-step"
+    }
+
+    fn cpu_fwd(&self, param: &mut CpuStorage, pl: &Layout, grad: &CpuStorage, gl: &Layout) -> candle_core::Result<()> {
+        let p = f32_slice_mut(param, pl, self.name())?;
+        let g = f32_slice(grad, gl, self.name())?;
+        let mut moments = self.moments.borrow_mut();
+        let Moments { m, v } = &mut **moments;
+        if p.len() != g.len() || p.len() != m.len() {
+            candle_core::bail!("adam-step: parameter, gradient and moments differ in length");
+        }
+        let (b1, b2, eps) = (BETA1 as f32, BETA2 as f32, EPSILON as f32);
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            let m_hat = *m / self.correction1;
+            let v_hat = *v / self.correction2;
+            *p -= self.lr * m_hat / (v_hat.sqrt() + eps);
+        }
+        Ok(())
+    }
+}
+
+impl Adam {
+    /// Zero moments for `params`.
+    pub fn new(lr: f64, params: &[&Var]) -> Self {
+        let moments = params
+            .iter()
+            .map(|p| {
+                let n = p.as_tensor().elem_count();
+                Moments { m: vec![0.0; n], v: vec![0.0; n] }
+            })
+            .collect();
+        Self { lr, moments, steps: 0 }
+    }
+
+    /// One Adam step on `params` with their gradients from `grads`; a parameter without a
+    /// gradient is left alone (its moments do not decay).
+    ///
+    /// # Errors
+    /// Candle errors, or a parameter list that does not match the moments.
+    pub fn step(&mut self, params: &[&Var], grads: &GradStore) -> candle_core::Result<()> {
+        if params.len() != self.moments.len() {
+            candle_core::bail!("adam: {} parameters for {} moment slots", params.len(), self.moments.len());
+        }
+        self.steps += 1;
+        let t = self.steps as i32;
+        let correction1 = (1.0 - BETA1.powi(t)) as f32;
+        let correction2 = (1.0 - BETA2.powi(t)) as f32;
+        for (param, moments) in params.iter().zip(&mut self.moments) {
+            let Some(grad) = grads.get(param.as_tensor()) else { continue };
+            let grad = grad.contiguous()?;
+            let op = AdamStep { moments: RefCell::new(moments), lr: self.lr as f32, correction1, correction2 };
+            param.as_tensor().inplace_op2(&grad, &op)?;
+        }
+        Ok(())
+    }
+}
+
+struct PolyakStep {
+    tau: f32,
+}
+
+impl InplaceOp2 for PolyakStep {
+    fn name(&self) -> &'static str {
+        "polyak-step"
+    }
+
+    fn cpu_fwd(
+        &self,
+        target: &mut CpuStorage,
+        tl: &Layout,
+        online: &CpuStorage,
+        ol: &Layout,
+    ) -> candle_core::Result<()> {
+        let t = f32_slice_mut(target, tl, self.name())?;
+        let o = f32_slice(online, ol, self.name())?;
+        if t.len() != o.len() {
+            candle_core::bail!("polyak-step: target and online parameters differ in length");
+        }
+        for (t, &o) in t.iter_mut().zip(o) {
+            *t += self.tau * (o - *t);
+        }
+        Ok(())
+    }
+}
+
+/// `target ← τ·online + (1−τ)·target`, in place.
+///
+/// # Errors
+/// Candle errors (layout or length mismatch).
+pub fn polyak(target: &Tensor, online: &Tensor, tau: f64) -> candle_core::Result<()> {
+    target.inplace_op2(online, &PolyakStep { tau: tau as f32 })
+}
+
+/// Adam for one scalar parameter (log α).
+#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct ScalarAdam {
+    /// First moment.
+    pub m: f64,
+    /// Second moment.
+    pub v: f64,
+    /// Steps taken.
+    pub steps: u64,
+}
+
+impl ScalarAdam {
+    /// Applies one step of gradient `grad` to `param`.
+    pub fn step(&mut self, param: &mut f64, grad: f64, lr: f64) {
+        self.steps += 1;
+        let t = self.steps as i32;
+        self.m = BETA1 * self.m + (1.0 - BETA1) * grad;
+        self.v = BETA2 * self.v + (1.0 - BETA2) * grad * grad;
+        let m_hat = self.m / (1.0 - BETA1.powi(t));
+        let v_hat = self.v / (1.0 - BETA2.powi(t));
+        *param -= lr * m_hat / (v_hat.sqrt() + EPSILON);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn adam_matches_the_textbook_update_and_polyak_averages() {
+        let var = Var::from_tensor(&Tensor::from_vec(vec![1.0f32, -2.0], 2, &Device::Cpu).expect("t")).expect("var");
+        let mut adam = Adam::new(0.1, &[&var]);
+        // Loss Σ x² has gradient 2x; Adam's first step moves each component by lr·sign(g).
+        let loss = var.as_tensor().sqr().expect("sqr").sum_all().expect("sum");
+        let grads = loss.backward().expect("grads");
+        adam.step(&[&var], &grads).expect("step");
+        let x = var.as_tensor().to_vec1::<f32>().expect("v");
+        assert!((x[0] - 0.9).abs() < 1e-6 && (x[1] + 1.9).abs() < 1e-6, "{x:?}");
+        assert!((adam.moments[0].m[0] - 0.2).abs() < 1e-6, "m = (1−β1)·g");
+
+        let target = Tensor::from_vec(vec![0.0f32, 0.0], 2, &Device::Cpu).expect("t");
+        polyak(&target, var.as_tensor(), 0.5).expect("polyak");
+        let t = target.to_vec1::<f32>().expect("v");
+        assert!((t[0] - 0.45).abs() < 1e-6 && (t[1] + 0.95).abs() < 1e-6, "{t:?}");
+
+        let mut log_alpha = 0.0;
+        let mut scalar = ScalarAdam::default();
+        scalar.step(&mut log_alpha, -3.0, 0.01);
+        assert!((log_alpha - 0.01).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,240 @@
+//! Known-answer tests of the DVAC update and the serial trainer.
+#![allow(missing_docs, clippy::needless_range_loop)]
+
+use dvac_agent::serial::SerialTrainer;
+use dvac_agent::{AlphaMode, Batch, Dvac, DvacConfig, LambdaPrior, Replay, Transition};
+use dvac_core::analytic::QuadraticCostBandit;
+use dvac_core::{Env, VecEnv};
+use rand::{Rng, SeedableRng};
+
+fn tiny(alpha: f64) -> DvacConfig {
+    DvacConfig {
+        hidden: vec![3],
+        batch_size: 2,
+        replay_capacity: 16,
+        alpha_init: alpha,
+        alpha_mode: AlphaMode::Fixed,
+        ..DvacConfig::default()
+    }
+}
+
+fn tiny_batch() -> Batch {
+    Batch {
+        obs: vec![0.1, -0.2, 0.3, 0.4],
+        action: vec![0.5, -0.6],
+        reward: vec![1.0, -0.5],
+        cost: vec![0.2, 0.9],
+        next_obs: vec![0.15, -0.1, 0.35, 0.45],
+        terminated: vec![0.0, 1.0],
+    }
+}
+
+/// Reads a named tensor as a flat f64 vector.
+fn tensor(agent: &Dvac, name: &str) -> Vec<f64> {
+    let (_, t) = agent.named_tensors().into_iter().find(|(n, _)| n == name).expect("tensor exists");
+    t.flatten_all().expect("flat").to_vec1::<f32>().expect("f32").into_iter().map(f64::from).collect()
+}
+
+/// Target critic `member` at input `x` (one hidden layer of 3, ReLU), by hand.
+fn target_q(agent: &Dvac, member: usize, x: &[f64]) -> f64 {
+    let (w0, b0, w1, b1) = (
+        tensor(agent, "critic_target.w0"),
+        tensor(agent, "critic_target.b0"),
+        tensor(agent, "critic_target.w1"),
+        tensor(agent, "critic_target.b1"),
+    );
+    let (inp, hid) = (x.len(), 3);
+    let mut out = b1[member];
+    for j in 0..hid {
+        let mut z = b0[member * hid + j];
+        for (i, xi) in x.iter().enumerate() {
+            z += xi * w0[member * inp * hid + i * hid + j];
+        }
+        out += z.max(0.0) * w1[member * hid + j];
+    }
+    out
+}
+
+#[test]
+fn bellman_targets_match_a_hand_computation() {
+    let gamma = 0.99;
+    let w = [0.25f32, 0.75];
+    for alpha in [0.2, 0.7] {
+        let agent = Dvac::new(tiny(alpha), 2, 1).expect("agent");
+        let batch = tiny_batch();
+        let inputs = agent.inputs(&batch, &w, vec![0.3, -1.1], vec![0.8, -0.4]).expect("inputs");
+        let t = agent.targets(&inputs).expect("targets");
+        for row in 0..2 {
+            let wf = f64::from(w[row]);
+            let (r, c) = (f64::from(batch.reward[row]), f64::from(batch.cost[row]));
+            let not_done = 1.0 - f64::from(batch.terminated[row]);
+            let x = [
+                f64::from(batch.next_obs[2 * row]),
+                f64::from(batch.next_obs[2 * row + 1]),
+                f64::from(t.next_action[row]),
+                wf,
+            ];
+            let (q1, q2, qc) = (target_q(&agent, 0, &x), target_q(&agent, 1, &x), target_q(&agent, 2, &x));
+            let r_hat = (1.0 - wf) * r - wf * c;
+            let q_hat = r_hat + gamma * not_done * (q1.min(q2) - alpha * f64::from(t.next_log_prob[row]));
+            let qc_hat = c + gamma * not_done * qc;
+            assert!((f64::from(t.q[row]) - q_hat).abs() < 1e-5, "row {row} α {alpha}: Q̂ {} vs {q_hat}", t.q[row]);
+            assert!((f64::from(t.qc[row]) - qc_hat).abs() < 1e-5, "row {row}: Q̂c {} vs {qc_hat}", t.qc[row]);
+        }
+        // The terminal row does not bootstrap at all.
+        let r_hat = (1.0 - 0.75) * -0.5 - 0.75 * 0.9;
+        assert!((f64::from(t.q[1]) - r_hat).abs() < 1e-6);
+        assert!((f64::from(t.qc[1]) - 0.9).abs() < 1e-6);
+    }
+    // α moves the reward target but never the cost target (no entropy term in Q̂c).
+    let targets = |alpha: f64| {
+        let agent = Dvac::new(tiny(alpha), 2, 1).expect("agent");
+        let inputs = agent.inputs(&tiny_batch(), &w, vec![0.3, -1.1], vec![0.8, -0.4]).expect("inputs");
+        agent.targets(&inputs).expect("targets")
+    };
+    let (low, high) = (targets(0.1), targets(5.0));
+    assert_eq!(low.qc, high.qc);
+    assert_ne!(low.q[0], high.q[0]);
+}
+
+#[test]
+fn the_conservative_term_raises_q_c_on_policy_actions_and_lowers_it_on_replay_actions() {
+    let config = DvacConfig { hidden: vec![16], critic_lr: 1e-2, ..tiny(0.1) };
+    let mut agent = Dvac::new(config, 2, 1).expect("agent");
+    let mut batch = tiny_batch();
+    batch.action = vec![-0.9, -0.9];
+    let w = [0.5f32, 0.5];
+    let eps = vec![0.2f32, -0.3];
+    let inputs = agent.inputs(&batch, &w, eps.clone(), vec![0.0, 0.0]).expect("inputs");
+    let x_pi: Vec<f32> = vec![batch.obs[0], batch.obs[1], w[0], batch.obs[2], batch.obs[3], w[1]];
+    let q_c = |agent: &Dvac| -> (f64, f64) {
+        let (pi, _) = agent.policy_actions(&x_pi, &eps).expect("policy");
+        let rows = |actions: &[f32]| -> Vec<f32> {
+            (0..2).flat_map(|r| [batch.obs[2 * r], batch.obs[2 * r + 1], actions[r], w[r]]).collect()
+        };
+        let mean = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64;
+        (
+            mean(&agent.critic_values(&rows(&pi)).expect("q")[2]),
+            mean(&agent.critic_values(&rows(&batch.action)).expect("q")[2]),
+        )
+    };
+    let (policy_before, replay_before) = q_c(&agent);
+    for _ in 0..40 {
+        agent.conservative_step(&inputs).expect("step");
+    }
+    let (policy_after, replay_after) = q_c(&agent);
+    assert!(policy_after > policy_before + 0.02, "Q_c on policy actions {policy_before} -> {policy_after}");
+    assert!(replay_after < replay_before - 0.02, "Q_c on replay actions {replay_before} -> {replay_after}");
+}
+
+fn filled_replay(seed: u64) -> Replay {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut replay = Replay::new(3, 2, 512);
+    for _ in 0..512 {
+        let obs: [f32; 3] = [rng.random(), rng.random(), rng.random()];
+        let next: [f32; 3] = [rng.random(), rng.random(), rng.random()];
+        let action: [f32; 2] = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+        let t = Transition {
+            obs: &obs,
+            action: &action,
+            reward: rng.random(),
+            cost: rng.random(),
+            next_obs: &next,
+            terminated: rng.random_bool(0.1),
+        };
+        replay.insert(&t).expect("valid");
+    }
+    replay
+}
+
+#[test]
+fn one_seed_gives_identical_weights_after_updates() {
+    let config =
+        |seed| DvacConfig { hidden: vec![32, 32], batch_size: 64, replay_capacity: 512, seed, ..DvacConfig::default() };
+    let run = |seed: u64| {
+        let mut agent = Dvac::new(config(seed), 3, 2).expect("agent");
+        let replay = filled_replay(1);
+        for _ in 0..25 {
+            agent.update(&replay).expect("update");
+        }
+        agent
+            .named_tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.flatten_all().expect("f").to_vec1::<f32>().expect("v")))
+            .collect::<Vec<_>>()
+    };
+    let a = run(3);
+    assert_eq!(a, run(3), "same seed, bit-identical weights");
+    assert_ne!(a, run(4), "another seed, other weights");
+}
+
+#[test]
+fn update_figures_are_finite_and_alpha_tunes_toward_the_entropy_target() {
+    let config = DvacConfig {
+        hidden: vec![32, 32],
+        batch_size: 64,
+        replay_capacity: 512,
+        alpha_lr: 1e-2,
+        ..DvacConfig::default()
+    };
+    let mut agent = Dvac::new(config, 3, 2).expect("agent");
+    let replay = filled_replay(2);
+    let mut stats = agent.update(&replay).expect("update");
+    for _ in 0..50 {
+        stats = agent.update(&replay).expect("update");
+    }
+    for v in [
+        stats.critic_loss,
+        stats.cost_critic_loss,
+        stats.conservative,
+        stats.actor_loss,
+        stats.entropy,
+        stats.q_mean,
+        stats.qc_mean,
+    ] {
+        assert!(v.is_finite(), "{stats:?}");
+    }
+    // A fresh policy's entropy is far above the target −|A| = −2, so α falls from 1.
+    assert!(stats.alpha < 0.9, "α {}", stats.alpha);
+    assert_eq!(agent.updates(), 51);
+    let small = Replay::new(3, 2, 512);
+    assert!(agent.update(&small).is_err(), "no update from an empty replay");
+}
+
+#[test]
+fn the_universal_policy_learns_the_lambda_optimal_actions_of_the_bandit() {
+    let config = DvacConfig {
+        hidden: vec![64, 64],
+        batch_size: 128,
+        actor_lr: 1e-3,
+        critic_lr: 1e-3,
+        alpha_mode: AlphaMode::Fixed,
+        alpha_init: 0.005,
+        warmup_steps: 512,
+        updates_per_env_step: 0.5,
+        replay_capacity: 20_000,
+        lambda_prior: LambdaPrior::UniformW { lambda_max: 20.0 },
+        seed: 11,
+        ..DvacConfig::default()
+    };
+    let agent = Dvac::new(config, 1, 1).expect("agent");
+    let envs: Vec<Box<dyn Env>> = (0..8).map(|_| Box::new(QuadraticCostBandit::new()) as Box<dyn Env>).collect();
+    let mut trainer = SerialTrainer::new(agent, VecEnv::new(envs, 5).expect("vec env")).expect("trainer");
+    trainer.run(8_000, |_| {}).expect("training");
+    let agent = trainer.into_agent();
+
+    let grid = [0.1f32, 0.3, 0.5, 0.67, 0.8, 0.9];
+    let actions =
+        agent.act(&vec![0.0; grid.len()], &grid, dvac_agent::ActMode::Deterministic, &mut rand::rng()).expect("act");
+    for (&w, &a) in grid.iter().zip(&actions) {
+        if [0.5, 0.67, 0.8].contains(&w) {
+            let best = QuadraticCostBandit::optimal_action(f64::from(w));
+            assert!((f64::from(a) - best).abs() < 0.1, "w {w}: action {a}, λ-optimal {best}");
+        }
+    }
+    // Corollary 4.1: the cost a² of the λ-optimal policy falls as λ rises.
+    for pair in actions.windows(2) {
+        assert!(pair[1] * pair[1] <= pair[0] * pair[0] + 1e-3, "costs along the grid: {actions:?}");
+    }
+    assert!(actions[0] * actions[0] > 4.0 * actions[5] * actions[5], "the policy really depends on λ: {actions:?}");
+}
