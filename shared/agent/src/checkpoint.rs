@@ -1,1 +1,396 @@
-//! Checkpoints.
+//! Checkpoints: every network, target, optimiser moment, α, the RNG and the counters, as a
+//! safetensors file plus a JSON manifest (format version, config, shapes, checksums) and the
+//! config as TOML, in one directory per checkpoint.
+//!
+//! Writes are atomic: a checkpoint is assembled in a hidden temporary directory, its files are
+//! synced, and only then is it renamed into place and named in `LATEST` (itself replaced by a
+//! rename). A crash at any point leaves the previous checkpoint and `LATEST` intact.
+
+use std::collections::BTreeMap;
+use std::fs::{self, File};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use rand_chacha::ChaCha8Rng;
+use safetensors::tensor::TensorView;
+use safetensors::{Dtype, SafeTensors};
+use serde::{Deserialize, Serialize};
+
+use crate::config::DvacConfig;
+use crate::dvac::{Dvac, params};
+use crate::optim::{Moments, ScalarAdam};
+
+/// Identifies the manifest's format.
+pub const FORMAT: &str = "dvac-checkpoint";
+/// Version of the checkpoint layout this build reads and writes.
+pub const FORMAT_VERSION: u32 = 1;
+/// Tensor file of a checkpoint directory.
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+/// Manifest file of a checkpoint directory.
+pub const MANIFEST_FILE: &str = "manifest.json";
+/// The hyperparameters, as TOML, beside the weights.
+pub const CONFIG_FILE: &str = "config.toml";
+/// File in the checkpoint root naming the newest complete checkpoint.
+pub const LATEST_FILE: &str = "LATEST";
+
+/// Shape and checksum of one stored tensor.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TensorEntry {
+    /// Dimensions.
+    pub shape: Vec<usize>,
+    /// FNV-1a 64 of the little-endian bytes, hex.
+    pub fnv1a64: String,
+}
+
+/// The manifest of a checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Layout version.
+    pub format_version: u32,
+    /// Observation width the networks take.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// The hyperparameters.
+    pub config: DvacConfig,
+    /// Updates applied.
+    pub updates: u64,
+    /// Caller counters (env steps, policy version, …).
+    pub counters: BTreeMap<String, u64>,
+    /// log α.
+    pub log_alpha: f64,
+    /// Adam state of log α.
+    pub alpha_adam: ScalarAdam,
+    /// Adam steps of the policy optimiser.
+    pub policy_adam_steps: u64,
+    /// Adam steps of the critic optimiser.
+    pub critic_adam_steps: u64,
+    /// The learner's random generator, so that a resumed run continues the same stream.
+    pub rng: ChaCha8Rng,
+    /// Every tensor in the weights file.
+    pub tensors: BTreeMap<String, TensorEntry>,
+}
+
+/// Why a checkpoint could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// A file system operation failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The path involved.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// No checkpoint is there.
+    #[error("no checkpoint in {0}")]
+    Missing(PathBuf),
+    /// The manifest is unreadable or of another format.
+    #[error("manifest {path}: {reason}")]
+    Manifest {
+        /// The manifest path.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The weights file is not valid safetensors (truncated, overwritten, …).
+    #[error("weights file {path} is corrupt: {reason}")]
+    Weights {
+        /// The weights path.
+        path: PathBuf,
+        /// What the parser found.
+        reason: String,
+    },
+    /// One tensor is missing, of the wrong shape or type, or fails its checksum.
+    #[error("tensor {name}: {reason}")]
+    Tensor {
+        /// Tensor name.
+        name: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The checkpoint is valid but was made for another run.
+    #[error("checkpoint does not fit this run: {0}")]
+    Incompatible(String),
+    /// Tensor conversion failed.
+    #[error("tensor operation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// The stored config could not rebuild the agent.
+    #[error(transparent)]
+    Agent(#[from] crate::dvac::AgentError),
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io { path: path.to_path_buf(), source }
+}
+
+fn fnv1a64(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+fn f32_bytes(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn tensor_values(t: &Tensor) -> Result<Vec<f32>, CheckpointError> {
+    Ok(t.flatten_all()?.to_vec1::<f32>()?)
+}
+
+/// Every tensor of the agent's state, by name, with shape and values.
+fn collect(agent: &Dvac) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>, CheckpointError> {
+    let mut out = Vec::new();
+    for (name, t) in agent.named_tensors() {
+        out.push((name, t.dims().to_vec(), tensor_values(&t)?));
+    }
+    let moments =
+        [("policy", &agent.policy, &agent.policy_opt.moments), ("critic", &agent.critic, &agent.critic_opt.moments)];
+    for (net_name, net, moments) in moments {
+        for ((name, var), m) in net.named_params().into_iter().zip(moments.iter()) {
+            let shape = var.as_tensor().dims().to_vec();
+            out.push((format!("{net_name}.{name}.adam_m"), shape.clone(), m.m.clone()));
+            out.push((format!("{net_name}.{name}.adam_v"), shape, m.v.clone()));
+        }
+    }
+    Ok(out)
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let mut file = File::create(path).map_err(io(path))?;
+    file.write_all(bytes).map_err(io(path))?;
+    file.sync_all().map_err(io(path))
+}
+
+/// Writes a checkpoint of `agent` with the caller's `counters` under `root` as
+/// `root/ckpt-<updates>/`, points `root/LATEST` at it, and keeps the `keep` newest.
+///
+/// # Errors
+/// [`CheckpointError::Io`] when the directory is not writable (the previous checkpoint stays).
+pub fn save(
+    agent: &Dvac,
+    root: &Path,
+    counters: &BTreeMap<String, u64>,
+    keep: usize,
+) -> Result<PathBuf, CheckpointError> {
+    fs::create_dir_all(root).map_err(io(root))?;
+    let name = format!("ckpt-{:012}", agent.updates);
+    let tmp = root.join(format!(".tmp-{name}-{}", std::process::id()));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir(&tmp).map_err(io(&tmp))?;
+
+    let tensors = collect(agent)?;
+    let mut entries = BTreeMap::new();
+    let mut encoded: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
+    for (name, shape, values) in tensors {
+        let bytes = f32_bytes(&values);
+        entries.insert(name.clone(), TensorEntry { shape: shape.clone(), fnv1a64: fnv1a64(&bytes) });
+        encoded.push((name, shape, bytes));
+    }
+    let views = encoded
+        .iter()
+        .map(|(name, shape, bytes)| TensorView::new(Dtype::F32, shape.clone(), bytes).map(|v| (name.clone(), v)))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| CheckpointError::Weights { path: tmp.join(WEIGHTS_FILE), reason: e.to_string() })?;
+    let weights = safetensors::serialize(views, None)
+        .map_err(|e| CheckpointError::Weights { path: tmp.join(WEIGHTS_FILE), reason: e.to_string() })?;
+
+    let manifest = Manifest {
+        format: FORMAT.into(),
+        format_version: FORMAT_VERSION,
+        obs_dim: agent.obs_dim,
+        act_dim: agent.act_dim,
+        config: agent.config.clone(),
+        updates: agent.updates,
+        counters: counters.clone(),
+        log_alpha: agent.log_alpha,
+        alpha_adam: agent.alpha_opt,
+        policy_adam_steps: agent.policy_opt.steps,
+        critic_adam_steps: agent.critic_opt.steps,
+        rng: agent.rng.clone(),
+        tensors: entries,
+    };
+    let manifest_json = serde_json::to_vec_pretty(&manifest)
+        .map_err(|e| CheckpointError::Manifest { path: tmp.join(MANIFEST_FILE), reason: e.to_string() })?;
+    write_synced(&tmp.join(WEIGHTS_FILE), &weights)?;
+    write_synced(&tmp.join(CONFIG_FILE), agent.config.to_toml().as_bytes())?;
+    write_synced(&tmp.join(MANIFEST_FILE), &manifest_json)?;
+
+    let dest = root.join(&name);
+    if dest.exists() {
+        fs::remove_dir_all(&dest).map_err(io(&dest))?;
+    }
+    fs::rename(&tmp, &dest).map_err(io(&dest))?;
+    let latest_tmp = root.join(format!(".{LATEST_FILE}.tmp"));
+    write_synced(&latest_tmp, name.as_bytes())?;
+    fs::rename(&latest_tmp, root.join(LATEST_FILE)).map_err(io(root))?;
+    if let Ok(dir) = File::open(root) {
+        // Persist the renames; a failure here only risks them, not the old checkpoint.
+        let _ = dir.sync_all();
+    }
+    prune(root, keep.max(1))?;
+    Ok(dest)
+}
+
+fn prune(root: &Path, keep: usize) -> Result<(), CheckpointError> {
+    let mut dirs: Vec<PathBuf> = fs::read_dir(root)
+        .map_err(io(root))?
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.is_dir() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("ckpt-")))
+        .collect();
+    dirs.sort();
+    let excess = dirs.len().saturating_sub(keep);
+    for old in &dirs[..excess] {
+        fs::remove_dir_all(old).map_err(io(old))?;
+    }
+    Ok(())
+}
+
+/// The checkpoint `root/LATEST` names, if any.
+///
+/// # Errors
+/// [`CheckpointError::Io`] when `LATEST` exists but cannot be read.
+pub fn latest(root: &Path) -> Result<Option<PathBuf>, CheckpointError> {
+    let pointer = root.join(LATEST_FILE);
+    if !pointer.exists() {
+        return Ok(None);
+    }
+    let name = fs::read_to_string(&pointer).map_err(io(&pointer))?;
+    Ok(Some(root.join(name.trim())))
+}
+
+/// Reads the manifest of the checkpoint directory `dir`.
+///
+/// # Errors
+/// [`CheckpointError::Missing`], or [`CheckpointError::Manifest`] for an unreadable or foreign
+/// manifest or another format version.
+pub fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
+    let path = dir.join(MANIFEST_FILE);
+    if !path.exists() {
+        return Err(CheckpointError::Missing(dir.to_path_buf()));
+    }
+    let bytes = fs::read(&path).map_err(io(&path))?;
+    // Check the format before the whole schema, so another version says so plainly.
+    let head: serde_json::Value = serde_json::from_slice(&bytes)
+        .map_err(|e| CheckpointError::Manifest { path: path.clone(), reason: e.to_string() })?;
+    if head.get("format").and_then(|f| f.as_str()) != Some(FORMAT) {
+        return Err(CheckpointError::Manifest { path, reason: format!("not a {FORMAT} manifest") });
+    }
+    let version = head.get("format_version").and_then(serde_json::Value::as_u64);
+    if version != Some(u64::from(FORMAT_VERSION)) {
+        return Err(CheckpointError::Manifest {
+            path,
+            reason: format!("format version {version:?}, this build reads version {FORMAT_VERSION}"),
+        });
+    }
+    serde_json::from_value(head).map_err(|e| CheckpointError::Manifest { path, reason: e.to_string() })
+}
+
+/// Loads the checkpoint directory `dir` into a new agent, verifying every tensor's presence,
+/// type, shape and checksum.
+///
+/// # Errors
+/// Any [`CheckpointError`], naming the file or tensor at fault.
+pub fn load(dir: &Path) -> Result<(Dvac, Manifest), CheckpointError> {
+    let manifest = read_manifest(dir)?;
+    let path = dir.join(WEIGHTS_FILE);
+    let bytes = fs::read(&path).map_err(io(&path))?;
+    let file = SafeTensors::deserialize(&bytes)
+        .map_err(|e| CheckpointError::Weights { path: path.clone(), reason: e.to_string() })?;
+    let mut agent = Dvac::new(manifest.config.clone(), manifest.obs_dim, manifest.act_dim)?;
+
+    let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, CheckpointError> {
+        let bad = |reason: String| CheckpointError::Tensor { name: name.to_owned(), reason };
+        let entry = manifest.tensors.get(name).ok_or_else(|| bad("not listed in the manifest".into()))?;
+        let view = file.tensor(name).map_err(|_| bad("missing from the weights file".into()))?;
+        if view.dtype() != Dtype::F32 {
+            return Err(bad(format!("dtype {:?}, expected F32", view.dtype())));
+        }
+        if view.shape() != shape || entry.shape != shape {
+            return Err(bad(format!("shape {:?} in the file, {shape:?} expected by the config", view.shape())));
+        }
+        if fnv1a64(view.data()) != entry.fnv1a64 {
+            return Err(bad("checksum mismatch: the data was changed after it was written".into()));
+        }
+        Ok(view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    };
+    let as_tensor = |values: Vec<f32>, shape: &[usize]| Tensor::from_vec(values, shape, &Device::Cpu);
+
+    for (net_name, net) in [("policy", &agent.policy), ("critic", &agent.critic)] {
+        for (name, var) in net.named_params() {
+            let shape = var.as_tensor().dims().to_vec();
+            var.set(&as_tensor(read(&format!("{net_name}.{name}"), &shape)?, &shape)?)?;
+        }
+    }
+    let target = &mut agent.critic_target;
+    for (i, t) in target.weights.iter_mut().enumerate() {
+        let shape = t.dims().to_vec();
+        *t = as_tensor(read(&format!("critic_target.w{i}"), &shape)?, &shape)?;
+    }
+    for (i, t) in target.biases.iter_mut().enumerate() {
+        let shape = t.dims().to_vec();
+        *t = as_tensor(read(&format!("critic_target.b{i}"), &shape)?, &shape)?;
+    }
+    let mut restored: Vec<Vec<Moments>> = Vec::new();
+    for (net_name, net) in [("policy", &agent.policy), ("critic", &agent.critic)] {
+        let mut moments = Vec::new();
+        for (name, var) in net.named_params() {
+            let shape = var.as_tensor().dims().to_vec();
+            moments.push(Moments {
+                m: read(&format!("{net_name}.{name}.adam_m"), &shape)?,
+                v: read(&format!("{net_name}.{name}.adam_v"), &shape)?,
+            });
+        }
+        restored.push(moments);
+    }
+    agent.critic_opt.moments = restored.pop().unwrap_or_default();
+    agent.policy_opt.moments = restored.pop().unwrap_or_default();
+    debug_assert_eq!(agent.policy_opt.moments.len(), params(&agent.policy).len());
+    agent.policy_opt.steps = manifest.policy_adam_steps;
+    agent.critic_opt.steps = manifest.critic_adam_steps;
+    agent.log_alpha = manifest.log_alpha;
+    agent.alpha_opt = manifest.alpha_adam;
+    agent.rng = manifest.rng.clone();
+    agent.updates = manifest.updates;
+    Ok((agent, manifest))
+}
+
+/// Refuses a checkpoint whose dimensions or network shapes differ from this run's, saying
+/// what differs.
+///
+/// # Errors
+/// [`CheckpointError::Incompatible`].
+pub fn check_compatible(
+    manifest: &Manifest,
+    config: &DvacConfig,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<(), CheckpointError> {
+    let mut diffs = Vec::new();
+    if manifest.obs_dim != obs_dim {
+        diffs.push(format!("obs_dim {} in the checkpoint, {obs_dim} here", manifest.obs_dim));
+    }
+    if manifest.act_dim != act_dim {
+        diffs.push(format!("act_dim {} in the checkpoint, {act_dim} here", manifest.act_dim));
+    }
+    if manifest.config.hidden != config.hidden {
+        diffs.push(format!("hidden {:?} in the checkpoint, {:?} here", manifest.config.hidden, config.hidden));
+    }
+    if manifest.config.lambda_prior != config.lambda_prior {
+        diffs.push(format!(
+            "lambda_prior {:?} in the checkpoint, {:?} here",
+            manifest.config.lambda_prior, config.lambda_prior
+        ));
+    }
+    if diffs.is_empty() { Ok(()) } else { Err(CheckpointError::Incompatible(diffs.join("; "))) }
+}

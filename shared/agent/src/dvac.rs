@@ -320,7 +320,8 @@ impl Dvac {
         let q_hat = (r_hat + (&discount * soft_v)?)?;
         // The cost target has no entropy term: Q_c estimates the plain discounted cost.
         let qc_hat = (&x.cost + (&discount * member(&q_next, COST_CRITIC)?)?)?;
-        let all = Tensor::stack(&[&q_hat, &q_hat, &qc_hat], 0)?;
+        // Semi-gradient: the targets are constants for the critic loss.
+        let all = Tensor::stack(&[&q_hat, &q_hat, &qc_hat], 0)?.detach();
         Ok(Targets {
             q: q_hat.flatten_all()?.to_vec1()?,
             qc: qc_hat.flatten_all()?.to_vec1()?,
@@ -471,4 +472,33 @@ impl Dvac {
 /// The parameters of an ensemble in the order the optimisers keep.
 pub(crate) fn params(net: &Ensemble) -> Vec<&Var> {
     net.named_params().into_iter().map(|(_, v)| v).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bellman_targets_send_no_gradient_to_any_parameter() {
+        let config = DvacConfig { hidden: vec![4], batch_size: 2, replay_capacity: 4, ..DvacConfig::default() };
+        let agent = Dvac::new(config, 2, 1).expect("agent");
+        let batch = Batch {
+            obs: vec![0.1, 0.2, 0.3, 0.4],
+            action: vec![0.5, -0.5],
+            reward: vec![1.0, 0.0],
+            cost: vec![0.0, 1.0],
+            next_obs: vec![0.2, 0.1, 0.4, 0.3],
+            terminated: vec![0.0, 0.0],
+        };
+        let inputs = agent.inputs(&batch, &[0.3, 0.6], vec![0.1, 0.2], vec![0.3, 0.4]).expect("inputs");
+        // Move the target away from the online critic so a leak would show in the gradients.
+        for t in &agent.critic_target.weights {
+            crate::optim::polyak(t, &(t.ones_like().expect("ones")), 0.5).expect("polyak");
+        }
+        let targets = agent.targets(&inputs).expect("targets");
+        let grads = targets.all.sum_all().expect("sum").backward().expect("backward");
+        for var in params(&agent.critic).into_iter().chain(params(&agent.policy)) {
+            assert!(grads.get(var.as_tensor()).is_none(), "a target leaked gradient into a parameter");
+        }
+    }
 }

@@ -88,14 +88,17 @@ impl Ensemble {
         }
     }
 
-    /// Independent copies of the current parameters (for target networks).
+    /// Independent copies of the current parameters (for target networks), cut from the graph:
+    /// candle's `copy` records a differentiable op, which would let the Bellman targets send
+    /// gradients back into the online critic.
     ///
     /// # Errors
     /// Candle errors (allocation).
     pub fn snapshot(&self) -> candle_core::Result<Layers> {
+        let copy = |v: &Var| v.as_tensor().copy().map(|t| t.detach());
         Ok(Layers {
-            weights: self.weights.iter().map(|v| v.as_tensor().copy()).collect::<candle_core::Result<_>>()?,
-            biases: self.biases.iter().map(|v| v.as_tensor().copy()).collect::<candle_core::Result<_>>()?,
+            weights: self.weights.iter().map(copy).collect::<candle_core::Result<_>>()?,
+            biases: self.biases.iter().map(copy).collect::<candle_core::Result<_>>()?,
         })
     }
 }

@@ -238,3 +238,135 @@ fn the_universal_policy_learns_the_lambda_optimal_actions_of_the_bandit() {
     }
     assert!(actions[0] * actions[0] > 4.0 * actions[5] * actions[5], "the policy really depends on λ: {actions:?}");
 }
+
+mod checkpoints {
+    use super::*;
+    use dvac_agent::checkpoint::{self, CheckpointError};
+    use std::collections::BTreeMap;
+
+    fn trained(seed: u64) -> (Dvac, Replay) {
+        let config =
+            DvacConfig { hidden: vec![16, 16], batch_size: 32, replay_capacity: 512, seed, ..DvacConfig::default() };
+        let mut agent = Dvac::new(config, 3, 2).expect("agent");
+        let replay = filled_replay(seed);
+        for _ in 0..5 {
+            agent.update(&replay).expect("update");
+        }
+        (agent, replay)
+    }
+
+    fn bits(agent: &Dvac) -> Vec<(String, Vec<u32>)> {
+        agent
+            .named_tensors()
+            .into_iter()
+            .map(|(n, t)| {
+                (n, t.flatten_all().expect("f").to_vec1::<f32>().expect("v").iter().map(|x| x.to_bits()).collect())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn round_trip_is_bit_exact_and_resumes_the_same_run() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let (mut agent, replay) = trained(1);
+        let counters = BTreeMap::from([("env_steps".to_string(), 1234u64)]);
+        let path = checkpoint::save(&agent, dir.path(), &counters, 3).expect("save");
+        assert_eq!(checkpoint::latest(dir.path()).expect("latest"), Some(path.clone()));
+        assert!(path.join(checkpoint::CONFIG_FILE).is_file(), "the config is saved beside the weights");
+
+        let (mut loaded, manifest) = checkpoint::load(&path).expect("load");
+        assert_eq!(bits(&loaded), bits(&agent));
+        assert_eq!(manifest.counters, counters);
+        assert_eq!((loaded.updates(), loaded.alpha()), (agent.updates(), agent.alpha()));
+        // Moments, α's optimiser and the RNG came back too: both continue identically.
+        for _ in 0..3 {
+            agent.update(&replay).expect("update");
+            loaded.update(&replay).expect("update");
+        }
+        assert_eq!(bits(&loaded), bits(&agent));
+    }
+
+    #[test]
+    fn corrupt_truncated_and_mismatched_checkpoints_are_refused_with_reasons() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let (agent, _) = trained(2);
+        let path = checkpoint::save(&agent, dir.path(), &BTreeMap::new(), 3).expect("save");
+        let weights = path.join(checkpoint::WEIGHTS_FILE);
+        let original = std::fs::read(&weights).expect("read");
+
+        // A flipped byte near the end (inside the last tensor's data) fails its checksum.
+        let mut flipped = original.clone();
+        let at = flipped.len() - 3;
+        flipped[at] ^= 0x40;
+        std::fs::write(&weights, &flipped).expect("write");
+        let err = checkpoint::load(&path).map(|_| ()).expect_err("flipped byte");
+        assert!(matches!(err, CheckpointError::Tensor { .. }) && err.to_string().contains("checksum"), "{err}");
+
+        std::fs::write(&weights, &original[..original.len() / 2]).expect("truncate");
+        let err = checkpoint::load(&path).map(|_| ()).expect_err("truncated");
+        assert!(matches!(err, CheckpointError::Weights { .. }), "{err}");
+        assert!(err.to_string().contains("corrupt"), "{err}");
+
+        // A manifest claiming other widths than the stored tensors: the tensor is named.
+        std::fs::write(&weights, &original).expect("restore");
+        let manifest_path = path.join(checkpoint::MANIFEST_FILE);
+        let text = std::fs::read_to_string(&manifest_path).expect("manifest");
+        let mut value: serde_json::Value = serde_json::from_str(&text).expect("json");
+        value["config"]["hidden"] = serde_json::json!([8, 16]);
+        std::fs::write(&manifest_path, value.to_string()).expect("write");
+        let err = checkpoint::load(&path).map(|_| ()).expect_err("shape mismatch");
+        assert!(err.to_string().contains("tensor policy.w0") && err.to_string().contains("shape"), "{err}");
+
+        value["config"]["hidden"] = serde_json::json!([16, 16]);
+        value["format_version"] = serde_json::json!(99);
+        std::fs::write(&manifest_path, value.to_string()).expect("write");
+        let err = checkpoint::load(&path).map(|_| ()).expect_err("version");
+        assert!(err.to_string().contains("format version Some(99)"), "{err}");
+
+        // A valid checkpoint for another run says what differs.
+        std::fs::write(&manifest_path, text).expect("restore");
+        let (_, manifest) = checkpoint::load(&path).expect("intact again");
+        let other = DvacConfig { hidden: vec![64, 64], ..manifest.config.clone() };
+        let err = checkpoint::check_compatible(&manifest, &other, 3, 2).expect_err("other run");
+        assert!(err.to_string().contains("hidden [16, 16] in the checkpoint, [64, 64] here"), "{err}");
+        checkpoint::check_compatible(&manifest, &manifest.config, 3, 2).expect("same run");
+    }
+
+    #[test]
+    fn an_unfinished_write_never_replaces_the_last_good_checkpoint() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let (mut agent, replay) = trained(3);
+        let first = checkpoint::save(&agent, dir.path(), &BTreeMap::new(), 2).expect("save");
+        // A crash mid-write leaves only a hidden temporary directory behind.
+        let stale = dir.path().join(".tmp-ckpt-000000000099-1");
+        std::fs::create_dir(&stale).expect("stale");
+        std::fs::write(stale.join(checkpoint::WEIGHTS_FILE), b"half a file").expect("partial");
+        assert_eq!(checkpoint::latest(dir.path()).expect("latest"), Some(first.clone()));
+        checkpoint::load(&first).expect("still loads");
+
+        for _ in 0..3 {
+            agent.update(&replay).expect("update");
+            checkpoint::save(&agent, dir.path(), &BTreeMap::new(), 2).expect("save");
+        }
+        let kept = std::fs::read_dir(dir.path())
+            .expect("dir")
+            .filter_map(Result::ok)
+            .filter(|e| e.file_name().to_string_lossy().starts_with("ckpt-"))
+            .count();
+        assert_eq!(kept, 2, "only the newest two are kept");
+        assert!(!first.exists());
+        let newest = checkpoint::latest(dir.path()).expect("latest").expect("some");
+        assert_eq!(checkpoint::load(&newest).expect("load").0.updates(), agent.updates());
+    }
+
+    #[test]
+    fn an_unwritable_directory_is_a_clear_error() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let blocker = dir.path().join("file");
+        std::fs::write(&blocker, b"x").expect("write");
+        let (agent, _) = trained(4);
+        let err = checkpoint::save(&agent, &blocker.join("sub"), &BTreeMap::new(), 2).expect_err("not a directory");
+        assert!(matches!(err, CheckpointError::Io { .. }), "{err}");
+        assert!(matches!(checkpoint::load(dir.path()), Err(CheckpointError::Missing(_))));
+    }
+}
