@@ -2,7 +2,11 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
 use dvac_actor::rollout::{self, PolicyKind, RolloutConfig};
+use dvac_actor::serial::{self, SerialRunConfig};
+use dvac_agent::DvacConfig;
 use dvac_envs::TaskOptions;
 
 #[derive(Parser)]
@@ -39,6 +43,34 @@ enum Command {
         #[arg(long, env = "DVAC_SEED", default_value_t = 0)]
         seed: u64,
     },
+    /// Train DVAC in this one process (envs and updates together), checkpointing as it goes;
+    /// JSON progress lines on stdout, then a summary line.
+    Serial {
+        /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
+        #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
+        task: String,
+        /// DVAC hyperparameters (TOML; every key optional, unknown keys refused).
+        #[arg(long, env = "DVAC_CONFIG")]
+        config: Option<PathBuf>,
+        /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
+        #[arg(long, env = "DVAC_HAZARDS")]
+        hazards: Option<usize>,
+        /// Envs stepped in lockstep.
+        #[arg(long, env = "DVAC_ENVS", default_value_t = 4)]
+        envs: usize,
+        /// Env steps to train for, over all envs.
+        #[arg(long, env = "DVAC_ENV_STEPS", default_value_t = 20_000)]
+        env_steps: u64,
+        /// Env steps between progress lines and checkpoints.
+        #[arg(long, env = "DVAC_REPORT_EVERY", default_value_t = 5_000)]
+        report_every: u64,
+        /// Checkpoint directory.
+        #[arg(long, env = "DVAC_CHECKPOINT_DIR", default_value = "runs/serial")]
+        checkpoint_dir: PathBuf,
+        /// Seed (overrides the config's).
+        #[arg(long, env = "DVAC_SEED")]
+        seed: Option<u64>,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -62,6 +94,31 @@ fn main() -> anyhow::Result<()> {
             };
             let stdout = std::io::stdout();
             let report = rollout::run(&config, &mut stdout.lock()).context("rollout failed")?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
+        }
+        Command::Serial { task, config, hazards, envs, env_steps, report_every, checkpoint_dir, seed } => {
+            let mut dvac = match &config {
+                Some(path) => {
+                    let text =
+                        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+                    DvacConfig::from_toml(&text).with_context(|| format!("in {}", path.display()))?
+                }
+                None => DvacConfig::default(),
+            };
+            if let Some(seed) = seed {
+                dvac.seed = seed;
+            }
+            let run = SerialRunConfig {
+                task,
+                options: TaskOptions { hazards, ..TaskOptions::default() },
+                dvac,
+                envs,
+                env_steps,
+                report_every,
+                checkpoint_dir,
+            };
+            let stdout = std::io::stdout();
+            let report = serial::run(&run, &mut stdout.lock()).context("serial training failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
     }

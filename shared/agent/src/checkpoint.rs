@@ -145,8 +145,11 @@ fn tensor_values(t: &Tensor) -> Result<Vec<f32>, CheckpointError> {
     Ok(t.flatten_all()?.to_vec1::<f32>()?)
 }
 
+/// A stored tensor: name, shape, values.
+type Stored = (String, Vec<usize>, Vec<f32>);
+
 /// Every tensor of the agent's state, by name, with shape and values.
-fn collect(agent: &Dvac) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>, CheckpointError> {
+fn collect(agent: &Dvac) -> Result<Vec<Stored>, CheckpointError> {
     let mut out = Vec::new();
     for (name, t) in agent.named_tensors() {
         out.push((name, t.dims().to_vec(), tensor_values(&t)?));

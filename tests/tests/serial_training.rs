@@ -1,0 +1,48 @@
+//! `dvac-actor serial` trains on real MuJoCo in one process and leaves a loadable checkpoint.
+#![allow(missing_docs)]
+
+use std::process::Command;
+
+use dvac_tests::{binary, json_lines};
+
+#[test]
+fn serial_training_writes_progress_and_a_checkpoint() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/serial-smoke.toml");
+    let output = Command::new(binary("dvac-actor"))
+        .args(["serial", "--task", "PointGoal1", "--config", config, "--envs", "2"])
+        .args(["--env-steps", "3000", "--report-every", "1500", "--checkpoint-dir"])
+        .arg(dir.path())
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("dvac-actor starts");
+    assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
+    let lines = json_lines(&String::from_utf8(output.stdout).expect("utf-8"));
+    assert_eq!(lines.len(), 3, "two progress lines and a summary: {lines:?}");
+    assert_eq!(lines[0]["env_steps"], 1500);
+    let summary = &lines[2];
+    assert_eq!(summary["serial"], "done");
+    assert_eq!(summary["env_steps"], 3000);
+    // Warm-up is 1000 env steps, then a quarter of an update per env step.
+    assert_eq!(summary["updates"], 500);
+    let path = summary["checkpoint"].as_str().expect("checkpoint path");
+    let (agent, manifest) = dvac_agent::checkpoint::load(std::path::Path::new(path)).expect("the checkpoint loads");
+    assert_eq!(agent.updates(), 500);
+    assert_eq!(manifest.counters["env_steps"], 3000);
+    assert_eq!((manifest.obs_dim, manifest.act_dim), (24, 2));
+}
+
+#[test]
+fn a_bad_config_key_is_a_one_line_error() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = dir.path().join("bad.toml");
+    std::fs::write(&config, "batch_sise = 64\n").expect("write");
+    let output = Command::new(binary("dvac-actor"))
+        .args(["serial", "--config"])
+        .arg(&config)
+        .output()
+        .expect("dvac-actor starts");
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("batch_sise"), "{stderr}");
+}
