@@ -5,7 +5,7 @@
 //! `[E, in_i, out_i]` and biases `[E, 1, out_i]`, so the twin Q and the cost Q (`E = 3`) run as
 //! one batched matmul per layer; the policy is the `E = 1` case.
 
-use candle_core::{D, DType, Device, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp2, D, DType, Device, Layout, Shape, Tensor, Var};
 use rand::Rng;
 
 /// Index of the cost critic Q_c in the critic ensemble; 0 and 1 are the twin Q.
@@ -103,7 +103,7 @@ impl Ensemble {
     }
 }
 
-/// Pre-activations of the hidden layers of one forward pass, for a manual backward.
+/// Outputs of the hidden layers (after ReLU) of one forward pass, for a manual backward.
 pub struct Activations {
     hidden: Vec<Tensor>,
 }
@@ -146,14 +146,9 @@ impl Layers {
         let mut hidden = Vec::new();
         let last = self.weights.len() - 1;
         for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
-            let z = h.matmul(w)?.broadcast_add(b)?;
-            if i == last {
-                h = z;
-            } else {
-                h = z.relu()?;
-                if keep {
-                    hidden.push(z);
-                }
+            h = h.matmul(w)?.apply_op2(b, BiasAct { relu: i != last })?;
+            if keep && i != last {
+                hidden.push(h.clone());
             }
         }
         Ok((h, Activations { hidden }))
@@ -170,11 +165,96 @@ impl Layers {
         for (i, w) in self.weights.iter().enumerate().rev() {
             g = g.matmul(&w.transpose(1, 2)?)?;
             if i > 0 {
-                let mask = cache.hidden[i - 1].gt(0f64)?.to_dtype(DType::F32)?;
-                g = g.mul(&mask)?;
+                g = g.apply_op2_no_bwd(&cache.hidden[i - 1], &ReluMask)?;
             }
         }
         g.sum(0)
+    }
+}
+
+/// Contiguous f32 data of a tensor's storage, or an error naming the op.
+fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
+        _ => candle_core::bail!("{op}: expects a contiguous f32 tensor"),
+    }
+}
+
+/// `relu(z + b)` (or `z + b` on the output layer) for `z: [E, B, H]`, `b: [E, 1, H]`, as one
+/// pass; its backward masks the gradient in one pass and forms the bias gradient with a matmul
+/// (`1ᵀ·g`) instead of candle's broadcast-add and strided reduction.
+struct BiasAct {
+    relu: bool,
+}
+
+impl CustomOp2 for BiasAct {
+    fn name(&self) -> &'static str {
+        "bias-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        zs: &CpuStorage,
+        zl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let z = contiguous_f32(zs, zl, self.name())?;
+        let b = contiguous_f32(bs, bl, self.name())?;
+        let (e, rows, h) = zl.shape().dims3()?;
+        if bl.shape().dims3()? != (e, 1, h) {
+            candle_core::bail!("bias-act: bias {:?} does not fit {:?}", bl.shape(), zl.shape());
+        }
+        let mut out = Vec::with_capacity(z.len());
+        for (zm, bm) in z.chunks_exact(rows * h).zip(b.chunks_exact(h)) {
+            for row in zm.chunks_exact(h) {
+                if self.relu {
+                    out.extend(row.iter().zip(bm).map(|(z, b)| (z + b).max(0.0)));
+                } else {
+                    out.extend(row.iter().zip(bm).map(|(z, b)| z + b));
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), zl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        z: &Tensor,
+        _b: &Tensor,
+        out: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = if self.relu { grad.apply_op2_no_bwd(out, &ReluMask)? } else { grad.detach() };
+        let (e, rows, _) = z.dims3()?;
+        let ones = Tensor::ones((e, 1, rows), DType::F32, &Device::Cpu)?;
+        let db = ones.matmul(&g)?;
+        Ok((Some(g), Some(db)))
+    }
+}
+
+/// `grad · 1[out > 0]`: the ReLU backward, given the layer's output.
+struct ReluMask;
+
+impl CustomOp2 for ReluMask {
+    fn name(&self) -> &'static str {
+        "relu-mask"
+    }
+
+    fn cpu_fwd(
+        &self,
+        gs: &CpuStorage,
+        gl: &Layout,
+        os: &CpuStorage,
+        ol: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let grad = contiguous_f32(gs, gl, self.name())?;
+        let out = contiguous_f32(os, ol, self.name())?;
+        if grad.len() != out.len() {
+            candle_core::bail!("relu-mask: gradient {:?} and output {:?} differ", gl.shape(), ol.shape());
+        }
+        let masked = grad.iter().zip(out).map(|(&g, &o)| if o > 0.0 { g } else { 0.0 }).collect();
+        Ok((CpuStorage::F32(masked), gl.shape().clone()))
     }
 }
 
@@ -284,6 +364,32 @@ mod tests {
 
         let det = mean_action(&layers, &x, bounds).expect("mean").to_vec2::<f32>().expect("v")[0][0];
         assert!((f64::from(det) - mu.tanh()).abs() < 1e-6, "the deterministic action is tanh(μ)");
+    }
+
+    #[test]
+    fn fused_layers_match_plain_candle_ops_forward_and_backward() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let net = Ensemble::new(3, &[4, 6, 5, 1], &mut rng).expect("net");
+        let x = Tensor::from_vec((0..12).map(|k| k as f32 / 7.0 - 0.8).collect::<Vec<_>>(), (3, 4), &Device::Cpu)
+            .expect("x");
+        let layers = net.tracked();
+        let fused = layers.forward(&x).expect("fused");
+        // The same network with candle's own broadcast add and ReLU.
+        let mut h = x.unsqueeze(0).expect("u").broadcast_as((3, 3, 4)).expect("b");
+        for (i, (w, b)) in layers.weights.iter().zip(&layers.biases).enumerate() {
+            let z = h.matmul(w).expect("mm").broadcast_add(b).expect("add");
+            h = if i == 2 { z } else { z.relu().expect("relu") };
+        }
+        let a = fused.flatten_all().expect("f").to_vec1::<f32>().expect("v");
+        let b = h.flatten_all().expect("f").to_vec1::<f32>().expect("v");
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6), "{a:?} vs {b:?}");
+        let ga = fused.sqr().expect("s").sum_all().expect("s").backward().expect("g");
+        let gb = h.sqr().expect("s").sum_all().expect("s").backward().expect("g");
+        for (_, var) in net.named_params() {
+            let (u, v) = (ga.get(var.as_tensor()).expect("fused grad"), gb.get(var.as_tensor()).expect("plain grad"));
+            let diff = (u - v).expect("d").abs().expect("a").max_all().expect("m").to_scalar::<f32>().expect("s");
+            assert!(diff < 1e-5, "gradients differ by {diff}");
+        }
     }
 
     #[test]
