@@ -11,6 +11,7 @@ pub mod checkpoint;
 pub mod config;
 mod dvac;
 pub mod flops;
+mod kernels;
 pub mod nets;
 pub mod optim;
 pub mod prior;

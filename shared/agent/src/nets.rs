@@ -5,7 +5,9 @@
 //! `[E, in_i, out_i]` and biases `[E, 1, out_i]`, so the twin Q and the cost Q (`E = 3`) run as
 //! one batched matmul per layer; the policy is the `E = 1` case.
 
-use candle_core::{CpuStorage, CustomOp2, D, DType, Device, Layout, Shape, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp2, D, Device, Layout, Shape, Tensor, Var};
+
+use crate::kernels::Linear;
 use rand::Rng;
 
 /// Index of the cost critic Q_c in the critic ensemble; 0 and 1 are the twin Q.
@@ -121,10 +123,6 @@ impl Layers {
         })
     }
 
-    fn ensemble_size(&self) -> usize {
-        self.weights.first().map_or(0, |w| w.dims()[0])
-    }
-
     /// Forward pass of input `x: [B, in]` (shared by every member) to `[E, B, out]`; ReLU
     /// between layers, linear output.
     ///
@@ -139,14 +137,13 @@ impl Layers {
     /// # Errors
     /// Candle errors (shape mismatch).
     pub fn forward_cached(&self, x: &Tensor, keep: bool) -> candle_core::Result<(Tensor, Activations)> {
-        let (batch, width) = x.dims2()?;
-        let e = self.ensemble_size();
-        // A stride-0 batch dimension: every member reads the same rows, nothing is copied.
-        let mut h = x.unsqueeze(0)?.broadcast_as((e, batch, width))?;
+        // The first layer reads the same rows `x: [B, in]` for every member; it never needs an
+        // input gradient (inputs are data: states, stored or detached actions, w).
+        let mut h = x.clone();
         let mut hidden = Vec::new();
         let last = self.weights.len() - 1;
         for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
-            h = h.matmul(w)?.apply_op2(b, BiasAct { relu: i != last })?;
+            h = h.apply_op3(w, b, Linear { relu: i != last, input_grad: i > 0 })?;
             if keep && i != last {
                 hidden.push(h.clone());
             }
@@ -177,59 +174,6 @@ fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> can
     match (storage, layout.contiguous_offsets()) {
         (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
         _ => candle_core::bail!("{op}: expects a contiguous f32 tensor"),
-    }
-}
-
-/// `relu(z + b)` (or `z + b` on the output layer) for `z: [E, B, H]`, `b: [E, 1, H]`, as one
-/// pass; its backward masks the gradient in one pass and forms the bias gradient with a matmul
-/// (`1ᵀ·g`) instead of candle's broadcast-add and strided reduction.
-struct BiasAct {
-    relu: bool,
-}
-
-impl CustomOp2 for BiasAct {
-    fn name(&self) -> &'static str {
-        "bias-act"
-    }
-
-    fn cpu_fwd(
-        &self,
-        zs: &CpuStorage,
-        zl: &Layout,
-        bs: &CpuStorage,
-        bl: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let z = contiguous_f32(zs, zl, self.name())?;
-        let b = contiguous_f32(bs, bl, self.name())?;
-        let (e, rows, h) = zl.shape().dims3()?;
-        if bl.shape().dims3()? != (e, 1, h) {
-            candle_core::bail!("bias-act: bias {:?} does not fit {:?}", bl.shape(), zl.shape());
-        }
-        let mut out = Vec::with_capacity(z.len());
-        for (zm, bm) in z.chunks_exact(rows * h).zip(b.chunks_exact(h)) {
-            for row in zm.chunks_exact(h) {
-                if self.relu {
-                    out.extend(row.iter().zip(bm).map(|(z, b)| (z + b).max(0.0)));
-                } else {
-                    out.extend(row.iter().zip(bm).map(|(z, b)| z + b));
-                }
-            }
-        }
-        Ok((CpuStorage::F32(out), zl.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        z: &Tensor,
-        _b: &Tensor,
-        out: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let g = if self.relu { grad.apply_op2_no_bwd(out, &ReluMask)? } else { grad.detach() };
-        let (e, rows, _) = z.dims3()?;
-        let ones = Tensor::ones((e, 1, rows), DType::F32, &Device::Cpu)?;
-        let db = ones.matmul(&g)?;
-        Ok((Some(g), Some(db)))
     }
 }
 
@@ -400,7 +344,7 @@ mod tests {
         let x0 = vec![0.2f32, -0.4, 0.7, -0.1, 0.3, 0.05];
         let x = Tensor::from_vec(x0.clone(), (2, 3), &Device::Cpu).expect("x");
         let (_, cache) = layers.forward_cached(&x, true).expect("fwd");
-        let ones = Tensor::ones((2, 2, 1), DType::F32, &Device::Cpu).expect("ones");
+        let ones = Tensor::ones((2, 2, 1), candle_core::DType::F32, &Device::Cpu).expect("ones");
         let grad = layers.input_gradient(&cache, &ones).expect("grad").to_vec2::<f32>().expect("g");
         let total = |v: &[f32]| -> f64 {
             let t = Tensor::from_vec(v.to_vec(), (2, 3), &Device::Cpu).expect("t");

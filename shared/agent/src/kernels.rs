@@ -1,0 +1,272 @@
+//! The fused MLP layer as a candle custom op: `act(x·W + b)` for a whole ensemble, forward and
+//! backward, straight on gemm.
+//!
+//! Candle's generic path for one layer is a zero-filled matmul output, a broadcast bias add, a
+//! ReLU, and in the backward a mask, a strided bias reduction and input gradients even for
+//! constant inputs. Here the output buffer starts as the broadcast bias and gemm accumulates into
+//! it, the ReLU runs in place, and the backward forms exactly the gradients needed.
+//!
+//! This is the only module with `unsafe`: the call into `gemm::gemm`, which takes raw pointers
+//! and strides. [`matmul_into`] checks every dimension and the extent of every strided view
+//! against its slice before the call, which is what the call's safety needs.
+#![allow(unsafe_code)]
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Storage, Tensor};
+use gemm::Parallelism;
+
+/// A strided, read-only view of a matrix inside a slice.
+#[derive(Clone, Copy)]
+pub(crate) struct MatRef<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    row_stride: usize,
+    col_stride: usize,
+}
+
+impl<'a> MatRef<'a> {
+    /// A dense row-major `rows × cols` matrix.
+    pub(crate) fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        Self { data, rows, cols, row_stride: cols, col_stride: 1 }
+    }
+
+    /// The transpose (a view, nothing moves).
+    pub(crate) fn t(self) -> Self {
+        Self { rows: self.cols, cols: self.rows, row_stride: self.col_stride, col_stride: self.row_stride, ..self }
+    }
+
+    fn fits(&self) -> bool {
+        self.rows == 0
+            || self.cols == 0
+            || (self.rows - 1) * self.row_stride + (self.cols - 1) * self.col_stride < self.data.len()
+    }
+}
+
+/// Work (multiply-accumulates) above which a matmul is split across threads.
+const PARALLEL_WORK: usize = 1 << 23;
+
+/// `dst = a·b`, or `dst += a·b` with `accumulate`; `dst` is dense row-major `a.rows × b.cols`.
+pub(crate) fn matmul_into(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool) -> candle_core::Result<()> {
+    if a.cols != b.rows || dst.len() != a.rows * b.cols || !a.fits() || !b.fits() {
+        candle_core::bail!("matmul_into: shapes {}x{} · {}x{} into {}", a.rows, a.cols, b.rows, b.cols, dst.len());
+    }
+    if dst.is_empty() {
+        return Ok(());
+    }
+    if a.cols == 0 {
+        if !accumulate {
+            dst.fill(0.0);
+        }
+        return Ok(());
+    }
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 && a.rows * a.cols * b.cols >= PARALLEL_WORK {
+        Parallelism::Rayon(threads)
+    } else {
+        Parallelism::None
+    };
+    // SAFETY: `a` and `b` address only elements inside their slices (`fits`), `dst` holds
+    // exactly `a.rows × b.cols` dense elements, the shapes agree, and `dst` (a unique borrow)
+    // cannot alias the shared borrows `a` and `b`. With `read_dst == false` gemm writes every
+    // element of `dst` (k > 0 is checked above).
+    unsafe {
+        gemm::gemm(
+            a.rows,
+            b.cols,
+            a.cols,
+            dst.as_mut_ptr(),
+            1,
+            b.cols as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.col_stride as isize,
+            a.row_stride as isize,
+            b.data.as_ptr(),
+            b.col_stride as isize,
+            b.row_stride as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+    Ok(())
+}
+
+fn storage_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
+        _ => candle_core::bail!("{op}: expects a contiguous f32 tensor"),
+    }
+}
+
+/// Runs `f` on the contiguous f32 data of `t`.
+fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> candle_core::Result<R>) -> candle_core::Result<R> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        Storage::Cpu(cpu) => f(storage_f32(cpu, layout, "linear")?),
+        _ => candle_core::bail!("linear: CPU tensors only"),
+    }
+}
+
+/// One layer of an ensemble: `x: [B, in]` shared by every member or `[E, B, in]`, weights
+/// `[E, in, out]`, bias `[E, 1, out]`, output `[E, B, out]`.
+pub(crate) struct Linear {
+    /// Apply ReLU (hidden layers) or not (output layer).
+    pub relu: bool,
+    /// Form the gradient of the input (false for a constant input such as the first layer's).
+    pub input_grad: bool,
+}
+
+struct Dims {
+    members: usize,
+    rows: usize,
+    fan_in: usize,
+    fan_out: usize,
+    shared_input: bool,
+}
+
+fn dims(x: &Shape, w: &Shape) -> candle_core::Result<Dims> {
+    let (members, fan_in, fan_out) = w.dims3()?;
+    let (rows, shared_input) = match x.dims() {
+        [rows, f] if *f == fan_in => (*rows, true),
+        [e, rows, f] if *e == members && *f == fan_in => (*rows, false),
+        _ => candle_core::bail!("linear: input {x:?} does not fit weights {w:?}"),
+    };
+    Ok(Dims { members, rows, fan_in, fan_out, shared_input })
+}
+
+impl Linear {
+    fn input_of<'a>(d: &Dims, x: &'a [f32], e: usize) -> MatRef<'a> {
+        let offset = if d.shared_input { 0 } else { e * d.rows * d.fan_in };
+        MatRef::row_major(&x[offset..offset + d.rows * d.fan_in], d.rows, d.fan_in)
+    }
+}
+
+impl CustomOp3 for Linear {
+    fn name(&self) -> &'static str {
+        "linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+        bs: &CpuStorage,
+        bl: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (x, w, b) =
+            (storage_f32(xs, xl, "linear")?, storage_f32(ws, wl, "linear")?, storage_f32(bs, bl, "linear")?);
+        let d = dims(xl.shape(), wl.shape())?;
+        if bl.shape().dims3()? != (d.members, 1, d.fan_out) {
+            candle_core::bail!("linear: bias {:?} does not fit weights {:?}", bl.shape(), wl.shape());
+        }
+        let block = d.rows * d.fan_out;
+        // The output starts as the broadcast bias; gemm accumulates x·W onto it.
+        let mut out = Vec::with_capacity(d.members * block);
+        for bias in b.chunks_exact(d.fan_out) {
+            for _ in 0..d.rows {
+                out.extend_from_slice(bias);
+            }
+        }
+        for e in 0..d.members {
+            let weights =
+                MatRef::row_major(&w[e * d.fan_in * d.fan_out..(e + 1) * d.fan_in * d.fan_out], d.fan_in, d.fan_out);
+            matmul_into(&mut out[e * block..(e + 1) * block], Self::input_of(&d, x, e), weights, true)?;
+        }
+        if self.relu {
+            for v in &mut out {
+                *v = v.max(0.0);
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((d.members, d.rows, d.fan_out))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        out: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = dims(x.shape(), w.shape())?;
+        let block = d.rows * d.fan_out;
+        let mut g = with_f32(grad, |g| Ok(g.to_vec()))?;
+        if self.relu {
+            with_f32(out, |o| {
+                for (g, &o) in g.iter_mut().zip(o) {
+                    if o <= 0.0 {
+                        *g = 0.0;
+                    }
+                }
+                Ok(())
+            })?;
+        }
+        let mut db = vec![0.0f32; d.members * d.fan_out];
+        for (e, bias) in db.chunks_exact_mut(d.fan_out).enumerate() {
+            for row in g[e * block..(e + 1) * block].chunks_exact(d.fan_out) {
+                for (acc, v) in bias.iter_mut().zip(row) {
+                    *acc += v;
+                }
+            }
+        }
+        let wsize = d.fan_in * d.fan_out;
+        let mut dw = vec![0.0f32; d.members * wsize];
+        with_f32(x, |x| {
+            for e in 0..d.members {
+                let grads = MatRef::row_major(&g[e * block..(e + 1) * block], d.rows, d.fan_out);
+                matmul_into(&mut dw[e * wsize..(e + 1) * wsize], Self::input_of(&d, x, e).t(), grads, false)?;
+            }
+            Ok(())
+        })?;
+        let dx = if self.input_grad {
+            let per_member = d.rows * d.fan_in;
+            let mut dx = vec![0.0f32; if d.shared_input { per_member } else { d.members * per_member }];
+            with_f32(w, |w| {
+                for e in 0..d.members {
+                    let grads = MatRef::row_major(&g[e * block..(e + 1) * block], d.rows, d.fan_out);
+                    let weights = MatRef::row_major(&w[e * wsize..(e + 1) * wsize], d.fan_in, d.fan_out).t();
+                    let (dst, accumulate) = if d.shared_input {
+                        (&mut dx[..], e > 0)
+                    } else {
+                        (&mut dx[e * per_member..(e + 1) * per_member], false)
+                    };
+                    matmul_into(dst, grads, weights, accumulate)?;
+                }
+                Ok(())
+            })?;
+            Some(Tensor::from_vec(dx, x.shape(), x.device())?)
+        } else {
+            None
+        };
+        let dw = Tensor::from_vec(dw, w.shape(), w.device())?;
+        let db = Tensor::from_vec(db, (d.members, 1, d.fan_out), w.device())?;
+        Ok((dx, Some(dw), Some(db)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matmul_into_handles_transposed_views_and_refuses_bad_shapes() {
+        // a = [[1, 2, 3], [4, 5, 6]], b = aᵀ: a·aᵀ = [[14, 32], [32, 77]].
+        let a = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let m = MatRef::row_major(&a, 2, 3);
+        let mut dst = [0.0f32; 4];
+        matmul_into(&mut dst, m, m.t(), false).expect("shapes fit");
+        assert_eq!(dst, [14.0, 32.0, 32.0, 77.0]);
+        matmul_into(&mut dst, m, m.t(), true).expect("accumulate");
+        assert_eq!(dst, [28.0, 64.0, 64.0, 154.0]);
+        assert!(matmul_into(&mut dst, m, m, false).is_err(), "2x3 · 2x3 does not fit");
+        let short = MatRef { data: &a[..5], rows: 2, cols: 3, row_stride: 3, col_stride: 1 };
+        assert!(matmul_into(&mut dst, short, m.t(), false).is_err(), "a view past its slice is refused");
+    }
+}
