@@ -197,20 +197,18 @@ impl CustomOp3 for Linear {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = dims(x.shape(), w.shape())?;
         let block = d.rows * d.fan_out;
-        let mut g = with_f32(grad, |g| Ok(g.to_vec()))?;
-        if self.relu {
-            with_f32(out, |o| {
-                for (g, &o) in g.iter_mut().zip(o) {
-                    if o <= 0.0 {
-                        *g = 0.0;
-                    }
-                }
-                Ok(())
-            })?;
-        }
+        // The ReLU backward in the same pass as the copy out of candle's storage (a select,
+        // which vectorises, rather than a branch).
+        let g: Vec<f32> = if self.relu {
+            with_f32(grad, |g| {
+                with_f32(out, |o| Ok(g.iter().zip(o).map(|(&g, &o)| if o > 0.0 { g } else { 0.0 }).collect()))
+            })?
+        } else {
+            with_f32(grad, |g| Ok(g.to_vec()))?
+        };
         let mut db = vec![0.0f32; d.members * d.fan_out];
-        for (e, bias) in db.chunks_exact_mut(d.fan_out).enumerate() {
-            for row in g[e * block..(e + 1) * block].chunks_exact(d.fan_out) {
+        for (bias, member) in db.chunks_exact_mut(d.fan_out).zip(g.chunks_exact(block)) {
+            for row in member.chunks_exact(d.fan_out) {
                 for (acc, v) in bias.iter_mut().zip(row) {
                     *acc += v;
                 }
