@@ -1,18 +1,20 @@
 //! DVAC learner throughput against the machine's matmul rate, one JSON line per thread count.
 //!
-//! The parent process runs two kinds of child processes (candle reads its thread count from
-//! `RAYON_NUM_THREADS` per call, so each count needs its own process): one that measures the
-//! single-core f32 matmul rate at the update's dominant shape (256×256 by 256×256), and one per
-//! thread count that times full DVAC updates (batch 256, [256, 256] MLPs, obs 24, act 2) from a
-//! filled replay. Each reports the median of `DVAC_BENCH_RUNS` (default 5) timed runs.
-//! `ratio_to_flop_limit = updates_per_s × flops_per_update / (threads × sgemm_gflops × 1e9)`.
+//! Candle reads its thread count from `RAYON_NUM_THREADS` per call, so the parent runs one
+//! child process per thread count. Each child times full DVAC updates (batch 256, [256, 256]
+//! MLPs, obs 24, act 2) from a filled replay, `DVAC_BENCH_RUNS` times (default 5), and around
+//! every timed run measures the single-core f32 matmul rate of the very gemm kernel the learner
+//! uses, at the update's dominant shape (256×256 by 256×256). This machine's speed drifts by
+//! ±25 % within minutes, so each run's ratio uses the matmul rate measured next to it:
+//! `ratio_to_flop_limit = updates_per_s × flops_per_update / (threads × sgemm_gflops × 1e9)`;
+//! the line reports the medians.
 #![allow(missing_docs)]
 
 use std::process::Command;
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
-use dvac_agent::{Dvac, DvacConfig, Replay, Transition, flops::dvac_update_flops};
+use dvac_agent::flops::{dvac_update_flops, sgemm_gflops};
+use dvac_agent::{Dvac, DvacConfig, Replay, Transition};
 use rand::{Rng, SeedableRng};
 
 #[global_allocator]
@@ -33,30 +35,8 @@ fn median(mut v: Vec<f64>) -> f64 {
     if v.len() % 2 == 1 { v[mid] } else { 0.5 * (v[mid - 1] + v[mid]) }
 }
 
-/// Child: GFLOP/s of a 256×256 · 256×256 f32 matmul on the threads candle is given.
-fn sgemm() -> f64 {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-    let mut m = || {
-        let data: Vec<f32> = (0..256 * 256).map(|_| rng.random_range(-1.0..1.0)).collect();
-        Tensor::from_vec(data, (256, 256), &Device::Cpu).expect("tensor")
-    };
-    let (a, b) = (m(), m());
-    let flops = 2.0 * 256f64.powi(3);
-    let mut rates = Vec::new();
-    for _ in 0..runs() + 1 {
-        let iters = 400;
-        let start = Instant::now();
-        for _ in 0..iters {
-            std::hint::black_box(a.matmul(&b).expect("matmul"));
-        }
-        rates.push(flops * iters as f64 / start.elapsed().as_secs_f64() / 1e9);
-    }
-    rates.remove(0); // warm-up
-    median(rates)
-}
-
-/// Child: DVAC updates per second.
-fn updates() -> f64 {
+/// Child: `(updates/s, sgemm GFLOP/s, ratio)` medians over the timed runs.
+fn updates(threads: usize) -> (f64, f64, f64) {
     let config = DvacConfig { batch_size: BATCH, hidden: HIDDEN.to_vec(), ..DvacConfig::default() };
     let mut agent = Dvac::new(config, OBS, ACT).expect("agent");
     let mut replay = Replay::new(OBS, ACT, 20_000);
@@ -78,45 +58,48 @@ fn updates() -> f64 {
     for _ in 0..10 {
         agent.update(&replay).expect("update");
     }
-    let mut rates = Vec::new();
+    let flops = dvac_update_flops(OBS, ACT, &HIDDEN, BATCH) as f64;
+    let (mut rates, mut sgemms, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..runs() {
-        let iters = 150;
+        let before = sgemm_gflops(256, 200, 1);
+        let iters = 100;
         let start = Instant::now();
         for _ in 0..iters {
             std::hint::black_box(agent.update(&replay).expect("update"));
         }
-        rates.push(iters as f64 / start.elapsed().as_secs_f64());
+        let rate = iters as f64 / start.elapsed().as_secs_f64();
+        let sgemm = 0.5 * (before + sgemm_gflops(256, 200, 1));
+        rates.push(rate);
+        sgemms.push(sgemm);
+        ratios.push(rate * flops / (threads as f64 * sgemm * 1e9));
     }
-    median(rates)
+    (median(rates), median(sgemms), median(ratios))
 }
 
-fn child(kind: &str, threads: usize) -> f64 {
+fn child(threads: usize) -> (f64, f64, f64) {
     let exe = std::env::current_exe().expect("own path");
     let out = Command::new(exe)
-        .args(["--child", kind])
+        .args(["--child", &threads.to_string()])
         .env("RAYON_NUM_THREADS", threads.to_string())
         .output()
         .expect("child runs");
-    assert!(out.status.success(), "child {kind} failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout).trim().parse().expect("child prints a number")
+    assert!(out.status.success(), "child failed: {}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let v: Vec<f64> = text.split_whitespace().map(|x| x.parse().expect("child prints numbers")).collect();
+    (v[0], v[1], v[2])
 }
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     if let Some(pos) = args.iter().position(|a| a == "--child") {
-        let value = match args.get(pos + 1).map(String::as_str) {
-            Some("sgemm") => sgemm(),
-            Some("updates") => updates(),
-            other => panic!("unknown child {other:?}"),
-        };
-        println!("{value}");
+        let threads: usize = args.get(pos + 1).and_then(|t| t.parse().ok()).expect("thread count");
+        let (rate, sgemm, ratio) = updates(threads);
+        println!("{rate} {sgemm} {ratio}");
         return;
     }
-    let sgemm_gflops = child("sgemm", 1);
     let flops_per_update = dvac_update_flops(OBS, ACT, &HIDDEN, BATCH);
     for threads in [1, 2] {
-        let updates_per_s = child("updates", threads);
-        let ratio = updates_per_s * flops_per_update as f64 / (threads as f64 * sgemm_gflops * 1e9);
+        let (updates_per_s, sgemm_gflops, ratio) = child(threads);
         let line = serde_json::json!({
             "bench": "learner",
             "threads": threads,

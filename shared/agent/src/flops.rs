@@ -1,6 +1,8 @@
 //! Floating-point work of one DVAC update, counted from the layer shapes, for the learner
 //! benchmark's ratio to the machine's matmul rate.
 
+pub use crate::kernels::sgemm_gflops;
+
 /// Multiply-accumulates of one forward pass of one MLP with layer widths `sizes`, per sample.
 pub fn mlp_macs(sizes: &[usize]) -> u64 {
     sizes.windows(2).map(|p| (p[0] * p[1]) as u64).sum()

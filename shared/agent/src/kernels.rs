@@ -42,11 +42,55 @@ impl<'a> MatRef<'a> {
     }
 }
 
-/// Work (multiply-accumulates) above which a matmul is split across threads.
-const PARALLEL_WORK: usize = 1 << 23;
+/// Work (multiply-accumulates) above which a matmul is split across threads. Measured on the
+/// 2-core machine, splitting the [256, 256] layers' products (2²⁴) across two threads costs more
+/// in synchronisation than it gains, so only products from 2²⁶ (e.g. 512×512×256) are split.
+const PARALLEL_WORK: usize = 1 << 26;
 
 /// `dst = a·b`, or `dst += a·b` with `accumulate`; `dst` is dense row-major `a.rows × b.cols`.
+/// Large products use candle's thread count (`RAYON_NUM_THREADS`).
 pub(crate) fn matmul_into(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool) -> candle_core::Result<()> {
+    let threads = candle_core::utils::get_num_threads();
+    let parallel = threads > 1 && a.rows * a.cols * b.cols >= parallel_work();
+    matmul_with(dst, a, b, accumulate, if parallel { Parallelism::Rayon(threads) } else { Parallelism::None })
+}
+
+/// Work threshold of [`matmul_into`]; `DVAC_PARALLEL_WORK` overrides it (for tuning).
+fn parallel_work() -> usize {
+    static WORK: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *WORK.get_or_init(|| std::env::var("DVAC_PARALLEL_WORK").ok().and_then(|v| v.parse().ok()).unwrap_or(PARALLEL_WORK))
+}
+
+/// The single-thread f32 matmul rate of this kernel, GFLOP/s, on `n × n` by `n × n` operands
+/// (median of `runs` timings of `iters` products): the physical limit the learner benchmark
+/// compares against.
+pub fn sgemm_gflops(n: usize, iters: usize, runs: usize) -> f64 {
+    let a: Vec<f32> = (0..n * n).map(|k| ((k * 7919) % 1000) as f32 / 1000.0 - 0.5).collect();
+    let b: Vec<f32> = (0..n * n).map(|k| ((k * 104_729) % 1000) as f32 / 1000.0 - 0.5).collect();
+    let mut dst = vec![0.0f32; n * n];
+    let (ma, mb) = (MatRef::row_major(&a, n, n), MatRef::row_major(&b, n, n));
+    let mut rates: Vec<f64> = (0..runs.max(1))
+        .map(|_| {
+            let start = std::time::Instant::now();
+            for _ in 0..iters {
+                // Shapes are fixed and valid; an error here cannot happen.
+                let _ = matmul_with(&mut dst, ma, mb, false, Parallelism::None);
+                std::hint::black_box(&dst);
+            }
+            2.0 * (n * n * n) as f64 * iters as f64 / start.elapsed().as_secs_f64() / 1e9
+        })
+        .collect();
+    rates.sort_by(f64::total_cmp);
+    rates[rates.len() / 2]
+}
+
+fn matmul_with(
+    dst: &mut [f32],
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    accumulate: bool,
+    parallelism: Parallelism,
+) -> candle_core::Result<()> {
     if a.cols != b.rows || dst.len() != a.rows * b.cols || !a.fits() || !b.fits() {
         candle_core::bail!("matmul_into: shapes {}x{} · {}x{} into {}", a.rows, a.cols, b.rows, b.cols, dst.len());
     }
@@ -59,12 +103,6 @@ pub(crate) fn matmul_into(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumul
         }
         return Ok(());
     }
-    let threads = candle_core::utils::get_num_threads();
-    let parallelism = if threads > 1 && a.rows * a.cols * b.cols >= PARALLEL_WORK {
-        Parallelism::Rayon(threads)
-    } else {
-        Parallelism::None
-    };
     // SAFETY: `a` and `b` address only elements inside their slices (`fits`), `dst` holds
     // exactly `a.rows × b.cols` dense elements, the shapes agree, and `dst` (a unique borrow)
     // cannot alias the shared borrows `a` and `b`. With `read_dst == false` gemm writes every
@@ -93,6 +131,26 @@ pub(crate) fn matmul_into(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumul
         );
     }
     Ok(())
+}
+
+/// `a·b` in a new dense row-major buffer, written by gemm without zero-filling it first.
+pub(crate) fn matmul_new(a: MatRef<'_>, b: MatRef<'_>) -> candle_core::Result<Vec<f32>> {
+    let len = a.rows * b.cols;
+    if a.cols == 0 || len == 0 {
+        return Ok(vec![0.0; len]);
+    }
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    {
+        let spare = &mut out.spare_capacity_mut()[..len];
+        // SAFETY: `MaybeUninit<f32>` has the layout of `f32`; the slice covers exactly `len`
+        // reserved elements, which `matmul_into` (read_dst = false, k > 0) writes in full before
+        // anything reads them.
+        let dst = unsafe { std::slice::from_raw_parts_mut(spare.as_mut_ptr().cast::<f32>(), len) };
+        matmul_into(dst, a, b, false)?;
+    }
+    // SAFETY: all `len` elements were initialised by the gemm call above.
+    unsafe { out.set_len(len) };
+    Ok(out)
 }
 
 fn storage_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
@@ -215,11 +273,11 @@ impl CustomOp3 for Linear {
             }
         }
         let wsize = d.fan_in * d.fan_out;
-        let mut dw = vec![0.0f32; d.members * wsize];
+        let mut dw = Vec::with_capacity(d.members * wsize);
         with_f32(x, |x| {
             for e in 0..d.members {
                 let grads = MatRef::row_major(&g[e * block..(e + 1) * block], d.rows, d.fan_out);
-                matmul_into(&mut dw[e * wsize..(e + 1) * wsize], Self::input_of(&d, x, e).t(), grads, false)?;
+                dw.extend(matmul_new(Self::input_of(&d, x, e).t(), grads)?);
             }
             Ok(())
         })?;
