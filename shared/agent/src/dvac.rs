@@ -7,6 +7,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use crate::config::{AlphaMode, DvacConfig};
+use crate::kernels::EnsembleData;
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, mean_action, sample_policy};
 use crate::optim::{Adam, ScalarAdam, polyak};
 use crate::replay::{Batch, Replay};
@@ -73,6 +74,11 @@ pub struct UpdateStats {
 /// One batch as tensors, with the λ feature and the policy noise drawn for it.
 pub struct Inputs {
     batch: usize,
+    /// `[B, obs]` rows, `[B]` features and `[s, a, w]` rows as plain data for the manual
+    /// critic pass.
+    obs_rows: Vec<f32>,
+    w_rows: Vec<f32>,
+    x_q_rows: Vec<f32>,
     obs: Tensor,
     next_obs: Tensor,
     reward: Tensor,
@@ -87,6 +93,12 @@ pub struct Inputs {
     x_q: Tensor,
     eps: Tensor,
     eps_next: Tensor,
+}
+
+/// The critic ensemble's gradients (optimiser order) and the loss figures of one update.
+struct CriticStep {
+    grads: Vec<Vec<f32>>,
+    stats: UpdateStats,
 }
 
 /// Bellman targets of one batch.
@@ -265,8 +277,13 @@ impl Dvac {
             }
         }
         let column = |v: &[f32]| matrix(v.to_vec(), b, 1);
+        let x_q_rows = concat_rows(b, &[(&batch.obs, o), (&batch.action, a), (w, 1)]);
         Ok(Inputs {
             batch: b,
+            obs_rows: batch.obs.clone(),
+            w_rows: w.to_vec(),
+            x_q: matrix(x_q_rows.clone(), b, o + a + 1)?,
+            x_q_rows,
             obs: matrix(batch.obs.clone(), b, o)?,
             next_obs: matrix(batch.next_obs.clone(), b, o)?,
             reward: column(&batch.reward)?,
@@ -275,7 +292,6 @@ impl Dvac {
             w: column(w)?,
             x_pi: matrix(concat_rows(b, &[(&batch.obs, o), (w, 1)]), b, o + 1)?,
             x_pi_next: matrix(concat_rows(b, &[(&batch.next_obs, o), (w, 1)]), b, o + 1)?,
-            x_q: matrix(concat_rows(b, &[(&batch.obs, o), (&batch.action, a), (w, 1)]), b, o + a + 1)?,
             eps: matrix(eps, b, a)?,
             eps_next: matrix(eps_next, b, a)?,
         })
@@ -342,20 +358,15 @@ impl Dvac {
 
         // One policy sample at s serves the conservative term (as a constant) and the actor loss.
         let pi = sample_policy(&self.policy.tracked(), &x.x_pi, &x.eps, self.bounds())?;
-        let xq_pi = Tensor::cat(&[&x.obs, &pi.action.detach(), &x.w], 1)?;
+        let a_pi: Vec<f32> = pi.action.flatten_all()?.to_vec1()?;
+        let xq_pi_rows = concat_rows(x.batch, &[(&x.obs_rows, self.obs_dim), (&a_pi, self.act_dim), (&x.w_rows, 1)]);
 
         // Lines 11–12: twin-Q and cost-Q Bellman residuals (eq. 28–29) plus the conservative
-        // term of eq. 32, one backward over the critic ensemble.
-        let critic = self.critic.tracked();
-        let q = critic.forward(&x.x_q)?;
-        let residual = (&q - &targets.all)?.sqr()?;
-        let bellman = (residual.sum_all()? * (0.5 / b))?;
-        let qc_replay = member(&q, COST_CRITIC)?.mean_all()?;
-        let qc_policy = critic.members(COST_CRITIC, 1)?.forward(&xq_pi)?.mean_all()?;
-        let conservative = (&qc_replay - &qc_policy)?;
-        let critic_loss = (&bellman + (&conservative * self.config.conservative_weight)?)?;
-        let grads = critic_loss.backward()?;
-        self.critic_opt.step(&params(&self.critic), &grads)?;
+        // term of eq. 32, differentiated by hand through the critic ensemble.
+        let critic_step = self.critic_gradients(x, &targets, &xq_pi_rows)?;
+        let grads: Vec<&[f32]> = critic_step.grads.iter().map(Vec::as_slice).collect();
+        self.critic_opt.step_slices(&params(&self.critic), &grads)?;
+        let xq_pi = matrix(xq_pi_rows, x.batch, self.obs_dim + self.act_dim + 1)?;
 
         // Line 13: actor loss E[α log π − min_i Q_i(s, a, λ)] (eq. 33). The critics enter only
         // through ∂Q/∂a, from a manual backward with their weights detached, so no critic
@@ -388,19 +399,65 @@ impl Dvac {
         }
         self.updates += 1;
 
-        let scalar = |t: &Tensor| -> Result<f32, AgentError> { Ok(t.to_scalar::<f32>()?) };
-        let per_member = residual.sum((1, 2))?.to_vec1::<f32>()?;
-        let q_twin_mean = q.narrow(0, 0, 2)?.mean_all()?;
         let q_min_mean = f64::from(q1.minimum(&q2)?.mean_all()?.to_scalar::<f32>()?);
         Ok(UpdateStats {
-            critic_loss: (0.5 / b) as f32 * (per_member[0] + per_member[1]),
-            cost_critic_loss: (0.5 / b) as f32 * per_member[COST_CRITIC],
-            conservative: scalar(&conservative)?,
             actor_loss: (alpha * mean_log_prob - q_min_mean) as f32,
             alpha: alpha as f32,
             entropy: -mean_log_prob as f32,
-            q_mean: scalar(&q_twin_mean)?,
-            qc_mean: scalar(&qc_replay)?,
+            ..critic_step.stats
+        })
+    }
+
+    /// Gradients of the critic loss (eq. 28 for both twins, eq. 32 with eq. 29 for Q_c) with
+    /// respect to the critic ensemble's parameters, in the optimiser's order, by a manual
+    /// backward: `∂L/∂q = (q − y)/B` per member, `+β/B` on Q_c at replay actions and `−β/B`
+    /// on Q_c at the policy's actions (rows `xq_pi_rows`).
+    fn critic_gradients(&self, x: &Inputs, targets: &Targets, xq_pi_rows: &[f32]) -> Result<CriticStep, AgentError> {
+        let rows = x.batch;
+        let inv_b = 1.0 / rows as f32;
+        let beta = self.config.conservative_weight as f32;
+        let layers = self.critic.tracked();
+        let data = EnsembleData::new(&layers.weights, &layers.biases)?;
+        let replay = data.forward(0, CRITIC_MEMBERS, &x.x_q_rows, rows)?;
+        let policy = data.forward(COST_CRITIC, 1, xq_pi_rows, rows)?;
+        let (q, qc_pi) = (replay.last().map_or(&[][..], Vec::as_slice), policy.last().map_or(&[][..], Vec::as_slice));
+
+        let mut grad_q = Vec::with_capacity(CRITIC_MEMBERS * rows);
+        let mut sq = [0.0f64; CRITIC_MEMBERS];
+        for (e, sq) in sq.iter_mut().enumerate() {
+            let y = if e == COST_CRITIC { &targets.qc } else { &targets.q };
+            for (qv, yv) in q[e * rows..(e + 1) * rows].iter().zip(y) {
+                let d = qv - yv;
+                *sq += f64::from(d * d);
+                grad_q.push(d * inv_b + if e == COST_CRITIC { beta * inv_b } else { 0.0 });
+            }
+        }
+        let full = data.backward(0, CRITIC_MEMBERS, &x.x_q_rows, rows, &replay, grad_q)?;
+        let cost = data.backward(COST_CRITIC, 1, xq_pi_rows, rows, &policy, vec![-beta * inv_b; rows])?;
+        drop(data);
+
+        // Q_c is the last member: its policy-action gradients add onto the tail of each buffer.
+        let mut grads = Vec::with_capacity(2 * full.dw.len());
+        for ((mut dw, mut db), (cw, cb)) in full.dw.into_iter().zip(full.db).zip(cost.dw.into_iter().zip(cost.db)) {
+            let (tw, tb) = (dw.len() - cw.len(), db.len() - cb.len());
+            dw[tw..].iter_mut().zip(&cw).for_each(|(a, b)| *a += b);
+            db[tb..].iter_mut().zip(&cb).for_each(|(a, b)| *a += b);
+            grads.push(dw);
+            grads.push(db);
+        }
+        let mean = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len().max(1) as f64;
+        let qc_replay = mean(&q[COST_CRITIC * rows..]);
+        let half_over_b = 0.5 / rows as f64;
+        Ok(CriticStep {
+            grads,
+            stats: UpdateStats {
+                critic_loss: (half_over_b * (sq[0] + sq[1])) as f32,
+                cost_critic_loss: (half_over_b * sq[COST_CRITIC]) as f32,
+                conservative: (qc_replay - mean(qc_pi)) as f32,
+                q_mean: mean(&q[..2 * rows]) as f32,
+                qc_mean: qc_replay as f32,
+                ..UpdateStats::default()
+            },
         })
     }
 
@@ -477,6 +534,59 @@ pub(crate) fn params(net: &Ensemble) -> Vec<&Var> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn manual_critic_gradients_match_candle_autograd() {
+        let config = DvacConfig {
+            hidden: vec![8, 6],
+            batch_size: 3,
+            replay_capacity: 4,
+            conservative_weight: 0.7,
+            ..DvacConfig::default()
+        };
+        let agent = Dvac::new(config, 2, 1).expect("agent");
+        let batch = Batch {
+            obs: vec![0.1, 0.2, 0.3, -0.4, -0.5, 0.6],
+            action: vec![0.5, -0.5, 0.9],
+            reward: vec![1.0, 0.0, -0.3],
+            cost: vec![0.0, 1.0, 0.4],
+            next_obs: vec![0.2, 0.1, 0.4, 0.3, -0.2, 0.5],
+            terminated: vec![0.0, 1.0, 0.0],
+        };
+        let w = [0.3f32, 0.6, 0.9];
+        let inputs = agent.inputs(&batch, &w, vec![0.1, 0.2, -0.3], vec![0.3, 0.4, 0.5]).expect("inputs");
+        let targets = agent.targets(&inputs).expect("targets");
+        let pi = sample_policy(&agent.policy.detached(), &inputs.x_pi, &inputs.eps, agent.bounds()).expect("pi");
+        let a_pi: Vec<f32> = pi.action.flatten_all().expect("f").to_vec1().expect("v");
+        let xq_pi_rows = concat_rows(3, &[(&batch.obs, 2), (&a_pi, 1), (&w, 1)]);
+        let manual = agent.critic_gradients(&inputs, &targets, &xq_pi_rows).expect("manual");
+
+        let critic = agent.critic.tracked();
+        let q = critic.forward(&inputs.x_q).expect("q");
+        let bellman =
+            ((&q - &targets.all).expect("d").sqr().expect("s").sum_all().expect("s") * (0.5 / 3.0)).expect("b");
+        let xq_pi = matrix(xq_pi_rows, 3, 4).expect("x");
+        let qc_policy = critic.members(COST_CRITIC, 1).expect("m").forward(&xq_pi).expect("f").mean_all().expect("m");
+        let qc_replay = member(&q, COST_CRITIC).expect("m").mean_all().expect("m");
+        let loss = (bellman + ((qc_replay - qc_policy).expect("c") * 0.7).expect("w")).expect("l");
+        let grads = loss.backward().expect("backward");
+        for (var, manual) in params(&agent.critic).into_iter().zip(&manual.grads) {
+            let auto: Vec<f32> =
+                grads.get(var.as_tensor()).expect("grad").flatten_all().expect("f").to_vec1().expect("v");
+            assert_eq!(auto.len(), manual.len());
+            for (a, m) in auto.iter().zip(manual) {
+                assert!((a - m).abs() < 1e-5, "autograd {a} vs manual {m}");
+            }
+        }
+        let bellman_value = f64::from(manual.stats.critic_loss + manual.stats.cost_critic_loss);
+        let total = f64::from(
+            ((&q - &targets.all).expect("d").sqr().expect("s").sum_all().expect("s") * (0.5 / 3.0))
+                .expect("b")
+                .to_scalar::<f32>()
+                .expect("v"),
+        );
+        assert!((bellman_value - total).abs() < 1e-5, "{bellman_value} vs {total}");
+    }
 
     #[test]
     fn bellman_targets_send_no_gradient_to_any_parameter() {

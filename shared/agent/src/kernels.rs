@@ -326,3 +326,162 @@ mod tests {
         assert!(matmul_into(&mut dst, short, m.t(), false).is_err(), "a view past its slice is refused");
     }
 }
+
+/// Read access to the parameters of an ensemble of MLPs, straight from candle's storage (the
+/// read locks are held while this lives), for the manual critic update.
+pub(crate) struct EnsembleData<'a> {
+    members: usize,
+    sizes: Vec<usize>,
+    weights: Vec<candle_core::StorageRef<'a>>,
+    weight_layouts: Vec<&'a Layout>,
+    biases: Vec<candle_core::StorageRef<'a>>,
+    bias_layouts: Vec<&'a Layout>,
+}
+
+/// Per-layer gradients of an ensemble: `dw[l]` is `[E, in_l, out_l]`, `db[l]` is `[E, out_l]`.
+pub(crate) struct EnsembleGrads {
+    pub(crate) dw: Vec<Vec<f32>>,
+    pub(crate) db: Vec<Vec<f32>>,
+}
+
+fn cpu_f32<'s>(storage: &'s Storage, layout: &Layout) -> candle_core::Result<&'s [f32]> {
+    match storage {
+        Storage::Cpu(cpu) => storage_f32(cpu, layout, "ensemble"),
+        _ => candle_core::bail!("ensemble: CPU tensors only"),
+    }
+}
+
+impl<'a> EnsembleData<'a> {
+    /// Locks the storage of `weights` (`[E, in, out]`) and `biases` (`[E, 1, out]`).
+    pub(crate) fn new(weights: &'a [Tensor], biases: &'a [Tensor]) -> candle_core::Result<Self> {
+        let mut sizes = Vec::new();
+        let mut members = 0;
+        for (i, w) in weights.iter().enumerate() {
+            let (e, fan_in, fan_out) = w.dims3()?;
+            if i == 0 {
+                sizes.push(fan_in);
+                members = e;
+            }
+            sizes.push(fan_out);
+        }
+        let (mut ws, mut wl, mut bs, mut bl) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (w, b) in weights.iter().zip(biases) {
+            let (s, l) = w.storage_and_layout();
+            ws.push(s);
+            wl.push(l);
+            let (s, l) = b.storage_and_layout();
+            bs.push(s);
+            bl.push(l);
+        }
+        Ok(Self { members, sizes, weights: ws, weight_layouts: wl, biases: bs, bias_layouts: bl })
+    }
+
+    fn layer(&self, l: usize, first: usize, count: usize) -> candle_core::Result<(&[f32], &[f32])> {
+        let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
+        let w = cpu_f32(&self.weights[l], self.weight_layouts[l])?;
+        let b = cpu_f32(&self.biases[l], self.bias_layouts[l])?;
+        if first + count > self.members {
+            candle_core::bail!("ensemble: members {first}..{} of {}", first + count, self.members);
+        }
+        Ok((
+            &w[first * fan_in * fan_out..(first + count) * fan_in * fan_out],
+            &b[first * fan_out..(first + count) * fan_out],
+        ))
+    }
+
+    /// Layer outputs (ReLU on hidden layers) of members `first..first + count` for the shared
+    /// input `x: [rows, in]`; the last entry is the `[count, rows, out]` output.
+    pub(crate) fn forward(
+        &self,
+        first: usize,
+        count: usize,
+        x: &[f32],
+        rows: usize,
+    ) -> candle_core::Result<Vec<Vec<f32>>> {
+        let layers = self.sizes.len() - 1;
+        let mut outs: Vec<Vec<f32>> = Vec::with_capacity(layers);
+        for l in 0..layers {
+            let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
+            let (w, b) = self.layer(l, first, count)?;
+            let block = rows * fan_out;
+            let mut out = Vec::with_capacity(count * block);
+            for bias in b.chunks_exact(fan_out) {
+                for _ in 0..rows {
+                    out.extend_from_slice(bias);
+                }
+            }
+            for e in 0..count {
+                let input = match outs.last() {
+                    None => MatRef::row_major(x, rows, fan_in),
+                    Some(prev) => MatRef::row_major(&prev[e * rows * fan_in..(e + 1) * rows * fan_in], rows, fan_in),
+                };
+                let weights = MatRef::row_major(&w[e * fan_in * fan_out..(e + 1) * fan_in * fan_out], fan_in, fan_out);
+                matmul_into(&mut out[e * block..(e + 1) * block], input, weights, true)?;
+            }
+            if l + 1 < layers {
+                for v in &mut out {
+                    *v = v.max(0.0);
+                }
+            }
+            outs.push(out);
+        }
+        Ok(outs)
+    }
+
+    /// Parameter gradients of `Σ grad_out · output` for members `first..first + count`, given
+    /// the pass `outs` of [`EnsembleData::forward`] on the same input. No input gradient.
+    pub(crate) fn backward(
+        &self,
+        first: usize,
+        count: usize,
+        x: &[f32],
+        rows: usize,
+        outs: &[Vec<f32>],
+        grad_out: Vec<f32>,
+    ) -> candle_core::Result<EnsembleGrads> {
+        let layers = self.sizes.len() - 1;
+        let mut dw = vec![Vec::new(); layers];
+        let mut db = vec![Vec::new(); layers];
+        let mut g = grad_out;
+        for l in (0..layers).rev() {
+            let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
+            let block = rows * fan_out;
+            let mut bias = vec![0.0f32; count * fan_out];
+            for (acc, member) in bias.chunks_exact_mut(fan_out).zip(g.chunks_exact(block)) {
+                for row in member.chunks_exact(fan_out) {
+                    for (a, v) in acc.iter_mut().zip(row) {
+                        *a += v;
+                    }
+                }
+            }
+            let mut weights_grad = Vec::with_capacity(count * fan_in * fan_out);
+            for e in 0..count {
+                let input = if l == 0 {
+                    MatRef::row_major(x, rows, fan_in)
+                } else {
+                    MatRef::row_major(&outs[l - 1][e * rows * fan_in..(e + 1) * rows * fan_in], rows, fan_in)
+                };
+                let grads = MatRef::row_major(&g[e * block..(e + 1) * block], rows, fan_out);
+                weights_grad.extend(matmul_new(input.t(), grads)?);
+            }
+            if l > 0 {
+                let (w, _) = self.layer(l, first, count)?;
+                let mut prev = Vec::with_capacity(count * rows * fan_in);
+                for e in 0..count {
+                    let grads = MatRef::row_major(&g[e * block..(e + 1) * block], rows, fan_out);
+                    let wt =
+                        MatRef::row_major(&w[e * fan_in * fan_out..(e + 1) * fan_in * fan_out], fan_in, fan_out).t();
+                    prev.extend(matmul_new(grads, wt)?);
+                }
+                // ReLU backward against the hidden layer's output.
+                for (p, &o) in prev.iter_mut().zip(&outs[l - 1]) {
+                    *p = if o > 0.0 { *p } else { 0.0 };
+                }
+                g = prev;
+            }
+            dw[l] = weights_grad;
+            db[l] = bias;
+        }
+        Ok(EnsembleGrads { dw, db })
+    }
+}

@@ -5,7 +5,7 @@
 
 use std::cell::RefCell;
 
-use candle_core::{CpuStorage, InplaceOp2, Layout, Tensor, Var, backprop::GradStore};
+use candle_core::{CpuStorage, InplaceOp1, InplaceOp2, Layout, Tensor, Var, backprop::GradStore};
 
 /// Adam's first and second moments of one parameter.
 #[derive(Clone, Debug, PartialEq)]
@@ -61,20 +61,7 @@ impl InplaceOp2 for AdamStep<'_> {
     fn cpu_fwd(&self, param: &mut CpuStorage, pl: &Layout, grad: &CpuStorage, gl: &Layout) -> candle_core::Result<()> {
         let p = f32_slice_mut(param, pl, self.name())?;
         let g = f32_slice(grad, gl, self.name())?;
-        let mut moments = self.moments.borrow_mut();
-        let Moments { m, v } = &mut **moments;
-        if p.len() != g.len() || p.len() != m.len() {
-            candle_core::bail!("adam-step: parameter, gradient and moments differ in length");
-        }
-        let (b1, b2, eps) = (BETA1 as f32, BETA2 as f32, EPSILON as f32);
-        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            let m_hat = *m / self.correction1;
-            let v_hat = *v / self.correction2;
-            *p -= self.lr * m_hat / (v_hat.sqrt() + eps);
-        }
-        Ok(())
+        self.apply(p, g)
     }
 }
 
@@ -89,6 +76,30 @@ impl Adam {
             })
             .collect();
         Self { lr, moments, steps: 0 }
+    }
+
+    /// One Adam step on `params` with gradients given as slices, in the same order.
+    ///
+    /// # Errors
+    /// Candle errors, or lists that do not match the moments.
+    pub fn step_slices(&mut self, params: &[&Var], grads: &[&[f32]]) -> candle_core::Result<()> {
+        if params.len() != self.moments.len() || grads.len() != params.len() {
+            candle_core::bail!(
+                "adam: {} parameters, {} gradients, {} moment slots",
+                params.len(),
+                grads.len(),
+                self.moments.len()
+            );
+        }
+        self.steps += 1;
+        let t = self.steps as i32;
+        let correction1 = (1.0 - BETA1.powi(t)) as f32;
+        let correction2 = (1.0 - BETA2.powi(t)) as f32;
+        for ((param, moments), grad) in params.iter().zip(&mut self.moments).zip(grads) {
+            let step = AdamStep { moments: RefCell::new(moments), lr: self.lr as f32, correction1, correction2 };
+            param.as_tensor().inplace_op1(&AdamSliceStep { grad, step })?;
+        }
+        Ok(())
     }
 
     /// One Adam step on `params` with their gradients from `grads`; a parameter without a
@@ -109,6 +120,42 @@ impl Adam {
             let grad = grad.contiguous()?;
             let op = AdamStep { moments: RefCell::new(moments), lr: self.lr as f32, correction1, correction2 };
             param.as_tensor().inplace_op2(&grad, &op)?;
+        }
+        Ok(())
+    }
+}
+
+/// Adam on one parameter from a gradient held in a plain slice.
+struct AdamSliceStep<'a> {
+    grad: &'a [f32],
+    step: AdamStep<'a>,
+}
+
+impl InplaceOp1 for AdamSliceStep<'_> {
+    fn name(&self) -> &'static str {
+        "adam-slice-step"
+    }
+
+    fn cpu_fwd(&self, param: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let p = f32_slice_mut(param, layout, self.name())?;
+        self.step.apply(p, self.grad)
+    }
+}
+
+impl AdamStep<'_> {
+    fn apply(&self, p: &mut [f32], g: &[f32]) -> candle_core::Result<()> {
+        let mut moments = self.moments.borrow_mut();
+        let Moments { m, v } = &mut **moments;
+        if p.len() != g.len() || p.len() != m.len() {
+            candle_core::bail!("adam-step: parameter, gradient and moments differ in length");
+        }
+        let (b1, b2, eps) = (BETA1 as f32, BETA2 as f32, EPSILON as f32);
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            let m_hat = *m / self.correction1;
+            let v_hat = *v / self.correction2;
+            *p -= self.lr * m_hat / (v_hat.sqrt() + eps);
         }
         Ok(())
     }
