@@ -307,26 +307,6 @@ impl CustomOp3 for Linear {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn matmul_into_handles_transposed_views_and_refuses_bad_shapes() {
-        // a = [[1, 2, 3], [4, 5, 6]], b = aᵀ: a·aᵀ = [[14, 32], [32, 77]].
-        let a = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0];
-        let m = MatRef::row_major(&a, 2, 3);
-        let mut dst = [0.0f32; 4];
-        matmul_into(&mut dst, m, m.t(), false).expect("shapes fit");
-        assert_eq!(dst, [14.0, 32.0, 32.0, 77.0]);
-        matmul_into(&mut dst, m, m.t(), true).expect("accumulate");
-        assert_eq!(dst, [28.0, 64.0, 64.0, 154.0]);
-        assert!(matmul_into(&mut dst, m, m, false).is_err(), "2x3 · 2x3 does not fit");
-        let short = MatRef { data: &a[..5], rows: 2, cols: 3, row_stride: 3, col_stride: 1 };
-        assert!(matmul_into(&mut dst, short, m.t(), false).is_err(), "a view past its slice is refused");
-    }
-}
-
 /// Read access to the parameters of an ensemble of MLPs, straight from candle's storage (the
 /// read locks are held while this lives), for the manual critic update.
 pub(crate) struct EnsembleData<'a> {
@@ -483,5 +463,25 @@ impl<'a> EnsembleData<'a> {
             db[l] = bias;
         }
         Ok(EnsembleGrads { dw, db })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matmul_into_handles_transposed_views_and_refuses_bad_shapes() {
+        // a = [[1, 2, 3], [4, 5, 6]], b = aᵀ: a·aᵀ = [[14, 32], [32, 77]].
+        let a = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let m = MatRef::row_major(&a, 2, 3);
+        let mut dst = [0.0f32; 4];
+        matmul_into(&mut dst, m, m.t(), false).expect("shapes fit");
+        assert_eq!(dst, [14.0, 32.0, 32.0, 77.0]);
+        matmul_into(&mut dst, m, m.t(), true).expect("accumulate");
+        assert_eq!(dst, [28.0, 64.0, 64.0, 154.0]);
+        assert!(matmul_into(&mut dst, m, m, false).is_err(), "2x3 · 2x3 does not fit");
+        let short = MatRef { data: &a[..5], rows: 2, cols: 3, row_stride: 3, col_stride: 1 };
+        assert!(matmul_into(&mut dst, short, m.t(), false).is_err(), "a view past its slice is refused");
     }
 }
