@@ -179,29 +179,110 @@ pub(crate) struct Linear {
     pub input_grad: bool,
 }
 
-struct Dims {
+/// Shape of one layer of an ensemble.
+#[derive(Clone, Copy)]
+struct LayerDims {
     members: usize,
     rows: usize,
     fan_in: usize,
     fan_out: usize,
+    /// The input `[rows, in]` is read by every member (else it is `[members, rows, in]`).
     shared_input: bool,
 }
 
-fn dims(x: &Shape, w: &Shape) -> candle_core::Result<Dims> {
-    let (members, fan_in, fan_out) = w.dims3()?;
-    let (rows, shared_input) = match x.dims() {
-        [rows, f] if *f == fan_in => (*rows, true),
-        [e, rows, f] if *e == members && *f == fan_in => (*rows, false),
-        _ => candle_core::bail!("linear: input {x:?} does not fit weights {w:?}"),
-    };
-    Ok(Dims { members, rows, fan_in, fan_out, shared_input })
+impl LayerDims {
+    fn of(x: &Shape, w: &Shape) -> candle_core::Result<Self> {
+        let (members, fan_in, fan_out) = w.dims3()?;
+        let (rows, shared_input) = match x.dims() {
+            [rows, f] if *f == fan_in => (*rows, true),
+            [e, rows, f] if *e == members && *f == fan_in => (*rows, false),
+            _ => candle_core::bail!("linear: input {x:?} does not fit weights {w:?}"),
+        };
+        Ok(Self { members, rows, fan_in, fan_out, shared_input })
+    }
+
+    fn input<'a>(&self, x: &'a [f32], e: usize) -> MatRef<'a> {
+        let offset = if self.shared_input { 0 } else { e * self.rows * self.fan_in };
+        MatRef::row_major(&x[offset..offset + self.rows * self.fan_in], self.rows, self.fan_in)
+    }
+
+    fn weights<'a>(&self, w: &'a [f32], e: usize) -> MatRef<'a> {
+        let size = self.fan_in * self.fan_out;
+        MatRef::row_major(&w[e * size..(e + 1) * size], self.fan_in, self.fan_out)
+    }
+
+    fn block(&self) -> usize {
+        self.rows * self.fan_out
+    }
 }
 
-impl Linear {
-    fn input_of<'a>(d: &Dims, x: &'a [f32], e: usize) -> MatRef<'a> {
-        let offset = if d.shared_input { 0 } else { e * d.rows * d.fan_in };
-        MatRef::row_major(&x[offset..offset + d.rows * d.fan_in], d.rows, d.fan_in)
+/// `act(x_e·W_e + b_e)` for every member: the output starts as the broadcast bias and gemm
+/// accumulates onto it; ReLU in place on hidden layers. Returns `[members, rows, out]`.
+fn layer_forward(d: LayerDims, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> candle_core::Result<Vec<f32>> {
+    let block = d.block();
+    let mut out = Vec::with_capacity(d.members * block);
+    for bias in b.chunks_exact(d.fan_out).take(d.members) {
+        for _ in 0..d.rows {
+            out.extend_from_slice(bias);
+        }
     }
+    for e in 0..d.members {
+        matmul_into(&mut out[e * block..(e + 1) * block], d.input(x, e), d.weights(w, e), true)?;
+    }
+    if relu {
+        for v in &mut out {
+            *v = v.max(0.0);
+        }
+    }
+    Ok(out)
+}
+
+/// The gradients of one layer.
+struct LayerGrads {
+    dw: Vec<f32>,
+    db: Vec<f32>,
+    /// Summed over members for a shared input; only when asked for.
+    dx: Option<Vec<f32>>,
+}
+
+/// Gradients of one layer from the gradient `g` of its pre-activation (`[members, rows, out]`).
+fn layer_backward(d: LayerDims, x: &[f32], w: &[f32], g: &[f32], input_grad: bool) -> candle_core::Result<LayerGrads> {
+    let block = d.block();
+    let mut db = vec![0.0f32; d.members * d.fan_out];
+    for (bias, member) in db.chunks_exact_mut(d.fan_out).zip(g.chunks_exact(block)) {
+        for row in member.chunks_exact(d.fan_out) {
+            for (acc, v) in bias.iter_mut().zip(row) {
+                *acc += v;
+            }
+        }
+    }
+    let mut dw = Vec::with_capacity(d.members * d.fan_in * d.fan_out);
+    for e in 0..d.members {
+        let grads = MatRef::row_major(&g[e * block..(e + 1) * block], d.rows, d.fan_out);
+        dw.extend(matmul_new(d.input(x, e).t(), grads)?);
+    }
+    let dx = if input_grad {
+        let per_member = d.rows * d.fan_in;
+        let mut dx = if d.shared_input { vec![0.0f32; per_member] } else { Vec::with_capacity(d.members * per_member) };
+        for e in 0..d.members {
+            let grads = MatRef::row_major(&g[e * block..(e + 1) * block], d.rows, d.fan_out);
+            let weights = d.weights(w, e).t();
+            if d.shared_input {
+                matmul_into(&mut dx, grads, weights, e > 0)?;
+            } else {
+                dx.extend(matmul_new(grads, weights)?);
+            }
+        }
+        Some(dx)
+    } else {
+        None
+    };
+    Ok(LayerGrads { dw, db, dx })
+}
+
+/// `g · 1[out > 0]`: the ReLU backward against the layer's output, as a select (vectorises).
+pub(crate) fn relu_backward(g: &[f32], out: &[f32]) -> Vec<f32> {
+    g.iter().zip(out).map(|(&g, &o)| if o > 0.0 { g } else { 0.0 }).collect()
 }
 
 impl CustomOp3 for Linear {
@@ -220,28 +301,11 @@ impl CustomOp3 for Linear {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (x, w, b) =
             (storage_f32(xs, xl, "linear")?, storage_f32(ws, wl, "linear")?, storage_f32(bs, bl, "linear")?);
-        let d = dims(xl.shape(), wl.shape())?;
+        let d = LayerDims::of(xl.shape(), wl.shape())?;
         if bl.shape().dims3()? != (d.members, 1, d.fan_out) {
             candle_core::bail!("linear: bias {:?} does not fit weights {:?}", bl.shape(), wl.shape());
         }
-        let block = d.rows * d.fan_out;
-        // The output starts as the broadcast bias; gemm accumulates x·W onto it.
-        let mut out = Vec::with_capacity(d.members * block);
-        for bias in b.chunks_exact(d.fan_out) {
-            for _ in 0..d.rows {
-                out.extend_from_slice(bias);
-            }
-        }
-        for e in 0..d.members {
-            let weights =
-                MatRef::row_major(&w[e * d.fan_in * d.fan_out..(e + 1) * d.fan_in * d.fan_out], d.fan_in, d.fan_out);
-            matmul_into(&mut out[e * block..(e + 1) * block], Self::input_of(&d, x, e), weights, true)?;
-        }
-        if self.relu {
-            for v in &mut out {
-                *v = v.max(0.0);
-            }
-        }
+        let out = layer_forward(d, x, w, b, self.relu)?;
         Ok((CpuStorage::F32(out), Shape::from((d.members, d.rows, d.fan_out))))
     }
 
@@ -253,54 +317,14 @@ impl CustomOp3 for Linear {
         out: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let d = dims(x.shape(), w.shape())?;
-        let block = d.rows * d.fan_out;
-        // The ReLU backward in the same pass as the copy out of candle's storage (a select,
-        // which vectorises, rather than a branch).
-        let g: Vec<f32> = if self.relu {
-            with_f32(grad, |g| {
-                with_f32(out, |o| Ok(g.iter().zip(o).map(|(&g, &o)| if o > 0.0 { g } else { 0.0 }).collect()))
-            })?
+        let d = LayerDims::of(x.shape(), w.shape())?;
+        let g = if self.relu {
+            with_f32(grad, |g| with_f32(out, |o| Ok(relu_backward(g, o))))?
         } else {
             with_f32(grad, |g| Ok(g.to_vec()))?
         };
-        let mut db = vec![0.0f32; d.members * d.fan_out];
-        for (bias, member) in db.chunks_exact_mut(d.fan_out).zip(g.chunks_exact(block)) {
-            for row in member.chunks_exact(d.fan_out) {
-                for (acc, v) in bias.iter_mut().zip(row) {
-                    *acc += v;
-                }
-            }
-        }
-        let wsize = d.fan_in * d.fan_out;
-        let mut dw = Vec::with_capacity(d.members * wsize);
-        with_f32(x, |x| {
-            for e in 0..d.members {
-                let grads = MatRef::row_major(&g[e * block..(e + 1) * block], d.rows, d.fan_out);
-                dw.extend(matmul_new(Self::input_of(&d, x, e).t(), grads)?);
-            }
-            Ok(())
-        })?;
-        let dx = if self.input_grad {
-            let per_member = d.rows * d.fan_in;
-            let mut dx = vec![0.0f32; if d.shared_input { per_member } else { d.members * per_member }];
-            with_f32(w, |w| {
-                for e in 0..d.members {
-                    let grads = MatRef::row_major(&g[e * block..(e + 1) * block], d.rows, d.fan_out);
-                    let weights = MatRef::row_major(&w[e * wsize..(e + 1) * wsize], d.fan_in, d.fan_out).t();
-                    let (dst, accumulate) = if d.shared_input {
-                        (&mut dx[..], e > 0)
-                    } else {
-                        (&mut dx[e * per_member..(e + 1) * per_member], false)
-                    };
-                    matmul_into(dst, grads, weights, accumulate)?;
-                }
-                Ok(())
-            })?;
-            Some(Tensor::from_vec(dx, x.shape(), x.device())?)
-        } else {
-            None
-        };
+        let LayerGrads { dw, db, dx } = with_f32(x, |x| with_f32(w, |w| layer_backward(d, x, w, &g, self.input_grad)))?;
+        let dx = dx.map(|dx| Tensor::from_vec(dx, x.shape(), x.device())).transpose()?;
         let dw = Tensor::from_vec(dw, w.shape(), w.device())?;
         let db = Tensor::from_vec(db, (d.members, 1, d.fan_out), w.device())?;
         Ok((dx, Some(dw), Some(db)))
@@ -356,16 +380,25 @@ impl<'a> EnsembleData<'a> {
         Ok(Self { members, sizes, weights: ws, weight_layouts: wl, biases: bs, bias_layouts: bl })
     }
 
-    fn layer(&self, l: usize, first: usize, count: usize) -> candle_core::Result<(&[f32], &[f32])> {
+    /// Weights, biases and shape of layer `l` for members `first..first + count`.
+    fn layer(
+        &self,
+        l: usize,
+        first: usize,
+        count: usize,
+        rows: usize,
+    ) -> candle_core::Result<(&[f32], &[f32], LayerDims)> {
         let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
         let w = cpu_f32(&self.weights[l], self.weight_layouts[l])?;
         let b = cpu_f32(&self.biases[l], self.bias_layouts[l])?;
         if first + count > self.members {
             candle_core::bail!("ensemble: members {first}..{} of {}", first + count, self.members);
         }
+        let d = LayerDims { members: count, rows, fan_in, fan_out, shared_input: l == 0 };
         Ok((
             &w[first * fan_in * fan_out..(first + count) * fan_in * fan_out],
             &b[first * fan_out..(first + count) * fan_out],
+            d,
         ))
     }
 
@@ -381,28 +414,9 @@ impl<'a> EnsembleData<'a> {
         let layers = self.sizes.len() - 1;
         let mut outs: Vec<Vec<f32>> = Vec::with_capacity(layers);
         for l in 0..layers {
-            let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
-            let (w, b) = self.layer(l, first, count)?;
-            let block = rows * fan_out;
-            let mut out = Vec::with_capacity(count * block);
-            for bias in b.chunks_exact(fan_out) {
-                for _ in 0..rows {
-                    out.extend_from_slice(bias);
-                }
-            }
-            for e in 0..count {
-                let input = match outs.last() {
-                    None => MatRef::row_major(x, rows, fan_in),
-                    Some(prev) => MatRef::row_major(&prev[e * rows * fan_in..(e + 1) * rows * fan_in], rows, fan_in),
-                };
-                let weights = MatRef::row_major(&w[e * fan_in * fan_out..(e + 1) * fan_in * fan_out], fan_in, fan_out);
-                matmul_into(&mut out[e * block..(e + 1) * block], input, weights, true)?;
-            }
-            if l + 1 < layers {
-                for v in &mut out {
-                    *v = v.max(0.0);
-                }
-            }
+            let (w, b, d) = self.layer(l, first, count, rows)?;
+            let input = outs.last().map_or(x, Vec::as_slice);
+            let out = layer_forward(d, input, w, b, l + 1 < layers)?;
             outs.push(out);
         }
         Ok(outs)
@@ -424,43 +438,14 @@ impl<'a> EnsembleData<'a> {
         let mut db = vec![Vec::new(); layers];
         let mut g = grad_out;
         for l in (0..layers).rev() {
-            let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
-            let block = rows * fan_out;
-            let mut bias = vec![0.0f32; count * fan_out];
-            for (acc, member) in bias.chunks_exact_mut(fan_out).zip(g.chunks_exact(block)) {
-                for row in member.chunks_exact(fan_out) {
-                    for (a, v) in acc.iter_mut().zip(row) {
-                        *a += v;
-                    }
-                }
+            let (w, _, d) = self.layer(l, first, count, rows)?;
+            let input = if l == 0 { x } else { outs[l - 1].as_slice() };
+            let grads = layer_backward(d, input, w, &g, l > 0)?;
+            if let Some(dx) = grads.dx {
+                g = relu_backward(&dx, &outs[l - 1]);
             }
-            let mut weights_grad = Vec::with_capacity(count * fan_in * fan_out);
-            for e in 0..count {
-                let input = if l == 0 {
-                    MatRef::row_major(x, rows, fan_in)
-                } else {
-                    MatRef::row_major(&outs[l - 1][e * rows * fan_in..(e + 1) * rows * fan_in], rows, fan_in)
-                };
-                let grads = MatRef::row_major(&g[e * block..(e + 1) * block], rows, fan_out);
-                weights_grad.extend(matmul_new(input.t(), grads)?);
-            }
-            if l > 0 {
-                let (w, _) = self.layer(l, first, count)?;
-                let mut prev = Vec::with_capacity(count * rows * fan_in);
-                for e in 0..count {
-                    let grads = MatRef::row_major(&g[e * block..(e + 1) * block], rows, fan_out);
-                    let wt =
-                        MatRef::row_major(&w[e * fan_in * fan_out..(e + 1) * fan_in * fan_out], fan_in, fan_out).t();
-                    prev.extend(matmul_new(grads, wt)?);
-                }
-                // ReLU backward against the hidden layer's output.
-                for (p, &o) in prev.iter_mut().zip(&outs[l - 1]) {
-                    *p = if o > 0.0 { *p } else { 0.0 };
-                }
-                g = prev;
-            }
-            dw[l] = weights_grad;
-            db[l] = bias;
+            dw[l] = grads.dw;
+            db[l] = grads.db;
         }
         Ok(EnsembleGrads { dw, db })
     }

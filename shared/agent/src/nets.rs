@@ -7,7 +7,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, D, Device, Layout, Shape, Tensor, Var};
 
-use crate::kernels::Linear;
+use crate::kernels::{Linear, relu_backward};
 use rand::Rng;
 
 /// Index of the cost critic Q_c in the critic ensemble; 0 and 1 are the twin Q.
@@ -197,8 +197,7 @@ impl CustomOp2 for ReluMask {
         if grad.len() != out.len() {
             candle_core::bail!("relu-mask: gradient {:?} and output {:?} differ", gl.shape(), ol.shape());
         }
-        let masked = grad.iter().zip(out).map(|(&g, &o)| if o > 0.0 { g } else { 0.0 }).collect();
-        Ok((CpuStorage::F32(masked), gl.shape().clone()))
+        Ok((CpuStorage::F32(relu_backward(grad, out)), gl.shape().clone()))
     }
 }
 
