@@ -9,6 +9,12 @@ use dvac_actor::serial::{self, SerialRunConfig};
 use dvac_agent::DvacConfig;
 use dvac_envs::TaskOptions;
 
+// The learner allocates and frees many short-lived tensor buffers per update; mimalloc reuses
+// them where glibc's allocator returns large blocks to the OS and faults them back in (measured:
+// a higher share of the matmul limit in `make bench-learner`).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(name = "dvac-actor", version, about = "DVAC-rs actor: rolls out Safety-Gym tasks on MuJoCo")]
 struct Cli {
