@@ -12,10 +12,8 @@ fn missing_python_is_a_one_line_error_that_says_what_to_install() {
     // A PATH with the few tools the script needs before its python check, and no python.
     let bin = root.path().join("bin");
     std::fs::create_dir(&bin).expect("bin");
-    for tool in ["dirname"] {
-        let found = ["/usr/bin", "/bin"].iter().map(|d| std::path::Path::new(d).join(tool)).find(|p| p.exists());
-        std::os::unix::fs::symlink(found.expect("coreutils present"), bin.join(tool)).expect("link");
-    }
+    let dirname = ["/usr/bin/dirname", "/bin/dirname"].into_iter().find(|p| std::path::Path::new(p).exists());
+    std::os::unix::fs::symlink(dirname.expect("coreutils present"), bin.join("dirname")).expect("link");
     let output = Command::new("/bin/bash").arg(&script).env_clear().env("PATH", &bin).output().expect("bash runs");
     assert_eq!(output.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&output.stderr);
