@@ -9,18 +9,19 @@ pub fn mlp_macs(sizes: &[usize]) -> u64 {
 }
 
 /// FLOPs (2 per multiply-accumulate) of the matmuls in one [`crate::Dvac::update`] with batch
-/// `batch`, as the implementation runs them:
+/// `batch`, as the implementation runs them. A backward forms weight gradients (`F`) and input
+/// gradients (`F` less the first layer, whose input is always data: `F − L₁`):
 ///
-/// | pass | MLP forwards `F`, backwards `B` (2F: input and weight gradients) |
+/// | pass | per sample |
 /// |---|---|
 /// | targets: π at s′, 3 target critics | `F_π + 3 F_Q` |
 /// | π at s (kept for the actor loss) | `F_π` |
-/// | critic loss: 3 critics at (s, a), Q_c at (s, a_π) | `4 F_Q`, backward `8 F_Q` |
-/// | actor: twin Q at (s, a_π), manual ∂Q/∂a | `2 F_Q + 2 F_Q` |
-/// | actor backward through π | `2 F_π` |
+/// | critic loss: 3 critics at (s, a), Q_c at (s, a_π), forward and backward | `4 F_Q + 4 (2 F_Q − L₁Q)` |
+/// | actor: twin Q at (s, a_π), manual ∂Q/∂a down to the action input | `2 F_Q + 2 F_Q` |
+/// | actor backward through π | `2 F_π − L₁π` |
 ///
-/// In all `4 F_π + 19 F_Q` per sample. Elementwise work (activations, losses, Adam, Polyak) is
-/// not counted: it is memory-bound and small next to the matmuls.
+/// In all `4 F_π + 19 F_Q − 4 L₁Q − L₁π`. Elementwise work (activations, losses, Adam, Polyak)
+/// is not counted: it is memory-bound and small next to the matmuls.
 pub fn dvac_update_flops(obs_dim: usize, act_dim: usize, hidden: &[usize], batch: usize) -> u64 {
     let with_ends = |input: usize, output: usize| {
         let mut s = vec![input];
@@ -28,9 +29,11 @@ pub fn dvac_update_flops(obs_dim: usize, act_dim: usize, hidden: &[usize], batch
         s.push(output);
         s
     };
-    let policy = mlp_macs(&with_ends(obs_dim + 1, 2 * act_dim));
-    let critic = mlp_macs(&with_ends(obs_dim + act_dim + 1, 1));
-    2 * batch as u64 * (4 * policy + 19 * critic)
+    let policy_sizes = with_ends(obs_dim + 1, 2 * act_dim);
+    let critic_sizes = with_ends(obs_dim + act_dim + 1, 1);
+    let first = |s: &[usize]| (s[0] * s[1]) as u64;
+    let (policy, critic) = (mlp_macs(&policy_sizes), mlp_macs(&critic_sizes));
+    2 * batch as u64 * (4 * policy + 19 * critic - 4 * first(&critic_sizes) - first(&policy_sizes))
 }
 
 #[cfg(test)]
@@ -42,8 +45,9 @@ mod tests {
         assert_eq!(mlp_macs(&[27, 256, 256, 1]), 27 * 256 + 256 * 256 + 256);
         let policy = 25 * 256 + 256 * 256 + 256 * 4;
         let critic = 27 * 256 + 256 * 256 + 256;
-        assert_eq!(dvac_update_flops(24, 2, &[256, 256], 256), 2 * 256 * (4 * policy + 19 * critic));
-        // About 0.86 GFLOP per update at the benchmark's shapes.
-        assert_eq!(dvac_update_flops(24, 2, &[256, 256], 256) / 1_000_000, 856);
+        let skipped = 4 * 27 * 256 + 25 * 256;
+        assert_eq!(dvac_update_flops(24, 2, &[256, 256], 256), 2 * 256 * (4 * policy + 19 * critic - skipped));
+        // About 0.84 GFLOP per update at the benchmark's shapes.
+        assert_eq!(dvac_update_flops(24, 2, &[256, 256], 256) / 1_000_000, 839);
     }
 }
