@@ -7,5 +7,6 @@
 //! `dvac-agent` learner; the learner connection and weight sync arrive with the distributed
 //! runtime.
 
+pub mod remote;
 pub mod rollout;
 pub mod serial;

@@ -4,6 +4,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
+use dvac_actor::remote::{self, ActorConfig, TransportChoice};
 use dvac_actor::rollout::{self, PolicyKind, RolloutConfig};
 use dvac_actor::serial::{self, SerialRunConfig};
 use dvac_agent::DvacConfig;
@@ -24,6 +25,26 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Act in a training cluster: register with the learner, roll out with the newest policy,
+    /// stream transitions to it. Exits 0 when the learner's budget is reached or on SIGTERM;
+    /// the last line on stdout is a JSON summary.
+    Run {
+        /// The learner's gRPC address.
+        #[arg(long, env = "DVAC_LEARNER", default_value = "http://127.0.0.1:50051")]
+        learner: String,
+        /// This actor's id (≥ 1), stable across restarts of the same slot.
+        #[arg(long, env = "DVAC_ACTOR_ID", default_value_t = 1)]
+        actor_id: u64,
+        /// Transport for transitions.
+        #[arg(long, env = "DVAC_TRANSPORT", value_enum, default_value = "auto")]
+        transport: TransportChoice,
+        /// Address of this actor's `/metrics` endpoint (port 0: any free port, logged).
+        #[arg(long, env = "DVAC_METRICS_ADDR", default_value = "127.0.0.1:0")]
+        metrics_addr: std::net::SocketAddr,
+        /// Largest reconnect back-off in seconds.
+        #[arg(long, env = "DVAC_BACKOFF_MAX_S", default_value_t = 5.0)]
+        backoff_max_s: f64,
+    },
     /// Roll out a task with a scripted or random policy; one JSON line per episode on stdout,
     /// then a summary line.
     Rollout {
@@ -89,6 +110,30 @@ fn main() -> anyhow::Result<()> {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match Cli::parse().command {
+        Command::Run { learner, actor_id, transport, metrics_addr, backoff_max_s } => {
+            anyhow::ensure!(actor_id >= 1, "--actor-id must be ≥ 1");
+            anyhow::ensure!(
+                backoff_max_s.is_finite() && backoff_max_s > 0.0,
+                "--backoff-max-s must be a positive number of seconds"
+            );
+            let mut config = ActorConfig::new(learner, actor_id);
+            config.transport = transport;
+            config.backoff_max = std::time::Duration::from_secs_f64(backoff_max_s);
+            let runtime = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(1)
+                .enable_all()
+                .build()
+                .context("cannot start the async runtime")?;
+            let report = runtime.block_on(async move {
+                let metrics = tokio::net::TcpListener::bind(metrics_addr)
+                    .await
+                    .with_context(|| format!("cannot listen on {metrics_addr}"))?;
+                tracing::info!(metrics = %metrics.local_addr()?, "actor metrics at /metrics");
+                let shutdown = dvac_transport::telemetry::shutdown_signal()?;
+                remote::run(config, metrics, shutdown).await.context("actor failed")
+            })?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
+        }
         Command::Rollout { task, policy, hazards, horizon, envs, episodes, seed } => {
             let config = RolloutConfig {
                 task,

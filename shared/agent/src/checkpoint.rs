@@ -368,6 +368,68 @@ pub fn load(dir: &Path) -> Result<(Dvac, Manifest), CheckpointError> {
     Ok((agent, manifest))
 }
 
+/// The policy network alone as a safetensors file (`policy.w<i>`, `policy.b<i>`, float32): the
+/// blob the learner broadcasts to actors (`PolicyWeights.safetensors` in the wire protocol).
+///
+/// # Errors
+/// Tensor conversion failures.
+pub fn policy_weights(agent: &Dvac) -> Result<Vec<u8>, CheckpointError> {
+    let mut encoded: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (name, var) in agent.policy.named_params() {
+        let t = var.as_tensor();
+        encoded.push((format!("policy.{name}"), t.dims().to_vec(), f32_bytes(&tensor_values(t)?)));
+    }
+    let bad =
+        |e: safetensors::SafeTensorError| CheckpointError::Tensor { name: "policy".into(), reason: e.to_string() };
+    let views = encoded
+        .iter()
+        .map(|(name, shape, bytes)| TensorView::new(Dtype::F32, shape.clone(), bytes).map(|v| (name.clone(), v)))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(bad)?;
+    safetensors::serialize(views, None).map_err(bad)
+}
+
+/// Replaces the policy of `agent` with the one in `bytes` (from [`policy_weights`]), checking
+/// that every tensor is there, float32, of this agent's shape and finite. On error the agent's
+/// policy is unchanged.
+///
+/// # Errors
+/// [`CheckpointError::Weights`] for bytes that are not safetensors, [`CheckpointError::Tensor`]
+/// naming the first tensor at fault.
+pub fn load_policy_weights(agent: &mut Dvac, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let file = SafeTensors::deserialize(bytes)
+        .map_err(|e| CheckpointError::Weights { path: PathBuf::from("<policy weights>"), reason: e.to_string() })?;
+    let mut staged = Vec::new();
+    for (name, var) in agent.policy.named_params() {
+        let full = format!("policy.{name}");
+        let bad = |reason: String| CheckpointError::Tensor { name: full.clone(), reason };
+        let shape = var.as_tensor().dims().to_vec();
+        let view = file.tensor(&full).map_err(|_| bad("missing".into()))?;
+        if view.dtype() != Dtype::F32 {
+            return Err(bad(format!("dtype {:?}, expected F32", view.dtype())));
+        }
+        if view.shape() != shape {
+            return Err(bad(format!("shape {:?}, expected {shape:?}", view.shape())));
+        }
+        let values: Vec<f32> =
+            view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(bad("holds a non-finite value".into()));
+        }
+        staged.push((var, Tensor::from_vec(values, shape.as_slice(), &Device::Cpu)?));
+    }
+    if file.len() != staged.len() {
+        return Err(CheckpointError::Weights {
+            path: PathBuf::from("<policy weights>"),
+            reason: format!("{} tensors, the policy has {}", file.len(), staged.len()),
+        });
+    }
+    for (var, tensor) in staged {
+        var.set(&tensor)?;
+    }
+    Ok(())
+}
+
 /// Refuses a checkpoint whose dimensions or network shapes differ from this run's, saying
 /// what differs.
 ///

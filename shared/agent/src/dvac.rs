@@ -303,19 +303,40 @@ impl Dvac {
     /// # Errors
     /// [`AgentError::ReplayTooSmall`] before a batch is stored, or tensor errors.
     pub fn update(&mut self, replay: &Replay) -> Result<UpdateStats, AgentError> {
+        let mut batch = std::mem::take(&mut self.batch);
+        let result = self.sample(replay, &mut batch).and_then(|()| self.update_on(&batch));
+        self.batch = batch;
+        result
+    }
+
+    /// Samples `batch_size` transitions uniformly from `replay` into `batch` with the agent's
+    /// own random stream. With [`Dvac::update_on`] it is [`Dvac::update`] split in two, so that a
+    /// learner can hold a lock on a shared replay only while sampling.
+    ///
+    /// # Errors
+    /// [`AgentError::ReplayTooSmall`] before a batch is stored.
+    pub fn sample(&mut self, replay: &Replay, batch: &mut Batch) -> Result<(), AgentError> {
         let b = self.config.batch_size;
         if replay.len() < b {
             return Err(AgentError::ReplayTooSmall { held: replay.len(), batch: b });
         }
-        let mut batch = std::mem::take(&mut self.batch);
-        replay.sample_into(&mut self.rng, b, &mut batch);
+        replay.sample_into(&mut self.rng, b, batch);
+        Ok(())
+    }
+
+    /// One update on `batch` (from [`Dvac::sample`]): draws a fresh λ per transition from the
+    /// prior (eq. 28–29) and the policy noise, then applies Algorithm 1 lines 10–16.
+    ///
+    /// # Errors
+    /// [`AgentError::Dimension`] for a batch of the wrong shape, or tensor errors.
+    pub fn update_on(&mut self, batch: &Batch) -> Result<UpdateStats, AgentError> {
+        let b = batch.len();
         let mut w = vec![0.0f32; b];
         self.config.lambda_prior.fill_w(&mut self.rng, &mut w);
         let eps = Self::normal(&mut self.rng, b * self.act_dim);
         let eps_next = Self::normal(&mut self.rng, b * self.act_dim);
-        let inputs = self.inputs(&batch, &w, eps, eps_next);
-        self.batch = batch;
-        self.update_with(&inputs?)
+        let inputs = self.inputs(batch, &w, eps, eps_next)?;
+        self.update_with(&inputs)
     }
 
     /// Bellman targets (eq. 11–12, 30–31), computed without gradients from the current policy

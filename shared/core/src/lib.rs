@@ -7,10 +7,12 @@
 //! implement the same trait as the MuJoCo ones.
 
 pub mod analytic;
+mod dims;
 mod env;
 mod seed;
 mod vec_env;
 
+pub use dims::{TASK_DIMS, task_dims, task_names};
 pub use env::{ActionBounds, Env, EnvError, EnvSpec, ObsBlock, Step, StepInfo, clip_action, validate_spec};
 pub use seed::{SeedStream, derive_seed};
 pub use vec_env::{EpisodeSummary, VecEnv, VecStep};

@@ -41,6 +41,9 @@ fn observations_have_the_spec_dimensions_and_bounds() {
         let mut env = env(id);
         let expected = if id.objective() == dvac_envs::Objective::Goal { 24 } else { 56 };
         assert_eq!(env.spec().obs_dim(), expected, "{id}");
+        // The MuJoCo-free table the learner sizes its networks by must agree with the task.
+        let dims = dvac_core::task_dims(id.name());
+        assert_eq!(dims, Some((env.spec().obs_dim(), env.spec().act_dim())), "{id}: dvac_core::TASK_DIMS");
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let mut obs = env.reset(11).expect("reset").to_vec();
         for _ in 0..200 {

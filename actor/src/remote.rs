@@ -1,0 +1,790 @@
+//! `dvac-actor run`: the actor process of a training cluster.
+//!
+//! It needs only the learner's address. It registers (actor id, a fresh run id, its env spec),
+//! receives the run config, builds E envs, and loops: batched policy inference with each env's
+//! own λ (drawn per episode from the prior), env steps, transitions into batches, batches to the
+//! learner over shared memory (same host, when offered) or gRPC, newest weights applied as they
+//! arrive. At most `max_batches_in_flight` batches are unacknowledged; an unacknowledged batch is
+//! kept and re-sent after a reconnect, so a learner restart loses nothing the actor produced
+//! after the last acknowledgement. When the learner goes away the actor backs off
+//! exponentially (capped) and re-registers; SIGTERM ends it with exit code 0.
+
+use std::collections::VecDeque;
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, mpsc as std_mpsc};
+use std::time::{Duration, Instant};
+
+use dvac_agent::{ActMode, Dvac, DvacConfig, LambdaPrior, checkpoint, lambda_of_w};
+use dvac_core::{EnvSpec, VecEnv};
+use dvac_envs::TaskOptions;
+use dvac_proto::v1::learner_client::LearnerClient;
+use dvac_proto::v1::{
+    BatchAck, EnvSpec as WireSpec, ObsBlock, PolicyWeights, RegisterRequest, RunConfig, TransitionBatch, WeightsRequest,
+};
+use dvac_transport::batch::{
+    self, BatchBuilder, Episode, RejectReason, Row, SHM_ACCEPTED, SHM_ACCEPTED_STOP, proto_to_shm,
+};
+use dvac_transport::shm::{ShmAck, ShmClient, ShmError};
+use dvac_transport::telemetry;
+use prometheus::{Gauge, Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use tokio::net::TcpListener;
+use tokio::runtime::Handle;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::{Channel, Endpoint};
+
+/// Which transport the actor asks for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TransportChoice {
+    /// Shared memory when the learner offers it (same host), gRPC otherwise.
+    Auto,
+    /// Shared memory only (registration fails over to gRPC if the learner does not offer it).
+    Shm,
+    /// gRPC only.
+    Grpc,
+}
+
+/// How to reach the learner and behave.
+#[derive(Clone, Debug)]
+pub struct ActorConfig {
+    /// The learner's gRPC address, e.g. `http://127.0.0.1:50051`.
+    pub learner: String,
+    /// This actor's id (≥ 1), stable across restarts of the same slot.
+    pub actor_id: u64,
+    /// Transport preference.
+    pub transport: TransportChoice,
+    /// First reconnect delay.
+    pub backoff_initial: Duration,
+    /// Largest reconnect delay.
+    pub backoff_max: Duration,
+    /// A full window with no acknowledgement for this long means the learner is lost.
+    pub ack_timeout: Duration,
+}
+
+impl ActorConfig {
+    /// Defaults for `learner` and `actor_id`: back-off 100 ms doubling to 5 s, ack timeout 30 s.
+    pub fn new(learner: impl Into<String>, actor_id: u64) -> Self {
+        Self {
+            learner: learner.into(),
+            actor_id,
+            transport: TransportChoice::Auto,
+            backoff_initial: Duration::from_millis(100),
+            backoff_max: Duration::from_secs(5),
+            ack_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// The actor's summary line when it stops.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ActorReport {
+    /// Always `"done"`.
+    pub actor: &'static str,
+    /// The actor id.
+    pub actor_id: u64,
+    /// This process's run id.
+    pub run_id: u64,
+    /// Why it stopped: `"budget"` (the learner said stop) or `"signal"`.
+    pub reason: &'static str,
+    /// Transport of the last session.
+    pub transport: String,
+    /// Env steps taken (all envs).
+    pub env_steps: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Batches the learner acknowledged.
+    pub batches_acked: u64,
+    /// Policy version acted with at the end.
+    pub policy_version: u64,
+    /// Re-registrations after losing the learner.
+    pub reconnects: u64,
+}
+
+/// Why the actor failed for good.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// The run config from the learner cannot be used.
+    #[error("the learner's run config is unusable: {0}")]
+    RunConfig(String),
+    /// The envs could not be built or failed.
+    #[error(transparent)]
+    Env(#[from] dvac_core::EnvError),
+    /// The agent could not be built or act.
+    #[error(transparent)]
+    Agent(#[from] dvac_agent::AgentError),
+    /// The rollout thread panicked.
+    #[error("the rollout thread panicked")]
+    Panicked,
+    /// Invalid learner address.
+    #[error("invalid learner address `{0}`")]
+    Address(String),
+}
+
+/// The actor's metrics.
+#[derive(Clone)]
+pub struct ActorMetrics {
+    /// Registry served on `/metrics`.
+    pub registry: Registry,
+    env_steps: IntCounter,
+    env_steps_per_s: Gauge,
+    episodes: IntCounter,
+    lambda: Histogram,
+    policy_version: IntGauge,
+    send_queue: IntGauge,
+    batches_sent: IntCounter,
+    batches_acked: IntCounter,
+    reconnects: IntCounter,
+    weights_refused: IntCounter,
+}
+
+fn must<T>(r: prometheus::Result<T>) -> T {
+    // Fixed, valid metric names registered once on a fresh registry.
+    #[allow(clippy::expect_used)]
+    r.expect("metric definitions are valid and registered once")
+}
+
+impl ActorMetrics {
+    /// Creates and registers every actor metric.
+    pub fn new() -> Self {
+        let registry = telemetry::registry();
+        let counter = |name: &str, help: &str| {
+            let c = must(IntCounter::new(name, help));
+            must(registry.register(Box::new(c.clone())));
+            c
+        };
+        let int_gauge = |name: &str, help: &str| {
+            let g = must(IntGauge::new(name, help));
+            must(registry.register(Box::new(g.clone())));
+            g
+        };
+        let env_steps_per_s = must(Gauge::new("dvac_actor_env_steps_per_second", "Env steps per second (last 5 s)."));
+        must(registry.register(Box::new(env_steps_per_s.clone())));
+        let lambda = must(Histogram::with_opts(
+            HistogramOpts::new("dvac_actor_lambda", "λ drawn per episode.")
+                .buckets(vec![0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0]),
+        ));
+        must(registry.register(Box::new(lambda.clone())));
+        Self {
+            env_steps: counter("dvac_actor_env_steps_total", "Env steps taken (all envs)."),
+            env_steps_per_s,
+            episodes: counter("dvac_actor_episodes_total", "Episodes finished."),
+            lambda,
+            policy_version: int_gauge("dvac_actor_policy_version", "Policy version the actor acts with."),
+            send_queue: int_gauge("dvac_actor_send_queue", "Batches sent and not yet acknowledged."),
+            batches_sent: counter("dvac_actor_batches_sent_total", "Transition batches sent (re-sends included)."),
+            batches_acked: counter("dvac_actor_batches_acked_total", "Transition batches the learner acknowledged."),
+            reconnects: counter("dvac_actor_reconnects_total", "Re-registrations after losing the learner."),
+            weights_refused: counter("dvac_actor_weights_refused_total", "Weight messages that failed to load."),
+            registry,
+        }
+    }
+}
+
+impl Default for ActorMetrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Runs the actor until the learner says the budget is reached or `shutdown` resolves;
+/// `/metrics` is served on `metrics`.
+///
+/// # Errors
+/// [`ActorError`] for failures that reconnecting cannot fix (bad run config, env failure).
+pub async fn run(
+    config: ActorConfig,
+    metrics: TcpListener,
+    shutdown: impl Future<Output = ()>,
+) -> Result<ActorReport, ActorError> {
+    Endpoint::from_shared(config.learner.clone()).map_err(|_| ActorError::Address(config.learner.clone()))?;
+    let m = ActorMetrics::new();
+    let (stop_metrics_tx, stop_metrics_rx) = watch::channel(false);
+    let metrics_task = tokio::spawn(telemetry::serve_metrics(metrics, m.registry.clone(), async move {
+        let mut rx = stop_metrics_rx;
+        let _ = rx.wait_for(|&v| v).await;
+    }));
+    let stop = Arc::new(AtomicBool::new(false));
+    let handle = Handle::current();
+    let (thread_stop, thread_metrics) = (Arc::clone(&stop), m.clone());
+    let mut rollout =
+        tokio::task::spawn_blocking(move || Rollout::new(config, handle, thread_stop, thread_metrics).run());
+    let result = tokio::select! {
+        r = &mut rollout => r,
+        () = shutdown => {
+            stop.store(true, Ordering::Release);
+            rollout.await
+        }
+    };
+    let _ = stop_metrics_tx.send(true);
+    let _ = tokio::time::timeout(Duration::from_secs(2), metrics_task).await;
+    result.map_err(|_| ActorError::Panicked)?
+}
+
+/// How a session ended.
+enum End {
+    /// The learner's budget is reached.
+    Budget,
+    /// Shutdown was requested.
+    Signal,
+}
+
+/// Why a session broke (the actor reconnects).
+#[derive(Debug)]
+struct Lost(String);
+
+enum Sink {
+    Grpc { tx: mpsc::Sender<TransitionBatch>, acks: std_mpsc::Receiver<Result<BatchAck, tonic::Status>> },
+    Shm { client: ShmClient, obs_dim: usize, act_dim: usize, acks: Vec<ShmAck> },
+}
+
+/// A normalised acknowledgement.
+struct Acked {
+    sequence: u64,
+    policy_version: u64,
+    stop: bool,
+}
+
+impl Sink {
+    fn send(&mut self, batch: &TransitionBatch) -> Result<(), Lost> {
+        match self {
+            Sink::Grpc { tx, .. } => {
+                tx.blocking_send(batch.clone()).map_err(|_| Lost("the gRPC transition stream closed".into()))
+            }
+            Sink::Shm { client, obs_dim, act_dim, .. } => {
+                let (header, payload) = proto_to_shm(batch, *obs_dim, *act_dim);
+                client.send(&header, &payload).map_err(|e| Lost(format!("shared memory: {e}")))
+            }
+        }
+    }
+
+    /// Acknowledgements that arrived, waiting up to `wait` for the first one.
+    fn poll(&mut self, wait: Duration, out: &mut Vec<Acked>) -> Result<(), Lost> {
+        match self {
+            Sink::Grpc { acks, .. } => {
+                let mut take = |r: Result<BatchAck, tonic::Status>| match r {
+                    Ok(a) => {
+                        out.push(Acked { sequence: a.sequence, policy_version: a.policy_version, stop: a.stop });
+                        Ok(())
+                    }
+                    Err(status) => Err(Lost(format!("the learner refused a batch: {}", status.message()))),
+                };
+                if !wait.is_zero() {
+                    match acks.recv_timeout(wait) {
+                        Ok(r) => take(r)?,
+                        Err(std_mpsc::RecvTimeoutError::Timeout) => return Ok(()),
+                        Err(std_mpsc::RecvTimeoutError::Disconnected) => {
+                            return Err(Lost("the gRPC ack stream ended".into()));
+                        }
+                    }
+                }
+                loop {
+                    match acks.try_recv() {
+                        Ok(r) => take(r)?,
+                        Err(std_mpsc::TryRecvError::Empty) => return Ok(()),
+                        Err(std_mpsc::TryRecvError::Disconnected) => {
+                            return Err(Lost("the gRPC ack stream ended".into()));
+                        }
+                    }
+                }
+            }
+            Sink::Shm { client, acks, .. } => {
+                let deadline = Instant::now() + wait;
+                loop {
+                    acks.clear();
+                    client.poll_acks(acks).map_err(|e| Lost(format!("shared memory: {e}")))?;
+                    for a in acks.iter() {
+                        match a.status {
+                            SHM_ACCEPTED | SHM_ACCEPTED_STOP => out.push(Acked {
+                                sequence: a.sequence,
+                                policy_version: a.policy_version,
+                                stop: a.status == SHM_ACCEPTED_STOP,
+                            }),
+                            code => {
+                                let reason = RejectReason::from_shm_status(code).map_or("unknown", RejectReason::label);
+                                return Err(Lost(format!("the learner refused batch {}: {reason}", a.sequence)));
+                            }
+                        }
+                    }
+                    if !out.is_empty() || Instant::now() >= deadline {
+                        if client.unanswered() > 0 {
+                            return Err(Lost("the learner dropped batches unanswered".into()));
+                        }
+                        return Ok(());
+                    }
+                    std::thread::sleep(Duration::from_micros(50));
+                }
+            }
+        }
+    }
+
+    fn server_alive(&self) -> bool {
+        match self {
+            Sink::Grpc { .. } => true,
+            Sink::Shm { client, .. } => client.server_connected(),
+        }
+    }
+
+    fn label(&self) -> &'static str {
+        match self {
+            Sink::Grpc { .. } => "grpc",
+            Sink::Shm { .. } => "shm",
+        }
+    }
+}
+
+/// One registration's connections. Dropping it aborts its tasks.
+struct Session {
+    config: RunConfig,
+    sink: Sink,
+    weights: watch::Receiver<Option<Arc<PolicyWeights>>>,
+    weights_lost: Arc<AtomicBool>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl Drop for Session {
+    fn drop(&mut self) {
+        for t in &self.tasks {
+            t.abort();
+        }
+    }
+}
+
+/// The envs, policy and λ state that persist across sessions.
+struct World {
+    run_config: RunConfig,
+    spec: EnvSpec,
+    env: VecEnv,
+    agent: Dvac,
+    rng: ChaCha8Rng,
+    w: Vec<f32>,
+    obs: Vec<f32>,
+    prior: LambdaPrior,
+    version: u64,
+}
+
+fn prior_of(config: &RunConfig) -> Result<LambdaPrior, String> {
+    let p = config.lambda_prior.clone().unwrap_or_default();
+    let prior = match p.kind.as_str() {
+        "uniform-w" => LambdaPrior::UniformW { lambda_max: p.lambda_max },
+        "log-uniform" => LambdaPrior::LogUniform { lambda_min: p.lambda_min, lambda_max: p.lambda_max },
+        "fixed" => LambdaPrior::Fixed { lambda: p.lambda },
+        other => return Err(format!("unknown lambda prior kind `{other}`")),
+    };
+    prior.validate()?;
+    Ok(prior)
+}
+
+impl World {
+    fn build(config: &RunConfig) -> Result<Self, ActorError> {
+        let bad = |s: String| ActorError::RunConfig(s);
+        let options: TaskOptions = toml::from_str(&config.task_options_toml)
+            .map_err(|e| bad(format!("task_options_toml: {}", e.message())))?;
+        let envs = config.envs as usize;
+        if envs == 0 || envs > 1024 {
+            return Err(bad(format!("envs = {envs}")));
+        }
+        let env = dvac_envs::make_vec_env(&config.task, &options, envs, config.seed)?;
+        let spec = env.spec().clone();
+        if spec.obs_dim() != config.obs_dim as usize || spec.act_dim() != config.act_dim as usize {
+            return Err(bad(format!(
+                "the learner's networks take obs {} / act {}, the task has obs {} / act {}",
+                config.obs_dim,
+                config.act_dim,
+                spec.obs_dim(),
+                spec.act_dim()
+            )));
+        }
+        let prior = prior_of(config).map_err(bad)?;
+        let dvac = DvacConfig {
+            hidden: config.hidden.iter().map(|&h| h as usize).collect(),
+            log_std_min: config.log_std_min,
+            log_std_max: config.log_std_max,
+            lambda_prior: prior.clone(),
+            seed: config.seed,
+            // The actor only acts: no replay, no updates.
+            replay_capacity: 1,
+            batch_size: 1,
+            warmup_steps: 0,
+            ..DvacConfig::default()
+        };
+        let agent = Dvac::new(dvac, spec.obs_dim(), spec.act_dim())?;
+        let mut rng = ChaCha8Rng::seed_from_u64(dvac_core::derive_seed(config.seed, 2, 0));
+        let mut w = vec![0.0; envs];
+        prior.fill_w(&mut rng, &mut w);
+        let mut env = env;
+        let obs = env.reset()?.to_vec();
+        Ok(Self { run_config: config.clone(), spec, env, agent, rng, w, obs, prior, version: 0 })
+    }
+
+    fn wire_spec(&self) -> WireSpec {
+        WireSpec {
+            task: self.spec.task.clone(),
+            obs_dim: self.spec.obs_dim() as u32,
+            act_dim: self.spec.act_dim() as u32,
+            horizon: self.spec.horizon,
+            observation: self
+                .spec
+                .observation
+                .iter()
+                .map(|b| ObsBlock { name: b.name.clone(), width: b.len as u32 })
+                .collect(),
+        }
+    }
+}
+
+struct Rollout {
+    config: ActorConfig,
+    handle: Handle,
+    stop: Arc<AtomicBool>,
+    metrics: ActorMetrics,
+    run_id: u64,
+    world: Option<World>,
+    unacked: VecDeque<TransitionBatch>,
+    env_steps: u64,
+    episodes: u64,
+    acked: u64,
+    reconnects: u64,
+    transport: String,
+}
+
+impl Rollout {
+    fn new(config: ActorConfig, handle: Handle, stop: Arc<AtomicBool>, metrics: ActorMetrics) -> Self {
+        Self {
+            config,
+            handle,
+            stop,
+            metrics,
+            run_id: rand::random::<u64>().max(1),
+            world: None,
+            unacked: VecDeque::new(),
+            env_steps: 0,
+            episodes: 0,
+            acked: 0,
+            reconnects: 0,
+            transport: String::new(),
+        }
+    }
+
+    fn stopping(&self) -> bool {
+        self.stop.load(Ordering::Acquire)
+    }
+
+    /// Sleeps `d`, waking early on shutdown.
+    fn nap(&self, d: Duration) {
+        let end = Instant::now() + d;
+        while !self.stopping() && Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(20).min(end - Instant::now()));
+        }
+    }
+
+    fn report(&self, reason: &'static str) -> ActorReport {
+        ActorReport {
+            actor: "done",
+            actor_id: self.config.actor_id,
+            run_id: self.run_id,
+            reason,
+            transport: self.transport.clone(),
+            env_steps: self.env_steps,
+            episodes: self.episodes,
+            batches_acked: self.acked,
+            policy_version: self.world.as_ref().map_or(0, |w| w.version),
+            reconnects: self.reconnects,
+        }
+    }
+
+    fn run(mut self) -> Result<ActorReport, ActorError> {
+        let mut backoff = self.config.backoff_initial;
+        let mut first = true;
+        while !self.stopping() {
+            if !first {
+                self.reconnects += 1;
+                self.metrics.reconnects.inc();
+                // Jitter so that actors of a restarted learner do not reconnect in lockstep.
+                let jitter = rand::rng().random_range(0.5..1.0);
+                self.nap(backoff.mul_f64(jitter));
+                backoff = (backoff * 2).min(self.config.backoff_max);
+                if self.stopping() {
+                    break;
+                }
+            }
+            first = false;
+            let session = match self.open_session() {
+                Ok(session) => session,
+                Err(Lost(why)) => {
+                    tracing::warn!(actor = self.config.actor_id, %why, "learner unreachable; backing off");
+                    continue;
+                }
+            };
+            let mut session = session;
+            if self.world.as_ref().is_none_or(|w| w.run_config != session.config) {
+                self.world = Some(World::build(&session.config)?);
+                tracing::info!(actor = self.config.actor_id, task = %session.config.task, envs = session.config.envs,
+                    "envs built");
+            }
+            self.transport = session.sink.label().to_owned();
+            backoff = self.config.backoff_initial;
+            match self.act(&mut session) {
+                Ok(End::Budget) => return Ok(self.report("budget")),
+                Ok(End::Signal) => break,
+                Err(Lost(why)) => tracing::warn!(actor = self.config.actor_id, %why, "lost the learner; reconnecting"),
+            }
+        }
+        Ok(self.report("signal"))
+    }
+
+    fn open_session(&self) -> Result<Session, Lost> {
+        let lost = |what: &str, e: &dyn std::fmt::Display| Lost(format!("{what}: {e}"));
+        let endpoint = Endpoint::from_shared(self.config.learner.clone())
+            .map_err(|e| lost("address", &e))?
+            .connect_timeout(Duration::from_secs(3))
+            .tcp_nodelay(true);
+        let channel: Channel = self.handle.block_on(endpoint.connect()).map_err(|e| lost("connect", &e))?;
+        let mut client = LearnerClient::new(channel).max_decoding_message_size(256 << 20);
+        let transports = match self.config.transport {
+            TransportChoice::Auto | TransportChoice::Shm => vec!["shm".to_owned(), "grpc".to_owned()],
+            TransportChoice::Grpc => vec!["grpc".to_owned()],
+        };
+        let request = RegisterRequest {
+            actor_id: self.config.actor_id,
+            run_id: self.run_id,
+            env: self.world.as_ref().map(World::wire_spec),
+            transports,
+            hostname: nix::unistd::gethostname().ok().and_then(|h| h.into_string().ok()).unwrap_or_default(),
+        };
+        let response = self.handle.block_on(client.register(request)).map_err(|s| lost("register", &s.message()))?;
+        let response = response.into_inner();
+        let config = response.config.ok_or_else(|| Lost("the learner sent no run config".into()))?;
+        let max_in_flight = config.max_batches_in_flight.max(1) as usize;
+
+        let (weights_tx, weights) = watch::channel(None);
+        let weights_lost = Arc::new(AtomicBool::new(false));
+        let have = self.world.as_ref().map_or(0, |w| w.version);
+        let request = WeightsRequest { actor_id: self.config.actor_id, run_id: self.run_id, have_version: have };
+        let mut stream =
+            self.handle.block_on(client.weights(request)).map_err(|s| lost("weights", &s.message()))?.into_inner();
+        let flag = Arc::clone(&weights_lost);
+        let weights_task = self.handle.spawn(async move {
+            loop {
+                match stream.message().await {
+                    Ok(Some(w)) => {
+                        if weights_tx.send(Some(Arc::new(w))).is_err() {
+                            break;
+                        }
+                    }
+                    Ok(None) | Err(_) => {
+                        flag.store(true, Ordering::Release);
+                        break;
+                    }
+                }
+            }
+        });
+        let mut tasks = vec![weights_task];
+
+        let sink = if response.transport == "shm" && self.config.transport != TransportChoice::Grpc {
+            let floats = batch::shm_len(
+                config.batch_transitions as usize,
+                config.obs_dim as usize,
+                config.act_dim as usize,
+                config.batch_transitions as usize,
+            );
+            let client = ShmClient::connect(&response.shm_service, max_in_flight, floats)
+                .map_err(|e: ShmError| lost("shared memory", &e))?;
+            Sink::Shm { client, obs_dim: config.obs_dim as usize, act_dim: config.act_dim as usize, acks: Vec::new() }
+        } else {
+            let (tx, rx) = mpsc::channel::<TransitionBatch>(max_in_flight);
+            let mut acks_stream = self
+                .handle
+                .block_on(client.stream_transitions(ReceiverStream::new(rx)))
+                .map_err(|s| lost("transition stream", &s.message()))?
+                .into_inner();
+            let (ack_tx, acks) = std_mpsc::channel();
+            tasks.push(self.handle.spawn(async move {
+                loop {
+                    match acks_stream.message().await {
+                        Ok(Some(ack)) => {
+                            if ack_tx.send(Ok(ack)).is_err() {
+                                break;
+                            }
+                        }
+                        Ok(None) => break,
+                        Err(status) => {
+                            let _ = ack_tx.send(Err(status));
+                            break;
+                        }
+                    }
+                }
+            }));
+            Sink::Grpc { tx, acks }
+        };
+        tracing::info!(actor = self.config.actor_id, run = self.run_id, transport = sink.label(), "registered");
+        Ok(Session { config, sink, weights, weights_lost, tasks })
+    }
+
+    /// Applies acknowledgements to the unacknowledged queue; returns whether the learner said stop.
+    fn settle(&mut self, acks: &[Acked]) -> Result<bool, Lost> {
+        let mut stop = false;
+        for ack in acks {
+            match self.unacked.front() {
+                Some(front) if front.sequence == ack.sequence => {
+                    self.unacked.pop_front();
+                }
+                _ => return Err(Lost(format!("ack for sequence {} out of order", ack.sequence))),
+            }
+            self.acked += 1;
+            self.metrics.batches_acked.inc();
+            stop |= ack.stop;
+            let _ = ack.policy_version;
+        }
+        self.metrics.send_queue.set(self.unacked.len() as i64);
+        Ok(stop)
+    }
+
+    /// Waits until the window has room (or the learner said stop).
+    fn make_room(&mut self, session: &mut Session, max_in_flight: usize) -> Result<bool, Lost> {
+        let start = Instant::now();
+        let mut acks = Vec::new();
+        while self.unacked.len() >= max_in_flight {
+            if self.stopping() {
+                return Ok(false);
+            }
+            acks.clear();
+            session.sink.poll(Duration::from_millis(50), &mut acks)?;
+            if self.settle(&acks)? {
+                return Ok(true);
+            }
+            if acks.is_empty() && start.elapsed() > Duration::from_secs(1) && !session.sink.server_alive() {
+                return Err(Lost("the shared-memory server is gone".into()));
+            }
+            if start.elapsed() > self.config.ack_timeout {
+                return Err(Lost(format!("no acknowledgement for {:?}", self.config.ack_timeout)));
+            }
+        }
+        Ok(false)
+    }
+
+    fn act(&mut self, session: &mut Session) -> Result<End, Lost> {
+        let actor_id = self.config.actor_id;
+        let run_id = self.run_id;
+        let max_in_flight = session.config.max_batches_in_flight.max(1) as usize;
+        let batch_size = session.config.batch_transitions.max(1) as usize;
+        let warmup = session.config.warmup_steps;
+        // Re-send what the previous session left unacknowledged, renumbered from 0.
+        let mut next_sequence = 0u64;
+        for b in &mut self.unacked {
+            b.sequence = next_sequence;
+            next_sequence += 1;
+        }
+        let resend: Vec<TransitionBatch> = self.unacked.iter().cloned().collect();
+        for b in &resend {
+            session.sink.send(b)?;
+            self.metrics.batches_sent.inc();
+        }
+        let Some(world) = self.world.as_mut() else { return Err(Lost("no envs".into())) };
+        let (o, a, n) = (world.spec.obs_dim(), world.spec.act_dim(), world.env.len());
+        let (low, high) = (world.spec.action.low.clone(), world.spec.action.high.clone());
+        let mut builder = BatchBuilder::new(o, a, batch_size);
+        let mut env_actions = vec![0.0f32; n * a];
+        let mut acks = Vec::new();
+        let mut rate_start = (Instant::now(), self.env_steps);
+        loop {
+            if self.stop.load(Ordering::Acquire) {
+                return Ok(End::Signal);
+            }
+            if session.weights_lost.load(Ordering::Acquire) {
+                return Err(Lost("the weight stream ended".into()));
+            }
+            let world = self.world.as_mut().ok_or_else(|| Lost("no envs".into()))?;
+            if session.weights.has_changed().unwrap_or(false) {
+                let newest = session.weights.borrow_and_update().clone();
+                if let Some(w) = newest
+                    && w.version > world.version
+                {
+                    match checkpoint::load_policy_weights(&mut world.agent, &w.safetensors) {
+                        Ok(()) => {
+                            world.version = w.version;
+                            self.metrics.policy_version.set(w.version as i64);
+                        }
+                        Err(e) => {
+                            self.metrics.weights_refused.inc();
+                            tracing::warn!(version = w.version, error = %e, "weights refused");
+                        }
+                    }
+                }
+            }
+            let random = self.env_steps < warmup || world.version == 0;
+            let unit: Vec<f32> = if random {
+                (0..n * a).map(|_| world.rng.random_range(-1.0..=1.0)).collect()
+            } else {
+                world
+                    .agent
+                    .act(&world.obs, &world.w, ActMode::Sample, &mut world.rng)
+                    .map_err(|e| Lost(format!("policy inference failed: {e}")))?
+            };
+            for (k, (slot, &u)) in env_actions.iter_mut().zip(&unit).enumerate() {
+                let j = k % a;
+                *slot = low[j] + 0.5 * (u + 1.0) * (high[j] - low[j]);
+            }
+            let step = world.env.step(&env_actions).map_err(|e| Lost(format!("env failed: {e}")))?;
+            for i in 0..n {
+                builder.push(&Row {
+                    obs: &world.obs[i * o..(i + 1) * o],
+                    action: &unit[i * a..(i + 1) * a],
+                    reward: step.reward[i] as f32,
+                    cost: step.cost[i] as f32,
+                    next_obs: &step.next_obs[i * o..(i + 1) * o],
+                    terminated: step.terminated[i],
+                    truncated: step.truncated[i],
+                    lambda: lambda_of_w(f64::from(world.w[i])) as f32,
+                });
+            }
+            for e in step.finished {
+                let lambda = lambda_of_w(f64::from(world.w[e.env_index]));
+                builder.push_episode(Episode {
+                    env_index: e.env_index as u32,
+                    lambda: lambda as f32,
+                    reward_sum: e.reward_sum,
+                    cost_sum: e.cost_sum,
+                    indicator_cost_sum: e.cost_indicator_sum,
+                    length: e.length,
+                    goals: e.goals_reached,
+                    terminated: e.terminated,
+                });
+                self.episodes += 1;
+                self.metrics.episodes.inc();
+                self.metrics.lambda.observe(lambda);
+                world.w[e.env_index] = world.prior.sample_w(&mut world.rng);
+            }
+            world.obs.copy_from_slice(step.obs);
+            self.env_steps += n as u64;
+            self.metrics.env_steps.inc_by(n as u64);
+            let version = world.version;
+            if rate_start.0.elapsed() > Duration::from_secs(5) {
+                let rate = (self.env_steps - rate_start.1) as f64 / rate_start.0.elapsed().as_secs_f64();
+                self.metrics.env_steps_per_s.set(rate);
+                rate_start = (Instant::now(), self.env_steps);
+            }
+
+            if builder.len() + n > batch_size {
+                let batch = builder.take_proto(actor_id, run_id, next_sequence, version);
+                next_sequence += 1;
+                if self.make_room(session, max_in_flight)? {
+                    return Ok(End::Budget);
+                }
+                session.sink.send(&batch)?;
+                self.metrics.batches_sent.inc();
+                self.unacked.push_back(batch);
+                self.metrics.send_queue.set(self.unacked.len() as i64);
+            }
+            acks.clear();
+            session.sink.poll(Duration::ZERO, &mut acks)?;
+            if self.settle(&acks)? {
+                return Ok(End::Budget);
+            }
+        }
+    }
+}

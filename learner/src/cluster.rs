@@ -1,0 +1,294 @@
+//! The local cluster: one learner in this process and N `dvac-actor run` child processes on
+//! loopback, over shared memory or gRPC — the README's main job. It shows progress, stops at
+//! the budget, writes the final checkpoint and a metrics snapshot, and reports where they went.
+
+use std::future::Future;
+use std::io::{IsTerminal, Write};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+use serde::Serialize;
+
+use crate::config::LearnerConfig;
+use crate::{Learner, LearnerError, Status};
+
+/// Transport the cluster's actors use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClusterTransport {
+    /// iceoryx2 shared memory.
+    Shm,
+    /// gRPC over loopback.
+    Grpc,
+}
+
+impl ClusterTransport {
+    fn label(self) -> &'static str {
+        match self {
+            ClusterTransport::Shm => "shm",
+            ClusterTransport::Grpc => "grpc",
+        }
+    }
+}
+
+/// What to launch.
+#[derive(Clone, Debug)]
+pub struct ClusterConfig {
+    /// The learner config (its checkpoint directory is replaced by `<run_dir>/checkpoints`).
+    pub learner: LearnerConfig,
+    /// Actor processes.
+    pub actors: usize,
+    /// Their transport.
+    pub transport: ClusterTransport,
+    /// The `dvac-actor` binary.
+    pub actor_bin: PathBuf,
+    /// Where checkpoints, logs and the metrics snapshot go.
+    pub run_dir: PathBuf,
+    /// Learner gRPC address (port 0: any free port).
+    pub grpc_addr: SocketAddr,
+    /// Learner metrics address (port 0: any free port).
+    pub metrics_addr: SocketAddr,
+}
+
+/// The cluster's summary: the README's last line.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ClusterReport {
+    /// `"done"`, or `"interrupted"` after a signal.
+    pub demo: &'static str,
+    /// Transport used.
+    pub transport: &'static str,
+    /// Actor processes.
+    pub actors: usize,
+    /// Env steps over the run.
+    pub env_steps: u64,
+    /// Updates applied.
+    pub updates: u64,
+    /// Newest policy version.
+    pub policy_version: u64,
+    /// Episodes reported.
+    pub episodes: u64,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+    /// Mean reward sum of the last episodes.
+    pub recent_reward_sum: f64,
+    /// Mean cost sum of the last episodes.
+    pub recent_cost_sum: f64,
+    /// Transitions accepted from each actor, by id.
+    pub per_actor_transitions: Vec<(u64, u64)>,
+    /// Actor processes that exited with status 0.
+    pub actors_exited_ok: usize,
+    /// The final checkpoint.
+    pub checkpoint: Option<PathBuf>,
+    /// The metrics snapshot file (the live endpoint is gone once the cluster stops).
+    pub metrics: PathBuf,
+}
+
+/// Why the cluster failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClusterError {
+    /// The learner failed.
+    #[error(transparent)]
+    Learner(#[from] LearnerError),
+    /// A file or process operation failed.
+    #[error("{what}: {source}")]
+    Io {
+        /// What was being done.
+        what: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// Every actor died before the budget was reached.
+    #[error("all {0} actors exited before the budget was reached; see their logs in {1}")]
+    ActorsDied(usize, PathBuf),
+}
+
+fn io_error(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> ClusterError {
+    let what = what.into();
+    move |source| ClusterError::Io { what, source }
+}
+
+struct ActorProcess {
+    id: u64,
+    child: Child,
+    status: Option<std::process::ExitStatus>,
+}
+
+impl ActorProcess {
+    fn poll(&mut self) -> Option<std::process::ExitStatus> {
+        if self.status.is_none() {
+            self.status = self.child.try_wait().ok().flatten();
+        }
+        self.status
+    }
+
+    fn terminate(&mut self) {
+        if self.poll().is_none()
+            && let Ok(pid) = i32::try_from(self.child.id())
+        {
+            let _ = kill(Pid::from_raw(pid), Signal::SIGTERM);
+        }
+    }
+}
+
+fn spawn_actor(config: &ClusterConfig, id: u64, learner: &str) -> Result<ActorProcess, ClusterError> {
+    let log = |suffix: &str| -> Result<std::fs::File, ClusterError> {
+        let path = config.run_dir.join(format!("actor-{id}.{suffix}"));
+        std::fs::File::create(&path).map_err(io_error(format!("cannot create {}", path.display())))
+    };
+    let child = Command::new(&config.actor_bin)
+        .args(["run", "--learner", learner, "--actor-id", &id.to_string()])
+        .args(["--transport", config.transport.label(), "--metrics-addr", "127.0.0.1:0"])
+        .stdin(Stdio::null())
+        .stdout(log("out")?)
+        .stderr(log("log")?)
+        .spawn()
+        .map_err(io_error(format!("cannot start {}", config.actor_bin.display())))?;
+    Ok(ActorProcess { id, child, status: None })
+}
+
+fn progress_line(s: &Status, elapsed: f64) -> String {
+    let budget = if s.budget > 0 { format!("/{}", s.budget) } else { String::new() };
+    format!(
+        "[{elapsed:6.1}s] env steps {}{budget} | updates {} | episodes {} | reward {:.2} cost {:.2} | policy v{} | lag {:.1} | actors {}",
+        s.env_steps, s.updates, s.episodes, s.reward_sum, s.cost_sum, s.policy_version, s.lag, s.actors
+    )
+}
+
+/// The `dvac-actor` binary next to the running executable.
+pub fn sibling_binary(name: &str) -> PathBuf {
+    std::env::current_exe()
+        .ok()
+        .and_then(|exe| exe.parent().map(|dir| dir.join(name)))
+        .unwrap_or_else(|| PathBuf::from(name))
+}
+
+fn wait_actors(actors: &mut [ActorProcess], timeout: Duration) -> bool {
+    let end = Instant::now() + timeout;
+    while Instant::now() < end {
+        if actors.iter_mut().all(|a| a.poll().is_some()) {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    false
+}
+
+/// Launches the cluster and runs it until the budget is reached or `shutdown` resolves.
+///
+/// # Errors
+/// [`ClusterError`] when the learner or the actors cannot start, or all actors die.
+pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) -> Result<ClusterReport, ClusterError> {
+    let start = Instant::now();
+    std::fs::create_dir_all(&config.run_dir)
+        .map_err(io_error(format!("cannot create {}", config.run_dir.display())))?;
+    config.learner.service.checkpoint_dir = config.run_dir.join("checkpoints");
+    config.learner.service.shared_memory = config.transport == ClusterTransport::Shm;
+    // A namespace of its own, so that clusters (and test runs) on one host never meet.
+    config.learner.service.shm_namespace = format!("cluster-{}", std::process::id());
+    std::fs::write(config.run_dir.join("config.toml"), config.learner.to_toml())
+        .map_err(io_error("cannot write config.toml"))?;
+
+    let grpc = tokio::net::TcpListener::bind(config.grpc_addr).await.map_err(io_error("cannot bind gRPC"))?;
+    let metrics = tokio::net::TcpListener::bind(config.metrics_addr).await.map_err(io_error("cannot bind metrics"))?;
+    let learner = Learner::start(config.learner.clone(), grpc, metrics).await?;
+    let url = format!("http://{}", learner.grpc_addr());
+    let mut actors = Vec::new();
+    for id in 1..=config.actors as u64 {
+        actors.push(spawn_actor(&config, id, &url)?);
+    }
+    eprintln!(
+        "learner on {url} (metrics http://{}/metrics), {} actors over {}, logs in {}",
+        learner.metrics_addr(),
+        config.actors,
+        config.transport.label(),
+        config.run_dir.display()
+    );
+
+    let tty = std::io::stderr().is_terminal();
+    let mut interrupted = false;
+    let mut all_died = false;
+    {
+        let mut last_line = Instant::now();
+        let finished = learner.finished();
+        tokio::pin!(finished);
+        tokio::pin!(shutdown);
+        let mut ticker = tokio::time::interval(Duration::from_secs(1));
+        loop {
+            tokio::select! {
+                () = &mut finished => break,
+                () = &mut shutdown => { interrupted = true; break }
+                _ = ticker.tick() => {
+                    let line = progress_line(&learner.status(), start.elapsed().as_secs_f64());
+                    if tty {
+                        eprint!("\r{line}\x1b[K");
+                    } else if last_line.elapsed() >= Duration::from_secs(10) {
+                        eprintln!("{line}");
+                        last_line = Instant::now();
+                    }
+                    let _ = std::io::stderr().flush();
+                    for a in &mut actors {
+                        let was_running = a.status.is_none();
+                        match a.poll().filter(|_| was_running) {
+                            Some(status) if status.success() => tracing::info!(actor = a.id, "actor finished"),
+                            Some(status) => tracing::warn!(actor = a.id, %status, "actor failed"),
+                            None => {}
+                        }
+                    }
+                    if actors.iter_mut().all(|a| a.poll().is_some()) && !learner.shared().budget_reached() {
+                        all_died = true;
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    if all_died {
+        let _ = learner.shutdown().await;
+        return Err(ClusterError::ActorsDied(actors.len(), config.run_dir.clone()));
+    }
+    eprintln!("{}{}", if tty { "\r" } else { "" }, progress_line(&learner.status(), start.elapsed().as_secs_f64()));
+
+    // Actors stop by themselves at the budget; a signal (or a straggler) gets SIGTERM.
+    if interrupted || !wait_actors(&mut actors, Duration::from_secs(15)) {
+        actors.iter_mut().for_each(ActorProcess::terminate);
+        if !wait_actors(&mut actors, Duration::from_secs(10)) {
+            for a in &mut actors {
+                let _ = a.child.kill();
+                let _ = a.child.wait();
+            }
+        }
+    }
+    let actors_exited_ok =
+        actors.iter_mut().filter_map(ActorProcess::poll).filter(std::process::ExitStatus::success).count();
+    let status = learner.status();
+    let recent = learner.shared().recent();
+    let per_actor_transitions = learner.shared().per_actor_transitions();
+    let metrics_text = learner.shared().metrics.render();
+    let report = learner.shutdown().await?;
+    let metrics_path = config.run_dir.join("metrics.prom");
+    write_file(&metrics_path, &metrics_text)?;
+    Ok(ClusterReport {
+        demo: if interrupted { "interrupted" } else { "done" },
+        transport: config.transport.label(),
+        actors: config.actors,
+        env_steps: report.env_steps,
+        updates: report.updates,
+        policy_version: report.policy_version,
+        episodes: status.episodes,
+        seconds: start.elapsed().as_secs_f64(),
+        recent_reward_sum: recent.reward_sum,
+        recent_cost_sum: recent.cost_sum,
+        per_actor_transitions,
+        actors_exited_ok,
+        checkpoint: report.checkpoint,
+        metrics: metrics_path,
+    })
+}
+
+fn write_file(path: &Path, text: &str) -> Result<(), ClusterError> {
+    std::fs::write(path, text).map_err(io_error(format!("cannot write {}", path.display())))
+}

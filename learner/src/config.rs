@@ -1,0 +1,223 @@
+//! The learner's run config: what to train (task, budget, actors' envs), how the service behaves
+//! (limits, publication and checkpoint cadence, flow control), and the DVAC hyperparameters —
+//! one TOML file, every key optional, unknown keys refused with the key named.
+
+use std::path::PathBuf;
+
+use dvac_agent::{ConfigError, DvacConfig};
+use serde::{Deserialize, Serialize};
+
+/// What to train.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunSection {
+    /// Registry name of the task.
+    pub task: String,
+    /// Hazards of the layout (`None`: the task's default).
+    pub hazards: Option<usize>,
+    /// Episode length in env steps.
+    pub horizon: u32,
+    /// Total env-step budget of the run (over all actors, including steps before a resume);
+    /// 0 runs until stopped.
+    pub env_steps: u64,
+    /// Envs each actor steps in lockstep.
+    pub envs_per_actor: usize,
+    /// Env steps of random actions each actor takes before acting with the policy.
+    pub actor_warmup_steps: u64,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        Self {
+            task: "PointGoal1".into(),
+            hazards: None,
+            horizon: 1000,
+            env_steps: 0,
+            envs_per_actor: 4,
+            actor_warmup_steps: 0,
+        }
+    }
+}
+
+/// How the service behaves.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServiceSection {
+    /// Transitions per batch an actor sends.
+    pub batch_transitions: usize,
+    /// Batches an actor may have unacknowledged.
+    pub max_batches_in_flight: usize,
+    /// Largest encoded gRPC message accepted, bytes.
+    pub max_message_bytes: usize,
+    /// Most registered actors.
+    pub max_actors: usize,
+    /// Env steps the inserts may run ahead of what the configured updates per env step have
+    /// consumed before actors are slowed (Reverb's error buffer); at least two batches.
+    pub insert_slack_env_steps: u64,
+    /// Updates between weight publications.
+    pub publish_every_updates: u64,
+    /// Updates between checkpoints (0: only at the end).
+    pub checkpoint_every_updates: u64,
+    /// Checkpoints kept.
+    pub checkpoint_keep: usize,
+    /// Where checkpoints go.
+    pub checkpoint_dir: PathBuf,
+    /// Offer iceoryx2 shared memory to actors on the same host.
+    pub shared_memory: bool,
+    /// Namespace of the iceoryx2 service names (`dvac/<namespace>/transitions`), so that
+    /// several learners can share a host.
+    pub shm_namespace: String,
+    /// Seconds without an acknowledged batch after which an actor counts as disconnected.
+    pub actor_timeout_s: f64,
+}
+
+impl Default for ServiceSection {
+    fn default() -> Self {
+        Self {
+            batch_transitions: 64,
+            max_batches_in_flight: 4,
+            max_message_bytes: 4 << 20,
+            max_actors: 64,
+            insert_slack_env_steps: 2_000,
+            publish_every_updates: 100,
+            checkpoint_every_updates: 10_000,
+            checkpoint_keep: 3,
+            checkpoint_dir: PathBuf::from("runs/learner"),
+            shared_memory: true,
+            shm_namespace: "default".into(),
+            actor_timeout_s: 10.0,
+        }
+    }
+}
+
+/// The whole learner config.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    /// What to train.
+    pub run: RunSection,
+    /// Service behaviour.
+    pub service: ServiceSection,
+    /// DVAC hyperparameters.
+    pub agent: DvacConfig,
+}
+
+fn value_error(key: &str, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Value { key: key.into(), reason: reason.into() }
+}
+
+impl LearnerConfig {
+    /// Parses TOML and validates it.
+    ///
+    /// # Errors
+    /// [`ConfigError`] naming the key at fault.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let config: Self = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string().trim().to_owned()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks every value's range.
+    ///
+    /// # Errors
+    /// [`ConfigError::Value`] for the first bad key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.agent.validate().map_err(|e| match e {
+            ConfigError::Value { key, reason } => value_error(&format!("agent.{key}"), reason),
+            other => other,
+        })?;
+        let (run, service) = (&self.run, &self.service);
+        if run.task.is_empty() {
+            return Err(value_error("run.task", "must name a task"));
+        }
+        if run.envs_per_actor == 0 || run.envs_per_actor > 1024 {
+            return Err(value_error("run.envs_per_actor", "must be in 1..=1024"));
+        }
+        if run.horizon == 0 {
+            return Err(value_error("run.horizon", "must be ≥ 1"));
+        }
+        if service.batch_transitions == 0 || service.batch_transitions > 65_536 {
+            return Err(value_error("service.batch_transitions", "must be in 1..=65536"));
+        }
+        if service.batch_transitions < run.envs_per_actor {
+            return Err(value_error(
+                "service.batch_transitions",
+                format!(
+                    "must be at least run.envs_per_actor ({}): one env step fills a row per env",
+                    run.envs_per_actor
+                ),
+            ));
+        }
+        if service.max_batches_in_flight == 0 || service.max_batches_in_flight > 1024 {
+            return Err(value_error("service.max_batches_in_flight", "must be in 1..=1024"));
+        }
+        if service.max_message_bytes < 1024 {
+            return Err(value_error("service.max_message_bytes", "must be ≥ 1024"));
+        }
+        if service.max_actors == 0 {
+            return Err(value_error("service.max_actors", "must be ≥ 1"));
+        }
+        if service.insert_slack_env_steps < 2 * service.batch_transitions as u64 {
+            return Err(value_error(
+                "service.insert_slack_env_steps",
+                format!("must be at least two batches ({})", 2 * service.batch_transitions),
+            ));
+        }
+        if service.publish_every_updates == 0 {
+            return Err(value_error("service.publish_every_updates", "must be ≥ 1"));
+        }
+        if service.checkpoint_keep == 0 {
+            return Err(value_error("service.checkpoint_keep", "must be ≥ 1"));
+        }
+        if service.shm_namespace.is_empty()
+            || !service.shm_namespace.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return Err(value_error("service.shm_namespace", "must be non-empty [A-Za-z0-9_-]"));
+        }
+        if !(service.actor_timeout_s.is_finite() && service.actor_timeout_s > 0.0) {
+            return Err(value_error("service.actor_timeout_s", "must be > 0"));
+        }
+        if self.agent.updates_per_env_step <= 0.0 {
+            return Err(value_error("agent.updates_per_env_step", "must be > 0 for the distributed learner"));
+        }
+        Ok(())
+    }
+
+    /// The config as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# config not serialisable: {e}\n"))
+    }
+
+    /// The iceoryx2 service name transitions go to.
+    pub fn shm_service(&self) -> String {
+        format!("dvac/{}/transitions", self.service.shm_namespace)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_bad_keys_are_named() {
+        LearnerConfig::default().validate().expect("defaults");
+        let err = LearnerConfig::from_toml("[run]\ntask = \"PointGoal1\"\nbogus = 1\n").expect_err("unknown key");
+        assert!(err.to_string().contains("bogus"), "{err}");
+        let err = LearnerConfig::from_toml("[service]\nbatch_transitions = 0\n").expect_err("range");
+        assert!(err.to_string().contains("service.batch_transitions"), "{err}");
+        let err = LearnerConfig::from_toml("[agent]\ngamma = 2.0\n").expect_err("agent range");
+        assert!(err.to_string().contains("agent.gamma"), "{err}");
+        let err = LearnerConfig::from_toml("[service]\nbatch_transitions = 64\ninsert_slack_env_steps = 100\n")
+            .expect_err("slack");
+        assert!(err.to_string().contains("insert_slack_env_steps"), "{err}");
+    }
+
+    #[test]
+    fn toml_round_trips() {
+        let mut config = LearnerConfig::default();
+        config.run.env_steps = 1234;
+        config.agent.hidden = vec![32, 32];
+        let back = LearnerConfig::from_toml(&config.to_toml()).expect("parse");
+        assert_eq!(back, config);
+    }
+}

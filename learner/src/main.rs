@@ -1,0 +1,143 @@
+//! `dvac-learner`: the learner process. Thin: parses flags, sets up logging, calls the library.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use dvac_learner::cluster::{self, ClusterConfig, ClusterTransport};
+use dvac_learner::config::LearnerConfig;
+
+// Many short-lived tensor buffers per update: mimalloc reuses them (see `make bench-learner`).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(name = "dvac-learner", version, about = "DVAC-rs learner: trains universal DVAC networks from actors")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Serve actors: gRPC on --grpc-addr, /metrics on --metrics-addr, shared memory for actors
+    /// on this host. Resumes from the checkpoint directory if it holds a checkpoint. Exits 0
+    /// after the budget is trained, or on SIGTERM/SIGINT (after a final checkpoint).
+    Serve {
+        /// Run config (TOML: [run], [service], [agent]; every key optional).
+        #[arg(long, env = "DVAC_CONFIG")]
+        config: Option<PathBuf>,
+        /// gRPC listen address.
+        #[arg(long, env = "DVAC_GRPC_ADDR", default_value = "127.0.0.1:50051")]
+        grpc_addr: SocketAddr,
+        /// Metrics listen address.
+        #[arg(long, env = "DVAC_METRICS_ADDR", default_value = "127.0.0.1:9100")]
+        metrics_addr: SocketAddr,
+        /// Checkpoint directory (overrides the config's).
+        #[arg(long, env = "DVAC_CHECKPOINT_DIR")]
+        checkpoint_dir: Option<PathBuf>,
+        /// Env-step budget (overrides the config's; 0: until stopped).
+        #[arg(long, env = "DVAC_ENV_STEPS")]
+        env_steps: Option<u64>,
+    },
+    /// A local cluster: this learner plus N actor processes on loopback. Progress on stderr;
+    /// the last line on stdout is a JSON summary.
+    Cluster {
+        /// Run config (TOML).
+        #[arg(long, env = "DVAC_CONFIG")]
+        config: Option<PathBuf>,
+        /// Actor processes.
+        #[arg(long, env = "DVAC_ACTORS", default_value_t = 2)]
+        actors: usize,
+        /// Transport between actors and learner.
+        #[arg(long, env = "DVAC_TRANSPORT", value_enum, default_value = "shm")]
+        transport: ClusterTransport,
+        /// Where checkpoints, logs and the metrics snapshot go.
+        #[arg(long, env = "DVAC_RUN_DIR", default_value = "runs/cluster")]
+        run_dir: PathBuf,
+        /// Env-step budget (overrides the config's).
+        #[arg(long, env = "DVAC_ENV_STEPS")]
+        env_steps: Option<u64>,
+        /// The dvac-actor binary (default: next to this one).
+        #[arg(long, env = "DVAC_ACTOR_BIN")]
+        actor_bin: Option<PathBuf>,
+    },
+}
+
+fn load_config(path: Option<&PathBuf>) -> anyhow::Result<LearnerConfig> {
+    match path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            LearnerConfig::from_toml(&text).with_context(|| format!("in {}", path.display()))
+        }
+        None => Ok(LearnerConfig::default()),
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let cli = Cli::parse();
+    // The training thread and the gRPC runtime share the cores; one async worker suffices.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    match cli.command {
+        Command::Serve { config, grpc_addr, metrics_addr, checkpoint_dir, env_steps } => {
+            let mut config = load_config(config.as_ref())?;
+            if let Some(dir) = checkpoint_dir {
+                config.service.checkpoint_dir = dir;
+            }
+            if let Some(steps) = env_steps {
+                config.run.env_steps = steps;
+            }
+            anyhow::ensure!(
+                grpc_addr.ip().is_loopback(),
+                "refusing to listen on {grpc_addr}: non-loopback addresses need an auth token, which this build \
+                 does not support yet; listen on 127.0.0.1 or ::1"
+            );
+            let report = runtime.block_on(async move {
+                let grpc = tokio::net::TcpListener::bind(grpc_addr)
+                    .await
+                    .with_context(|| format!("cannot listen on {grpc_addr}"))?;
+                let metrics = tokio::net::TcpListener::bind(metrics_addr)
+                    .await
+                    .with_context(|| format!("cannot listen on {metrics_addr}"))?;
+                let shutdown = dvac_transport::telemetry::shutdown_signal()?;
+                dvac_learner::run(config, grpc, metrics, shutdown).await.context("learner failed")
+            })?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
+        }
+        Command::Cluster { config, actors, transport, run_dir, env_steps, actor_bin } => {
+            let mut config = load_config(config.as_ref())?;
+            if let Some(steps) = env_steps {
+                config.run.env_steps = steps;
+            }
+            anyhow::ensure!(actors >= 1, "--actors must be ≥ 1");
+            let cluster = ClusterConfig {
+                learner: config,
+                actors,
+                transport,
+                actor_bin: actor_bin.unwrap_or_else(|| cluster::sibling_binary("dvac-actor")),
+                run_dir,
+                grpc_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+                metrics_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+            };
+            let report = runtime.block_on(async move {
+                let shutdown = dvac_transport::telemetry::shutdown_signal()?;
+                cluster::run(cluster, shutdown).await.context("cluster failed")
+            })?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
+        }
+    }
+    Ok(())
+}

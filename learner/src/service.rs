@@ -1,0 +1,265 @@
+//! The `dvac.v1.Learner` gRPC service: registration, the transition stream (validated, flow
+//! controlled, acknowledged in order) and the weight stream (newest wins).
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use dvac_proto::v1::learner_server::Learner;
+use dvac_proto::v1::{
+    BatchAck, LambdaPrior as WirePrior, PolicyWeights, RegisterRequest, RegisterResponse, RunConfig, TransitionBatch,
+    WeightsRequest,
+};
+use dvac_transport::batch::{BatchView, Reject, RejectReason};
+use prost::Message;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::state::{Shared, Transport};
+
+/// The gRPC status a reject is answered with.
+pub fn status_of(reject: &Reject) -> Status {
+    let message = format!("{}: {}", reject.reason.label(), reject.detail);
+    match reject.reason {
+        RejectReason::UnknownActor => Status::not_found(message),
+        RejectReason::StaleRun => Status::failed_precondition(message),
+        RejectReason::TooLarge => Status::resource_exhausted(message),
+        RejectReason::Unauthenticated => Status::unauthenticated(message),
+        RejectReason::WrongDims
+        | RejectReason::NonFinite
+        | RejectReason::BadFlag
+        | RejectReason::BadLambda
+        | RejectReason::BadEpisode
+        | RejectReason::OutOfOrder
+        | RejectReason::Malformed => Status::invalid_argument(message),
+    }
+}
+
+/// This machine's host name, as actors report theirs (shared memory only on the same host).
+pub fn hostname() -> String {
+    nix::unistd::gethostname().ok().and_then(|h| h.into_string().ok()).unwrap_or_default()
+}
+
+/// The wire form of a λ prior.
+pub fn wire_prior(prior: &dvac_agent::LambdaPrior) -> WirePrior {
+    match *prior {
+        dvac_agent::LambdaPrior::UniformW { lambda_max } => {
+            WirePrior { kind: "uniform-w".into(), lambda_max, ..WirePrior::default() }
+        }
+        dvac_agent::LambdaPrior::LogUniform { lambda_min, lambda_max } => {
+            WirePrior { kind: "log-uniform".into(), lambda_max, lambda_min, ..WirePrior::default() }
+        }
+        dvac_agent::LambdaPrior::Fixed { lambda } => WirePrior { kind: "fixed".into(), lambda, ..WirePrior::default() },
+    }
+}
+
+/// The service.
+#[derive(Clone)]
+pub struct LearnerService {
+    shared: Arc<Shared>,
+    hostname: String,
+    shm_offered: bool,
+    shutdown: watch::Receiver<bool>,
+}
+
+impl LearnerService {
+    /// A service over `shared`; `shm_offered` when the shared-memory ingest is running. Open
+    /// streams end when `shutdown` turns true, so that a graceful server stop completes.
+    pub fn new(shared: Arc<Shared>, shm_offered: bool, shutdown: watch::Receiver<bool>) -> Self {
+        Self { shared, hostname: hostname(), shm_offered, shutdown }
+    }
+
+    fn run_config(&self, actor_id: u64, registrations: u64) -> RunConfig {
+        let c = &self.shared.config;
+        let options = dvac_envs_options_toml(c.run.hazards, c.run.horizon);
+        RunConfig {
+            task: c.run.task.clone(),
+            task_options_toml: options,
+            lambda_prior: Some(wire_prior(&c.agent.lambda_prior)),
+            seed: dvac_core::derive_seed(c.agent.seed, 1_000 + actor_id, registrations),
+            envs: c.run.envs_per_actor as u32,
+            batch_transitions: c.service.batch_transitions as u32,
+            max_batches_in_flight: c.service.max_batches_in_flight as u32,
+            max_message_bytes: c.service.max_message_bytes as u64,
+            warmup_steps: c.run.actor_warmup_steps,
+            obs_dim: self.shared.shape.obs_dim as u32,
+            act_dim: self.shared.shape.act_dim as u32,
+            hidden: c.agent.hidden.iter().map(|&h| h as u32).collect(),
+            log_std_min: c.agent.log_std_min,
+            log_std_max: c.agent.log_std_max,
+        }
+    }
+}
+
+/// Task options as the TOML text `RunConfig.task_options_toml` carries.
+fn dvac_envs_options_toml(hazards: Option<usize>, horizon: u32) -> String {
+    let mut out = format!("horizon = {horizon}\n");
+    if let Some(h) = hazards {
+        out.push_str(&format!("hazards = {h}\n"));
+    }
+    out
+}
+
+type AckStream = Pin<Box<dyn Stream<Item = Result<BatchAck, Status>> + Send>>;
+type WeightStream = Pin<Box<dyn Stream<Item = Result<PolicyWeights, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterResponse>, Status> {
+        let req = request.into_inner();
+        let refuse = |status: Status| {
+            self.shared.metrics.registrations.with_label_values(&["refused"]).inc();
+            Err(status)
+        };
+        if req.actor_id == 0 {
+            return refuse(Status::invalid_argument("actor_id must be ≥ 1"));
+        }
+        if req.run_id == 0 {
+            return refuse(Status::invalid_argument("run_id must be a non-zero random number"));
+        }
+        if let Some(env) = &req.env
+            && !env.task.is_empty()
+        {
+            let shape = &self.shared.shape;
+            if env.task != self.shared.config.run.task {
+                return refuse(Status::failed_precondition(format!(
+                    "the learner trains {}, the actor asked for {}",
+                    self.shared.config.run.task, env.task
+                )));
+            }
+            if env.obs_dim as usize != shape.obs_dim || env.act_dim as usize != shape.act_dim {
+                return refuse(Status::failed_precondition(format!(
+                    "the learner's networks take obs {} / act {}, the actor's env has obs {} / act {}",
+                    shape.obs_dim, shape.act_dim, env.obs_dim, env.act_dim
+                )));
+            }
+        }
+        let outcome = match self.shared.register(req.actor_id, req.run_id) {
+            Ok(outcome) => outcome,
+            Err(message) => return refuse(Status::resource_exhausted(message)),
+        };
+        self.shared.metrics.registrations.with_label_values(&[outcome]).inc();
+        let registrations = self.shared.metrics.registrations.with_label_values(&[outcome]).get();
+        let wants_shm = req.transports.iter().any(|t| t == "shm");
+        let shm = self.shm_offered && wants_shm && !req.hostname.is_empty() && req.hostname == self.hostname;
+        tracing::info!(actor = req.actor_id, run = req.run_id, outcome, shm, "actor registered");
+        Ok(Response::new(RegisterResponse {
+            config: Some(self.run_config(req.actor_id, registrations)),
+            transport: if shm { "shm" } else { "grpc" }.into(),
+            shm_service: if shm { self.shared.config.shm_service() } else { String::new() },
+            learner_run_id: self.shared.learner_run_id,
+        }))
+    }
+
+    type StreamTransitionsStream = AckStream;
+
+    async fn stream_transitions(
+        &self,
+        request: Request<Streaming<TransitionBatch>>,
+    ) -> Result<Response<Self::StreamTransitionsStream>, Status> {
+        let mut inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel(self.shared.config.service.max_batches_in_flight + 1);
+        let shared = Arc::clone(&self.shared);
+        let mut shutdown = self.shutdown.clone();
+        tokio::spawn(async move {
+            let mut stream_actor: Option<u64> = None;
+            loop {
+                let next = tokio::select! {
+                    next = inbound.message() => next,
+                    _ = shutdown.wait_for(|&v| v) => break,
+                };
+                let message = match next {
+                    Ok(Some(m)) => m,
+                    Ok(None) => break,
+                    Err(status) => {
+                        // Oversized or undecodable messages are the peer's fault and counted;
+                        // a cancelled or reset stream is not.
+                        let reason = match status.code() {
+                            tonic::Code::OutOfRange | tonic::Code::ResourceExhausted => Some(RejectReason::TooLarge),
+                            tonic::Code::Internal if status.message().contains("decode") => {
+                                Some(RejectReason::Malformed)
+                            }
+                            _ => None,
+                        };
+                        if let Some(reason) = reason {
+                            shared.count_reject(reason);
+                            let _ = tx.send(Err(status_of(&Reject::new(reason, status.message().to_owned())))).await;
+                        }
+                        break;
+                    }
+                };
+                let bytes = message.encoded_len();
+                let view = BatchView::from_proto(&message);
+                let result = match shared.check(&view) {
+                    Ok(()) => {
+                        if stream_actor.is_none() {
+                            stream_actor = Some(view.actor_id);
+                            shared.stream_opened(view.actor_id, true);
+                        }
+                        shared.admit(view.count).await;
+                        shared.commit(&view, Transport::Grpc, bytes)
+                    }
+                    Err(reject) => Err(reject),
+                };
+                match result {
+                    Ok(ack) => {
+                        let ack = BatchAck {
+                            sequence: ack.sequence,
+                            accepted: ack.accepted,
+                            policy_version: ack.policy_version,
+                            stop: ack.stop,
+                        };
+                        if tx.send(Ok(ack)).await.is_err() {
+                            break;
+                        }
+                    }
+                    Err(reject) => {
+                        shared.count_reject(reject.reason);
+                        tracing::warn!(actor = view.actor_id, reason = reject.reason.label(), detail = %reject.detail,
+                            "batch refused");
+                        let _ = tx.send(Err(status_of(&reject))).await;
+                        break;
+                    }
+                }
+            }
+            if let Some(actor) = stream_actor {
+                shared.stream_opened(actor, false);
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    type WeightsStream = WeightStream;
+
+    async fn weights(&self, request: Request<WeightsRequest>) -> Result<Response<Self::WeightsStream>, Status> {
+        let req = request.into_inner();
+        if !self.shared.is_current(req.actor_id, req.run_id) {
+            return Err(Status::not_found(format!(
+                "actor {} run {} is not registered (register first)",
+                req.actor_id, req.run_id
+            )));
+        }
+        let mut have = req.have_version;
+        let mut weights = self.shared.subscribe_weights();
+        let mut shutdown = self.shutdown.clone();
+        let (tx, rx) = mpsc::channel(1);
+        tokio::spawn(async move {
+            loop {
+                let newest = Arc::clone(&weights.borrow_and_update());
+                if newest.version > have {
+                    have = newest.version;
+                    if tx.send(Ok(PolicyWeights::clone(&newest))).await.is_err() {
+                        break;
+                    }
+                }
+                tokio::select! {
+                    changed = weights.changed() => if changed.is_err() { break },
+                    _ = shutdown.wait_for(|&v| v) => break,
+                }
+            }
+        });
+        let stream = ReceiverStream::new(rx);
+        Ok(Response::new(Box::pin(stream)))
+    }
+}

@@ -1,0 +1,526 @@
+//! The learner's shared state: the actor registry, the replay buffer, the samples-per-insert
+//! limiter and the one ingest path every transport's batches go through.
+//!
+//! Ingest is two-phase: [`Shared::check`] refuses a batch that is malformed or not from the
+//! actor's current registration (nothing is stored), then the transport waits until
+//! [`Shared::may_insert`] admits it (flow control: actors are slowed, nothing is dropped), then
+//! [`Shared::commit`] re-checks the identity under the lock and inserts the whole batch.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use dvac_agent::{Replay, Transition};
+use dvac_proto::v1::PolicyWeights;
+use dvac_transport::batch::{self, BatchView, Reject, RejectReason, Shape};
+use tokio::sync::{Notify, watch};
+
+use crate::config::LearnerConfig;
+use crate::metrics::{Metrics, lambda_bucket};
+
+/// How batches reached the learner (a metric label).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Transport {
+    /// iceoryx2 shared memory.
+    Shm,
+    /// gRPC.
+    Grpc,
+}
+
+impl Transport {
+    /// The metric label.
+    pub fn label(self) -> &'static str {
+        match self {
+            Transport::Shm => "shm",
+            Transport::Grpc => "grpc",
+        }
+    }
+}
+
+/// One registered actor.
+#[derive(Clone, Debug)]
+pub struct ActorEntry {
+    /// Current run id.
+    pub run_id: u64,
+    /// Sequence number the next batch must carry.
+    pub next_sequence: u64,
+    /// Policy version of its latest batch.
+    pub acting_version: u64,
+    /// When it last registered or delivered a batch.
+    pub last_seen: Instant,
+    /// Open gRPC transition streams.
+    pub open_streams: u32,
+    /// Transitions accepted from it (all runs).
+    pub transitions: u64,
+}
+
+/// Counters that survive a restart through checkpoints.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Transitions inserted over the whole run.
+    pub env_steps: u64,
+    /// Episodes reported.
+    pub episodes: u64,
+    /// Newest published policy version.
+    pub policy_version: u64,
+}
+
+/// Recent episode statistics for progress lines.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Recent {
+    /// Mean reward sum of recent episodes.
+    pub reward_sum: f64,
+    /// Mean cost sum of recent episodes.
+    pub cost_sum: f64,
+    /// Episodes averaged (at most [`RECENT_EPISODES`]).
+    pub episodes: usize,
+}
+
+/// Episodes averaged in [`Recent`].
+pub const RECENT_EPISODES: usize = 20;
+
+/// What a successful commit answers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ack {
+    /// The batch's sequence.
+    pub sequence: u64,
+    /// Transitions inserted.
+    pub accepted: u32,
+    /// Newest published policy version.
+    pub policy_version: u64,
+    /// The run's budget is reached: the actor should stop.
+    pub stop: bool,
+}
+
+pub(crate) struct Inner {
+    pub replay: Replay,
+    pub actors: HashMap<u64, ActorEntry>,
+    pub counters: Counters,
+    recent: std::collections::VecDeque<(f64, f64)>,
+}
+
+/// State shared by the gRPC service, the shared-memory ingest thread and the training thread.
+pub struct Shared {
+    /// The config.
+    pub config: LearnerConfig,
+    /// What batches must fit.
+    pub shape: Shape,
+    /// Metrics.
+    pub metrics: Metrics,
+    /// A fresh random id of this learner process.
+    pub learner_run_id: u64,
+    inner: Mutex<Inner>,
+    /// Signalled when transitions are inserted (wakes the training loop).
+    pub(crate) inserted: Condvar,
+    /// Notified after updates (wakes inserts waiting on the limiter).
+    pub(crate) updated: Notify,
+    /// Updates applied during this process's lifetime (the limiter's count).
+    updates_here: AtomicU64,
+    /// Env steps inserted during this process's lifetime.
+    steps_here: AtomicU64,
+    /// Set when the training loop must stop.
+    pub(crate) stopping: AtomicBool,
+    /// The newest published weights.
+    pub(crate) weights: watch::Sender<Arc<PolicyWeights>>,
+}
+
+impl Shared {
+    /// State for `config`, networks of `obs_dim`/`act_dim`, continuing from `counters`.
+    pub fn new(config: LearnerConfig, obs_dim: usize, act_dim: usize, counters: Counters, learner_run_id: u64) -> Self {
+        let shape =
+            Shape { obs_dim, act_dim, max_count: config.service.batch_transitions, envs: config.run.envs_per_actor };
+        let replay = Replay::new(obs_dim, act_dim, config.agent.replay_capacity);
+        let metrics = Metrics::new();
+        metrics.policy_version.set(counters.policy_version as i64);
+        let (weights, _) = watch::channel(Arc::new(PolicyWeights::default()));
+        Self {
+            shape,
+            metrics,
+            learner_run_id,
+            inner: Mutex::new(Inner {
+                replay,
+                actors: HashMap::new(),
+                counters,
+                recent: std::collections::VecDeque::new(),
+            }),
+            inserted: Condvar::new(),
+            updated: Notify::new(),
+            updates_here: AtomicU64::new(0),
+            steps_here: AtomicU64::new(0),
+            stopping: AtomicBool::new(false),
+            weights,
+            config,
+        }
+    }
+
+    pub(crate) fn lock(&self) -> MutexGuard<'_, Inner> {
+        // A panic while holding the lock cannot leave the replay half-written (inserts are
+        // row-atomic), so a poisoned lock is still usable.
+        self.inner.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// The counters now.
+    pub fn counters(&self) -> Counters {
+        self.lock().counters
+    }
+
+    /// Transitions in the replay.
+    pub fn replay_len(&self) -> usize {
+        self.lock().replay.len()
+    }
+
+    /// Transitions accepted from each actor id so far.
+    pub fn per_actor_transitions(&self) -> Vec<(u64, u64)> {
+        let mut v: Vec<_> = self.lock().actors.iter().map(|(&id, a)| (id, a.transitions)).collect();
+        v.sort_unstable();
+        v
+    }
+
+    /// Mean reward and cost of the latest episodes.
+    pub fn recent(&self) -> Recent {
+        let inner = self.lock();
+        let n = inner.recent.len();
+        if n == 0 {
+            return Recent::default();
+        }
+        let (r, c) = inner.recent.iter().fold((0.0, 0.0), |(r, c), &(a, b)| (r + a, c + b));
+        Recent { reward_sum: r / n as f64, cost_sum: c / n as f64, episodes: n }
+    }
+
+    /// Mean policy lag of the actors' latest batches.
+    pub fn mean_lag(&self) -> f64 {
+        let inner = self.lock();
+        let version = inner.counters.policy_version;
+        let lags: Vec<u64> = inner.actors.values().map(|a| version.saturating_sub(a.acting_version)).collect();
+        if lags.is_empty() { 0.0 } else { lags.iter().sum::<u64>() as f64 / lags.len() as f64 }
+    }
+
+    /// Updates applied in this process.
+    pub fn updates_here(&self) -> u64 {
+        self.updates_here.load(Ordering::Acquire)
+    }
+
+    pub(crate) fn add_update(&self) {
+        self.updates_here.fetch_add(1, Ordering::AcqRel);
+        self.updated.notify_waiters();
+    }
+
+    /// Env steps after which this process's updates may start: the warm-up, and never before
+    /// one batch is stored.
+    fn warmup(&self) -> u64 {
+        self.config.agent.warmup_steps.max(self.config.agent.batch_size as u64)
+    }
+
+    /// Whether the training loop may apply another update: `updates < ratio × (steps − warm-up)`
+    /// (both counted in this process, so a resumed run with an empty replay warms up again).
+    pub fn may_update(&self) -> bool {
+        let steps = self.steps_here.load(Ordering::Acquire);
+        let due = (steps.saturating_sub(self.warmup()) as f64 * self.config.agent.updates_per_env_step) as u64;
+        self.updates_here() < due
+    }
+
+    /// Whether `n` more transitions may be inserted now: inserts may run ahead of what the
+    /// updates consumed by at most `insert_slack_env_steps` (Reverb's sample-to-insert ratio
+    /// with an error buffer). Never blocks during warm-up.
+    pub fn may_insert(&self, n: usize) -> bool {
+        let steps = self.steps_here.load(Ordering::Acquire) + n as u64;
+        let consumed = self.updates_here() as f64 / self.config.agent.updates_per_env_step;
+        let allowed = self.warmup() as f64 + consumed + self.config.service.insert_slack_env_steps as f64;
+        steps as f64 <= allowed
+    }
+
+    /// Whether the env-step budget is reached.
+    pub fn budget_reached(&self) -> bool {
+        let budget = self.config.run.env_steps;
+        budget > 0 && self.counters().env_steps >= budget
+    }
+
+    /// Whether the run is complete: budget reached and training caught up with it.
+    pub fn training_done(&self) -> bool {
+        self.budget_reached() && !self.may_update()
+    }
+
+    /// Identity and content checks of `view` (nothing is stored).
+    ///
+    /// # Errors
+    /// The [`Reject`] to answer.
+    pub fn check(&self, view: &BatchView<'_>) -> Result<(), Reject> {
+        self.check_identity(&self.lock(), view)?;
+        batch::validate(view, &self.shape)
+    }
+
+    fn check_identity(&self, inner: &Inner, view: &BatchView<'_>) -> Result<(), Reject> {
+        let Some(actor) = inner.actors.get(&view.actor_id) else {
+            return Err(Reject::new(RejectReason::UnknownActor, format!("actor {} is not registered", view.actor_id)));
+        };
+        if actor.run_id != view.run_id {
+            return Err(Reject::new(
+                RejectReason::StaleRun,
+                format!("run {} of actor {} was replaced by run {}", view.run_id, view.actor_id, actor.run_id),
+            ));
+        }
+        if actor.next_sequence != view.sequence {
+            return Err(Reject::new(
+                RejectReason::OutOfOrder,
+                format!("sequence {} but {} expected", view.sequence, actor.next_sequence),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Counts a refused batch.
+    pub fn count_reject(&self, reason: RejectReason) {
+        self.metrics.rejected.with_label_values(&[reason.label()]).inc();
+    }
+
+    /// Inserts a checked batch into the replay (all of it, or nothing when the identity changed
+    /// meanwhile) and records its episodes; `bytes` is its encoded size.
+    ///
+    /// # Errors
+    /// A [`Reject`] when the actor re-registered between check and commit.
+    pub fn commit(&self, view: &BatchView<'_>, transport: Transport, bytes: usize) -> Result<Ack, Reject> {
+        let mut inner = self.lock();
+        self.check_identity(&inner, view)?;
+        let (o, a) = (self.shape.obs_dim, self.shape.act_dim);
+        for i in 0..view.count {
+            let transition = Transition {
+                obs: &view.obs[i * o..(i + 1) * o],
+                action: &view.action[i * a..(i + 1) * a],
+                reward: view.reward[i],
+                cost: view.cost[i],
+                next_obs: &view.next_obs[i * o..(i + 1) * o],
+                terminated: view.terminated.get(i).unwrap_or(false),
+            };
+            // Dimensions were validated; the replay re-checks them and cannot fail here.
+            if let Err(e) = inner.replay.insert(&transition) {
+                return Err(Reject::new(RejectReason::WrongDims, e.to_string()));
+            }
+        }
+        let n = view.count as u64;
+        let version = inner.counters.policy_version;
+        inner.counters.env_steps += n;
+        inner.counters.episodes += view.episodes.len() as u64;
+        for e in &view.episodes {
+            inner.recent.push_back((e.reward_sum, e.cost_sum));
+            if inner.recent.len() > RECENT_EPISODES {
+                inner.recent.pop_front();
+            }
+            let bucket = lambda_bucket(f64::from(e.lambda));
+            self.metrics.episode_reward.observe(e.reward_sum);
+            self.metrics.episode_cost.observe(e.cost_sum);
+            self.metrics.episode_reward_by_lambda.with_label_values(&[bucket]).observe(e.reward_sum);
+            self.metrics.episode_cost_by_lambda.with_label_values(&[bucket]).observe(e.cost_sum);
+        }
+        let replay_len = inner.replay.len();
+        if let Some(actor) = inner.actors.get_mut(&view.actor_id) {
+            actor.next_sequence += 1;
+            actor.acting_version = view.policy_version;
+            actor.last_seen = Instant::now();
+            actor.transitions += n;
+        }
+        let stop = self.config.run.env_steps > 0 && inner.counters.env_steps >= self.config.run.env_steps;
+        drop(inner);
+
+        self.steps_here.fetch_add(n, Ordering::AcqRel);
+        self.inserted.notify_all();
+        let m = &self.metrics;
+        m.env_steps.inc_by(n);
+        m.episodes.inc_by(view.episodes.len() as u64);
+        m.replay_size.set(replay_len as i64);
+        m.transitions_received.with_label_values(&[transport.label()]).inc_by(n);
+        m.bytes_received.with_label_values(&[transport.label()]).inc_by(bytes as u64);
+        m.actor_policy_lag
+            .with_label_values(&[&view.actor_id.to_string()])
+            .set(version.saturating_sub(view.policy_version) as i64);
+        Ok(Ack { sequence: view.sequence, accepted: view.count as u32, policy_version: version, stop })
+    }
+
+    /// Waits (asynchronously) until `n` transitions may be inserted, counting the wait.
+    pub async fn admit(&self, n: usize) {
+        if self.may_insert(n) {
+            return;
+        }
+        let start = Instant::now();
+        self.metrics.limiter_insert_waits.inc();
+        loop {
+            let notified = self.updated.notified();
+            if self.may_insert(n) || self.stopping.load(Ordering::Acquire) {
+                break;
+            }
+            // The timeout covers a notification that raced with the check above.
+            let _ = tokio::time::timeout(Duration::from_millis(20), notified).await;
+        }
+        self.metrics.limiter_insert_wait_seconds.inc_by(start.elapsed().as_secs_f64());
+    }
+
+    /// Registers `actor_id` under `run_id`; returns the outcome label (`new`, `restart` or
+    /// `reconnect`).
+    ///
+    /// # Errors
+    /// A message when the actor limit is reached.
+    pub fn register(&self, actor_id: u64, run_id: u64) -> Result<&'static str, String> {
+        let mut inner = self.lock();
+        let max = self.config.service.max_actors;
+        let registered = inner.actors.len();
+        let outcome = match inner.actors.get_mut(&actor_id) {
+            Some(entry) if entry.run_id == run_id => {
+                entry.next_sequence = 0;
+                entry.last_seen = Instant::now();
+                "reconnect"
+            }
+            Some(entry) => {
+                entry.run_id = run_id;
+                entry.next_sequence = 0;
+                entry.last_seen = Instant::now();
+                "restart"
+            }
+            None if registered >= max => {
+                return Err(format!("{max} actors are registered, the configured maximum"));
+            }
+            None => {
+                inner.actors.insert(
+                    actor_id,
+                    ActorEntry {
+                        run_id,
+                        next_sequence: 0,
+                        acting_version: 0,
+                        last_seen: Instant::now(),
+                        open_streams: 0,
+                        transitions: 0,
+                    },
+                );
+                "new"
+            }
+        };
+        Ok(outcome)
+    }
+
+    /// Whether `run_id` is the current run of `actor_id`.
+    pub fn is_current(&self, actor_id: u64, run_id: u64) -> bool {
+        self.lock().actors.get(&actor_id).is_some_and(|a| a.run_id == run_id)
+    }
+
+    /// Records a gRPC stream of `actor_id` opening (`+1`) or closing (`-1`).
+    pub fn stream_opened(&self, actor_id: u64, opened: bool) {
+        if let Some(a) = self.lock().actors.get_mut(&actor_id) {
+            a.open_streams = if opened { a.open_streams + 1 } else { a.open_streams.saturating_sub(1) };
+        }
+    }
+
+    /// Open gRPC transition streams over all actors.
+    pub fn open_streams(&self) -> u32 {
+        self.lock().actors.values().map(|a| a.open_streams).sum()
+    }
+
+    /// Actors with an open stream or a batch within the actor timeout; also sets the gauge.
+    pub fn connected_actors(&self) -> usize {
+        let timeout = Duration::from_secs_f64(self.config.service.actor_timeout_s);
+        let n = self.lock().actors.values().filter(|a| a.open_streams > 0 || a.last_seen.elapsed() < timeout).count();
+        self.metrics.connected_actors.set(n as i64);
+        n
+    }
+
+    /// Publishes new weights as the next policy version; returns the version.
+    pub(crate) fn publish(&self, updates: u64, safetensors: Vec<u8>) -> u64 {
+        let version = {
+            let mut inner = self.lock();
+            inner.counters.policy_version += 1;
+            inner.counters.policy_version
+        };
+        self.weights.send_replace(Arc::new(PolicyWeights { version, updates, safetensors }));
+        self.metrics.policy_version.set(version as i64);
+        self.metrics.weights_published.inc();
+        version
+    }
+
+    /// A receiver of published weights.
+    pub fn subscribe_weights(&self) -> watch::Receiver<Arc<PolicyWeights>> {
+        self.weights.subscribe()
+    }
+
+    /// Runs `f` with the replay (locked).
+    pub(crate) fn with_replay<T>(&self, f: impl FnOnce(&Replay) -> T) -> T {
+        f(&self.lock().replay)
+    }
+
+    /// Waits up to `timeout` for new transitions (the training loop's idle wait).
+    pub(crate) fn wait_inserted(&self, timeout: Duration) {
+        let guard = self.lock();
+        let _ = self.inserted.wait_timeout(guard, timeout);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dvac_transport::batch::{BatchBuilder, Row};
+
+    fn shared(ratio: f64) -> Shared {
+        let mut config = LearnerConfig::default();
+        config.agent.warmup_steps = 100;
+        config.agent.batch_size = 10;
+        config.agent.updates_per_env_step = ratio;
+        config.service.batch_transitions = 50;
+        config.service.insert_slack_env_steps = 100;
+        config.run.env_steps = 300;
+        Shared::new(config, 2, 1, Counters::default(), 1)
+    }
+
+    fn batch(actor: u64, run: u64, seq: u64, n: usize) -> dvac_proto::v1::TransitionBatch {
+        let mut b = BatchBuilder::new(2, 1, n);
+        for _ in 0..n {
+            b.push(&Row {
+                obs: &[0.1, 0.2],
+                action: &[0.5],
+                reward: 1.0,
+                cost: 0.0,
+                next_obs: &[0.2, 0.3],
+                terminated: false,
+                truncated: false,
+                lambda: 1.0,
+            });
+        }
+        b.take_proto(actor, run, seq, 0)
+    }
+
+    #[test]
+    fn the_limiter_holds_updates_per_env_step_within_the_slack() {
+        let s = shared(0.5);
+        s.register(1, 7).expect("register");
+        let mut seq = 0;
+        // Warm-up (100) plus slack (100) may be inserted before any update.
+        while s.may_insert(50) {
+            let m = batch(1, 7, seq, 50);
+            let view = BatchView::from_proto(&m);
+            s.check(&view).expect("valid");
+            s.commit(&view, Transport::Grpc, 0).expect("commit");
+            seq += 1;
+        }
+        assert_eq!(s.counters().env_steps, 200, "warm-up + slack");
+        // 100 steps past warm-up at 0.5 updates per step: 50 updates are due, then no more.
+        let mut updates = 0;
+        while s.may_update() {
+            s.add_update();
+            updates += 1;
+        }
+        assert_eq!(updates, 50);
+        assert!(s.may_insert(50), "after the updates, inserts are admitted again");
+        assert!(!s.budget_reached());
+    }
+
+    #[test]
+    fn identity_is_checked_and_nothing_refused_is_stored() {
+        let s = shared(1.0);
+        let m = batch(1, 7, 0, 5);
+        assert_eq!(s.check(&BatchView::from_proto(&m)).map_err(|r| r.reason), Err(RejectReason::UnknownActor));
+        assert_eq!(s.register(1, 7), Ok("new"));
+        s.commit(&BatchView::from_proto(&m), Transport::Shm, 10).expect("first");
+        assert_eq!(s.check(&BatchView::from_proto(&m)).map_err(|r| r.reason), Err(RejectReason::OutOfOrder));
+        assert_eq!(s.register(1, 8), Ok("restart"));
+        let stale = batch(1, 7, 0, 5);
+        assert_eq!(s.check(&BatchView::from_proto(&stale)).map_err(|r| r.reason), Err(RejectReason::StaleRun));
+        assert_eq!(s.replay_len(), 5);
+        assert_eq!(s.register(1, 8), Ok("reconnect"));
+    }
+}

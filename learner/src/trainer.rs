@@ -1,0 +1,119 @@
+//! The training loop, on its own OS thread (off the async runtime): waits for the limiter,
+//! samples from the shared replay under its lock, updates outside it, publishes weights every
+//! K updates and writes checkpoints; a failed checkpoint is logged and counted, and training
+//! goes on.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use dvac_agent::{Batch, Dvac, checkpoint};
+
+use crate::state::Shared;
+
+/// Counter names stored in checkpoint manifests.
+pub const ENV_STEPS: &str = "env_steps";
+/// Counter names stored in checkpoint manifests.
+pub const EPISODES: &str = "episodes";
+/// Counter names stored in checkpoint manifests.
+pub const POLICY_VERSION: &str = "policy_version";
+
+/// What the loop ended with.
+pub struct TrainerOutcome {
+    /// The agent, for a final evaluation or report.
+    pub agent: Dvac,
+    /// The last checkpoint written, if any.
+    pub checkpoint: Option<PathBuf>,
+    /// An error that ended training early.
+    pub error: Option<String>,
+}
+
+fn counters(shared: &Shared) -> BTreeMap<String, u64> {
+    let c = shared.counters();
+    BTreeMap::from([
+        (ENV_STEPS.to_owned(), c.env_steps),
+        (EPISODES.to_owned(), c.episodes),
+        (POLICY_VERSION.to_owned(), c.policy_version),
+    ])
+}
+
+/// Writes a checkpoint, counting the outcome; failures are logged, not fatal.
+pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
+    let service = &shared.config.service;
+    match checkpoint::save(agent, &service.checkpoint_dir, &counters(shared), service.checkpoint_keep) {
+        Ok(path) => {
+            shared.metrics.checkpoints.inc();
+            tracing::info!(path = %path.display(), updates = agent.updates(), "checkpoint written");
+            Some(path)
+        }
+        Err(e) => {
+            shared.metrics.checkpoint_errors.inc();
+            tracing::error!(error = %e, dir = %service.checkpoint_dir.display(), "checkpoint failed; training goes on");
+            None
+        }
+    }
+}
+
+fn publish(shared: &Shared, agent: &Dvac) {
+    match checkpoint::policy_weights(agent) {
+        Ok(bytes) => {
+            let version = shared.publish(agent.updates(), bytes);
+            tracing::debug!(version, updates = agent.updates(), "weights published");
+        }
+        Err(e) => tracing::error!(error = %e, "policy weights could not be encoded"),
+    }
+}
+
+/// Runs the loop until `shared.stopping` is set, then writes the final checkpoint.
+pub fn run(shared: &Arc<Shared>, mut agent: Dvac) -> TrainerOutcome {
+    let service = shared.config.service.clone();
+    let mut batch = Batch::default();
+    let mut last_checkpoint = None;
+    let mut error = None;
+    publish(shared, &agent);
+    while !shared.stopping.load(Ordering::Acquire) {
+        if !shared.may_update() {
+            shared.metrics.limiter_update_waits.inc();
+            shared.wait_inserted(Duration::from_millis(20));
+            continue;
+        }
+        let sampled = shared.with_replay(|replay| agent.sample(replay, &mut batch));
+        if let Err(e) = sampled {
+            // The limiter's warm-up guarantees a full batch; wait for data rather than fail.
+            tracing::debug!(error = %e, "replay not ready");
+            shared.wait_inserted(Duration::from_millis(20));
+            continue;
+        }
+        let start = Instant::now();
+        let stats = match agent.update_on(&batch) {
+            Ok(stats) => stats,
+            Err(e) => {
+                tracing::error!(error = %e, "update failed; training stops");
+                error = Some(e.to_string());
+                break;
+            }
+        };
+        let m = &shared.metrics;
+        m.update_duration.observe(start.elapsed().as_secs_f64());
+        m.updates.inc();
+        m.alpha.set(f64::from(stats.alpha));
+        m.loss.with_label_values(&["critic"]).set(f64::from(stats.critic_loss));
+        m.loss.with_label_values(&["cost_critic"]).set(f64::from(stats.cost_critic_loss));
+        m.loss.with_label_values(&["actor"]).set(f64::from(stats.actor_loss));
+        shared.add_update();
+        let updates = agent.updates();
+        let steps = shared.counters().env_steps.max(1);
+        m.samples_per_insert.set(updates as f64 * agent.config().batch_size as f64 / steps as f64);
+        if updates.is_multiple_of(service.publish_every_updates) {
+            publish(shared, &agent);
+        }
+        if service.checkpoint_every_updates > 0 && updates.is_multiple_of(service.checkpoint_every_updates) {
+            last_checkpoint = save_checkpoint(shared, &agent).or(last_checkpoint);
+        }
+    }
+    publish(shared, &agent);
+    let checkpoint = save_checkpoint(shared, &agent).or(last_checkpoint);
+    TrainerOutcome { agent, checkpoint, error }
+}

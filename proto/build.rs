@@ -1,0 +1,12 @@
+//! Compiles `dvac/v1/*.proto` with protox (a pure-Rust protobuf compiler, so no system `protoc`
+//! is needed) and generates the prost messages and tonic client and server.
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let protos = ["dvac/v1/learner.proto"];
+    for proto in protos {
+        println!("cargo:rerun-if-changed={proto}");
+    }
+    let descriptors = protox::compile(protos, ["."])?;
+    tonic_prost_build::configure().build_client(true).build_server(true).compile_fds(descriptors)?;
+    Ok(())
+}

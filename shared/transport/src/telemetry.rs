@@ -1,0 +1,71 @@
+//! The `/metrics` endpoint every process serves, and the few metric helpers both roles share.
+
+use std::future::Future;
+
+use axum::Router;
+use axum::extract::State;
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
+use axum::routing::get;
+use prometheus::{Encoder, Registry, TextEncoder};
+
+/// Prometheus text of everything in `registry`.
+pub fn render(registry: &Registry) -> String {
+    let mut out = Vec::new();
+    let encoder = TextEncoder::new();
+    if let Err(e) = encoder.encode(&registry.gather(), &mut out) {
+        return format!("# metrics could not be encoded: {e}\n");
+    }
+    String::from_utf8(out).unwrap_or_else(|e| format!("# metrics are not UTF-8: {e}\n"))
+}
+
+async fn metrics(State(registry): State<Registry>) -> impl IntoResponse {
+    (StatusCode::OK, [(header::CONTENT_TYPE, prometheus::TEXT_FORMAT)], render(&registry))
+}
+
+/// A registry with the standard `process_*` collector (CPU seconds, resident memory, open
+/// file descriptors) already in it.
+pub fn registry() -> Registry {
+    let registry = Registry::new();
+    // Only fails when registered twice, which cannot happen on a fresh registry.
+    let _ = registry.register(Box::new(prometheus::process_collector::ProcessCollector::for_self()));
+    registry
+}
+
+/// Serves `GET /metrics` (Prometheus text format) and `GET /healthz` on `listener` until
+/// `shutdown` resolves.
+///
+/// # Errors
+/// The server's I/O error.
+pub async fn serve_metrics(
+    listener: tokio::net::TcpListener,
+    registry: Registry,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let app =
+        Router::new().route("/metrics", get(metrics)).route("/healthz", get(|| async { "ok\n" })).with_state(registry);
+    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+}
+
+/// Bucket bounds `start · factor^k` for `count` buckets (a fixed, valid argument set never
+/// fails; invalid ones fall back to Prometheus's default buckets).
+pub fn exponential(start: f64, factor: f64, count: usize) -> Vec<f64> {
+    prometheus::exponential_buckets(start, factor, count).unwrap_or_else(|_| prometheus::DEFAULT_BUCKETS.to_vec())
+}
+
+/// A future that resolves on SIGTERM or SIGINT (Ctrl-C). The handlers are installed when this
+/// is called, not when it is first polled.
+///
+/// # Errors
+/// When the signal handlers cannot be installed.
+pub fn shutdown_signal() -> std::io::Result<impl Future<Output = ()> + Send + 'static> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate())?;
+    let mut int = signal(SignalKind::interrupt())?;
+    Ok(async move {
+        tokio::select! {
+            _ = term.recv() => tracing::info!("SIGTERM received"),
+            _ = int.recv() => tracing::info!("SIGINT received"),
+        }
+    })
+}
