@@ -128,7 +128,10 @@ fn main() -> anyhow::Result<()> {
                 let metrics = tokio::net::TcpListener::bind(metrics_addr)
                     .await
                     .with_context(|| format!("cannot listen on {metrics_addr}"))?;
-                tracing::info!(metrics = %metrics.local_addr()?, "actor metrics at /metrics");
+                let addr = metrics.local_addr()?;
+                tracing::info!(metrics = %addr, "actor metrics at /metrics");
+                // First stdout line: where its metrics are (port 0 picks a free port).
+                println!("{}", serde_json::json!({"actor": "started", "metrics": format!("http://{addr}/metrics")}));
                 let shutdown = dvac_transport::telemetry::shutdown_signal()?;
                 remote::run(config, metrics, shutdown).await.context("actor failed")
             })?;

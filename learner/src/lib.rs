@@ -93,6 +93,8 @@ pub struct LearnerReport {
     pub metrics: String,
     /// Whether the env-step budget was reached.
     pub budget_reached: bool,
+    /// Transitions accepted from each actor id.
+    pub per_actor_transitions: Vec<(u64, u64)>,
 }
 
 /// A progress snapshot.
@@ -204,6 +206,35 @@ impl Learner {
             wait_true(shutdown_rx),
         ));
 
+        // Gauges that are states rather than events, refreshed every second; a status line
+        // every 30 s for the logs.
+        let gauges_shared = Arc::clone(&shared);
+        let mut gauges_stop = shutdown.subscribe();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(1));
+            let mut n = 0u64;
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    _ = gauges_stop.wait_for(|&v| v) => break,
+                }
+                let actors = gauges_shared.connected_actors();
+                n += 1;
+                if n.is_multiple_of(30) {
+                    let c = gauges_shared.counters();
+                    let recent = gauges_shared.recent();
+                    tracing::info!(
+                        env_steps = c.env_steps,
+                        updates = gauges_shared.metrics.updates.get(),
+                        policy_version = c.policy_version,
+                        actors,
+                        reward = recent.reward_sum,
+                        cost = recent.cost_sum,
+                        "status"
+                    );
+                }
+            }
+        });
         let trainer_shared = Arc::clone(&shared);
         let trainer = std::thread::Builder::new()
             .name("dvac-trainer".into())
@@ -317,6 +348,7 @@ impl Learner {
             checkpoint: outcome.checkpoint,
             metrics: format!("http://{}/metrics", self.metrics_addr),
             budget_reached: self.shared.budget_reached(),
+            per_actor_transitions: self.shared.per_actor_transitions(),
         };
         match outcome.error {
             Some(e) => Err(LearnerError::Training(e)),
@@ -325,7 +357,8 @@ impl Learner {
     }
 }
 
-/// Runs a learner until `shutdown` resolves or the run completes, then stops it cleanly.
+/// Runs a learner until `shutdown` resolves or the run completes, then stops it cleanly;
+/// `on_started` sees it once it serves (e.g. to print its addresses).
 ///
 /// # Errors
 /// As [`Learner::start`] and [`Learner::shutdown`].
@@ -334,8 +367,10 @@ pub async fn run(
     grpc: TcpListener,
     metrics: TcpListener,
     shutdown: impl Future<Output = ()>,
+    on_started: impl FnOnce(&Learner),
 ) -> Result<LearnerReport, LearnerError> {
     let learner = Learner::start(config, grpc, metrics).await?;
+    on_started(&learner);
     tokio::select! {
         () = shutdown => tracing::info!("shutdown requested"),
         () = learner.finished() => tracing::info!("budget reached and trained"),

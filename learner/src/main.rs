@@ -40,6 +40,9 @@ enum Command {
         /// Env-step budget (overrides the config's; 0: until stopped).
         #[arg(long, env = "DVAC_ENV_STEPS")]
         env_steps: Option<u64>,
+        /// Namespace of the shared-memory service (overrides the config's).
+        #[arg(long, env = "DVAC_SHM_NAMESPACE")]
+        shm_namespace: Option<String>,
     },
     /// A local cluster: this learner plus N actor processes on loopback. Progress on stderr;
     /// the last line on stdout is a JSON summary.
@@ -92,8 +95,12 @@ fn main() -> anyhow::Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     match cli.command {
-        Command::Serve { config, grpc_addr, metrics_addr, checkpoint_dir, env_steps } => {
+        Command::Serve { config, grpc_addr, metrics_addr, checkpoint_dir, env_steps, shm_namespace } => {
             let mut config = load_config(config.as_ref())?;
+            if let Some(namespace) = shm_namespace {
+                config.service.shm_namespace = namespace;
+                config.validate()?;
+            }
             if let Some(dir) = checkpoint_dir {
                 config.service.checkpoint_dir = dir;
             }
@@ -113,7 +120,17 @@ fn main() -> anyhow::Result<()> {
                     .await
                     .with_context(|| format!("cannot listen on {metrics_addr}"))?;
                 let shutdown = dvac_transport::telemetry::shutdown_signal()?;
-                dvac_learner::run(config, grpc, metrics, shutdown).await.context("learner failed")
+                // First stdout line: where it listens (port 0 picks free ports).
+                let started = |l: &dvac_learner::Learner| {
+                    let line = serde_json::json!({
+                        "learner": "listening",
+                        "grpc": format!("http://{}", l.grpc_addr()),
+                        "metrics": format!("http://{}/metrics", l.metrics_addr()),
+                        "shm_service": l.shared().config.service.shared_memory.then(|| l.shared().config.shm_service()),
+                    });
+                    println!("{line}");
+                };
+                dvac_learner::run(config, grpc, metrics, shutdown, started).await.context("learner failed")
             })?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }

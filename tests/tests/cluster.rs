@@ -1,0 +1,150 @@
+//! A learner and two actor processes, started the way users start them, on loopback: over
+//! iceoryx2 shared memory and over gRPC they train to a budget, every actor's policy version
+//! rises, both actors' transitions reach the replay, `/metrics` parses and its counts rise, and
+//! everything exits 0 — at the budget or on SIGTERM — leaving no shared-memory service behind.
+#![allow(missing_docs)]
+
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use dvac_tests::{Proc, binary, http_get, json_lines, parse_prometheus};
+
+const SMOKE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/smoke.toml");
+
+fn namespace(tag: &str) -> String {
+    format!("test-{tag}-{}", std::process::id())
+}
+
+fn learner(dir: &Path, env_steps: u64, namespace: &str) -> (Proc, serde_json::Value) {
+    let mut cmd = Command::new(binary("dvac-learner"));
+    cmd.args(["serve", "--config", SMOKE, "--grpc-addr", "127.0.0.1:0", "--metrics-addr", "127.0.0.1:0"])
+        .args(["--env-steps", &env_steps.to_string(), "--shm-namespace", namespace, "--checkpoint-dir"])
+        .arg(dir)
+        .env("RUST_LOG", "warn");
+    let mut p = Proc::start("dvac-learner", cmd);
+    let listening = p.wait_json("learner", Duration::from_secs(60));
+    assert_eq!(listening["learner"], "listening", "{listening}");
+    (p, listening)
+}
+
+fn actor(id: u64, url: &str, transport: &str) -> Proc {
+    let mut cmd = Command::new(binary("dvac-actor"));
+    cmd.args(["run", "--learner", url, "--actor-id", &id.to_string(), "--transport", transport])
+        .env("RUST_LOG", "warn");
+    Proc::start("dvac-actor", cmd)
+}
+
+fn metric(samples: &std::collections::BTreeMap<String, f64>, series: &str) -> f64 {
+    *samples.get(series).unwrap_or_else(|| panic!("no {series} in /metrics"))
+}
+
+fn shm_service_exists(namespace: &str) -> bool {
+    dvac_transport::shm::service_exists(&format!("dvac/{namespace}/transitions")).expect("iceoryx2 answers")
+}
+
+/// Scrapes until `series` exceeds `above`, returning the samples.
+fn scrape_until(url: &str, series: &str, above: f64) -> std::collections::BTreeMap<String, f64> {
+    let end = Instant::now() + Duration::from_secs(120);
+    loop {
+        let samples = parse_prometheus(&http_get(url));
+        if samples.get(series).is_some_and(|&v| v > above) {
+            return samples;
+        }
+        assert!(Instant::now() < end, "{series} never exceeded {above}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+fn cluster_trains_to_the_budget(transport: &str) {
+    let dir = tempfile::tempdir().expect("tmp");
+    let ns = namespace(transport);
+    let budget = 6_000;
+    let (mut learner, listening) = learner(dir.path(), budget, &ns);
+    let url = listening["grpc"].as_str().expect("grpc url").to_owned();
+    let metrics_url = listening["metrics"].as_str().expect("metrics url").to_owned();
+    let mut actors = [actor(1, &url, transport), actor(2, &url, transport)];
+
+    // /metrics parses as Prometheus text and its counts rise while training.
+    let first = scrape_until(&metrics_url, "dvac_updates_total", 0.0);
+    let later = scrape_until(&metrics_url, "dvac_updates_total", metric(&first, "dvac_updates_total") + 50.0);
+    for series in ["dvac_env_steps_total", "dvac_policy_version"] {
+        assert!(metric(&later, series) > metric(&first, series), "{series} did not rise");
+    }
+    let label = format!("dvac_transitions_received_total{{transport=\"{transport}\"}}");
+    assert!(metric(&later, &label) > 0.0, "{label} is 0: the actors did not use {transport}");
+    assert!(metric(&later, "dvac_connected_actors") >= 1.0);
+    if transport == "shm" {
+        assert!(shm_service_exists(&ns), "the learner serves shared memory while running");
+    }
+
+    // The actors stop by themselves at the budget; then the learner finishes and exits 0.
+    for a in &mut actors {
+        let (status, lines) = a.wait(Duration::from_secs(180));
+        assert!(status.success(), "actor: {status} {lines:?}");
+        let report = json_lines(&lines.join("\n")).pop().expect("summary");
+        assert_eq!(report["reason"], "budget", "{report}");
+        assert_eq!(report["transport"], transport, "{report}");
+        assert!(report["policy_version"].as_u64().expect("version") > 1, "the policy version rose: {report}");
+        assert!(report["batches_acked"].as_u64().expect("acked") > 0, "{report}");
+    }
+    let (status, lines) = learner.wait(Duration::from_secs(120));
+    assert!(status.success(), "learner: {status} {lines:?}");
+    let report = json_lines(&lines.join("\n")).pop().expect("summary");
+    assert_eq!(report["learner"], "done", "{report}");
+    assert!(report["env_steps"].as_u64().expect("steps") >= budget, "{report}");
+    // Warm-up 2000 env steps, then 0.25 updates per env step.
+    assert!(report["updates"].as_u64().expect("updates") >= (budget - 2_000) / 4, "{report}");
+    let per_actor = report["per_actor_transitions"].as_array().expect("per actor");
+    assert_eq!(per_actor.len(), 2, "{report}");
+    for pair in per_actor {
+        assert!(pair[1].as_u64().expect("count") > 0, "the replay holds both actors' transitions: {report}");
+    }
+    let checkpoint = report["checkpoint"].as_str().expect("checkpoint");
+    let (agent, manifest) = dvac_agent::checkpoint::load(Path::new(checkpoint)).expect("final checkpoint loads");
+    assert_eq!(agent.updates(), report["updates"].as_u64().expect("updates"));
+    assert_eq!(manifest.counters["policy_version"], report["policy_version"].as_u64().expect("version"));
+    assert!(!shm_service_exists(&ns), "no shared-memory service is left behind");
+}
+
+#[test]
+fn learner_and_two_actors_train_over_shared_memory() {
+    cluster_trains_to_the_budget("shm");
+}
+
+#[test]
+fn learner_and_two_actors_train_over_grpc() {
+    cluster_trains_to_the_budget("grpc");
+}
+
+#[test]
+fn sigterm_stops_learner_and_actors_with_exit_0_and_a_checkpoint() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let ns = namespace("sigterm");
+    let (mut learner, listening) = learner(dir.path(), 0, &ns);
+    let url = listening["grpc"].as_str().expect("grpc url").to_owned();
+    let metrics_url = listening["metrics"].as_str().expect("metrics url").to_owned();
+    let mut actors = [actor(1, &url, "shm"), actor(2, &url, "grpc")];
+    let actor_metrics = actors[0].wait_json("actor", Duration::from_secs(30));
+    scrape_until(&metrics_url, "dvac_updates_total", 10.0);
+    let samples = parse_prometheus(&http_get(actor_metrics["metrics"].as_str().expect("actor metrics")));
+    assert!(metric(&samples, "dvac_actor_env_steps_total") > 0.0);
+    assert!(metric(&samples, "dvac_actor_policy_version") >= 1.0);
+
+    for a in &actors {
+        a.terminate();
+    }
+    for a in &mut actors {
+        let (status, lines) = a.wait(Duration::from_secs(30));
+        assert!(status.success(), "actor on SIGTERM: {status} {lines:?}");
+        let report = json_lines(&lines.join("\n")).pop().expect("summary");
+        assert_eq!(report["reason"], "signal", "{report}");
+    }
+    learner.terminate();
+    let (status, lines) = learner.wait(Duration::from_secs(60));
+    assert!(status.success(), "learner on SIGTERM: {status} {lines:?}");
+    let report = json_lines(&lines.join("\n")).pop().expect("summary");
+    let checkpoint = report["checkpoint"].as_str().expect("a checkpoint on shutdown");
+    assert!(Path::new(checkpoint).join("manifest.json").is_file());
+    assert!(!shm_service_exists(&ns), "no shared-memory service is left behind");
+}

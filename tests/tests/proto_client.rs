@@ -1,0 +1,142 @@
+//! A gRPC client generated from `proto/dvac/v1/learner.proto` alone (by this crate's build
+//! script) acts as an actor against a real learner process: it registers, streams a valid batch
+//! (acknowledged) and invalid ones — wrong dims, NaN, unknown actor, oversized, out of order —
+//! each refused with its status code and counted, with the replay unchanged by them.
+#![allow(missing_docs)]
+
+use std::process::Command;
+use std::time::Duration;
+
+use dvac_tests::wire::learner_client::LearnerClient;
+use dvac_tests::wire::{RegisterRequest, TransitionBatch, WeightsRequest};
+use dvac_tests::{Proc, binary, http_get, parse_prometheus};
+use tonic::Code;
+
+const OBS: usize = 24;
+const ACT: usize = 2;
+
+fn batch(actor_id: u64, run_id: u64, sequence: u64, count: usize) -> TransitionBatch {
+    TransitionBatch {
+        actor_id,
+        run_id,
+        sequence,
+        policy_version: 0,
+        count: count as u32,
+        obs: (0..count * OBS).map(|i| (i % 7) as f32 * 0.1).collect(),
+        action: vec![0.25; count * ACT],
+        reward: vec![0.5; count],
+        cost: vec![0.1; count],
+        next_obs: vec![0.2; count * OBS],
+        terminated: vec![0; count],
+        truncated: vec![0; count],
+        lambda: vec![1.5; count],
+        episodes: Vec::new(),
+    }
+}
+
+/// Sends one batch on a fresh stream and returns the ack or the status.
+async fn send(client: &mut LearnerClient<tonic::transport::Channel>, b: TransitionBatch) -> Result<u32, tonic::Status> {
+    let outbound = tokio_stream::iter(vec![b]);
+    let mut acks = client.stream_transitions(outbound).await?.into_inner();
+    match acks.message().await? {
+        Some(ack) => Ok(ack.accepted),
+        None => Err(tonic::Status::unknown("stream ended without an ack")),
+    }
+}
+
+#[test]
+fn a_client_from_the_proto_alone_is_served_and_refused_correctly() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let smoke = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/smoke.toml");
+    let mut cmd = Command::new(binary("dvac-learner"));
+    cmd.args(["serve", "--config", smoke, "--grpc-addr", "127.0.0.1:0", "--metrics-addr", "127.0.0.1:0"])
+        .args(["--shm-namespace", &format!("test-proto-{}", std::process::id()), "--checkpoint-dir"])
+        .arg(dir.path())
+        .env("RUST_LOG", "error");
+    let mut learner = Proc::start("dvac-learner", cmd);
+    let listening = learner.wait_json("learner", Duration::from_secs(60));
+    let url = listening["grpc"].as_str().expect("grpc").to_owned();
+    let metrics_url = listening["metrics"].as_str().expect("metrics").to_owned();
+
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
+    runtime.block_on(async {
+        let channel =
+            tonic::transport::Endpoint::from_shared(url.clone()).expect("url").connect().await.expect("connect");
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+        let serving = health
+            .check(tonic_health::pb::HealthCheckRequest { service: "dvac.v1.Learner".into() })
+            .await
+            .expect("health answers")
+            .into_inner();
+        assert_eq!(serving.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+
+        let mut client = LearnerClient::new(channel);
+        let bad = client
+            .register(RegisterRequest { actor_id: 0, run_id: 9, ..RegisterRequest::default() })
+            .await
+            .expect_err("actor 0 is refused");
+        assert_eq!(bad.code(), Code::InvalidArgument);
+        let registered = client
+            .register(RegisterRequest {
+                actor_id: 1,
+                run_id: 42,
+                transports: vec!["grpc".into()],
+                ..RegisterRequest::default()
+            })
+            .await
+            .expect("register")
+            .into_inner();
+        assert_eq!(registered.transport, "grpc");
+        let config = registered.config.expect("run config");
+        assert_eq!((config.task.as_str(), config.obs_dim as usize, config.act_dim as usize), ("PointGoal1", OBS, ACT));
+        assert_eq!(config.lambda_prior.expect("prior").kind, "uniform-w");
+
+        // The weight stream starts with the initial policy.
+        let mut weights = client
+            .weights(WeightsRequest { actor_id: 1, run_id: 42, have_version: 0 })
+            .await
+            .expect("weights")
+            .into_inner();
+        let first = tokio::time::timeout(Duration::from_secs(10), weights.message())
+            .await
+            .expect("weights arrive")
+            .expect("stream ok")
+            .expect("a message");
+        assert!(first.version >= 1 && !first.safetensors.is_empty());
+
+        assert_eq!(send(&mut client, batch(1, 42, 0, 16)).await.expect("a valid batch is accepted"), 16);
+
+        let mut wrong_dims = batch(1, 42, 1, 16);
+        wrong_dims.obs.pop();
+        let mut nan = batch(1, 42, 1, 16);
+        nan.reward[3] = f32::NAN;
+        let mut oversized = batch(1, 42, 1, 16);
+        oversized.obs = vec![0.0; 2 << 20]; // 8 MiB, over the 4 MiB limit
+        let cases = [
+            ("wrong dims", wrong_dims, Code::InvalidArgument, "wrong_dims"),
+            ("NaN", nan, Code::InvalidArgument, "non_finite"),
+            ("unknown actor", batch(99, 42, 0, 16), Code::NotFound, "unknown_actor"),
+            ("stale run", batch(1, 41, 1, 16), Code::FailedPrecondition, "stale_run"),
+            ("duplicate", batch(1, 42, 0, 16), Code::InvalidArgument, "out_of_order"),
+            ("oversized", oversized, Code::ResourceExhausted, "too_large"),
+        ];
+        for (what, b, code, _) in &cases {
+            let status = send(&mut client, b.clone()).await.expect_err(what);
+            assert_eq!(status.code(), *code, "{what}: {}", status.message());
+            assert!(!status.message().is_empty(), "{what}: the status says why");
+        }
+        // The stream stays usable: the next batch in sequence is accepted.
+        assert_eq!(send(&mut client, batch(1, 42, 1, 8)).await.expect("still accepted"), 8);
+
+        let samples = parse_prometheus(&http_get(&metrics_url));
+        for (what, _, _, reason) in &cases {
+            let series = format!("dvac_transitions_rejected_total{{reason=\"{reason}\"}}");
+            assert_eq!(samples.get(&series), Some(&1.0), "{what} counted once as {series}");
+        }
+        assert_eq!(samples.get("dvac_replay_size"), Some(&24.0), "only the valid batches reached the replay");
+        assert_eq!(samples.get("dvac_transitions_received_total{transport=\"grpc\"}"), Some(&24.0));
+    });
+    learner.terminate();
+    let (status, _) = learner.wait(Duration::from_secs(60));
+    assert!(status.success(), "learner exits 0 on SIGTERM: {status}");
+}
