@@ -4,7 +4,7 @@ CARGO ?= cargo
 export CARGO_BUILD_JOBS ?= 2
 export RUST_TEST_THREADS ?= 2
 
-.PHONY: all mujoco build demo test lint fmt bench bench-envs bench-learner clean
+.PHONY: all mujoco build demo test lint fmt bench bench-envs bench-learner bench-transport clean
 
 all: build
 
@@ -14,16 +14,16 @@ mujoco:
 build: mujoco
 	$(CARGO) build --release --workspace --bins
 
-# The main job. Until the distributed runtime lands (issue 4) it rolls out PointGoal1 with the
-# scripted goal seeker, random actions and the freeze policy (one summary line each), then trains
-# DVAC on PointGoal1 in one process for a short budget and writes a checkpoint (runs/demo).
+# The main job: a local training cluster — one learner and two actor processes over iceoryx2
+# shared memory (TRANSPORT=grpc for gRPC over loopback) — trains DVAC on PointGoal1 with
+# deploy/configs/smoke.toml, shows progress on stderr, writes checkpoints, logs and a metrics
+# snapshot to runs/demo (cleared first: a learner resumes from the checkpoints it finds), and
+# ends with one JSON line.
+TRANSPORT ?= shm
 demo: build
-	@for policy in goal-seeker random freeze; do \
-	  RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-actor rollout --task PointGoal1 --policy $$policy --envs 4 --episodes 8 --seed 1 \
-	    | tail -n 1 || exit 1; \
-	done
-	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-actor serial --task PointGoal1 --config deploy/configs/serial-smoke.toml \
-	  --envs 4 --env-steps 20000 --report-every 5000 --checkpoint-dir runs/demo
+	@rm -rf runs/demo
+	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner cluster --config deploy/configs/smoke.toml \
+	  --actors 2 --transport $(TRANSPORT) --run-dir runs/demo
 
 # Everything CI runs: formatting, lints, then the whole test suite (unit, MuJoCo and
 # multi-process integration tests).
@@ -38,7 +38,7 @@ lint:
 fmt:
 	$(CARGO) fmt --all
 
-bench: bench-envs bench-learner
+bench: bench-envs bench-learner bench-transport
 
 # Env steps/s of every task against the raw mj_step rate of the same model (JSON lines).
 bench-envs: mujoco
@@ -47,6 +47,12 @@ bench-envs: mujoco
 # DVAC updates/s (batch 256, [256, 256]) on 1 and 2 threads against the measured matmul rate.
 bench-learner:
 	$(CARGO) bench -p dvac-agent --bench learner
+
+# Transitions/s over shared memory and gRPC between two processes, weight-broadcast latency,
+# and the smoke cluster's rates against the learner's stand-alone rate (JSON lines).
+bench-transport: mujoco
+	$(CARGO) build --release --workspace --bins
+	$(CARGO) bench -p dvac-learner --bench transport
 
 clean:
 	$(CARGO) clean

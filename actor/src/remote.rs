@@ -539,10 +539,7 @@ impl Rollout {
 
     fn open_session(&self) -> Result<Session, Lost> {
         let lost = |what: &str, e: &dyn std::fmt::Display| Lost(format!("{what}: {e}"));
-        let endpoint = Endpoint::from_shared(self.config.learner.clone())
-            .map_err(|e| lost("address", &e))?
-            .connect_timeout(Duration::from_secs(3))
-            .tcp_nodelay(true);
+        let endpoint = dvac_transport::grpc::endpoint(&self.config.learner).map_err(|e| lost("address", &e))?;
         let channel: Channel = self.handle.block_on(endpoint.connect()).map_err(|e| lost("connect", &e))?;
         let mut client = LearnerClient::new(channel).max_decoding_message_size(256 << 20);
         let transports = match self.config.transport {
@@ -629,11 +626,13 @@ impl Rollout {
     fn settle(&mut self, acks: &[Acked]) -> Result<bool, Lost> {
         let mut stop = false;
         for ack in acks {
-            match self.unacked.front() {
-                Some(front) if front.sequence == ack.sequence => {
-                    self.unacked.pop_front();
+            // Matched by sequence: over shared memory an ack can be collected one poll after
+            // the ack of a later batch.
+            match self.unacked.iter().position(|b| b.sequence == ack.sequence) {
+                Some(i) => {
+                    self.unacked.remove(i);
                 }
-                _ => return Err(Lost(format!("ack for sequence {} out of order", ack.sequence))),
+                None => return Err(Lost(format!("ack for sequence {}, which is not in flight", ack.sequence))),
             }
             self.acked += 1;
             self.metrics.batches_acked.inc();

@@ -79,6 +79,8 @@ pub struct ClusterReport {
     pub recent_cost_sum: f64,
     /// Transitions accepted from each actor, by id.
     pub per_actor_transitions: Vec<(u64, u64)>,
+    /// Updates per second while training (first update to last).
+    pub training_updates_per_s: f64,
     /// Actor processes that exited with status 0.
     pub actors_exited_ok: usize,
     /// The final checkpoint.
@@ -283,6 +285,11 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
         recent_reward_sum: recent.reward_sum,
         recent_cost_sum: recent.cost_sum,
         per_actor_transitions,
+        training_updates_per_s: if report.training_seconds > 0.0 {
+            report.updates_here as f64 / report.training_seconds
+        } else {
+            0.0
+        },
         actors_exited_ok,
         checkpoint: report.checkpoint,
         metrics: metrics_path,

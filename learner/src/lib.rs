@@ -95,6 +95,10 @@ pub struct LearnerReport {
     pub budget_reached: bool,
     /// Transitions accepted from each actor id.
     pub per_actor_transitions: Vec<(u64, u64)>,
+    /// Seconds from this process's first update to its last.
+    pub training_seconds: f64,
+    /// Updates applied by this process.
+    pub updates_here: u64,
 }
 
 /// A progress snapshot.
@@ -195,7 +199,7 @@ impl Learner {
         let max_bytes = shared.config.service.max_message_bytes;
         let (health, health_service) = tonic_health::server::health_reporter();
         health.set_serving::<LearnerServer<LearnerService>>().await;
-        let server = tonic::transport::Server::builder()
+        let server = dvac_transport::grpc::server()
             .add_service(health_service)
             .add_service(LearnerServer::new(service).max_decoding_message_size(max_bytes))
             .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), wait_true(shutdown_rx.clone()));
@@ -349,6 +353,8 @@ impl Learner {
             metrics: format!("http://{}/metrics", self.metrics_addr),
             budget_reached: self.shared.budget_reached(),
             per_actor_transitions: self.shared.per_actor_transitions(),
+            training_seconds: self.shared.training_seconds(),
+            updates_here: self.shared.updates_here(),
         };
         match outcome.error {
             Some(e) => Err(LearnerError::Training(e)),

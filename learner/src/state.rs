@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use dvac_agent::{Replay, Transition};
+use dvac_agent::Replay;
 use dvac_proto::v1::PolicyWeights;
 use dvac_transport::batch::{self, BatchView, Reject, RejectReason, Shape};
 use tokio::sync::{Notify, watch};
@@ -123,6 +123,9 @@ pub struct Shared {
     pub(crate) stopping: AtomicBool,
     /// The newest published weights.
     pub(crate) weights: watch::Sender<Arc<PolicyWeights>>,
+    started: Instant,
+    first_update_ns: AtomicU64,
+    last_update_ns: AtomicU64,
 }
 
 impl Shared {
@@ -151,6 +154,9 @@ impl Shared {
             stopping: AtomicBool::new(false),
             weights,
             config,
+            started: Instant::now(),
+            first_update_ns: AtomicU64::new(u64::MAX),
+            last_update_ns: AtomicU64::new(0),
         }
     }
 
@@ -196,12 +202,22 @@ impl Shared {
         if lags.is_empty() { 0.0 } else { lags.iter().sum::<u64>() as f64 / lags.len() as f64 }
     }
 
+    /// Seconds from this process's first update to its latest (0 before two updates).
+    pub fn training_seconds(&self) -> f64 {
+        let first = self.first_update_ns.load(Ordering::Acquire);
+        let last = self.last_update_ns.load(Ordering::Acquire);
+        if first == u64::MAX { 0.0 } else { last.saturating_sub(first) as f64 * 1e-9 }
+    }
+
     /// Updates applied in this process.
     pub fn updates_here(&self) -> u64 {
         self.updates_here.load(Ordering::Acquire)
     }
 
     pub(crate) fn add_update(&self) {
+        let now = self.started.elapsed().as_nanos() as u64;
+        let _ = self.first_update_ns.compare_exchange(u64::MAX, now, Ordering::AcqRel, Ordering::Acquire);
+        self.last_update_ns.store(now, Ordering::Release);
         self.updates_here.fetch_add(1, Ordering::AcqRel);
         self.updated.notify_waiters();
     }
@@ -282,20 +298,12 @@ impl Shared {
     pub fn commit(&self, view: &BatchView<'_>, transport: Transport, bytes: usize) -> Result<Ack, Reject> {
         let mut inner = self.lock();
         self.check_identity(&inner, view)?;
-        let (o, a) = (self.shape.obs_dim, self.shape.act_dim);
-        for i in 0..view.count {
-            let transition = Transition {
-                obs: &view.obs[i * o..(i + 1) * o],
-                action: &view.action[i * a..(i + 1) * a],
-                reward: view.reward[i],
-                cost: view.cost[i],
-                next_obs: &view.next_obs[i * o..(i + 1) * o],
-                terminated: view.terminated.get(i).unwrap_or(false),
-            };
-            // Dimensions were validated; the replay re-checks them and cannot fail here.
-            if let Err(e) = inner.replay.insert(&transition) {
-                return Err(Reject::new(RejectReason::WrongDims, e.to_string()));
-            }
+        let flags = view.terminated;
+        if let Err(e) = inner.replay.insert_columns(view.obs, view.action, view.reward, view.cost, view.next_obs, |i| {
+            flags.get(i).unwrap_or(false)
+        }) {
+            // Validated before; the replay re-checks and refuses without storing anything.
+            return Err(Reject::new(RejectReason::WrongDims, e.to_string()));
         }
         let n = view.count as u64;
         let version = inner.counters.policy_version;
@@ -421,8 +429,9 @@ impl Shared {
         n
     }
 
-    /// Publishes new weights as the next policy version; returns the version.
-    pub(crate) fn publish(&self, updates: u64, safetensors: Vec<u8>) -> u64 {
+    /// Publishes new weights as the next policy version; returns the version. The training loop
+    /// calls it; tools and benchmarks may too.
+    pub fn publish(&self, updates: u64, safetensors: Vec<u8>) -> u64 {
         let version = {
             let mut inner = self.lock();
             inner.counters.policy_version += 1;

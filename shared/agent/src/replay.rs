@@ -70,6 +70,12 @@ pub enum ReplayError {
     },
 }
 
+/// Whether every value is finite; branch-free so that it vectorises (the ingest hot path).
+pub fn all_finite(values: &[f32]) -> bool {
+    const EXPONENT: u32 = 0x7f80_0000;
+    !values.iter().fold(false, |bad, v| bad | (v.to_bits() & EXPONENT == EXPONENT))
+}
+
 /// Ring buffer of transitions with uniform sampling.
 #[derive(Clone, Debug)]
 pub struct Replay {
@@ -143,7 +149,7 @@ impl Replay {
             if values.len() != expected {
                 return Err(ReplayError::Dimension { field, expected, got: values.len() });
             }
-            if values.iter().any(|v| !v.is_finite()) {
+            if !all_finite(values) {
                 return Err(ReplayError::NonFinite { field });
             }
         }
@@ -183,6 +189,69 @@ impl Replay {
         }
         self.next = (self.next + 1) % self.capacity;
         self.inserted += 1;
+        Ok(())
+    }
+
+    /// Inserts `n = reward.len()` transitions given column by column (row-major `obs`,
+    /// `action`, `next_obs`; `terminated(i)` for row `i`), all or none, with bulk copies: the
+    /// learner's ingest path.
+    ///
+    /// # Errors
+    /// [`ReplayError`] for a column of the wrong length or a non-finite value; the replay is
+    /// then unchanged.
+    pub fn insert_columns(
+        &mut self,
+        obs: &[f32],
+        action: &[f32],
+        reward: &[f32],
+        cost: &[f32],
+        next_obs: &[f32],
+        terminated: impl Fn(usize) -> bool,
+    ) -> Result<(), ReplayError> {
+        let (o, a, n) = (self.obs_dim, self.act_dim, reward.len());
+        let columns: [(&'static str, &[f32], usize); 5] = [
+            ("obs", obs, n * o),
+            ("action", action, n * a),
+            ("reward", reward, n),
+            ("cost", cost, n),
+            ("next_obs", next_obs, n * o),
+        ];
+        for (field, values, expected) in columns {
+            if values.len() != expected {
+                return Err(ReplayError::Dimension { field, expected, got: values.len() });
+            }
+            if !all_finite(values) {
+                return Err(ReplayError::NonFinite { field });
+            }
+        }
+        let mut row = 0;
+        // Append while filling up, then overwrite the ring in contiguous segments.
+        if self.len < self.capacity {
+            let k = (self.capacity - self.len).min(n);
+            self.obs.extend_from_slice(&obs[..k * o]);
+            self.action.extend_from_slice(&action[..k * a]);
+            self.reward.extend_from_slice(&reward[..k]);
+            self.cost.extend_from_slice(&cost[..k]);
+            self.next_obs.extend_from_slice(&next_obs[..k * o]);
+            self.terminated.extend((0..k).map(|i| if terminated(i) { 1.0 } else { 0.0 }));
+            self.len += k;
+            self.next = (self.next + k) % self.capacity;
+            row = k;
+        }
+        while row < n {
+            let (i, k) = (self.next, (self.capacity - self.next).min(n - row));
+            self.obs[i * o..(i + k) * o].copy_from_slice(&obs[row * o..(row + k) * o]);
+            self.action[i * a..(i + k) * a].copy_from_slice(&action[row * a..(row + k) * a]);
+            self.reward[i..i + k].copy_from_slice(&reward[row..row + k]);
+            self.cost[i..i + k].copy_from_slice(&cost[row..row + k]);
+            self.next_obs[i * o..(i + k) * o].copy_from_slice(&next_obs[row * o..(row + k) * o]);
+            for j in 0..k {
+                self.terminated[i + j] = if terminated(row + j) { 1.0 } else { 0.0 };
+            }
+            self.next = (i + k) % self.capacity;
+            row += k;
+        }
+        self.inserted += n as u64;
         Ok(())
     }
 
@@ -268,5 +337,36 @@ mod tests {
         let nan = Transition { obs: &o, action: &a, reward: f32::NAN, cost: 0.0, next_obs: &n, terminated: false };
         assert_eq!(replay.insert(&nan), Err(ReplayError::NonFinite { field: "reward" }));
         assert!(replay.is_empty());
+    }
+
+    #[test]
+    fn column_inserts_equal_row_inserts_across_the_wrap_and_refuse_bad_columns() {
+        // 7 rows into capacity 5 in chunks of 3: fills, wraps, and overwrites in segments.
+        let (mut by_rows, mut by_columns) = (Replay::new(2, 1, 5), Replay::new(2, 1, 5));
+        let rows: Vec<_> = (0..7).map(|v| t(v as f32)).collect();
+        for (v, (o, a, n)) in rows.iter().enumerate() {
+            let tr = Transition { obs: o, action: a, reward: v as f32, cost: 0.1, next_obs: n, terminated: v % 3 == 0 };
+            by_rows.insert(&tr).expect("valid");
+        }
+        for chunk in (0..7).collect::<Vec<usize>>().chunks(3) {
+            let obs: Vec<f32> = chunk.iter().flat_map(|&v| rows[v].0).collect();
+            let action: Vec<f32> = chunk.iter().flat_map(|&v| rows[v].1).collect();
+            let next: Vec<f32> = chunk.iter().flat_map(|&v| rows[v].2).collect();
+            let reward: Vec<f32> = chunk.iter().map(|&v| v as f32).collect();
+            let cost = vec![0.1; chunk.len()];
+            by_columns.insert_columns(&obs, &action, &reward, &cost, &next, |i| chunk[i] % 3 == 0).expect("valid");
+        }
+        assert_eq!((by_columns.len(), by_columns.inserted(), by_columns.next), (5, 7, by_rows.next));
+        assert_eq!(by_columns.obs, by_rows.obs);
+        assert_eq!(by_columns.reward, by_rows.reward);
+        assert_eq!(by_columns.next_obs, by_rows.next_obs);
+        assert_eq!(by_columns.terminated, by_rows.terminated);
+        let before = by_columns.clone();
+        let bad = by_columns.insert_columns(&[0.0, f32::INFINITY], &[0.0], &[0.0], &[0.0], &[0.0, 0.0], |_| false);
+        assert_eq!(bad, Err(ReplayError::NonFinite { field: "obs" }));
+        let short = by_columns.insert_columns(&[0.0], &[0.0], &[0.0], &[0.0], &[0.0, 0.0], |_| false);
+        assert_eq!(short, Err(ReplayError::Dimension { field: "obs", expected: 2, got: 1 }));
+        assert_eq!(by_columns.obs, before.obs, "refused columns change nothing");
+        assert!(all_finite(&[1.0, -3.0, 0.0]) && !all_finite(&[1.0, f32::NAN]) && !all_finite(&[f32::NEG_INFINITY]));
     }
 }

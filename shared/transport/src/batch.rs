@@ -372,6 +372,11 @@ fn check_len(what: &str, got: usize, expected: usize) -> Result<(), Reject> {
 }
 
 fn check_finite(what: &str, values: &[f32]) -> Result<(), Reject> {
+    // A branch-free scan first (it vectorises); the position only when something is wrong.
+    const EXPONENT: u32 = 0x7f80_0000;
+    if !values.iter().fold(false, |bad, v| bad | (v.to_bits() & EXPONENT == EXPONENT)) {
+        return Ok(());
+    }
     match values.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
         Some(i) => Err(Reject::new(RejectReason::NonFinite, format!("{what}[{i}] is {}", values[i]))),
@@ -413,7 +418,9 @@ pub fn validate(b: &BatchView<'_>, shape: &Shape) -> Result<(), Reject> {
     ] {
         check_finite(what, values)?;
     }
-    if let Some(i) = b.action.iter().position(|a| a.abs() > 1.0) {
+    if b.action.iter().fold(0.0f32, |m, a| m.max(a.abs())) > 1.0
+        && let Some(i) = b.action.iter().position(|a| a.abs() > 1.0)
+    {
         return Err(Reject::new(RejectReason::WrongDims, format!("action[{i}] = {} is outside [-1, 1]", b.action[i])));
     }
     for (what, flags) in [("terminated", &b.terminated), ("truncated", &b.truncated)] {

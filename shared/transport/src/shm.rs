@@ -215,15 +215,15 @@ fn service_name(name: &str) -> Result<ServiceName, ShmError> {
     ServiceName::new(name).map_err(|e| ShmError::InvalidName { name: name.to_owned(), reason: format!("{e:?}") })
 }
 
-fn create_node(role: &str) -> Result<Node<ipc::Service>, ShmError> {
-    let node_name =
-        NodeName::new(role).map_err(|e| ShmError::InvalidName { name: role.to_owned(), reason: format!("{e:?}") })?;
+/// The node that owns one endpoint's ports; `role` names it in iceoryx2's node list.
+fn create_node(role: &str) -> Result<Node<ipc::Service>, String> {
+    let node_name = NodeName::new(role).map_err(|e| format!("node name {role:?}: {e:?}"))?;
     NodeBuilder::new()
         .name(&node_name)
         // We never call `Node::wait`, the only place that reports signals.
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
-        .map_err(|e| ShmError::Create { service: role.to_owned(), reason: format!("node: {e:?}") })
+        .map_err(|e| format!("node: {e:?}"))
 }
 
 /// Removes the iceoryx2 resources of dead nodes (processes killed with `kill -9`) on this host;
@@ -298,7 +298,7 @@ impl ShmServer {
         if let Err(error) = cleanup_stale() {
             tracing::warn!(%error, "Stale iceoryx2 resources were not cleaned.");
         }
-        let node = create_node("dvac-learner")?;
+        let node = create_node("dvac-learner").map_err(create_error)?;
         let factory = node
             .service_builder(&service)
             .request_response::<[f32], ShmAck>()
@@ -415,7 +415,7 @@ impl ShmClient {
         let service = service_name(name)?;
         let open_error = |reason: String| ShmError::Open { service: name.to_owned(), reason };
         let max_in_flight = max_in_flight.max(1);
-        let node = create_node("dvac-actor")?;
+        let node = create_node("dvac-actor").map_err(open_error)?;
         let factory = match node
             .service_builder(&service)
             .request_response::<[f32], ShmAck>()
@@ -483,6 +483,10 @@ impl ShmClient {
     /// Moves every response that has arrived into `out` (in order per request) and returns how
     /// many; requests whose response arrived stop counting as in flight.
     ///
+    /// The acks one call collects are in send order. An ack that lands while the call runs may
+    /// be collected only by the next call, after acks of later requests; match acks to
+    /// requests by [`ShmAck::sequence`], not by position.
+    ///
     /// Requests the learner will never answer (it dropped them, or its server port is gone)
     /// also leave the window, without an ack; [`ShmClient::unanswered`] counts them.
     ///
@@ -497,14 +501,16 @@ impl ShmClient {
             if result.is_err() {
                 return true;
             }
+            // Read before `receive`: the learner sends the ack and then closes the request, so
+            // a request seen closed here has its ack (if any) already in the buffer. Read after,
+            // an ack sent and closed in between would be lost.
+            let connected = pending.is_connected();
             match pending.receive() {
                 Ok(Some(response)) => {
                     out.push(*response.payload());
                     false
                 }
-                // Checked after `receive`: an ack sent just before the learner dropped the
-                // request is still in the buffer and must not be lost.
-                Ok(None) if !pending.is_connected() => {
+                Ok(None) if !connected => {
                     self.unanswered += 1;
                     false
                 }
@@ -618,6 +624,54 @@ mod tests {
         assert!(acks.iter().all(|a| a.policy_version == 42 && a.accepted == 2 && a.status == 0));
         assert_eq!(client.in_flight(), 0);
         assert_eq!(client.unanswered(), 0);
+    }
+
+    /// The learner answers from its own thread, as in the real programs: no ack may be lost in
+    /// the race between the learner's "send ack, close request" and the actor's poll (this
+    /// test caught that race: acks counted as unanswered).
+    #[test]
+    fn acks_from_another_thread_all_arrive() {
+        const REQUESTS: u64 = 10_000;
+        let name = unique_name("two-threads");
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let learner_name = name.clone();
+        let learner = std::thread::spawn(move || {
+            let server = ShmServer::open(&learner_name, 1, 4, 16).expect("server");
+            ready_tx.send(()).expect("signal ready");
+            let deadline = Instant::now() + std::time::Duration::from_secs(30);
+            let mut answered = 0;
+            while answered < REQUESTS && Instant::now() < deadline {
+                match server.try_receive().expect("receive") {
+                    Some(request) => {
+                        let ack = ack_for(request.header());
+                        request.respond(ack).expect("respond");
+                        answered += 1;
+                    }
+                    None => std::thread::yield_now(),
+                }
+            }
+            // Dropping the server now is fine: acks it sent stay readable by the actor.
+            answered
+        });
+        ready_rx.recv().expect("learner ready");
+        let mut client = ShmClient::connect(&name, 4, 16).expect("client");
+        let deadline = Instant::now() + std::time::Duration::from_secs(30);
+        let (mut sent, mut acks) = (0, Vec::new());
+        while (acks.len() as u64) < REQUESTS && client.unanswered() == 0 && Instant::now() < deadline {
+            while sent < REQUESTS && client.in_flight() < 4 {
+                client.send(&header(sent), &[sent as f32]).expect("send");
+                sent += 1;
+            }
+            client.poll_acks(&mut acks).expect("poll");
+            std::thread::yield_now();
+        }
+        assert_eq!(client.unanswered(), 0, "an ack was lost");
+        assert_eq!(learner.join().expect("learner thread"), REQUESTS);
+        // Each request's ack exactly once. Across calls the order may differ from the send
+        // order: an ack that lands while a poll runs is collected by the next one.
+        let mut sequences: Vec<u64> = acks.iter().map(|a| a.sequence).collect();
+        sequences.sort_unstable();
+        assert!(sequences.iter().copied().eq(0..REQUESTS), "missing or duplicate acks");
     }
 
     #[test]
@@ -754,14 +808,32 @@ mod tests {
         child.wait().expect("reap");
         assert!(!client.server_connected(), "a dead learner must not count as connected");
 
-        // Whoever cleans up removes the dead server port (tests running in parallel may have done
-        // it already, so the count is not checked); its request then leaves the window.
-        cleanup_stale().expect("cleanup");
+        // Whoever cleans up removes the dead server port; its request then leaves the window.
+        // Tests running in parallel may be cleaning the same node right now (then ours skips
+        // it), so wait until the port is gone rather than counting what this call cleaned.
+        while client.service.dynamic_config().number_of_servers() > 0 {
+            assert!(Instant::now() < deadline, "the dead learner was never cleaned up");
+            cleanup_stale().expect("cleanup");
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
         let mut acks = Vec::new();
         assert_eq!(client.poll_acks(&mut acks).expect("poll"), 0);
         assert_eq!(client.in_flight(), 0);
         assert_eq!(client.unanswered(), 1);
-        assert!(matches!(client.send(&header(1), &[1.0]), Err(ShmError::ServerGone { .. })));
+        let sent = client.send(&header(1), &[1.0]);
+        assert!(matches!(sent, Err(ShmError::ServerGone { .. })), "{sent:?}");
+
+        // A restarted learner takes over the service the actor kept open; the actor reconnects.
+        let server = ShmServer::open(&name, 2, 2, 8).expect("restarted learner");
+        assert!(client.server_connected());
+        client.send(&header(2), &[2.0]).expect("send to the new learner");
+        let request = server.try_receive().expect("receive").expect("a request");
+        assert_eq!(request.payload(), &[2.0]);
+        let ack = ack_for(request.header());
+        request.respond(ack).expect("respond");
+        assert_eq!(client.poll_acks(&mut acks).expect("poll"), 1);
+        assert_eq!(acks[0].sequence, 2);
+        drop(server);
         drop(client);
         assert!(!service_exists(&name).expect("query"));
     }
@@ -815,50 +887,5 @@ mod tests {
         );
         assert_eq!(checksum, (REQUESTS * (FLOATS - 1)) as f64);
         assert!(rate > 1_000.0, "{rate} requests/s");
-    }
-}
-#[cfg(test)]
-mod tmp_probe {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn two_threads() {
-        const FLOATS: usize = 6400;
-        const N: usize = 20_000;
-        let name = "dvac/probe/two-threads".to_string();
-        let (tx, rx) = std::sync::mpsc::channel();
-        let n2 = name.clone();
-        let learner = std::thread::spawn(move || {
-            let server = ShmServer::open(&n2, 1, 8, FLOATS).unwrap();
-            tx.send(()).unwrap();
-            let mut got = 0;
-            while got < N {
-                if let Some(r) = server.try_receive().unwrap() {
-                    let ack = ShmAck { sequence: r.header().sequence, ..Default::default() };
-                    r.respond(ack).unwrap();
-                    got += 1;
-                } else {
-                    std::hint::spin_loop();
-                }
-            }
-            std::thread::sleep(std::time::Duration::from_millis(200));
-        });
-        rx.recv().unwrap();
-        let mut client = ShmClient::connect(&name, 8, FLOATS).unwrap();
-        let payload = vec![1.0f32; FLOATS];
-        let mut acks = Vec::new();
-        let start = std::time::Instant::now();
-        let (mut sent, mut acked) = (0, 0);
-        while acked < N {
-            while sent < N && client.in_flight() < 8 {
-                client.send(&ShmHeader { sequence: sent as u64, ..Default::default() }, &payload).unwrap();
-                sent += 1;
-            }
-            acks.clear();
-            acked += client.poll_acks(&mut acks).unwrap();
-        }
-        let s = start.elapsed().as_secs_f64();
-        println!("two threads: {:.0} requests/s", N as f64 / s);
-        learner.join().unwrap();
     }
 }
