@@ -774,6 +774,9 @@ impl Rollout {
                 if self.make_room(session, max_in_flight)? {
                     return Ok(End::Budget);
                 }
+                if self.stopping() {
+                    return Ok(End::Signal);
+                }
                 session.sink.send(&batch)?;
                 self.metrics.batches_sent.inc();
                 self.unacked.push_back(batch);

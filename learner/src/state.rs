@@ -401,6 +401,8 @@ impl Shared {
                 "new"
             }
         };
+        drop(inner);
+        self.connected_actors();
         Ok(outcome)
     }
 
@@ -414,6 +416,7 @@ impl Shared {
         if let Some(a) = self.lock().actors.get_mut(&actor_id) {
             a.open_streams = if opened { a.open_streams + 1 } else { a.open_streams.saturating_sub(1) };
         }
+        self.connected_actors();
     }
 
     /// Open gRPC transition streams over all actors.

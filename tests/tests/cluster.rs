@@ -148,3 +148,30 @@ fn sigterm_stops_learner_and_actors_with_exit_0_and_a_checkpoint() {
     assert!(Path::new(checkpoint).join("manifest.json").is_file());
     assert!(!shm_service_exists(&ns), "no shared-memory service is left behind");
 }
+
+#[test]
+fn an_actor_started_before_its_learner_backs_off_and_then_trains() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let ns = namespace("late");
+    // A port that is free now; the learner takes it a few seconds after the actor started.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port();
+    let url = format!("http://127.0.0.1:{port}");
+    let mut cmd = Command::new(binary("dvac-actor"));
+    cmd.args(["run", "--learner", &url, "--actor-id", "1", "--backoff-max-s", "0.5"]).env("RUST_LOG", "warn");
+    let mut early = Proc::start("dvac-actor", cmd);
+    std::thread::sleep(Duration::from_secs(2));
+    let mut cmd = Command::new(binary("dvac-learner"));
+    cmd.args(["serve", "--config", SMOKE, "--grpc-addr", &format!("127.0.0.1:{port}"), "--metrics-addr"])
+        .args(["127.0.0.1:0", "--env-steps", "3000", "--shm-namespace", &ns, "--checkpoint-dir"])
+        .arg(dir.path())
+        .env("RUST_LOG", "warn");
+    let mut learner = Proc::start("dvac-learner", cmd);
+    let (status, lines) = early.wait(Duration::from_secs(120));
+    assert!(status.success(), "actor: {status} {lines:?}");
+    let report = json_lines(&lines.join("\n")).pop().expect("summary");
+    assert_eq!(report["reason"], "budget", "{report}");
+    assert!(report["reconnects"].as_u64().expect("reconnects") >= 1, "it retried while the learner was away: {report}");
+    assert!(report["batches_acked"].as_u64().expect("acked") > 0, "{report}");
+    let (status, _) = learner.wait(Duration::from_secs(60));
+    assert!(status.success(), "learner: {status}");
+}
