@@ -101,14 +101,7 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    dvac_transport::telemetry::init_logging();
     match Cli::parse().command {
         Command::Run { learner, actor_id, transport, metrics_addr, backoff_max_s } => {
             anyhow::ensure!(actor_id >= 1, "--actor-id must be ≥ 1");

@@ -685,7 +685,7 @@ impl Rollout {
         }
         let Some(world) = self.world.as_mut() else { return Err(Lost("no envs".into())) };
         let (o, a, n) = (world.spec.obs_dim(), world.spec.act_dim(), world.env.len());
-        let (low, high) = (world.spec.action.low.clone(), world.spec.action.high.clone());
+        let bounds = world.spec.action.clone();
         let mut builder = BatchBuilder::new(o, a, batch_size);
         let mut env_actions = vec![0.0f32; n * a];
         let mut acks = Vec::new();
@@ -724,10 +724,7 @@ impl Rollout {
                     .act(&world.obs, &world.w, ActMode::Sample, &mut world.rng)
                     .map_err(|e| Lost(format!("policy inference failed: {e}")))?
             };
-            for (k, (slot, &u)) in env_actions.iter_mut().zip(&unit).enumerate() {
-                let j = k % a;
-                *slot = low[j] + 0.5 * (u + 1.0) * (high[j] - low[j]);
-            }
+            bounds.from_unit(&unit, &mut env_actions);
             let step = world.env.step(&env_actions).map_err(|e| Lost(format!("env failed: {e}")))?;
             for i in 0..n {
                 builder.push(&Row {

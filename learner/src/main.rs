@@ -79,14 +79,7 @@ fn load_config(path: Option<&PathBuf>) -> anyhow::Result<LearnerConfig> {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    dvac_transport::telemetry::init_logging();
     let cli = Cli::parse();
     // The training thread and the gRPC runtime share the cores; one async worker suffices.
     let runtime = tokio::runtime::Builder::new_multi_thread()

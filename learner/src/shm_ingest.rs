@@ -74,6 +74,12 @@ fn answer(request: ShmRequest, ack: ShmAck) {
     }
 }
 
+fn refuse(shared: &Shared, header: &dvac_transport::shm::ShmHeader, reject: &dvac_transport::batch::Reject) {
+    shared.count_reject(reject.reason);
+    tracing::warn!(actor = header.actor_id, reason = reject.reason.label(), detail = %reject.detail,
+        "shared-memory batch refused");
+}
+
 fn serve(shared: &Shared, server: &ShmServer, stop: &AtomicBool) {
     let mut pending: VecDeque<Pending> = VecDeque::new();
     while !stop.load(Ordering::Acquire) {
@@ -94,12 +100,12 @@ fn serve(shared: &Shared, server: &ShmServer, stop: &AtomicBool) {
         let mut progressed = false;
         while let Some(front) = pending.front_mut() {
             let header = *front.request.header();
-            let view = match BatchView::from_shm(&header, front.request.payload(), &shared.shape) {
+            let checked = BatchView::from_shm(&header, front.request.payload(), &shared.shape)
+                .and_then(|view| if front.checked { Ok(view) } else { shared.check(&view).map(|()| view) });
+            let view = match checked {
                 Ok(view) => view,
                 Err(reject) => {
-                    shared.count_reject(reject.reason);
-                    tracing::warn!(actor = header.actor_id, reason = reject.reason.label(), detail = %reject.detail,
-                        "shared-memory batch refused");
+                    refuse(shared, &header, &reject);
                     let ack =
                         ShmAck { sequence: header.sequence, status: reject.reason.shm_status(), ..ShmAck::default() };
                     if let Some(p) = pending.pop_front() {
@@ -109,21 +115,7 @@ fn serve(shared: &Shared, server: &ShmServer, stop: &AtomicBool) {
                     continue;
                 }
             };
-            if !front.checked {
-                if let Err(reject) = shared.check(&view) {
-                    shared.count_reject(reject.reason);
-                    tracing::warn!(actor = header.actor_id, reason = reject.reason.label(), detail = %reject.detail,
-                        "shared-memory batch refused");
-                    let ack =
-                        ShmAck { sequence: header.sequence, status: reject.reason.shm_status(), ..ShmAck::default() };
-                    if let Some(p) = pending.pop_front() {
-                        answer(p.request, ack);
-                    }
-                    progressed = true;
-                    continue;
-                }
-                front.checked = true;
-            }
+            front.checked = true;
             if !shared.may_insert(view.count) {
                 if front.waiting_since.is_none() {
                     front.waiting_since = Some(Instant::now());

@@ -114,7 +114,7 @@ impl SerialTrainer {
     pub fn run(&mut self, env_steps: u64, mut on_episode: impl FnMut(&TrainedEpisode)) -> Result<(), TrainError> {
         let spec = self.env.spec().clone();
         let (o, a, n) = (spec.obs_dim(), spec.act_dim(), self.env.len());
-        let (low, high) = (spec.action.low.clone(), spec.action.high.clone());
+        let bounds = spec.action.clone();
         let end = self.env_steps + env_steps;
         let mut env_actions = vec![0.0f32; n * a];
         while self.env_steps < end {
@@ -125,10 +125,7 @@ impl SerialTrainer {
                 self.agent.act(&self.obs, &self.w, ActMode::Sample, &mut self.rng)?
             };
             // The agent works in [-1, 1]; the env gets its own bounds.
-            for (k, (slot, &u)) in env_actions.iter_mut().zip(&unit_actions).enumerate() {
-                let j = k % a;
-                *slot = low[j] + 0.5 * (u + 1.0) * (high[j] - low[j]);
-            }
+            bounds.from_unit(&unit_actions, &mut env_actions);
             let step = self.env.step(&env_actions)?;
             for i in 0..n {
                 self.replay.insert(&Transition {

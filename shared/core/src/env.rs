@@ -22,6 +22,18 @@ pub struct ActionBounds {
     pub high: Vec<f32>,
 }
 
+impl ActionBounds {
+    /// Maps actions in [-1, 1] per component (what the policy emits), rows of `low.len()`
+    /// components, linearly onto these bounds into `out` (same length as `unit`).
+    pub fn from_unit(&self, unit: &[f32], out: &mut [f32]) {
+        let a = self.low.len().max(1);
+        for (k, (slot, &u)) in out.iter_mut().zip(unit).enumerate() {
+            let (lo, hi) = (self.low[k % a], self.high[k % a]);
+            *slot = lo + 0.5 * (u + 1.0) * (hi - lo);
+        }
+    }
+}
+
 /// Static description of a task: what configs, the wire protocol and the learner need to know
 /// about an environment without building it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -246,6 +258,14 @@ mod tests {
 
     fn bounds() -> ActionBounds {
         ActionBounds { names: vec!["a".into(), "b".into()], low: vec![-1.0, -1.0], high: vec![1.0, 1.0] }
+    }
+
+    #[test]
+    fn unit_actions_map_linearly_onto_the_bounds() {
+        let bounds = ActionBounds { names: vec!["a".into(), "b".into()], low: vec![-2.0, 0.0], high: vec![2.0, 1.0] };
+        let mut out = [9.0f32; 4];
+        bounds.from_unit(&[-1.0, -1.0, 0.5, 1.0], &mut out);
+        assert_eq!(out, [-2.0, 0.0, 1.0, 1.0]);
     }
 
     #[test]

@@ -9,6 +9,19 @@ use axum::response::IntoResponse;
 use axum::routing::get;
 use prometheus::{Encoder, Registry, TextEncoder};
 
+/// Logs to stderr through `tracing` (stdout is kept for JSON lines), filtered by `RUST_LOG`
+/// (default `info`), coloured only on a terminal.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+}
+
 /// Prometheus text of everything in `registry`.
 pub fn render(registry: &Registry) -> String {
     let mut out = Vec::new();
