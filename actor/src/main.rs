@@ -44,6 +44,9 @@ enum Command {
         /// Largest reconnect back-off in seconds.
         #[arg(long, env = "DVAC_BACKOFF_MAX_S", default_value_t = 5.0)]
         backoff_max_s: f64,
+        /// File holding the learner's bearer token (or set `DVAC_AUTH_TOKEN`).
+        #[arg(long, env = "DVAC_AUTH_TOKEN_FILE")]
+        auth_token_file: Option<PathBuf>,
     },
     /// Roll out a task with a scripted or random policy; one JSON line per episode on stdout,
     /// then a summary line.
@@ -103,7 +106,7 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     dvac_transport::telemetry::init_logging();
     match Cli::parse().command {
-        Command::Run { learner, actor_id, transport, metrics_addr, backoff_max_s } => {
+        Command::Run { learner, actor_id, transport, metrics_addr, backoff_max_s, auth_token_file } => {
             anyhow::ensure!(actor_id >= 1, "--actor-id must be ≥ 1");
             anyhow::ensure!(
                 backoff_max_s.is_finite() && backoff_max_s > 0.0,
@@ -112,6 +115,8 @@ fn main() -> anyhow::Result<()> {
             let mut config = ActorConfig::new(learner, actor_id);
             config.transport = transport;
             config.backoff_max = std::time::Duration::from_secs_f64(backoff_max_s);
+            let env_token = std::env::var("DVAC_AUTH_TOKEN").ok();
+            config.auth_token = dvac_transport::auth::load(auth_token_file.as_deref(), env_token.as_deref())?;
             let runtime = tokio::runtime::Builder::new_multi_thread()
                 .worker_threads(1)
                 .enable_all()

@@ -64,6 +64,8 @@ pub struct ActorConfig {
     pub backoff_max: Duration,
     /// A full window with no acknowledgement for this long means the learner is lost.
     pub ack_timeout: Duration,
+    /// The learner's bearer token, sent with every call.
+    pub auth_token: Option<dvac_transport::auth::Secret>,
 }
 
 impl ActorConfig {
@@ -76,6 +78,7 @@ impl ActorConfig {
             backoff_initial: Duration::from_millis(100),
             backoff_max: Duration::from_secs(5),
             ack_timeout: Duration::from_secs(30),
+            auth_token: None,
         }
     }
 }
@@ -202,6 +205,11 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<ActorReport, ActorError> {
     Endpoint::from_shared(config.learner.clone()).map_err(|_| ActorError::Address(config.learner.clone()))?;
+    if let Some(token) = &config.auth_token
+        && tonic::metadata::MetadataValue::try_from(token.bearer()).is_err()
+    {
+        return Err(ActorError::RunConfig("the auth token holds characters a header cannot carry".into()));
+    }
     let m = ActorMetrics::new();
     let (stop_metrics_tx, stop_metrics_rx) = watch::channel(false);
     let metrics_task = tokio::spawn(telemetry::serve_metrics(metrics, m.registry.clone(), async move {
@@ -541,7 +549,20 @@ impl Rollout {
         let lost = |what: &str, e: &dyn std::fmt::Display| Lost(format!("{what}: {e}"));
         let endpoint = dvac_transport::grpc::endpoint(&self.config.learner).map_err(|e| lost("address", &e))?;
         let channel: Channel = self.handle.block_on(endpoint.connect()).map_err(|e| lost("connect", &e))?;
-        let mut client = LearnerClient::new(channel).max_decoding_message_size(256 << 20);
+        let bearer = match &self.config.auth_token {
+            Some(token) => Some(
+                tonic::metadata::MetadataValue::try_from(token.bearer())
+                    .map_err(|_| Lost("the auth token is not a valid header value".into()))?,
+            ),
+            None => None,
+        };
+        let attach = move |mut request: tonic::Request<()>| {
+            if let Some(value) = &bearer {
+                request.metadata_mut().insert(dvac_transport::auth::METADATA_KEY, value.clone());
+            }
+            Ok(request)
+        };
+        let mut client = LearnerClient::with_interceptor(channel, attach).max_decoding_message_size(256 << 20);
         let transports = match self.config.transport {
             TransportChoice::Auto | TransportChoice::Shm => vec!["shm".to_owned(), "grpc".to_owned()],
             TransportChoice::Grpc => vec!["grpc".to_owned()],

@@ -69,6 +69,10 @@ pub struct ServiceSection {
     pub shm_namespace: String,
     /// Seconds without an acknowledged batch after which an actor counts as disconnected.
     pub actor_timeout_s: f64,
+    /// Bearer token every `dvac.v1.Learner` call must carry (from a file or `DVAC_AUTH_TOKEN`,
+    /// never from the TOML, never written back).
+    #[serde(skip)]
+    pub auth_token: Option<dvac_transport::auth::Secret>,
 }
 
 impl Default for ServiceSection {
@@ -86,6 +90,7 @@ impl Default for ServiceSection {
             shared_memory: true,
             shm_namespace: "default".into(),
             actor_timeout_s: 10.0,
+            auth_token: None,
         }
     }
 }

@@ -201,7 +201,10 @@ impl Learner {
         health.set_serving::<LearnerServer<LearnerService>>().await;
         let server = dvac_transport::grpc::server()
             .add_service(health_service)
-            .add_service(LearnerServer::new(service).max_decoding_message_size(max_bytes))
+            .add_service(tonic::service::interceptor::InterceptedService::new(
+                LearnerServer::new(service).max_decoding_message_size(max_bytes),
+                service::authenticator(Arc::clone(&shared)),
+            ))
             .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), wait_true(shutdown_rx.clone()));
         let grpc = tokio::spawn(server);
         let metrics_server = tokio::spawn(dvac_transport::telemetry::serve_metrics(

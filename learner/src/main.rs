@@ -43,6 +43,10 @@ enum Command {
         /// Namespace of the shared-memory service (overrides the config's).
         #[arg(long, env = "DVAC_SHM_NAMESPACE")]
         shm_namespace: Option<String>,
+        /// File holding the bearer token actors must present (or set `DVAC_AUTH_TOKEN`);
+        /// required to listen on a non-loopback address.
+        #[arg(long, env = "DVAC_AUTH_TOKEN_FILE")]
+        auth_token_file: Option<PathBuf>,
     },
     /// A local cluster: this learner plus N actor processes on loopback. Progress on stderr;
     /// the last line on stdout is a JSON summary.
@@ -88,7 +92,15 @@ fn main() -> anyhow::Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     match cli.command {
-        Command::Serve { config, grpc_addr, metrics_addr, checkpoint_dir, env_steps, shm_namespace } => {
+        Command::Serve {
+            config,
+            grpc_addr,
+            metrics_addr,
+            checkpoint_dir,
+            env_steps,
+            shm_namespace,
+            auth_token_file,
+        } => {
             let mut config = load_config(config.as_ref())?;
             if let Some(namespace) = shm_namespace {
                 config.service.shm_namespace = namespace;
@@ -100,11 +112,16 @@ fn main() -> anyhow::Result<()> {
             if let Some(steps) = env_steps {
                 config.run.env_steps = steps;
             }
+            let env_token = std::env::var("DVAC_AUTH_TOKEN").ok();
+            config.service.auth_token = dvac_transport::auth::load(auth_token_file.as_deref(), env_token.as_deref())?;
             anyhow::ensure!(
-                grpc_addr.ip().is_loopback(),
-                "refusing to listen on {grpc_addr}: non-loopback addresses need an auth token, which this build \
-                 does not support yet; listen on 127.0.0.1 or ::1"
+                grpc_addr.ip().is_loopback() || config.service.auth_token.is_some(),
+                "refusing to listen on {grpc_addr} without an auth token: give --auth-token-file or DVAC_AUTH_TOKEN, \
+                 or listen on a loopback address"
             );
+            if !grpc_addr.ip().is_loopback() {
+                tracing::warn!(%grpc_addr, "listening beyond loopback with a token but without TLS: traffic is plain text");
+            }
             let report = runtime.block_on(async move {
                 let grpc = tokio::net::TcpListener::bind(grpc_addr)
                     .await

@@ -36,6 +36,22 @@ pub fn status_of(reject: &Reject) -> Status {
     }
 }
 
+/// The interceptor in front of `dvac.v1.Learner`: with a configured token, a call without
+/// `authorization: Bearer <token>` (compared in constant time) is refused with UNAUTHENTICATED
+/// and counted as `dvac_transitions_rejected_total{reason="unauthenticated"}`.
+pub fn authenticator(shared: Arc<Shared>) -> impl FnMut(Request<()>) -> Result<Request<()>, Status> + Clone {
+    move |request: Request<()>| {
+        let Some(token) = &shared.config.service.auth_token else { return Ok(request) };
+        let presented = request.metadata().get(dvac_transport::auth::METADATA_KEY).and_then(|v| v.to_str().ok());
+        if presented.is_some_and(|h| token.accepts(h)) {
+            Ok(request)
+        } else {
+            shared.count_reject(RejectReason::Unauthenticated);
+            Err(Status::unauthenticated("a valid `authorization: Bearer <token>` is required"))
+        }
+    }
+}
+
 /// This machine's host name, as actors report theirs (shared memory only on the same host).
 pub fn hostname() -> String {
     nix::unistd::gethostname().ok().and_then(|h| h.into_string().ok()).unwrap_or_default()
