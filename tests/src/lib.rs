@@ -215,3 +215,39 @@ pub fn parse_prometheus(text: &str) -> std::collections::BTreeMap<String, f64> {
     }
     out
 }
+
+/// `deploy/configs/smoke.toml`, the config the cluster tests run.
+pub const SMOKE_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/smoke.toml");
+
+/// A running `dvac-learner serve` and where it listens.
+pub struct Served {
+    /// The process.
+    pub proc: Proc,
+    /// Its gRPC URL.
+    pub grpc: String,
+    /// Its `/metrics` URL.
+    pub metrics: String,
+    /// Its shared-memory namespace.
+    pub namespace: String,
+}
+
+/// Starts `dvac-learner serve` with the smoke config on free loopback ports, checkpoints in
+/// `dir`, a shared-memory namespace of its own (from `tag` and this process's id) and the
+/// `extra` arguments, and waits for its "listening" line.
+///
+/// # Panics
+/// When it does not start listening within a minute.
+pub fn serve_learner<S: AsRef<std::ffi::OsStr>>(dir: &std::path::Path, tag: &str, extra: &[S]) -> Served {
+    let namespace = format!("test-{tag}-{}", std::process::id());
+    let mut cmd = Command::new(binary("dvac-learner"));
+    cmd.args(["serve", "--config", SMOKE_CONFIG, "--grpc-addr", "127.0.0.1:0", "--metrics-addr", "127.0.0.1:0"])
+        .args(["--shm-namespace", &namespace, "--checkpoint-dir"])
+        .arg(dir)
+        .args(extra)
+        .env("RUST_LOG", "warn");
+    let mut proc = Proc::start("dvac-learner", cmd);
+    let listening = proc.wait_json("learner", std::time::Duration::from_secs(60));
+    assert_eq!(listening["learner"], "listening", "{listening}");
+    let url = |key: &str| listening[key].as_str().unwrap_or_else(|| panic!("no {key} in {listening}")).to_owned();
+    Served { grpc: url("grpc"), metrics: url("metrics"), proc, namespace }
+}

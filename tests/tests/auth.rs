@@ -8,27 +8,17 @@ use std::time::Duration;
 
 use dvac_tests::wire::RegisterRequest;
 use dvac_tests::wire::learner_client::LearnerClient;
-use dvac_tests::{Proc, binary, http_get, json_lines, parse_prometheus};
-
-const SMOKE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/smoke.toml");
+use dvac_tests::{Proc, binary, http_get, json_lines, parse_prometheus, serve_learner};
 
 #[test]
 fn calls_without_the_token_are_refused_and_an_actor_with_it_trains() {
     let dir = tempfile::tempdir().expect("tmp");
     let token_file = dir.path().join("token");
     std::fs::write(&token_file, "correct-horse-battery\n").expect("write token");
-    let mut cmd = Command::new(binary("dvac-learner"));
-    cmd.args(["serve", "--config", SMOKE, "--grpc-addr", "127.0.0.1:0", "--metrics-addr", "127.0.0.1:0"])
-        .args(["--env-steps", "3000", "--shm-namespace", &format!("test-auth-{}", std::process::id())])
-        .arg("--auth-token-file")
-        .arg(&token_file)
-        .arg("--checkpoint-dir")
-        .arg(dir.path().join("ckpt"))
-        .env("RUST_LOG", "error");
-    let mut learner = Proc::start("dvac-learner", cmd);
-    let listening = learner.wait_json("learner", Duration::from_secs(60));
-    let url = listening["grpc"].as_str().expect("grpc").to_owned();
-    let metrics_url = listening["metrics"].as_str().expect("metrics").to_owned();
+    let extra =
+        [std::ffi::OsStr::new("--env-steps"), "3000".as_ref(), "--auth-token-file".as_ref(), token_file.as_os_str()];
+    let served = serve_learner(&dir.path().join("ckpt"), "auth", &extra);
+    let (mut learner, url, metrics_url) = (served.proc, served.grpc, served.metrics);
 
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
     runtime.block_on(async {

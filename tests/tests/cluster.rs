@@ -8,24 +8,18 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use dvac_tests::{Proc, binary, http_get, json_lines, parse_prometheus};
+use dvac_tests::{Proc, binary, http_get, json_lines, parse_prometheus, serve_learner};
 
-const SMOKE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/smoke.toml");
+const SMOKE: &str = dvac_tests::SMOKE_CONFIG;
 
 fn namespace(tag: &str) -> String {
     format!("test-{tag}-{}", std::process::id())
 }
 
-fn learner(dir: &Path, env_steps: u64, namespace: &str) -> (Proc, serde_json::Value) {
-    let mut cmd = Command::new(binary("dvac-learner"));
-    cmd.args(["serve", "--config", SMOKE, "--grpc-addr", "127.0.0.1:0", "--metrics-addr", "127.0.0.1:0"])
-        .args(["--env-steps", &env_steps.to_string(), "--shm-namespace", namespace, "--checkpoint-dir"])
-        .arg(dir)
-        .env("RUST_LOG", "warn");
-    let mut p = Proc::start("dvac-learner", cmd);
-    let listening = p.wait_json("learner", Duration::from_secs(60));
-    assert_eq!(listening["learner"], "listening", "{listening}");
-    (p, listening)
+fn learner(dir: &Path, env_steps: u64, tag: &str) -> (Proc, serde_json::Value, String) {
+    let served = serve_learner(dir, tag, &["--env-steps", &env_steps.to_string()]);
+    let listening = serde_json::json!({ "grpc": served.grpc, "metrics": served.metrics });
+    (served.proc, listening, served.namespace)
 }
 
 fn actor(id: u64, url: &str, transport: &str) -> Proc {
@@ -58,9 +52,8 @@ fn scrape_until(url: &str, series: &str, above: f64) -> std::collections::BTreeM
 
 fn cluster_trains_to_the_budget(transport: &str) {
     let dir = tempfile::tempdir().expect("tmp");
-    let ns = namespace(transport);
     let budget = 6_000;
-    let (mut learner, listening) = learner(dir.path(), budget, &ns);
+    let (mut learner, listening, ns) = learner(dir.path(), budget, transport);
     let url = listening["grpc"].as_str().expect("grpc url").to_owned();
     let metrics_url = listening["metrics"].as_str().expect("metrics url").to_owned();
     let mut actors = [actor(1, &url, transport), actor(2, &url, transport)];
@@ -120,8 +113,7 @@ fn learner_and_two_actors_train_over_grpc() {
 #[test]
 fn sigterm_stops_learner_and_actors_with_exit_0_and_a_checkpoint() {
     let dir = tempfile::tempdir().expect("tmp");
-    let ns = namespace("sigterm");
-    let (mut learner, listening) = learner(dir.path(), 0, &ns);
+    let (mut learner, listening, ns) = learner(dir.path(), 0, "sigterm");
     let url = listening["grpc"].as_str().expect("grpc url").to_owned();
     let metrics_url = listening["metrics"].as_str().expect("metrics url").to_owned();
     let mut actors = [actor(1, &url, "shm"), actor(2, &url, "grpc")];

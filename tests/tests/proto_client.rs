@@ -4,12 +4,11 @@
 //! each refused with its status code and counted, with the replay unchanged by them.
 #![allow(missing_docs)]
 
-use std::process::Command;
 use std::time::Duration;
 
 use dvac_tests::wire::learner_client::LearnerClient;
 use dvac_tests::wire::{RegisterRequest, TransitionBatch, WeightsRequest};
-use dvac_tests::{Proc, binary, http_get, parse_prometheus};
+use dvac_tests::{http_get, parse_prometheus, serve_learner};
 use tonic::Code;
 
 const OBS: usize = 24;
@@ -47,16 +46,8 @@ async fn send(client: &mut LearnerClient<tonic::transport::Channel>, b: Transiti
 #[test]
 fn a_client_from_the_proto_alone_is_served_and_refused_correctly() {
     let dir = tempfile::tempdir().expect("tmp");
-    let smoke = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/smoke.toml");
-    let mut cmd = Command::new(binary("dvac-learner"));
-    cmd.args(["serve", "--config", smoke, "--grpc-addr", "127.0.0.1:0", "--metrics-addr", "127.0.0.1:0"])
-        .args(["--shm-namespace", &format!("test-proto-{}", std::process::id()), "--checkpoint-dir"])
-        .arg(dir.path())
-        .env("RUST_LOG", "error");
-    let mut learner = Proc::start("dvac-learner", cmd);
-    let listening = learner.wait_json("learner", Duration::from_secs(60));
-    let url = listening["grpc"].as_str().expect("grpc").to_owned();
-    let metrics_url = listening["metrics"].as_str().expect("metrics").to_owned();
+    let served = serve_learner::<&str>(dir.path(), "proto", &[]);
+    let (mut learner, url, metrics_url) = (served.proc, served.grpc, served.metrics);
 
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
     runtime.block_on(async {
