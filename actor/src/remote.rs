@@ -145,33 +145,23 @@ pub struct ActorMetrics {
     weights_refused: IntCounter,
 }
 
-fn must<T>(r: prometheus::Result<T>) -> T {
-    // Fixed, valid metric names registered once on a fresh registry.
-    #[allow(clippy::expect_used)]
-    r.expect("metric definitions are valid and registered once")
-}
-
 impl ActorMetrics {
     /// Creates and registers every actor metric.
     pub fn new() -> Self {
         let registry = telemetry::registry();
-        let counter = |name: &str, help: &str| {
-            let c = must(IntCounter::new(name, help));
-            must(registry.register(Box::new(c.clone())));
-            c
-        };
-        let int_gauge = |name: &str, help: &str| {
-            let g = must(IntGauge::new(name, help));
-            must(registry.register(Box::new(g.clone())));
-            g
-        };
-        let env_steps_per_s = must(Gauge::new("dvac_actor_env_steps_per_second", "Env steps per second (last 5 s)."));
-        must(registry.register(Box::new(env_steps_per_s.clone())));
-        let lambda = must(Histogram::with_opts(
-            HistogramOpts::new("dvac_actor_lambda", "λ drawn per episode.")
-                .buckets(vec![0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0]),
-        ));
-        must(registry.register(Box::new(lambda.clone())));
+        let counter = |name: &str, help: &str| telemetry::register(&registry, IntCounter::new(name, help));
+        let int_gauge = |name: &str, help: &str| telemetry::register(&registry, IntGauge::new(name, help));
+        let env_steps_per_s = telemetry::register(
+            &registry,
+            Gauge::new("dvac_actor_env_steps_per_second", "Env steps per second (last 5 s)."),
+        );
+        let lambda = telemetry::register(
+            &registry,
+            Histogram::with_opts(
+                HistogramOpts::new("dvac_actor_lambda", "λ drawn per episode.")
+                    .buckets(vec![0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0]),
+            ),
+        );
         Self {
             env_steps: counter("dvac_actor_env_steps_total", "Env steps taken (all envs)."),
             env_steps_per_s,
@@ -253,7 +243,6 @@ enum Sink {
 /// A normalised acknowledgement.
 struct Acked {
     sequence: u64,
-    policy_version: u64,
     stop: bool,
 }
 
@@ -276,7 +265,7 @@ impl Sink {
             Sink::Grpc { acks, .. } => {
                 let mut take = |r: Result<BatchAck, tonic::Status>| match r {
                     Ok(a) => {
-                        out.push(Acked { sequence: a.sequence, policy_version: a.policy_version, stop: a.stop });
+                        out.push(Acked { sequence: a.sequence, stop: a.stop });
                         Ok(())
                     }
                     Err(status) => Err(Lost(format!("the learner refused a batch: {}", status.message()))),
@@ -307,11 +296,9 @@ impl Sink {
                     client.poll_acks(acks).map_err(|e| Lost(format!("shared memory: {e}")))?;
                     for a in acks.iter() {
                         match a.status {
-                            SHM_ACCEPTED | SHM_ACCEPTED_STOP => out.push(Acked {
-                                sequence: a.sequence,
-                                policy_version: a.policy_version,
-                                stop: a.status == SHM_ACCEPTED_STOP,
-                            }),
+                            SHM_ACCEPTED | SHM_ACCEPTED_STOP => {
+                                out.push(Acked { sequence: a.sequence, stop: a.status == SHM_ACCEPTED_STOP })
+                            }
                             code => {
                                 let reason = RejectReason::from_shm_status(code).map_or("unknown", RejectReason::label);
                                 return Err(Lost(format!("the learner refused batch {}: {reason}", a.sequence)));
@@ -658,7 +645,6 @@ impl Rollout {
             self.acked += 1;
             self.metrics.batches_acked.inc();
             stop |= ack.stop;
-            let _ = ack.policy_version;
         }
         self.metrics.send_queue.set(self.unacked.len() as i64);
         Ok(stop)

@@ -75,46 +75,24 @@ pub struct Metrics {
     pub checkpoint_errors: IntCounter,
 }
 
-fn must<T>(result: prometheus::Result<T>) -> T {
-    // Every name and label set below is a fixed, valid literal registered once on a fresh
-    // registry; prometheus only fails on invalid names or duplicates.
-    #[allow(clippy::expect_used)]
-    result.expect("metric definitions are valid and registered once")
-}
-
 impl Metrics {
     /// Creates and registers every metric in a fresh registry.
     pub fn new() -> Self {
         let registry = telemetry::registry();
-        let counter = |name: &str, help: &str| {
-            let c = must(IntCounter::new(name, help));
-            must(registry.register(Box::new(c.clone())));
-            c
-        };
+        let counter = |name: &str, help: &str| telemetry::register(&registry, IntCounter::new(name, help));
         let counter_vec = |name: &str, help: &str, labels: &[&str]| {
-            let c = must(IntCounterVec::new(Opts::new(name, help), labels));
-            must(registry.register(Box::new(c.clone())));
-            c
+            telemetry::register(&registry, IntCounterVec::new(Opts::new(name, help), labels))
         };
-        let gauge = |name: &str, help: &str| {
-            let g = must(Gauge::new(name, help));
-            must(registry.register(Box::new(g.clone())));
-            g
-        };
-        let int_gauge = |name: &str, help: &str| {
-            let g = must(IntGauge::new(name, help));
-            must(registry.register(Box::new(g.clone())));
-            g
-        };
+        let gauge = |name: &str, help: &str| telemetry::register(&registry, Gauge::new(name, help));
+        let int_gauge = |name: &str, help: &str| telemetry::register(&registry, IntGauge::new(name, help));
         let histogram = |name: &str, help: &str, buckets: Vec<f64>| {
-            let h = must(Histogram::with_opts(HistogramOpts::new(name, help).buckets(buckets)));
-            must(registry.register(Box::new(h.clone())));
-            h
+            telemetry::register(&registry, Histogram::with_opts(HistogramOpts::new(name, help).buckets(buckets)))
         };
         let histogram_vec = |name: &str, help: &str, buckets: Vec<f64>| {
-            let h = must(HistogramVec::new(HistogramOpts::new(name, help).buckets(buckets), &["lambda_bucket"]));
-            must(registry.register(Box::new(h.clone())));
-            h
+            telemetry::register(
+                &registry,
+                HistogramVec::new(HistogramOpts::new(name, help).buckets(buckets), &["lambda_bucket"]),
+            )
         };
         let reward_buckets = vec![-50.0, -10.0, -1.0, 0.0, 1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 50.0];
         let cost_buckets = vec![0.0, 1.0, 5.0, 10.0, 25.0, 50.0, 100.0, 200.0, 400.0, 1000.0];
@@ -133,13 +111,17 @@ impl Metrics {
             bytes_received.with_label_values(&[transport]);
             transitions_received.with_label_values(&[transport]);
         }
-        let loss = must(GaugeVec::new(Opts::new("dvac_loss", "Latest loss by network."), &["network"]));
-        must(registry.register(Box::new(loss.clone())));
-        let actor_policy_lag = must(IntGaugeVec::new(
-            Opts::new("dvac_actor_policy_lag", "Newest policy version minus the one the actor last acted with."),
-            &["actor"],
-        ));
-        must(registry.register(Box::new(actor_policy_lag.clone())));
+        let loss = telemetry::register(
+            &registry,
+            GaugeVec::new(Opts::new("dvac_loss", "Latest loss by network."), &["network"]),
+        );
+        let actor_policy_lag = telemetry::register(
+            &registry,
+            IntGaugeVec::new(
+                Opts::new("dvac_actor_policy_lag", "Newest policy version minus the one the actor last acted with."),
+                &["actor"],
+            ),
+        );
         Self {
             env_steps: counter("dvac_env_steps_total", "Transitions inserted into the replay buffer."),
             episodes: counter("dvac_episodes_total", "Episodes reported by actors."),
@@ -180,12 +162,13 @@ impl Metrics {
                 "Inserts that waited for training to catch up (actors slowed).",
             ),
             limiter_insert_wait_seconds: {
-                let c = must(prometheus::Counter::new(
-                    "dvac_limiter_insert_wait_seconds_total",
-                    "Seconds inserts waited for training to catch up.",
-                ));
-                must(registry.register(Box::new(c.clone())));
-                c
+                telemetry::register(
+                    &registry,
+                    prometheus::Counter::new(
+                        "dvac_limiter_insert_wait_seconds_total",
+                        "Seconds inserts waited for training to catch up.",
+                    ),
+                )
             },
             limiter_update_waits: counter("dvac_limiter_update_waits_total", "Times training waited for new data."),
             weights_published: counter("dvac_weights_published_total", "Policy weight publications."),

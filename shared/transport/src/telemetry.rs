@@ -82,3 +82,17 @@ pub fn shutdown_signal() -> std::io::Result<impl Future<Output = ()> + Send + 's
         }
     })
 }
+
+/// Registers a freshly built metric in `registry` and returns it. For the fixed, valid metric
+/// definitions of our processes, registered once on a fresh registry, neither step can fail;
+/// a failure is a programming error and panics with the reason.
+pub fn register<M: prometheus::core::Collector + Clone + 'static>(
+    registry: &Registry,
+    metric: prometheus::Result<M>,
+) -> M {
+    #[allow(clippy::expect_used)]
+    let metric = metric.expect("metric definitions are valid");
+    #[allow(clippy::expect_used)]
+    registry.register(Box::new(metric.clone())).expect("each metric is registered once");
+    metric
+}
