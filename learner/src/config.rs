@@ -49,8 +49,12 @@ pub struct ServiceSection {
     pub max_batches_in_flight: usize,
     /// Largest encoded gRPC message accepted, bytes.
     pub max_message_bytes: usize,
-    /// Most registered actors.
+    /// Most live actors: a registration beyond it is refused with RESOURCE_EXHAUSTED unless a
+    /// gone actor's slot can be reused.
     pub max_actors: usize,
+    /// Most open gRPC streams of each kind (transitions, weights) over all actors; one more is
+    /// refused with RESOURCE_EXHAUSTED and counted.
+    pub max_streams: usize,
     /// Env steps the inserts may run ahead of what the configured updates per env step have
     /// consumed before actors are slowed (Reverb's error buffer); at least two batches.
     pub insert_slack_env_steps: u64,
@@ -82,6 +86,7 @@ impl Default for ServiceSection {
             max_batches_in_flight: 4,
             max_message_bytes: 4 << 20,
             max_actors: 64,
+            max_streams: 128,
             insert_slack_env_steps: 2_000,
             publish_every_updates: 100,
             checkpoint_every_updates: 10_000,
@@ -161,6 +166,9 @@ impl LearnerConfig {
         }
         if service.max_actors == 0 {
             return Err(value_error("service.max_actors", "must be ≥ 1"));
+        }
+        if service.max_streams == 0 {
+            return Err(value_error("service.max_streams", "must be ≥ 1"));
         }
         if service.insert_slack_env_steps < 2 * service.batch_transitions as u64 {
             return Err(value_error(

@@ -225,6 +225,7 @@ impl Learner {
                     _ = tick.tick() => {}
                     _ = gauges_stop.wait_for(|&v| v) => break,
                 }
+                gauges_shared.reap();
                 let actors = gauges_shared.connected_actors();
                 n += 1;
                 if n.is_multiple_of(30) {

@@ -73,6 +73,16 @@ pub struct Metrics {
     pub checkpoints: IntCounter,
     /// Checkpoint writes that failed (training goes on).
     pub checkpoint_errors: IntCounter,
+    /// Actors declared gone (no open stream and no batch within the actor timeout, or replaced
+    /// by a new run of the same id).
+    pub actors_gone: IntCounter,
+    /// Episodes that were in progress when their actor went away; their transitions stay in
+    /// the replay, their summaries never arrive.
+    pub partial_episodes_dropped: IntCounter,
+    /// Transition or weight streams refused because `service.max_streams` were open.
+    pub streams_refused: IntCounter,
+    /// Open gRPC streams, by kind (`transitions`, `weights`).
+    pub open_streams: IntGaugeVec,
 }
 
 impl Metrics {
@@ -122,6 +132,13 @@ impl Metrics {
                 &["actor"],
             ),
         );
+        let open_streams = telemetry::register(
+            &registry,
+            IntGaugeVec::new(Opts::new("dvac_open_streams", "Open gRPC streams, by kind."), &["kind"]),
+        );
+        for kind in ["transitions", "weights"] {
+            open_streams.with_label_values(&[kind]);
+        }
         Self {
             env_steps: counter("dvac_env_steps_total", "Transitions inserted into the replay buffer."),
             episodes: counter("dvac_episodes_total", "Episodes reported by actors."),
@@ -174,6 +191,13 @@ impl Metrics {
             weights_published: counter("dvac_weights_published_total", "Policy weight publications."),
             checkpoints: counter("dvac_checkpoints_total", "Checkpoints written."),
             checkpoint_errors: counter("dvac_checkpoint_errors_total", "Checkpoint writes that failed."),
+            actors_gone: counter("dvac_actors_gone_total", "Actors declared gone (timed out or replaced)."),
+            partial_episodes_dropped: counter(
+                "dvac_partial_episodes_dropped_total",
+                "Episodes in progress when their actor went away.",
+            ),
+            streams_refused: counter("dvac_streams_refused_total", "Streams refused at the service.max_streams limit."),
+            open_streams,
             registry,
         }
     }

@@ -16,7 +16,7 @@ use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::state::{Shared, Transport};
+use crate::state::{Shared, StreamKind, StreamSlot, Transport};
 
 /// The gRPC status a reject is answered with.
 pub fn status_of(reject: &Reject) -> Status {
@@ -84,6 +84,17 @@ impl LearnerService {
     /// streams end when `shutdown` turns true, so that a graceful server stop completes.
     pub fn new(shared: Arc<Shared>, shm_offered: bool, shutdown: watch::Receiver<bool>) -> Self {
         Self { shared, hostname: hostname(), shm_offered, shutdown }
+    }
+
+    fn stream_slot(&self, kind: StreamKind) -> Result<StreamSlot, Status> {
+        self.shared.open_stream(kind).ok_or_else(|| {
+            tracing::warn!(kind = kind.label(), max = self.shared.config.service.max_streams, "stream refused");
+            Status::resource_exhausted(format!(
+                "{} {} streams are open, the configured maximum (service.max_streams)",
+                self.shared.config.service.max_streams,
+                kind.label()
+            ))
+        })
     }
 
     fn run_config(&self, actor_id: u64, registrations: u64) -> RunConfig {
@@ -174,11 +185,13 @@ impl Learner for LearnerService {
         &self,
         request: Request<Streaming<TransitionBatch>>,
     ) -> Result<Response<Self::StreamTransitionsStream>, Status> {
+        let slot = self.stream_slot(StreamKind::Transitions)?;
         let mut inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(self.shared.config.service.max_batches_in_flight + 1);
         let shared = Arc::clone(&self.shared);
         let mut shutdown = self.shutdown.clone();
         tokio::spawn(async move {
+            let _slot = slot;
             let mut stream_actor: Option<u64> = None;
             loop {
                 let next = tokio::select! {
@@ -256,11 +269,13 @@ impl Learner for LearnerService {
                 req.actor_id, req.run_id
             )));
         }
+        let slot = self.stream_slot(StreamKind::Weights)?;
         let mut have = req.have_version;
         let mut weights = self.shared.subscribe_weights();
         let mut shutdown = self.shutdown.clone();
         let (tx, rx) = mpsc::channel(1);
         tokio::spawn(async move {
+            let _slot = slot;
             loop {
                 let newest = Arc::clone(&weights.borrow_and_update());
                 if newest.version > have {

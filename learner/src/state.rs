@@ -38,6 +38,38 @@ impl Transport {
     }
 }
 
+/// The kinds of gRPC streams `service.max_streams` limits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StreamKind {
+    /// `StreamTransitions`.
+    Transitions = 0,
+    /// `Weights`.
+    Weights = 1,
+}
+
+impl StreamKind {
+    /// The metric label.
+    pub fn label(self) -> &'static str {
+        match self {
+            StreamKind::Transitions => "transitions",
+            StreamKind::Weights => "weights",
+        }
+    }
+}
+
+/// A taken stream slot; dropping it frees the slot.
+pub struct StreamSlot {
+    shared: Arc<Shared>,
+    kind: StreamKind,
+}
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        self.shared.streams[self.kind as usize].fetch_sub(1, Ordering::AcqRel);
+        self.shared.metrics.open_streams.with_label_values(&[self.kind.label()]).dec();
+    }
+}
+
 /// One registered actor.
 #[derive(Clone, Debug)]
 pub struct ActorEntry {
@@ -53,6 +85,43 @@ pub struct ActorEntry {
     pub open_streams: u32,
     /// Transitions accepted from it (all runs).
     pub transitions: u64,
+    /// Per env of the current run: transitions since that env's last episode end. The actor
+    /// steps its envs in lockstep and writes one row per env per step, so row `k` of a run
+    /// belongs to env `k mod envs`.
+    pub open_rows: Vec<u32>,
+    /// Rows accepted in the current run.
+    pub run_rows: u64,
+    /// Declared gone: no open stream and no batch within the actor timeout.
+    pub gone: bool,
+}
+
+impl ActorEntry {
+    fn new(run_id: u64, envs: usize) -> Self {
+        Self {
+            run_id,
+            next_sequence: 0,
+            acting_version: 0,
+            last_seen: Instant::now(),
+            open_streams: 0,
+            transitions: 0,
+            open_rows: vec![0; envs],
+            run_rows: 0,
+            gone: false,
+        }
+    }
+
+    /// Episodes of the current run in progress (at least one transition since their env's
+    /// last episode end); forgets them, as their run is over.
+    fn drop_partial_episodes(&mut self) -> u64 {
+        let open = self.open_rows.iter().filter(|&&n| n > 0).count() as u64;
+        self.open_rows.iter_mut().for_each(|n| *n = 0);
+        self.run_rows = 0;
+        open
+    }
+
+    fn is_live(&self, timeout: Duration) -> bool {
+        !self.gone && (self.open_streams > 0 || self.last_seen.elapsed() < timeout)
+    }
 }
 
 /// Counters that survive a restart through checkpoints.
@@ -126,6 +195,8 @@ pub struct Shared {
     started: Instant,
     first_update_ns: AtomicU64,
     last_update_ns: AtomicU64,
+    /// Open streams by [`StreamKind`].
+    streams: [std::sync::atomic::AtomicUsize; 2],
 }
 
 impl Shared {
@@ -157,6 +228,7 @@ impl Shared {
             started: Instant::now(),
             first_update_ns: AtomicU64::new(u64::MAX),
             last_update_ns: AtomicU64::new(0),
+            streams: Default::default(),
         }
     }
 
@@ -326,6 +398,16 @@ impl Shared {
             actor.acting_version = view.policy_version;
             actor.last_seen = Instant::now();
             actor.transitions += n;
+            actor.gone = false;
+            let envs = actor.open_rows.len().max(1);
+            for i in 0..view.count {
+                let env = ((actor.run_rows + i as u64) % envs as u64) as usize;
+                let ended = flags.get(i).unwrap_or(false) || view.truncated.get(i).unwrap_or(false);
+                if let Some(open) = actor.open_rows.get_mut(env) {
+                    *open = if ended { 0 } else { open.saturating_add(1) };
+                }
+            }
+            actor.run_rows += n;
         }
         let stop = self.config.run.env_steps > 0 && inner.counters.env_steps >= self.config.run.env_steps;
         drop(inner);
@@ -368,42 +450,96 @@ impl Shared {
     /// # Errors
     /// A message when the actor limit is reached.
     pub fn register(&self, actor_id: u64, run_id: u64) -> Result<&'static str, String> {
+        let timeout = self.actor_timeout();
         let mut inner = self.lock();
         let max = self.config.service.max_actors;
-        let registered = inner.actors.len();
+        let envs = self.shape.envs;
+        let mut dropped = 0;
         let outcome = match inner.actors.get_mut(&actor_id) {
             Some(entry) if entry.run_id == run_id => {
                 entry.next_sequence = 0;
                 entry.last_seen = Instant::now();
+                entry.gone = false;
                 "reconnect"
             }
             Some(entry) => {
+                // A new run of a known id: the previous run is over, its open episodes with it.
+                if !entry.gone {
+                    dropped = entry.drop_partial_episodes();
+                    self.metrics.actors_gone.inc();
+                }
                 entry.run_id = run_id;
                 entry.next_sequence = 0;
+                entry.run_rows = 0;
                 entry.last_seen = Instant::now();
+                entry.gone = false;
                 "restart"
             }
-            None if registered >= max => {
-                return Err(format!("{max} actors are registered, the configured maximum"));
-            }
             None => {
-                inner.actors.insert(
-                    actor_id,
-                    ActorEntry {
-                        run_id,
-                        next_sequence: 0,
-                        acting_version: 0,
-                        last_seen: Instant::now(),
-                        open_streams: 0,
-                        transitions: 0,
-                    },
-                );
+                let live = inner.actors.values().filter(|a| a.is_live(timeout)).count();
+                if live >= max {
+                    return Err(format!("{max} actors are connected, the configured maximum (service.max_actors)"));
+                }
+                if inner.actors.len() >= max {
+                    // Reuse the slot of the actor gone longest.
+                    let oldest = inner
+                        .actors
+                        .iter()
+                        .filter(|(_, a)| !a.is_live(timeout))
+                        .min_by_key(|(_, a)| a.last_seen)
+                        .map(|(&id, _)| id);
+                    if let Some(id) = oldest {
+                        inner.actors.remove(&id);
+                    }
+                }
+                inner.actors.insert(actor_id, ActorEntry::new(run_id, envs));
                 "new"
             }
         };
         drop(inner);
+        self.metrics.partial_episodes_dropped.inc_by(dropped);
+        if dropped > 0 || outcome == "restart" {
+            tracing::warn!(
+                actor = actor_id,
+                run = run_id,
+                dropped_partial_episodes = dropped,
+                "actor restarted under a new run id; its previous run's open episodes are dropped"
+            );
+        }
         self.connected_actors();
         Ok(outcome)
+    }
+
+    fn actor_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.config.service.actor_timeout_s)
+    }
+
+    /// Declares gone every actor with no open stream and no batch within the actor timeout,
+    /// counting its episodes in progress as dropped; returns how many went. The learner calls
+    /// it every second; training goes on regardless.
+    pub fn reap(&self) -> usize {
+        let timeout = self.actor_timeout();
+        let mut gone = Vec::new();
+        {
+            let mut inner = self.lock();
+            for (&id, a) in inner.actors.iter_mut() {
+                if !a.gone && !a.is_live(timeout) {
+                    a.gone = true;
+                    gone.push((id, a.drop_partial_episodes()));
+                }
+            }
+        }
+        for &(id, dropped) in &gone {
+            self.metrics.actors_gone.inc();
+            self.metrics.partial_episodes_dropped.inc_by(dropped);
+            tracing::warn!(
+                actor = id,
+                dropped_partial_episodes = dropped,
+                timeout_s = timeout.as_secs_f64(),
+                "actor gone: no stream and no batch within the timeout"
+            );
+        }
+        gone.len()
     }
 
     /// Whether `run_id` is the current run of `actor_id`.
@@ -419,6 +555,20 @@ impl Shared {
         self.connected_actors();
     }
 
+    /// Takes one of the `service.max_streams` slots of `kind` (`transitions` or `weights`),
+    /// released when the guard drops; `None` (counted) when all are taken.
+    pub fn open_stream(self: &Arc<Self>, kind: StreamKind) -> Option<StreamSlot> {
+        let max = self.config.service.max_streams;
+        let counter = &self.streams[kind as usize];
+        let taken = counter.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1));
+        if taken.is_err() {
+            self.metrics.streams_refused.inc();
+            return None;
+        }
+        self.metrics.open_streams.with_label_values(&[kind.label()]).inc();
+        Some(StreamSlot { shared: Arc::clone(self), kind })
+    }
+
     /// Open gRPC transition streams over all actors.
     pub fn open_streams(&self) -> u32 {
         self.lock().actors.values().map(|a| a.open_streams).sum()
@@ -426,8 +576,8 @@ impl Shared {
 
     /// Actors with an open stream or a batch within the actor timeout; also sets the gauge.
     pub fn connected_actors(&self) -> usize {
-        let timeout = Duration::from_secs_f64(self.config.service.actor_timeout_s);
-        let n = self.lock().actors.values().filter(|a| a.open_streams > 0 || a.last_seen.elapsed() < timeout).count();
+        let timeout = self.actor_timeout();
+        let n = self.lock().actors.values().filter(|a| a.is_live(timeout)).count();
         self.metrics.connected_actors.set(n as i64);
         n
     }
@@ -519,6 +669,94 @@ mod tests {
         assert_eq!(updates, 50);
         assert!(s.may_insert(50), "after the updates, inserts are admitted again");
         assert!(!s.budget_reached());
+    }
+
+    /// A batch of `steps` lockstep steps of `envs` envs, one row per env per step as the actor
+    /// writes them; `end = Some((env, step))` truncates that env's episode at that step.
+    fn steps(
+        actor: u64,
+        run: u64,
+        seq: u64,
+        envs: usize,
+        steps: usize,
+        end: Option<(usize, usize)>,
+    ) -> dvac_proto::v1::TransitionBatch {
+        let mut b = BatchBuilder::new(2, 1, envs * steps);
+        for step in 0..steps {
+            for env in 0..envs {
+                b.push(&Row {
+                    obs: &[0.1, 0.2],
+                    action: &[0.5],
+                    reward: 1.0,
+                    cost: 0.0,
+                    next_obs: &[0.2, 0.3],
+                    terminated: false,
+                    truncated: end == Some((env, step)),
+                    lambda: 1.0,
+                });
+            }
+        }
+        b.take_proto(actor, run, seq, 0)
+    }
+
+    #[test]
+    fn a_silent_actor_is_declared_gone_with_its_open_episodes_counted() {
+        let mut config = LearnerConfig::default();
+        config.run.envs_per_actor = 2;
+        config.service.batch_transitions = 8;
+        config.service.actor_timeout_s = 0.05;
+        let s = Shared::new(config, 2, 1, Counters::default(), 1);
+        s.register(1, 7).expect("register");
+        s.register(2, 9).expect("register");
+        // Actor 1: env 0's episode ends at its last step, env 1's stays open.
+        let m = steps(1, 7, 0, 2, 3, Some((0, 2)));
+        s.commit(&BatchView::from_proto(&m), Transport::Shm, 0).expect("commit");
+        // Actor 2: both envs open; then it restarts under a new run id.
+        let m = steps(2, 9, 0, 2, 2, None);
+        s.commit(&BatchView::from_proto(&m), Transport::Shm, 0).expect("commit");
+        assert_eq!(s.register(2, 10), Ok("restart"));
+        assert_eq!(s.metrics.partial_episodes_dropped.get(), 2, "both of actor 2's episodes were open");
+        assert_eq!(s.metrics.actors_gone.get(), 1);
+        assert_eq!(s.reap(), 0, "within the timeout nobody is gone");
+        std::thread::sleep(Duration::from_millis(80));
+        assert_eq!(s.reap(), 2, "both fell silent");
+        assert_eq!(s.metrics.partial_episodes_dropped.get(), 3, "actor 1 had one open episode, actor 2's new run none");
+        assert_eq!(s.reap(), 0, "gone once");
+        assert_eq!(s.connected_actors(), 0);
+        assert_eq!(s.replay_len(), 10, "their transitions stay in the replay");
+        assert_eq!(s.register(1, 7), Ok("reconnect"));
+        assert_eq!(s.connected_actors(), 1);
+    }
+
+    #[test]
+    fn the_actor_limit_counts_live_actors_and_reuses_gone_slots() {
+        let mut config = LearnerConfig::default();
+        config.service.max_actors = 2;
+        config.service.actor_timeout_s = 0.05;
+        let s = Shared::new(config, 2, 1, Counters::default(), 1);
+        s.register(1, 1).expect("first");
+        s.register(2, 2).expect("second");
+        let refused = s.register(3, 3).expect_err("a third live actor");
+        assert!(refused.contains("service.max_actors"), "{refused}");
+        std::thread::sleep(Duration::from_millis(80));
+        s.reap();
+        assert_eq!(s.register(3, 3), Ok("new"), "a gone actor's slot is reused");
+        assert_eq!(s.lock().actors.len(), 2);
+    }
+
+    #[test]
+    fn stream_slots_are_limited_and_freed_on_drop() {
+        let mut config = LearnerConfig::default();
+        config.service.max_streams = 2;
+        let s = Arc::new(Shared::new(config, 2, 1, Counters::default(), 1));
+        let a = s.open_stream(StreamKind::Transitions).expect("first");
+        let _b = s.open_stream(StreamKind::Transitions).expect("second");
+        assert!(s.open_stream(StreamKind::Transitions).is_none(), "a third is refused");
+        assert_eq!(s.metrics.streams_refused.get(), 1);
+        let _w = s.open_stream(StreamKind::Weights).expect("weights have their own limit");
+        drop(a);
+        assert!(s.open_stream(StreamKind::Transitions).is_some(), "a freed slot is reusable");
+        assert_eq!(s.metrics.open_streams.with_label_values(&["weights"]).get(), 1);
     }
 
     #[test]
