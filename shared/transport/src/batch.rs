@@ -271,7 +271,9 @@ impl<'a> BatchView<'a> {
     ///
     /// # Errors
     /// [`RejectReason::WrongDims`] when the payload length does not match the header, or the
-    /// header's dimensions are not `shape`'s.
+    /// header's dimensions are not `shape`'s; [`RejectReason::TooLarge`] when the header's count
+    /// is over `shape`'s limit; [`RejectReason::BadEpisode`] when an episode's terminated float
+    /// is neither 0 nor 1.
     pub fn from_shm(header: &ShmHeader, payload: &'a [f32], shape: &Shape) -> Result<Self, Reject> {
         let (count, o, a) = (header.count as usize, header.obs_dim as usize, header.act_dim as usize);
         if o != shape.obs_dim || a != shape.act_dim {
@@ -311,6 +313,11 @@ impl<'a> BatchView<'a> {
         let terminated = Flags::Floats(take(count));
         let truncated = Flags::Floats(take(count));
         let lambda = take(count);
+        // `Episode::terminated` is a bool: a garbage flag float must be refused here, before
+        // it is read as `true`.
+        if let Some(k) = rest.chunks_exact(SHM_EPISODE_FLOATS).position(|e| e[7] != 0.0 && e[7] != 1.0) {
+            return Err(Reject::new(RejectReason::BadEpisode, format!("episodes[{k}]: terminated is neither 0 nor 1")));
+        }
         let episodes = rest
             .chunks_exact(SHM_EPISODE_FLOATS)
             .map(|e| Episode {
@@ -702,6 +709,20 @@ mod tests {
             BatchView::from_shm(&header, &payload, &SHAPE).err().map(|r| r.reason),
             Some(RejectReason::TooLarge)
         );
+    }
+
+    #[test]
+    fn an_shm_episode_terminated_float_other_than_0_or_1_is_refused() {
+        let (header, mut payload) = proto_to_shm(&valid(4), 3, 2);
+        let last = payload.len() - 1;
+        for bad in [0.5, f32::MIN_POSITIVE, -1.0, f32::NAN] {
+            payload[last] = bad;
+            assert_eq!(
+                BatchView::from_shm(&header, &payload, &SHAPE).err().map(|r| r.reason),
+                Some(RejectReason::BadEpisode),
+                "{bad}"
+            );
+        }
     }
 
     #[test]
