@@ -47,6 +47,12 @@ enum Command {
         /// File holding the learner's bearer token (or set `DVAC_AUTH_TOKEN`).
         #[arg(long, env = "DVAC_AUTH_TOKEN_FILE")]
         auth_token_file: Option<PathBuf>,
+        /// PEM CA certificate to check an `https://` learner against (default: system roots).
+        #[arg(long, env = "DVAC_TLS_CA")]
+        tls_ca: Option<PathBuf>,
+        /// Name the learner's certificate must carry (default: the host of --learner).
+        #[arg(long, env = "DVAC_TLS_DOMAIN")]
+        tls_domain: Option<String>,
     },
     /// Roll out a task with a scripted or random policy; one JSON line per episode on stdout,
     /// then a summary line.
@@ -106,7 +112,16 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     dvac_transport::telemetry::init_logging();
     match Cli::parse().command {
-        Command::Run { learner, actor_id, transport, metrics_addr, backoff_max_s, auth_token_file } => {
+        Command::Run {
+            learner,
+            actor_id,
+            transport,
+            metrics_addr,
+            backoff_max_s,
+            auth_token_file,
+            tls_ca,
+            tls_domain,
+        } => {
             anyhow::ensure!(actor_id >= 1, "--actor-id must be ≥ 1");
             anyhow::ensure!(
                 backoff_max_s.is_finite() && backoff_max_s > 0.0,
@@ -117,6 +132,12 @@ fn main() -> anyhow::Result<()> {
             config.backoff_max = std::time::Duration::from_secs_f64(backoff_max_s);
             let env_token = std::env::var("DVAC_AUTH_TOKEN").ok();
             config.auth_token = dvac_transport::auth::load(auth_token_file.as_deref(), env_token.as_deref())?;
+            if tls_ca.is_some() || tls_domain.is_some() {
+                config.tls = Some(dvac_transport::grpc::ClientTls { ca: tls_ca, domain: tls_domain });
+            }
+            // Fail fast on an address or TLS files that no retry can fix.
+            dvac_transport::grpc::endpoint_tls(&config.learner, config.tls.as_ref())
+                .with_context(|| format!("--learner {}", config.learner))?;
             let runtime = tokio::runtime::Builder::new_multi_thread()
                 .worker_threads(1)
                 .enable_all()

@@ -66,6 +66,8 @@ pub struct ActorConfig {
     pub ack_timeout: Duration,
     /// The learner's bearer token, sent with every call.
     pub auth_token: Option<dvac_transport::auth::Secret>,
+    /// How to check an `https://` learner's certificate (system roots when `None`).
+    pub tls: Option<dvac_transport::grpc::ClientTls>,
 }
 
 impl ActorConfig {
@@ -79,6 +81,7 @@ impl ActorConfig {
             backoff_max: Duration::from_secs(5),
             ack_timeout: Duration::from_secs(30),
             auth_token: None,
+            tls: None,
         }
     }
 }
@@ -534,7 +537,8 @@ impl Rollout {
 
     fn open_session(&self) -> Result<Session, Lost> {
         let lost = |what: &str, e: &dyn std::fmt::Display| Lost(format!("{what}: {e}"));
-        let endpoint = dvac_transport::grpc::endpoint(&self.config.learner).map_err(|e| lost("address", &e))?;
+        let endpoint = dvac_transport::grpc::endpoint_tls(&self.config.learner, self.config.tls.as_ref())
+            .map_err(|e| lost("address", &e))?;
         let channel: Channel = self.handle.block_on(endpoint.connect()).map_err(|e| lost("connect", &e))?;
         let bearer = match &self.config.auth_token {
             Some(token) => Some(

@@ -77,6 +77,22 @@ pub struct ServiceSection {
     /// never from the TOML, never written back).
     #[serde(skip)]
     pub auth_token: Option<dvac_transport::auth::Secret>,
+    /// PEM certificate chain for TLS on the gRPC port (with `tls_key`; both or neither).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `tls_cert`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_key: Option<PathBuf>,
+}
+
+impl ServiceSection {
+    /// The TLS identity, when both files are configured.
+    pub fn tls(&self) -> Option<dvac_transport::grpc::ServerTls> {
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Some(dvac_transport::grpc::ServerTls { cert: cert.clone(), key: key.clone() }),
+            _ => None,
+        }
+    }
 }
 
 impl Default for ServiceSection {
@@ -95,6 +111,8 @@ impl Default for ServiceSection {
             shared_memory: true,
             shm_namespace: "default".into(),
             actor_timeout_s: 10.0,
+            tls_cert: None,
+            tls_key: None,
             auth_token: None,
         }
     }
@@ -116,13 +134,64 @@ fn value_error(key: &str, reason: impl Into<String>) -> ConfigError {
     ConfigError::Value { key: key.into(), reason: reason.into() }
 }
 
+/// A TOML error as one line that says where: `line L, column C` for a syntax error, the dotted
+/// key (`agent.batch_size`) for an unknown key or a value of the wrong type. toml's own
+/// `Display` is a multi-line snippet naming only the last key segment.
+fn parse_error(text: &str, error: &toml::de::Error) -> ConfigError {
+    let message = error.message().split_whitespace().collect::<Vec<_>>().join(" ");
+    let Some(at) = error.span().map(|span| span.start.min(text.len())) else {
+        return ConfigError::Parse(message);
+    };
+    if text.parse::<toml::Table>().is_err() {
+        let line = text[..at].matches('\n').count() + 1;
+        let column = text[..at].rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+        return ConfigError::Parse(format!("TOML syntax error at line {line}, column {column}: {message}"));
+    }
+    let mut key = key_at(text, at);
+    // Serde reports an unknown key in a tagged enum (`agent.lambda_prior`) at its table.
+    if let Some(field) = message.strip_prefix("unknown field `").and_then(|m| m.split('`').next())
+        && key.rsplit('.').next() != Some(field)
+    {
+        key = format!("{key}.{field}");
+    }
+    ConfigError::Parse(format!("{key}: {message}"))
+}
+
+/// The dotted key of what sits at byte `at` of a well-formed TOML `text`: the table header
+/// above it, the key of its line, and the inline-table key at `at` if there is one (a line-based
+/// reading, enough for hand-written configs; a header line names its table).
+fn key_at(text: &str, at: usize) -> String {
+    fn header(line: &str) -> Option<&str> {
+        let line = line.trim();
+        line.starts_with('[').then(|| line.trim_start_matches('[').split(']').next().unwrap_or("").trim())
+    }
+    let start = text[..at].rfind('\n').map_or(0, |i| i + 1);
+    let line = text[start..].lines().next().unwrap_or("");
+    if let Some(table) = header(line) {
+        return table.to_owned();
+    }
+    let mut key = line.split('=').next().unwrap_or("").trim().to_owned();
+    let rest = &line[(at - start).min(line.len())..];
+    let word = rest.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_' || c == '-')).next().unwrap_or("");
+    if line.find('=').is_some_and(|eq| at - start > eq)
+        && !word.is_empty()
+        && rest[word.len()..].trim_start().starts_with('=')
+    {
+        key = format!("{key}.{word}");
+    }
+    match text[..start].lines().rev().find_map(header) {
+        Some(table) => format!("{table}.{key}"),
+        None => key,
+    }
+}
+
 impl LearnerConfig {
     /// Parses TOML and validates it.
     ///
     /// # Errors
     /// [`ConfigError`] naming the key at fault.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
-        let config: Self = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string().trim().to_owned()))?;
+        let config: Self = toml::from_str(text).map_err(|e| parse_error(text, &e))?;
         config.validate()?;
         Ok(config)
     }
@@ -137,8 +206,9 @@ impl LearnerConfig {
             other => other,
         })?;
         let (run, service) = (&self.run, &self.service);
-        if run.task.is_empty() {
-            return Err(value_error("run.task", "must name a task"));
+        if dvac_core::task_dims(&run.task).is_none() {
+            let known = dvac_core::task_names();
+            return Err(value_error("run.task", format!("unknown task `{}`; known tasks: {known}", run.task)));
         }
         if run.envs_per_actor == 0 || run.envs_per_actor > 1024 {
             return Err(value_error("run.envs_per_actor", "must be in 1..=1024"));
@@ -166,6 +236,10 @@ impl LearnerConfig {
         }
         if service.max_actors == 0 {
             return Err(value_error("service.max_actors", "must be ≥ 1"));
+        }
+        if service.tls_cert.is_some() != service.tls_key.is_some() {
+            let missing = if service.tls_cert.is_some() { "service.tls_key" } else { "service.tls_cert" };
+            return Err(value_error(missing, "TLS needs both service.tls_cert and service.tls_key"));
         }
         if service.max_streams == 0 {
             return Err(value_error("service.max_streams", "must be ≥ 1"));
@@ -223,6 +297,33 @@ mod tests {
         let err = LearnerConfig::from_toml("[service]\nbatch_transitions = 64\ninsert_slack_env_steps = 100\n")
             .expect_err("slack");
         assert!(err.to_string().contains("insert_slack_env_steps"), "{err}");
+    }
+
+    #[test]
+    fn parse_errors_are_one_line_naming_the_dotted_key() {
+        let cases = [
+            ("[run]\ntask = \"PointGoal1\"\nbogus = 1\n", "run.bogus: unknown field `bogus`"),
+            ("[agent]\nbatch_size = -1\n", "agent.batch_size: invalid value"),
+            (
+                "[agent]\nlambda_prior = { kind = \"uniform-w\", bogus = 2.0 }\n",
+                "agent.lambda_prior.bogus: unknown field `bogus`",
+            ),
+            ("[agent.lambda_prior]\nkind = \"uniform-w\"\nbogus = 1\n", "agent.lambda_prior.bogus: unknown field"),
+            ("[agent.lambda_prior]\nlambda_max = 1.0\n", "agent.lambda_prior: missing field `kind`"),
+            ("top = 1\n", "top: unknown field `top`"),
+            ("[nope]\nx = 1\n", "nope: unknown field `nope`"),
+            ("[service]\nbatch_transitions = \"many\"\n", "service.batch_transitions: invalid type"),
+            ("[run]\n\n  envs_per_actor = 1.5 # comment\n", "run.envs_per_actor: invalid type"),
+            ("[run\ntask = 1\n", "TOML syntax error at line 1, column 5"),
+            ("[run]\ntask = \n", "TOML syntax error at line 2"),
+        ];
+        for (text, expected) in cases {
+            let err = LearnerConfig::from_toml(text).expect_err(text).to_string();
+            assert!(err.contains(expected), "{text:?}: {err}");
+            assert!(!err.contains('\n'), "{text:?}: {err}");
+        }
+        let err = LearnerConfig::from_toml("[run]\ntask = \"Nope\"\n").expect_err("task").to_string();
+        assert!(err.contains("run.task: unknown task `Nope`; known tasks: PointGoal1"), "{err}");
     }
 
     #[test]

@@ -64,6 +64,9 @@ pub enum LearnerError {
     /// A listener failed.
     #[error("listener: {0}")]
     Io(#[from] std::io::Error),
+    /// The TLS certificate or key is unusable.
+    #[error(transparent)]
+    Tls(#[from] dvac_transport::grpc::TlsError),
     /// A thread panicked.
     #[error("the {0} thread panicked")]
     Panicked(&'static str),
@@ -199,7 +202,7 @@ impl Learner {
         let max_bytes = shared.config.service.max_message_bytes;
         let (health, health_service) = tonic_health::server::health_reporter();
         health.set_serving::<LearnerServer<LearnerService>>().await;
-        let server = dvac_transport::grpc::server()
+        let server = dvac_transport::grpc::server(shared.config.service.tls().as_ref())?
             .add_service(health_service)
             .add_service(tonic::service::interceptor::InterceptedService::new(
                 LearnerServer::new(service).max_decoding_message_size(max_bytes),

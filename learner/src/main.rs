@@ -47,6 +47,12 @@ enum Command {
         /// required to listen on a non-loopback address.
         #[arg(long, env = "DVAC_AUTH_TOKEN_FILE")]
         auth_token_file: Option<PathBuf>,
+        /// PEM certificate chain: serve gRPC over TLS (with --tls-key; overrides the config's).
+        #[arg(long, env = "DVAC_TLS_CERT", requires = "tls_key")]
+        tls_cert: Option<PathBuf>,
+        /// PEM private key of --tls-cert.
+        #[arg(long, env = "DVAC_TLS_KEY", requires = "tls_cert")]
+        tls_key: Option<PathBuf>,
     },
     /// A local cluster: this learner plus N actor processes on loopback. Progress on stderr;
     /// the last line on stdout is a JSON summary.
@@ -76,13 +82,26 @@ fn load_config(path: Option<&PathBuf>) -> anyhow::Result<LearnerConfig> {
     match path {
         Some(path) => {
             let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-            LearnerConfig::from_toml(&text).with_context(|| format!("in {}", path.display()))
+            LearnerConfig::from_toml(&text).with_context(|| format!("config {}", path.display()))
         }
         None => Ok(LearnerConfig::default()),
     }
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    match try_main() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            // One line with the whole cause chain (`a: b: c`), so that a supervisor's log or a
+            // terminal shows the key or file at fault at a glance; never a backtrace.
+            let chain = format!("{error:#}");
+            eprintln!("dvac-learner: {}", chain.split_whitespace().collect::<Vec<_>>().join(" "));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn try_main() -> anyhow::Result<()> {
     dvac_transport::telemetry::init_logging();
     let cli = Cli::parse();
     // The training thread and the gRPC runtime share the cores; one async worker suffices.
@@ -100,6 +119,8 @@ fn main() -> anyhow::Result<()> {
             env_steps,
             shm_namespace,
             auth_token_file,
+            tls_cert,
+            tls_key,
         } => {
             let mut config = load_config(config.as_ref())?;
             if let Some(namespace) = shm_namespace {
@@ -112,6 +133,11 @@ fn main() -> anyhow::Result<()> {
             if let Some(steps) = env_steps {
                 config.run.env_steps = steps;
             }
+            if tls_cert.is_some() {
+                config.service.tls_cert = tls_cert;
+                config.service.tls_key = tls_key;
+            }
+            let tls = config.service.tls().is_some();
             let env_token = std::env::var("DVAC_AUTH_TOKEN").ok();
             config.service.auth_token = dvac_transport::auth::load(auth_token_file.as_deref(), env_token.as_deref())?;
             anyhow::ensure!(
@@ -119,7 +145,7 @@ fn main() -> anyhow::Result<()> {
                 "refusing to listen on {grpc_addr} without an auth token: give --auth-token-file or DVAC_AUTH_TOKEN, \
                  or listen on a loopback address"
             );
-            if !grpc_addr.ip().is_loopback() {
+            if !grpc_addr.ip().is_loopback() && !tls {
                 tracing::warn!(%grpc_addr, "listening beyond loopback with a token but without TLS: traffic is plain text");
             }
             let report = runtime.block_on(async move {
@@ -134,7 +160,7 @@ fn main() -> anyhow::Result<()> {
                 let started = |l: &dvac_learner::Learner| {
                     let line = serde_json::json!({
                         "learner": "listening",
-                        "grpc": format!("http://{}", l.grpc_addr()),
+                        "grpc": format!("{}://{}", if tls { "https" } else { "http" }, l.grpc_addr()),
                         "metrics": format!("http://{}/metrics", l.metrics_addr()),
                         "shm_service": l.shared().config.service.shared_memory.then(|| l.shared().config.shm_service()),
                     });

@@ -59,36 +59,76 @@ pub mod wire {
     tonic::include_proto!("dvac.v1");
 }
 
-/// A child process whose stdout lines are collected as they arrive; it is killed when dropped,
-/// so that no test leaves a process behind.
+/// A child process whose stdout and stderr lines are collected as they arrive (stderr is
+/// echoed to the test's stderr too); it is killed when dropped, so that no test leaves a
+/// process behind.
 pub struct Proc {
     child: std::process::Child,
     lines: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
+    errors: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
     reader: Option<std::thread::JoinHandle<()>>,
     name: String,
 }
 
+fn collect_lines<R: std::io::Read + Send + 'static>(
+    from: R,
+    echo: bool,
+) -> (std::sync::Arc<std::sync::Mutex<Vec<String>>>, std::thread::JoinHandle<()>) {
+    use std::io::BufRead;
+    let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let sink = std::sync::Arc::clone(&lines);
+    let reader = std::thread::spawn(move || {
+        for line in std::io::BufReader::new(from).lines().map_while(Result::ok) {
+            if echo {
+                eprintln!("{line}");
+            }
+            sink.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(line);
+        }
+    });
+    (lines, reader)
+}
+
 impl Proc {
-    /// Starts `command` with stdout piped (stderr goes to the test's stderr).
+    /// Starts `command` with stdout and stderr piped.
     ///
     /// # Panics
     /// When the process cannot start.
     pub fn start(name: &str, mut command: Command) -> Self {
-        use std::io::BufRead;
         let mut child = command
             .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
             .stdin(std::process::Stdio::null())
             .spawn()
             .unwrap_or_else(|e| panic!("{name} does not start: {e}"));
         let stdout = child.stdout.take().unwrap_or_else(|| panic!("{name}: no stdout"));
-        let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
-        let sink = std::sync::Arc::clone(&lines);
-        let reader = std::thread::spawn(move || {
-            for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
-                sink.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(line);
-            }
-        });
-        Self { child, lines, reader: Some(reader), name: name.to_owned() }
+        let stderr = child.stderr.take().unwrap_or_else(|| panic!("{name}: no stderr"));
+        let (lines, reader) = collect_lines(stdout, false);
+        // The stderr reader ends with the process; it is not joined.
+        let (errors, _) = collect_lines(stderr, true);
+        Self { child, lines, errors, reader: Some(reader), name: name.to_owned() }
+    }
+
+    /// Stderr lines so far (the logs).
+    pub fn stderr(&self) -> Vec<String> {
+        self.errors.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone()
+    }
+
+    /// Sends `signal`.
+    pub fn signal(&self, signal: nix::sys::signal::Signal) {
+        if let Ok(pid) = i32::try_from(self.child.id()) {
+            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), signal);
+        }
+    }
+
+    /// `kill -9` and reap.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Whether the process is still running.
+    pub fn running(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
     }
 
     /// The process id.
@@ -122,9 +162,7 @@ impl Proc {
 
     /// Sends SIGTERM.
     pub fn terminate(&self) {
-        if let Ok(pid) = i32::try_from(self.child.id()) {
-            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), nix::sys::signal::Signal::SIGTERM);
-        }
+        self.signal(nix::sys::signal::Signal::SIGTERM);
     }
 
     /// Waits for the exit and returns the status and every stdout line.
@@ -239,9 +277,27 @@ pub struct Served {
 /// When it does not start listening within a minute.
 pub fn serve_learner<S: AsRef<std::ffi::OsStr>>(dir: &std::path::Path, tag: &str, extra: &[S]) -> Served {
     let namespace = format!("test-{tag}-{}", std::process::id());
+    serve(std::path::Path::new(SMOKE_CONFIG), dir, "127.0.0.1:0", &namespace, extra)
+}
+
+/// Starts `dvac-learner serve --config config` on `grpc_addr` (metrics on a free port) with
+/// checkpoints in `dir`, shared-memory namespace `namespace` and the `extra` arguments, and
+/// waits for its "listening" line.
+///
+/// # Panics
+/// When it does not start listening within a minute.
+pub fn serve<S: AsRef<std::ffi::OsStr>>(
+    config: &std::path::Path,
+    dir: &std::path::Path,
+    grpc_addr: &str,
+    namespace: &str,
+    extra: &[S],
+) -> Served {
     let mut cmd = Command::new(binary("dvac-learner"));
-    cmd.args(["serve", "--config", SMOKE_CONFIG, "--grpc-addr", "127.0.0.1:0", "--metrics-addr", "127.0.0.1:0"])
-        .args(["--shm-namespace", &namespace, "--checkpoint-dir"])
+    cmd.args(["serve", "--config"])
+        .arg(config)
+        .args(["--grpc-addr", grpc_addr, "--metrics-addr", "127.0.0.1:0"])
+        .args(["--shm-namespace", namespace, "--checkpoint-dir"])
         .arg(dir)
         .args(extra)
         .env("RUST_LOG", "warn");
@@ -249,5 +305,73 @@ pub fn serve_learner<S: AsRef<std::ffi::OsStr>>(dir: &std::path::Path, tag: &str
     let listening = proc.wait_json("learner", std::time::Duration::from_secs(60));
     assert_eq!(listening["learner"], "listening", "{listening}");
     let url = |key: &str| listening[key].as_str().unwrap_or_else(|| panic!("no {key} in {listening}")).to_owned();
-    Served { grpc: url("grpc"), metrics: url("metrics"), proc, namespace }
+    Served { grpc: url("grpc"), metrics: url("metrics"), proc, namespace: namespace.to_owned() }
+}
+
+/// Writes the smoke config with `service` keys replaced or added (`("key", "value")`, values
+/// in TOML syntax) to `path`.
+///
+/// # Panics
+/// When the file cannot be written.
+pub fn smoke_config_with(path: &std::path::Path, service: &[(&str, &str)]) {
+    let text = std::fs::read_to_string(SMOKE_CONFIG).unwrap_or_else(|e| panic!("{SMOKE_CONFIG}: {e}"));
+    let mut out = Vec::new();
+    let mut section = String::new();
+    for line in text.lines() {
+        if line.starts_with('[') {
+            if section == "[service]" {
+                out.extend(service.iter().map(|(k, v)| format!("{k} = {v}")));
+            }
+            section = line.trim().to_owned();
+        }
+        let key = line.split('=').next().unwrap_or("").trim();
+        if section == "[service]" && service.iter().any(|(k, _)| *k == key) {
+            continue;
+        }
+        out.push(line.to_owned());
+    }
+    std::fs::write(path, out.join("\n") + "\n").unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+}
+
+/// The samples of `/metrics` at `url`, parsed strictly.
+pub fn scrape(url: &str) -> std::collections::BTreeMap<String, f64> {
+    parse_prometheus(&http_get(url))
+}
+
+/// Scrapes `url` until `series` exceeds `above` (panics after `timeout`), returning the samples.
+///
+/// # Panics
+/// When it never does.
+pub fn scrape_until(
+    url: &str,
+    series: &str,
+    above: f64,
+    timeout: std::time::Duration,
+) -> std::collections::BTreeMap<String, f64> {
+    let end = std::time::Instant::now() + timeout;
+    loop {
+        let samples = scrape(url);
+        if samples.get(series).is_some_and(|&v| v > above) {
+            return samples;
+        }
+        assert!(std::time::Instant::now() < end, "{series} never exceeded {above} within {timeout:?}");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+}
+
+/// The value of `series` in `samples`.
+///
+/// # Panics
+/// When it is missing.
+pub fn metric(samples: &std::collections::BTreeMap<String, f64>, series: &str) -> f64 {
+    *samples.get(series).unwrap_or_else(|| panic!("no {series} in /metrics"))
+}
+
+/// Starts `dvac-actor run` against `url` as `id` over `transport` with the `extra` arguments.
+pub fn actor(id: u64, url: &str, transport: &str, extra: &[&str]) -> Proc {
+    let mut cmd = Command::new(binary("dvac-actor"));
+    cmd.args(["run", "--learner", url, "--actor-id", &id.to_string(), "--transport", transport])
+        .args(extra)
+        .env("RUST_LOG", "warn");
+    Proc::start("dvac-actor", cmd)
 }

@@ -6,9 +6,9 @@
 
 use std::path::Path;
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use dvac_tests::{Proc, binary, http_get, json_lines, parse_prometheus, serve_learner};
+use dvac_tests::{Proc, actor, binary, http_get, json_lines, metric, parse_prometheus, serve_learner};
 
 const SMOKE: &str = dvac_tests::SMOKE_CONFIG;
 
@@ -22,32 +22,13 @@ fn learner(dir: &Path, env_steps: u64, tag: &str) -> (Proc, serde_json::Value, S
     (served.proc, listening, served.namespace)
 }
 
-fn actor(id: u64, url: &str, transport: &str) -> Proc {
-    let mut cmd = Command::new(binary("dvac-actor"));
-    cmd.args(["run", "--learner", url, "--actor-id", &id.to_string(), "--transport", transport])
-        .env("RUST_LOG", "warn");
-    Proc::start("dvac-actor", cmd)
-}
-
-fn metric(samples: &std::collections::BTreeMap<String, f64>, series: &str) -> f64 {
-    *samples.get(series).unwrap_or_else(|| panic!("no {series} in /metrics"))
-}
-
 fn shm_service_exists(namespace: &str) -> bool {
     dvac_transport::shm::service_exists(&format!("dvac/{namespace}/transitions")).expect("iceoryx2 answers")
 }
 
 /// Scrapes until `series` exceeds `above`, returning the samples.
 fn scrape_until(url: &str, series: &str, above: f64) -> std::collections::BTreeMap<String, f64> {
-    let end = Instant::now() + Duration::from_secs(120);
-    loop {
-        let samples = parse_prometheus(&http_get(url));
-        if samples.get(series).is_some_and(|&v| v > above) {
-            return samples;
-        }
-        assert!(Instant::now() < end, "{series} never exceeded {above}");
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    dvac_tests::scrape_until(url, series, above, Duration::from_secs(120))
 }
 
 fn cluster_trains_to_the_budget(transport: &str) {
@@ -56,7 +37,7 @@ fn cluster_trains_to_the_budget(transport: &str) {
     let (mut learner, listening, ns) = learner(dir.path(), budget, transport);
     let url = listening["grpc"].as_str().expect("grpc url").to_owned();
     let metrics_url = listening["metrics"].as_str().expect("metrics url").to_owned();
-    let mut actors = [actor(1, &url, transport), actor(2, &url, transport)];
+    let mut actors = [actor(1, &url, transport, &[]), actor(2, &url, transport, &[])];
 
     // /metrics parses as Prometheus text and its counts rise while training.
     let first = scrape_until(&metrics_url, "dvac_updates_total", 0.0);
@@ -116,7 +97,7 @@ fn sigterm_stops_learner_and_actors_with_exit_0_and_a_checkpoint() {
     let (mut learner, listening, ns) = learner(dir.path(), 0, "sigterm");
     let url = listening["grpc"].as_str().expect("grpc url").to_owned();
     let metrics_url = listening["metrics"].as_str().expect("metrics url").to_owned();
-    let mut actors = [actor(1, &url, "shm"), actor(2, &url, "grpc")];
+    let mut actors = [actor(1, &url, "shm", &[]), actor(2, &url, "grpc", &[])];
     let actor_metrics = actors[0].wait_json("actor", Duration::from_secs(30));
     scrape_until(&metrics_url, "dvac_updates_total", 10.0);
     let samples = parse_prometheus(&http_get(actor_metrics["metrics"].as_str().expect("actor metrics")));
