@@ -4,7 +4,7 @@ CARGO ?= cargo
 export CARGO_BUILD_JOBS ?= 2
 export RUST_TEST_THREADS ?= 2
 
-.PHONY: all mujoco build demo test lint fmt bench bench-envs bench-learner bench-transport clean
+.PHONY: all mujoco build demo soak test lint fmt bench bench-envs bench-learner bench-transport clean
 
 all: build
 
@@ -24,6 +24,15 @@ demo: build
 	@rm -rf runs/demo
 	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner cluster --config deploy/configs/smoke.toml \
 	  --actors 2 --transport $(TRANSPORT) --run-dir runs/demo
+
+# Soak: the smoke cluster for SOAK_MINUTES while actor 2 is killed (SIGKILL) and restarted
+# every SOAK_KILL_EVERY_S seconds; ends with one JSON line (`lost` must be 0, `rss_growth` small).
+SOAK_MINUTES ?= 10
+SOAK_KILL_EVERY_S ?= 30
+soak: build
+	@rm -rf runs/soak
+	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner soak --config deploy/configs/soak.toml \
+	  --minutes $(SOAK_MINUTES) --kill-every-s $(SOAK_KILL_EVERY_S) --transport $(TRANSPORT) --run-dir runs/soak
 
 # Everything CI runs: formatting, lints, then the whole test suite (unit, MuJoCo and
 # multi-process integration tests).

@@ -105,6 +105,8 @@ pub struct ActorReport {
     pub episodes: u64,
     /// Batches the learner acknowledged.
     pub batches_acked: u64,
+    /// Transitions in those batches.
+    pub transitions_acked: u64,
     /// Policy version acted with at the end.
     pub policy_version: u64,
     /// Re-registrations after losing the learner.
@@ -144,6 +146,7 @@ pub struct ActorMetrics {
     send_queue: IntGauge,
     batches_sent: IntCounter,
     batches_acked: IntCounter,
+    transitions_acked: IntCounter,
     reconnects: IntCounter,
     weights_refused: IntCounter,
 }
@@ -174,6 +177,10 @@ impl ActorMetrics {
             send_queue: int_gauge("dvac_actor_send_queue", "Batches sent and not yet acknowledged."),
             batches_sent: counter("dvac_actor_batches_sent_total", "Transition batches sent (re-sends included)."),
             batches_acked: counter("dvac_actor_batches_acked_total", "Transition batches the learner acknowledged."),
+            transitions_acked: counter(
+                "dvac_actor_transitions_acked_total",
+                "Transitions in batches the learner acknowledged.",
+            ),
             reconnects: counter("dvac_actor_reconnects_total", "Re-registrations after losing the learner."),
             weights_refused: counter("dvac_actor_weights_refused_total", "Weight messages that failed to load."),
             registry,
@@ -446,6 +453,7 @@ struct Rollout {
     env_steps: u64,
     episodes: u64,
     acked: u64,
+    transitions_acked: u64,
     reconnects: u64,
     transport: String,
 }
@@ -463,6 +471,7 @@ impl Rollout {
             env_steps: 0,
             episodes: 0,
             acked: 0,
+            transitions_acked: 0,
             reconnects: 0,
             transport: String::new(),
         }
@@ -490,6 +499,7 @@ impl Rollout {
             env_steps: self.env_steps,
             episodes: self.episodes,
             batches_acked: self.acked,
+            transitions_acked: self.transitions_acked,
             policy_version: self.world.as_ref().map_or(0, |w| w.version),
             reconnects: self.reconnects,
         }
@@ -642,7 +652,10 @@ impl Rollout {
             // the ack of a later batch.
             match self.unacked.iter().position(|b| b.sequence == ack.sequence) {
                 Some(i) => {
-                    self.unacked.remove(i);
+                    if let Some(batch) = self.unacked.remove(i) {
+                        self.transitions_acked += u64::from(batch.count);
+                        self.metrics.transitions_acked.inc_by(u64::from(batch.count));
+                    }
                 }
                 None => return Err(Lost(format!("ack for sequence {}, which is not in flight", ack.sequence))),
             }

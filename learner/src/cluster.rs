@@ -27,7 +27,7 @@ pub enum ClusterTransport {
 }
 
 impl ClusterTransport {
-    fn label(self) -> &'static str {
+    pub(crate) fn label(self) -> &'static str {
         match self {
             ClusterTransport::Shm => "shm",
             ClusterTransport::Grpc => "grpc",
@@ -108,26 +108,28 @@ pub enum ClusterError {
     ActorsDied(usize, PathBuf),
 }
 
-fn io_error(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> ClusterError {
+pub(crate) fn io_error(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> ClusterError {
     let what = what.into();
     move |source| ClusterError::Io { what, source }
 }
 
-struct ActorProcess {
-    id: u64,
-    child: Child,
+pub(crate) struct ActorProcess {
+    pub(crate) id: u64,
+    pub(crate) child: Child,
     status: Option<std::process::ExitStatus>,
+    /// Where its stdout goes (its last line is its JSON summary).
+    pub(crate) stdout: PathBuf,
 }
 
 impl ActorProcess {
-    fn poll(&mut self) -> Option<std::process::ExitStatus> {
+    pub(crate) fn poll(&mut self) -> Option<std::process::ExitStatus> {
         if self.status.is_none() {
             self.status = self.child.try_wait().ok().flatten();
         }
         self.status
     }
 
-    fn terminate(&mut self) {
+    pub(crate) fn terminate(&mut self) {
         if self.poll().is_none()
             && let Ok(pid) = i32::try_from(self.child.id())
         {
@@ -136,9 +138,20 @@ impl ActorProcess {
     }
 }
 
-fn spawn_actor(config: &ClusterConfig, id: u64, learner: &str) -> Result<ActorProcess, ClusterError> {
+/// Starts actor `id`; its stdout and logs go to `actor-<id>.out` / `.log` in the run
+/// directory, or `actor-<id>.<incarnation>.out` / `.log` for a restarted one.
+pub(crate) fn spawn_actor(
+    config: &ClusterConfig,
+    id: u64,
+    incarnation: u32,
+    learner: &str,
+) -> Result<ActorProcess, ClusterError> {
+    let name = |suffix: &str| {
+        let stem = if incarnation == 0 { format!("actor-{id}") } else { format!("actor-{id}.{incarnation}") };
+        config.run_dir.join(format!("{stem}.{suffix}"))
+    };
     let log = |suffix: &str| -> Result<std::fs::File, ClusterError> {
-        let path = config.run_dir.join(format!("actor-{id}.{suffix}"));
+        let path = name(suffix);
         std::fs::File::create(&path).map_err(io_error(format!("cannot create {}", path.display())))
     };
     let child = Command::new(&config.actor_bin)
@@ -149,7 +162,7 @@ fn spawn_actor(config: &ClusterConfig, id: u64, learner: &str) -> Result<ActorPr
         .stderr(log("log")?)
         .spawn()
         .map_err(io_error(format!("cannot start {}", config.actor_bin.display())))?;
-    Ok(ActorProcess { id, child, status: None })
+    Ok(ActorProcess { id, child, status: None, stdout: name("out") })
 }
 
 fn progress_line(s: &Status, elapsed: f64) -> String {
@@ -168,7 +181,7 @@ pub fn sibling_binary(name: &str) -> PathBuf {
         .unwrap_or_else(|| PathBuf::from(name))
 }
 
-fn wait_actors(actors: &mut [ActorProcess], timeout: Duration) -> bool {
+pub(crate) fn wait_actors(actors: &mut [ActorProcess], timeout: Duration) -> bool {
     let end = Instant::now() + timeout;
     while Instant::now() < end {
         if actors.iter_mut().all(|a| a.poll().is_some()) {
@@ -185,22 +198,10 @@ fn wait_actors(actors: &mut [ActorProcess], timeout: Duration) -> bool {
 /// [`ClusterError`] when the learner or the actors cannot start, or all actors die.
 pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) -> Result<ClusterReport, ClusterError> {
     let start = Instant::now();
-    std::fs::create_dir_all(&config.run_dir)
-        .map_err(io_error(format!("cannot create {}", config.run_dir.display())))?;
-    config.learner.service.checkpoint_dir = config.run_dir.join("checkpoints");
-    config.learner.service.shared_memory = config.transport == ClusterTransport::Shm;
-    // A namespace of its own, so that clusters (and test runs) on one host never meet.
-    config.learner.service.shm_namespace = format!("cluster-{}", std::process::id());
-    std::fs::write(config.run_dir.join("config.toml"), config.learner.to_toml())
-        .map_err(io_error("cannot write config.toml"))?;
-
-    let grpc = tokio::net::TcpListener::bind(config.grpc_addr).await.map_err(io_error("cannot bind gRPC"))?;
-    let metrics = tokio::net::TcpListener::bind(config.metrics_addr).await.map_err(io_error("cannot bind metrics"))?;
-    let learner = Learner::start(config.learner.clone(), grpc, metrics).await?;
-    let url = format!("http://{}", learner.grpc_addr());
+    let (learner, url) = start_learner(&mut config).await?;
     let mut actors = Vec::new();
     for id in 1..=config.actors as u64 {
-        actors.push(spawn_actor(&config, id, &url)?);
+        actors.push(spawn_actor(&config, id, 0, &url)?);
     }
     eprintln!(
         "learner on {url} (metrics http://{}/metrics), {} actors over {}, logs in {}",
@@ -296,6 +297,24 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
     })
 }
 
-fn write_file(path: &Path, text: &str) -> Result<(), ClusterError> {
+/// Prepares the run directory (checkpoints, config copy, a shared-memory namespace of the
+/// cluster's own) and starts the learner; returns it with its gRPC URL.
+pub(crate) async fn start_learner(config: &mut ClusterConfig) -> Result<(Learner, String), ClusterError> {
+    std::fs::create_dir_all(&config.run_dir)
+        .map_err(io_error(format!("cannot create {}", config.run_dir.display())))?;
+    config.learner.service.checkpoint_dir = config.run_dir.join("checkpoints");
+    config.learner.service.shared_memory = config.transport == ClusterTransport::Shm;
+    // A namespace of its own, so that clusters (and test runs) on one host never meet.
+    config.learner.service.shm_namespace = format!("cluster-{}", std::process::id());
+    std::fs::write(config.run_dir.join("config.toml"), config.learner.to_toml())
+        .map_err(io_error("cannot write config.toml"))?;
+    let grpc = tokio::net::TcpListener::bind(config.grpc_addr).await.map_err(io_error("cannot bind gRPC"))?;
+    let metrics = tokio::net::TcpListener::bind(config.metrics_addr).await.map_err(io_error("cannot bind metrics"))?;
+    let learner = Learner::start(config.learner.clone(), grpc, metrics).await?;
+    let url = format!("http://{}", learner.grpc_addr());
+    Ok((learner, url))
+}
+
+pub(crate) fn write_file(path: &Path, text: &str) -> Result<(), ClusterError> {
     std::fs::write(path, text).map_err(io_error(format!("cannot write {}", path.display())))
 }

@@ -14,6 +14,7 @@ pub mod config;
 pub mod metrics;
 pub mod service;
 pub mod shm_ingest;
+pub mod soak;
 pub mod state;
 pub mod trainer;
 

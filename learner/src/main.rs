@@ -7,6 +7,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use dvac_learner::cluster::{self, ClusterConfig, ClusterTransport};
 use dvac_learner::config::LearnerConfig;
+use dvac_learner::soak::{self, SoakConfig};
 
 // Many short-lived tensor buffers per update: mimalloc reuses them (see `make bench-learner`).
 #[global_allocator]
@@ -72,6 +73,32 @@ enum Command {
         /// Env-step budget (overrides the config's).
         #[arg(long, env = "DVAC_ENV_STEPS")]
         env_steps: Option<u64>,
+        /// The dvac-actor binary (default: next to this one).
+        #[arg(long, env = "DVAC_ACTOR_BIN")]
+        actor_bin: Option<PathBuf>,
+    },
+    /// A soak run: the local cluster for --minutes while the last actor is killed (SIGKILL) and
+    /// restarted every --kill-every-s; the last line on stdout is a JSON summary with `lost`
+    /// (acknowledged transitions missing from the replay) and the learner's memory.
+    Soak {
+        /// Run config (TOML; its env-step budget is ignored).
+        #[arg(long, env = "DVAC_CONFIG")]
+        config: Option<PathBuf>,
+        /// Minutes to run.
+        #[arg(long, default_value_t = 5.0)]
+        minutes: f64,
+        /// Seconds between kills.
+        #[arg(long, default_value_t = 30.0)]
+        kill_every_s: f64,
+        /// Actor processes (the last one is the one killed).
+        #[arg(long, default_value_t = 2)]
+        actors: usize,
+        /// Transport between actors and learner.
+        #[arg(long, value_enum, default_value = "shm")]
+        transport: ClusterTransport,
+        /// Where checkpoints and logs go.
+        #[arg(long, default_value = "runs/soak")]
+        run_dir: PathBuf,
         /// The dvac-actor binary (default: next to this one).
         #[arg(long, env = "DVAC_ACTOR_BIN")]
         actor_bin: Option<PathBuf>,
@@ -188,6 +215,29 @@ fn try_main() -> anyhow::Result<()> {
             let report = runtime.block_on(async move {
                 let shutdown = dvac_transport::telemetry::shutdown_signal()?;
                 cluster::run(cluster, shutdown).await.context("cluster failed")
+            })?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
+        }
+        Command::Soak { config, minutes, kill_every_s, actors, transport, run_dir, actor_bin } => {
+            anyhow::ensure!(minutes.is_finite() && minutes > 0.0, "--minutes must be a positive number");
+            anyhow::ensure!(kill_every_s.is_finite() && kill_every_s > 0.0, "--kill-every-s must be a positive number");
+            anyhow::ensure!(actors >= 2, "--actors must be ≥ 2 (one is killed, the others keep training)");
+            let soak = SoakConfig {
+                cluster: ClusterConfig {
+                    learner: load_config(config.as_ref())?,
+                    actors,
+                    transport,
+                    actor_bin: actor_bin.unwrap_or_else(|| cluster::sibling_binary("dvac-actor")),
+                    run_dir,
+                    grpc_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+                    metrics_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+                },
+                duration: std::time::Duration::from_secs_f64(minutes * 60.0),
+                kill_every: std::time::Duration::from_secs_f64(kill_every_s),
+            };
+            let report = runtime.block_on(async move {
+                let shutdown = dvac_transport::telemetry::shutdown_signal()?;
+                soak::run(soak, shutdown).await.context("soak failed")
             })?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }

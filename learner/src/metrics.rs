@@ -59,6 +59,9 @@ pub struct Metrics {
     pub bytes_received: IntCounterVec,
     /// Transitions accepted, by transport.
     pub transitions_received: IntCounterVec,
+    /// Transitions in acknowledgements handed to the transport, by transport (every one of
+    /// them is in the replay buffer before its ack is sent).
+    pub transitions_acked: IntCounterVec,
     /// Refused batches, by reason.
     pub rejected: IntCounterVec,
     /// Times an insert had to wait for training (actors slowed).
@@ -117,9 +120,15 @@ impl Metrics {
         );
         let transitions_received =
             counter_vec("dvac_transitions_received_total", "Transitions accepted, by transport.", &["transport"]);
+        let transitions_acked = counter_vec(
+            "dvac_transitions_acked_total",
+            "Transitions in acknowledgements sent to actors, by transport.",
+            &["transport"],
+        );
         for transport in ["shm", "grpc"] {
             bytes_received.with_label_values(&[transport]);
             transitions_received.with_label_values(&[transport]);
+            transitions_acked.with_label_values(&[transport]);
         }
         let loss = telemetry::register(
             &registry,
@@ -173,6 +182,7 @@ impl Metrics {
             registrations: counter_vec("dvac_registrations_total", "Actor registrations, by outcome.", &["outcome"]),
             bytes_received,
             transitions_received,
+            transitions_acked,
             rejected,
             limiter_insert_waits: counter(
                 "dvac_limiter_insert_waits_total",

@@ -239,9 +239,11 @@ impl Learner for LearnerService {
                             policy_version: ack.policy_version,
                             stop: ack.stop,
                         };
+                        let accepted = u64::from(ack.accepted);
                         if tx.send(Ok(ack)).await.is_err() {
                             break;
                         }
+                        shared.metrics.transitions_acked.with_label_values(&["grpc"]).inc_by(accepted);
                     }
                     Err(reject) => {
                         shared.count_reject(reject.reason);

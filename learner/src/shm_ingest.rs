@@ -67,10 +67,12 @@ struct Pending {
     waiting_since: Option<Instant>,
 }
 
-fn answer(request: ShmRequest, ack: ShmAck) {
-    if let Err(e) = request.respond(ack) {
+fn answer(shared: &Shared, request: ShmRequest, ack: ShmAck) {
+    let accepted = if ack.status == SHM_ACCEPTED || ack.status == SHM_ACCEPTED_STOP { ack.accepted } else { 0 };
+    match request.respond(ack) {
+        Ok(()) => shared.metrics.transitions_acked.with_label_values(&["shm"]).inc_by(u64::from(accepted)),
         // The actor went away; it re-sends what it did not see acknowledged.
-        tracing::debug!(error = %e, "shared-memory ack not delivered");
+        Err(e) => tracing::debug!(error = %e, "shared-memory ack not delivered"),
     }
 }
 
@@ -109,7 +111,7 @@ fn serve(shared: &Shared, server: &ShmServer, stop: &AtomicBool) {
                     let ack =
                         ShmAck { sequence: header.sequence, status: reject.reason.shm_status(), ..ShmAck::default() };
                     if let Some(p) = pending.pop_front() {
-                        answer(p.request, ack);
+                        answer(&shared, p.request, ack);
                     }
                     progressed = true;
                     continue;
@@ -141,7 +143,7 @@ fn serve(shared: &Shared, server: &ShmServer, stop: &AtomicBool) {
                     ShmAck { sequence: header.sequence, status: reject.reason.shm_status(), ..ShmAck::default() }
                 }
             };
-            answer(p.request, ack);
+            answer(&shared, p.request, ack);
             progressed = true;
         }
         if !progressed {

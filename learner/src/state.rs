@@ -85,6 +85,8 @@ pub struct ActorEntry {
     pub open_streams: u32,
     /// Transitions accepted from it (all runs).
     pub transitions: u64,
+    /// Transitions accepted from its current run.
+    pub run_transitions: u64,
     /// Per env of the current run: transitions since that env's last episode end. The actor
     /// steps its envs in lockstep and writes one row per env per step, so row `k` of a run
     /// belongs to env `k mod envs`.
@@ -104,6 +106,7 @@ impl ActorEntry {
             last_seen: Instant::now(),
             open_streams: 0,
             transitions: 0,
+            run_transitions: 0,
             open_rows: vec![0; envs],
             run_rows: 0,
             gone: false,
@@ -255,6 +258,11 @@ impl Shared {
         v
     }
 
+    /// Transitions accepted from run `run_id` of `actor_id`, while it is the actor's current run.
+    pub fn run_transitions(&self, actor_id: u64, run_id: u64) -> Option<u64> {
+        self.lock().actors.get(&actor_id).filter(|a| a.run_id == run_id).map(|a| a.run_transitions)
+    }
+
     /// Mean reward and cost of the latest episodes.
     pub fn recent(&self) -> Recent {
         let inner = self.lock();
@@ -398,6 +406,7 @@ impl Shared {
             actor.acting_version = view.policy_version;
             actor.last_seen = Instant::now();
             actor.transitions += n;
+            actor.run_transitions += n;
             actor.gone = false;
             let envs = actor.open_rows.len().max(1);
             for i in 0..view.count {
@@ -471,6 +480,7 @@ impl Shared {
                 entry.run_id = run_id;
                 entry.next_sequence = 0;
                 entry.run_rows = 0;
+                entry.run_transitions = 0;
                 entry.last_seen = Instant::now();
                 entry.gone = false;
                 "restart"

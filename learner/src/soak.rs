@@ -1,0 +1,219 @@
+//! The soak run (`make soak`): the local cluster for a fixed time while one actor is killed
+//! (`SIGKILL`) and restarted on a schedule. It reports whether anything acknowledged was lost
+//! and whether the learner's memory stayed flat once the replay buffer was full.
+//!
+//! `lost` adds up two independent checks:
+//! - acknowledgements the learner sent for transitions it did not insert
+//!   (`dvac_transitions_acked_total` against the env steps inserted during the soak);
+//! - for every actor process that ends the soak normally, transitions it saw acknowledged
+//!   that the learner does not hold for its run (the actor's own count against the learner's).
+//!
+//! A killed actor's unacknowledged batches are not losses: they were never acknowledged.
+
+use std::future::Future;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use crate::cluster::{self, ActorProcess, ClusterConfig, ClusterError};
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct SoakConfig {
+    /// The cluster (its env-step budget is ignored: the soak runs for `duration`).
+    pub cluster: ClusterConfig,
+    /// How long.
+    pub duration: Duration,
+    /// Time between kills of the last actor.
+    pub kill_every: Duration,
+}
+
+/// The soak's summary line.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SoakReport {
+    /// `"done"`, or `"interrupted"` after a signal.
+    pub soak: &'static str,
+    /// Minutes run.
+    pub minutes: f64,
+    /// Times the victim actor was killed and restarted.
+    pub actor_restarts: u64,
+    /// Actor exits nobody asked for (each restarted).
+    pub unexpected_exits: u64,
+    /// Transitions in acknowledgements the learner sent.
+    pub transitions_acked: u64,
+    /// Transitions inserted into the replay during the soak.
+    pub transitions_inserted: u64,
+    /// Transitions in the replay at the end.
+    pub transitions_in_replay: u64,
+    /// Acknowledged transitions missing from the replay (see the module doc); must be 0.
+    pub lost: u64,
+    /// Resident memory of the learner process when the replay first filled (or, if it never
+    /// did, after the first minute of training), MiB.
+    pub rss_mb_start: f64,
+    /// Resident memory at the end, MiB.
+    pub rss_mb_end: f64,
+    /// `rss_mb_end / rss_mb_start − 1`.
+    pub rss_growth: f64,
+    /// Seconds until the replay was full, if it filled.
+    pub replay_full_at_s: Option<f64>,
+    /// Env steps over the soak.
+    pub env_steps: u64,
+    /// Updates applied.
+    pub updates: u64,
+    /// Newest policy version.
+    pub policy_version: u64,
+    /// Episodes that were in progress when their actor was killed.
+    pub partial_episodes_dropped: u64,
+}
+
+/// Resident set size of this process, MiB (0 where `/proc` is unavailable).
+pub fn rss_mb() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok())
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// The last JSON line of an actor's stdout: `(run_id, transitions_acked)`.
+fn actor_summary(path: &std::path::Path) -> Option<(u64, u64)> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let line = text.lines().rev().find(|l| l.trim_start().starts_with('{'))?;
+    let v: serde_json::Value = serde_json::from_str(line).ok()?;
+    Some((v.get("run_id")?.as_u64()?, v.get("transitions_acked")?.as_u64()?))
+}
+
+/// Runs the soak until `duration` has passed or `shutdown` resolves.
+///
+/// # Errors
+/// [`ClusterError`] when the learner or an actor cannot start.
+pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> Result<SoakReport, ClusterError> {
+    let start = Instant::now();
+    config.cluster.learner.run.env_steps = 0;
+    let (learner, url) = cluster::start_learner(&mut config.cluster).await?;
+    let base = learner.shared().counters().env_steps;
+    let mut actors: Vec<ActorProcess> = Vec::new();
+    for id in 1..=config.cluster.actors as u64 {
+        actors.push(cluster::spawn_actor(&config.cluster, id, 0, &url)?);
+    }
+    eprintln!(
+        "soak: {} actors over {} for {:.1} min, actor {} killed every {:.0} s; logs in {}",
+        config.cluster.actors,
+        config.cluster.transport.label(),
+        config.duration.as_secs_f64() / 60.0,
+        config.cluster.actors,
+        config.kill_every.as_secs_f64(),
+        config.cluster.run_dir.display()
+    );
+
+    let (mut restarts, mut unexpected, mut incarnation) = (0u64, 0u64, 0u32);
+    let (mut rss_start, mut full_at) = (None::<f64>, None::<f64>);
+    let mut first_update_at = None::<Instant>;
+    let mut last_kill = Instant::now();
+    let mut interrupted = false;
+    {
+        tokio::pin!(shutdown);
+        let mut ticker = tokio::time::interval(Duration::from_millis(250));
+        let mut last_line = Instant::now();
+        while start.elapsed() < config.duration {
+            tokio::select! {
+                () = &mut shutdown => { interrupted = true; break }
+                _ = ticker.tick() => {}
+            }
+            let shared = learner.shared();
+            if first_update_at.is_none() && shared.updates_here() > 0 {
+                first_update_at = Some(Instant::now());
+            }
+            if full_at.is_none() && shared.replay_len() >= shared.config.agent.replay_capacity {
+                full_at = Some(start.elapsed().as_secs_f64());
+                rss_start = Some(rss_mb());
+            }
+            if rss_start.is_none() && first_update_at.is_some_and(|t| t.elapsed() > Duration::from_secs(60)) {
+                rss_start = Some(rss_mb());
+            }
+            if last_kill.elapsed() >= config.kill_every
+                && let Some(victim) = actors.last_mut()
+            {
+                let _ = victim.child.kill();
+                let _ = victim.child.wait();
+                incarnation += 1;
+                let id = victim.id;
+                *victim = cluster::spawn_actor(&config.cluster, id, incarnation, &url)?;
+                restarts += 1;
+                last_kill = Instant::now();
+                tracing::info!(actor = id, restarts, "actor killed and restarted");
+            }
+            for a in &mut actors {
+                if let Some(status) = a.poll() {
+                    tracing::warn!(actor = a.id, %status, "actor exited unasked; restarting it");
+                    incarnation += 1;
+                    *a = cluster::spawn_actor(&config.cluster, a.id, incarnation, &url)?;
+                    unexpected += 1;
+                }
+            }
+            if last_line.elapsed() >= Duration::from_secs(10) {
+                let s = learner.status();
+                eprintln!(
+                    "[{:6.1}s] env steps {} | updates {} | replay {} | restarts {restarts} | rss {:.0} MiB",
+                    start.elapsed().as_secs_f64(),
+                    s.env_steps,
+                    s.updates,
+                    shared.replay_len(),
+                    rss_mb()
+                );
+                last_line = Instant::now();
+            }
+        }
+    }
+
+    actors.iter_mut().for_each(ActorProcess::terminate);
+    if !cluster::wait_actors(&mut actors, Duration::from_secs(20)) {
+        for a in &mut actors {
+            let _ = a.child.kill();
+            let _ = a.child.wait();
+        }
+    }
+    let shared = learner.shared();
+    let mut short = 0u64;
+    for a in &mut actors {
+        let exited_ok = a.poll().is_some_and(|s| s.success());
+        match actor_summary(&a.stdout) {
+            Some((run_id, acked)) if exited_ok => {
+                let held = shared.run_transitions(a.id, run_id).unwrap_or(0);
+                if acked > held {
+                    tracing::error!(actor = a.id, run_id, acked, held, "acknowledged transitions missing");
+                    short += acked - held;
+                }
+            }
+            _ => tracing::warn!(actor = a.id, "no summary from the final actor process; its count is not checked"),
+        }
+    }
+    let m = &shared.metrics;
+    let acked: u64 = ["shm", "grpc"].iter().map(|t| m.transitions_acked.with_label_values(&[t]).get()).sum();
+    let inserted = shared.counters().env_steps - base;
+    let rss_end = rss_mb();
+    let rss_start = rss_start.unwrap_or(rss_end);
+    let dropped = m.partial_episodes_dropped.get();
+    let in_replay = shared.replay_len() as u64;
+    let status = learner.status();
+    let report = learner.shutdown().await?;
+    Ok(SoakReport {
+        soak: if interrupted { "interrupted" } else { "done" },
+        minutes: start.elapsed().as_secs_f64() / 60.0,
+        actor_restarts: restarts,
+        unexpected_exits: unexpected,
+        transitions_acked: acked,
+        transitions_inserted: inserted,
+        transitions_in_replay: in_replay,
+        lost: acked.saturating_sub(inserted) + short,
+        rss_mb_start: rss_start,
+        rss_mb_end: rss_end,
+        rss_growth: if rss_start > 0.0 { rss_end / rss_start - 1.0 } else { 0.0 },
+        replay_full_at_s: full_at,
+        env_steps: report.env_steps,
+        updates: report.updates,
+        policy_version: status.policy_version,
+        partial_episodes_dropped: dropped,
+    })
+}

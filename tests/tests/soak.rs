@@ -1,0 +1,32 @@
+//! A short soak with the real binaries: `dvac-learner soak` kills and restarts an actor on a
+//! schedule and reports no acknowledged transition lost.
+#![allow(missing_docs)]
+
+use std::process::Command;
+use std::time::Duration;
+
+use dvac_tests::{Proc, binary, json_lines};
+
+#[test]
+fn a_short_soak_with_actor_kills_loses_nothing_acknowledged() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/soak.toml");
+    let mut cmd = Command::new(binary("dvac-learner"));
+    cmd.args(["soak", "--config", config, "--minutes", "0.75", "--kill-every-s", "10", "--run-dir"])
+        .arg(dir.path())
+        .env("RUST_LOG", "warn");
+    let mut soak = Proc::start("dvac-learner soak", cmd);
+    let (status, lines) = soak.wait(Duration::from_secs(180));
+    assert!(status.success(), "soak: {status} {lines:?}");
+    let report = json_lines(&lines.join("\n")).pop().expect("summary line");
+    let get = |k: &str| report[k].as_f64().unwrap_or_else(|| panic!("no {k} in {report}"));
+    assert_eq!(report["soak"], "done", "{report}");
+    assert!(get("actor_restarts") >= 3.0, "{report}");
+    assert_eq!(get("unexpected_exits"), 0.0, "{report}");
+    assert_eq!(get("lost"), 0.0, "{report}");
+    assert!(get("transitions_acked") > 10_000.0, "{report}");
+    assert!(get("transitions_inserted") >= get("transitions_acked"), "{report}");
+    assert!(get("partial_episodes_dropped") >= 1.0, "the kills interrupted episodes: {report}");
+    assert!(get("rss_mb_start") > 0.0 && get("rss_mb_end") > 0.0, "{report}");
+    assert!(get("updates") > 0.0, "{report}");
+}
