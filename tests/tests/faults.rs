@@ -222,3 +222,37 @@ fn an_unwritable_checkpoint_directory_is_reported_and_training_goes_on() {
     stop_all(std::slice::from_mut(&mut one), &mut learner.proc);
     latest_checkpoint(&ckpt);
 }
+
+/// Runs `dvac-learner serve` on `ckpt` expecting a refusal; returns its stderr.
+fn refused_start(ckpt: &Path) -> String {
+    let output = std::process::Command::new(dvac_tests::binary("dvac-learner"))
+        .args(["serve", "--config", dvac_tests::SMOKE_CONFIG, "--grpc-addr", "127.0.0.1:0"])
+        .args(["--metrics-addr", "127.0.0.1:0", "--checkpoint-dir"])
+        .arg(ckpt)
+        .env_remove("RUST_BACKTRACE")
+        .env("RUST_LOG", "error")
+        .output()
+        .expect("runs");
+    assert!(!output.status.success(), "it started on an incompatible checkpoint");
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+#[test]
+fn a_checkpoint_from_another_config_or_format_is_refused_naming_what_differs() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let other = dvac_agent::DvacConfig { hidden: vec![32, 32], ..dvac_agent::DvacConfig::default() };
+    let agent = dvac_agent::Dvac::new(other, 24, 2).expect("agent");
+    let ckpt = dir.path().join("ckpt");
+    let saved = checkpoint::save(&agent, &ckpt, &Default::default(), 3).expect("save");
+    let stderr = refused_start(&ckpt);
+    assert!(stderr.contains("hidden [32, 32] in the checkpoint, [64, 64] here"), "{stderr}");
+
+    // The same checkpoint claiming a future format version.
+    let manifest_path = saved.join("manifest.json");
+    let text = std::fs::read_to_string(&manifest_path).expect("manifest");
+    let mut manifest: serde_json::Value = serde_json::from_str(&text).expect("json");
+    manifest["format_version"] = serde_json::json!(99);
+    std::fs::write(&manifest_path, manifest.to_string()).expect("write");
+    let stderr = refused_start(&ckpt);
+    assert!(stderr.contains("format version Some(99)"), "{stderr}");
+}

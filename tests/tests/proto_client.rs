@@ -1,13 +1,14 @@
 //! A gRPC client generated from `proto/dvac/v1/learner.proto` alone (by this crate's build
 //! script) acts as an actor against a real learner process: it registers, streams a valid batch
 //! (acknowledged) and invalid ones — wrong dims, NaN, unknown actor, oversized, out of order —
-//! each refused with its status code and counted, with the replay unchanged by them.
+//! and bytes that are not protobuf at all — each refused with its status code and counted, with
+//! the replay unchanged by them.
 #![allow(missing_docs)]
 
 use std::time::Duration;
 
 use dvac_tests::wire::learner_client::LearnerClient;
-use dvac_tests::wire::{RegisterRequest, TransitionBatch, WeightsRequest};
+use dvac_tests::wire::{BatchAck, RegisterRequest, TransitionBatch, WeightsRequest};
 use dvac_tests::{http_get, parse_prometheus, serve_learner};
 use tonic::Code;
 
@@ -43,6 +44,50 @@ async fn send(client: &mut LearnerClient<tonic::transport::Channel>, b: Transiti
     }
 }
 
+/// A codec that sends raw bytes as the request message (no protobuf encoding) and decodes
+/// acknowledgements as usual: what a broken or hostile peer would put on the wire.
+struct RawCodec;
+
+struct RawEncoder;
+
+impl tonic::codec::Encoder for RawEncoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+
+    fn encode(&mut self, item: Vec<u8>, dst: &mut tonic::codec::EncodeBuf<'_>) -> Result<(), tonic::Status> {
+        use bytes::BufMut;
+        dst.put_slice(&item);
+        Ok(())
+    }
+}
+
+type AckCodec = tonic_prost::ProstCodec<TransitionBatch, BatchAck>;
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = BatchAck;
+    type Encoder = RawEncoder;
+    type Decoder = <AckCodec as tonic::codec::Codec>::Decoder;
+
+    fn encoder(&mut self) -> RawEncoder {
+        RawEncoder
+    }
+
+    fn decoder(&mut self) -> Self::Decoder {
+        tonic::codec::Codec::decoder(&mut AckCodec::default())
+    }
+}
+
+/// Sends `bytes` as one `StreamTransitions` message and returns the ack or the status.
+async fn send_raw(channel: tonic::transport::Channel, bytes: Vec<u8>) -> Result<BatchAck, tonic::Status> {
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await.map_err(|e| tonic::Status::unknown(e.to_string()))?;
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/dvac.v1.Learner/StreamTransitions");
+    let request = tonic::Request::new(tokio_stream::iter(vec![bytes]));
+    let mut acks = grpc.streaming(request, path, RawCodec).await?.into_inner();
+    acks.message().await?.ok_or_else(|| tonic::Status::unknown("stream ended without an ack"))
+}
+
 #[test]
 fn a_client_from_the_proto_alone_is_served_and_refused_correctly() {
     let dir = tempfile::tempdir().expect("tmp");
@@ -61,7 +106,7 @@ fn a_client_from_the_proto_alone_is_served_and_refused_correctly() {
             .into_inner();
         assert_eq!(serving.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
 
-        let mut client = LearnerClient::new(channel);
+        let mut client = LearnerClient::new(channel.clone());
         let bad = client
             .register(RegisterRequest { actor_id: 0, run_id: 9, ..RegisterRequest::default() })
             .await
@@ -116,11 +161,16 @@ fn a_client_from_the_proto_alone_is_served_and_refused_correctly() {
             assert_eq!(status.code(), *code, "{what}: {}", status.message());
             assert!(!status.message().is_empty(), "{what}: the status says why");
         }
+        // Bytes that do not decode as a TransitionBatch (a varint that never ends).
+        let garbage = send_raw(channel.clone(), vec![0xff; 64]).await.expect_err("garbage is refused");
+        assert_eq!(garbage.code(), Code::InvalidArgument, "garbage: {}", garbage.message());
+
         // The stream stays usable: the next batch in sequence is accepted.
         assert_eq!(send(&mut client, batch(1, 42, 1, 8)).await.expect("still accepted"), 8);
 
         let samples = parse_prometheus(&http_get(&metrics_url));
-        for (what, _, _, reason) in &cases {
+        let reasons = cases.iter().map(|(what, _, _, reason)| (*what, *reason)).chain([("garbage", "malformed")]);
+        for (what, reason) in reasons {
             let series = format!("dvac_transitions_rejected_total{{reason=\"{reason}\"}}");
             assert_eq!(samples.get(&series), Some(&1.0), "{what} counted once as {series}");
         }
