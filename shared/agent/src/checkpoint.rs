@@ -27,6 +27,8 @@ pub const FORMAT: &str = "dvac-checkpoint";
 pub const FORMAT_VERSION: u32 = 1;
 /// Tensor file of a checkpoint directory.
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
+/// The optional replay-buffer snapshot beside the weights (see `Replay::to_safetensors`).
+pub const REPLAY_FILE: &str = "replay.safetensors";
 /// Manifest file of a checkpoint directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// The hyperparameters, as TOML, beside the weights.
@@ -183,8 +185,43 @@ pub fn save(
     counters: &BTreeMap<String, u64>,
     keep: usize,
 ) -> Result<PathBuf, CheckpointError> {
+    save_with(agent, root, counters, keep, &[])
+}
+
+/// [`save`] with `extra` files (plain names, e.g. [`REPLAY_FILE`]) written into the
+/// checkpoint directory before it is renamed into place, so that they are as atomic as the
+/// weights.
+///
+/// # Errors
+/// As [`save`]; [`CheckpointError::Manifest`] for an extra name that is not a plain file name
+/// or collides with the checkpoint's own files.
+pub fn save_with(
+    agent: &Dvac,
+    root: &Path,
+    counters: &BTreeMap<String, u64>,
+    keep: usize,
+    extra: &[(&str, &[u8])],
+) -> Result<PathBuf, CheckpointError> {
     fs::create_dir_all(root).map_err(io(root))?;
-    let name = format!("ckpt-{:012}", agent.updates);
+    for (file, _) in extra {
+        let plain = !file.is_empty() && !file.starts_with('.') && !file.contains(['/', '\\']);
+        if !plain || [WEIGHTS_FILE, MANIFEST_FILE, CONFIG_FILE].contains(file) {
+            return Err(CheckpointError::Manifest {
+                path: root.join(file),
+                reason: "not a usable extra file name".into(),
+            });
+        }
+    }
+    // A directory of the same name (e.g. left by a crash before LATEST was updated, or the
+    // checkpoint LATEST names when no update happened since) is never removed: the new one
+    // gets a suffix.
+    let base = format!("ckpt-{:012}", agent.updates);
+    let mut name = base.clone();
+    let mut n = 1;
+    while root.join(&name).exists() {
+        name = format!("{base}-{n}");
+        n += 1;
+    }
     let tmp = root.join(format!(".tmp-{name}-{}", std::process::id()));
     if tmp.exists() {
         fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
@@ -226,12 +263,12 @@ pub fn save(
         .map_err(|e| CheckpointError::Manifest { path: tmp.join(MANIFEST_FILE), reason: e.to_string() })?;
     write_synced(&tmp.join(WEIGHTS_FILE), &weights)?;
     write_synced(&tmp.join(CONFIG_FILE), agent.config.to_toml().as_bytes())?;
+    for (file, bytes) in extra {
+        write_synced(&tmp.join(file), bytes)?;
+    }
     write_synced(&tmp.join(MANIFEST_FILE), &manifest_json)?;
 
     let dest = root.join(&name);
-    if dest.exists() {
-        fs::remove_dir_all(&dest).map_err(io(&dest))?;
-    }
     fs::rename(&tmp, &dest).map_err(io(&dest))?;
     let latest_tmp = root.join(format!(".{LATEST_FILE}.tmp"));
     write_synced(&latest_tmp, name.as_bytes())?;
@@ -240,19 +277,30 @@ pub fn save(
         // Persist the renames; a failure here only risks them, not the old checkpoint.
         let _ = dir.sync_all();
     }
-    prune(root, keep.max(1))?;
+    prune(root, &dest, keep.max(1))?;
     Ok(dest)
 }
 
-fn prune(root: &Path, keep: usize) -> Result<(), CheckpointError> {
-    let mut dirs: Vec<PathBuf> = fs::read_dir(root)
-        .map_err(io(root))?
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.is_dir() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("ckpt-")))
-        .collect();
+/// Keeps `current` (the checkpoint just written, which LATEST names) and the `keep − 1` newest
+/// others; removes the temporary directories of writers that died mid-write (another process
+/// id: one learner per directory).
+fn prune(root: &Path, current: &Path, keep: usize) -> Result<(), CheckpointError> {
+    let own_suffix = format!("-{}", std::process::id());
+    let mut dirs = Vec::new();
+    for entry in fs::read_dir(root).map_err(io(root))?.filter_map(Result::ok) {
+        let path = entry.path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_owned) else { continue };
+        if !path.is_dir() {
+            continue;
+        }
+        if name.starts_with(".tmp-ckpt-") && !name.ends_with(&own_suffix) {
+            fs::remove_dir_all(&path).map_err(io(&path))?;
+        } else if name.starts_with("ckpt-") && path != current {
+            dirs.push(path);
+        }
+    }
     dirs.sort();
-    let excess = dirs.len().saturating_sub(keep);
+    let excess = dirs.len().saturating_sub(keep - 1);
     for old in &dirs[..excess] {
         fs::remove_dir_all(old).map_err(io(old))?;
     }

@@ -68,7 +68,13 @@ pub enum ReplayError {
         /// Which field.
         field: &'static str,
     },
+    /// A stored replay snapshot is unusable.
+    #[error("replay snapshot: {0}")]
+    Snapshot(String),
 }
+
+/// The columns of a replay snapshot, in file order.
+const SNAPSHOT_COLUMNS: [&str; 6] = ["obs", "action", "reward", "cost", "next_obs", "terminated"];
 
 /// Whether every value is finite; branch-free so that it vectorises (the ingest hot path).
 pub fn all_finite(values: &[f32]) -> bool {
@@ -279,6 +285,113 @@ impl Replay {
         }
     }
 
+    /// The held transitions oldest first, one `[len, width]` column per field.
+    fn columns_oldest_first(&self) -> [Vec<f32>; 6] {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        // While filling, row 0 is the oldest; once full, `next` is.
+        let start = if self.len < self.capacity { 0 } else { self.next };
+        let rotate = |v: &[f32], w: usize| -> Vec<f32> {
+            let mut out = Vec::with_capacity(v.len());
+            out.extend_from_slice(&v[start * w..]);
+            out.extend_from_slice(&v[..start * w]);
+            out
+        };
+        [
+            rotate(&self.obs, o),
+            rotate(&self.action, a),
+            rotate(&self.reward, 1),
+            rotate(&self.cost, 1),
+            rotate(&self.next_obs, o),
+            rotate(&self.terminated, 1),
+        ]
+    }
+
+    /// The held transitions as a safetensors file (float32 columns `obs`, `action`, `reward`,
+    /// `cost`, `next_obs`, `terminated`, oldest row first; metadata `inserted`), for the
+    /// optional replay persistence beside a checkpoint.
+    ///
+    /// # Errors
+    /// [`ReplayError::Snapshot`] if the encoder fails.
+    pub fn to_safetensors(&self) -> Result<Vec<u8>, ReplayError> {
+        let columns = self.columns_oldest_first();
+        let widths = [self.obs_dim, self.act_dim, 1, 1, self.obs_dim, 1];
+        let bytes: Vec<Vec<u8>> = columns.iter().map(|c| c.iter().flat_map(|v| v.to_le_bytes()).collect()).collect();
+        let views = SNAPSHOT_COLUMNS
+            .iter()
+            .zip(widths)
+            .zip(&bytes)
+            .map(|((name, w), b)| {
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![self.len, w], b)
+                    .map(|v| ((*name).to_owned(), v))
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| ReplayError::Snapshot(e.to_string()))?;
+        let metadata = std::collections::HashMap::from([("inserted".to_owned(), self.inserted.to_string())]);
+        safetensors::serialize(views, Some(metadata)).map_err(|e| ReplayError::Snapshot(e.to_string()))
+    }
+
+    /// A replay of `capacity` for `obs_dim`/`act_dim` filled from a snapshot of
+    /// [`Replay::to_safetensors`]; when the snapshot holds more than `capacity` rows the newest
+    /// are kept. Every column's shape and every value is checked.
+    ///
+    /// # Errors
+    /// [`ReplayError::Snapshot`] naming the column for bytes that are not such a snapshot, of
+    /// other widths, or with non-finite values.
+    pub fn from_safetensors(
+        bytes: &[u8],
+        obs_dim: usize,
+        act_dim: usize,
+        capacity: usize,
+    ) -> Result<Self, ReplayError> {
+        let bad = |what: String| ReplayError::Snapshot(what);
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
+        let inserted = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("inserted"))
+            .and_then(|v| v.parse::<u64>().ok())
+            .ok_or_else(|| bad("no `inserted` count in its metadata".into()))?;
+        let file = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
+        let widths = [obs_dim, act_dim, 1, 1, obs_dim, 1];
+        let mut columns: Vec<Vec<f32>> = Vec::with_capacity(6);
+        let mut rows = None;
+        for (name, width) in SNAPSHOT_COLUMNS.iter().zip(widths) {
+            let t = file.tensor(name).map_err(|e| bad(format!("column {name}: {e}")))?;
+            let shape = t.shape();
+            if t.dtype() != safetensors::Dtype::F32 || shape.len() != 2 || shape[1] != width {
+                return Err(bad(format!("column {name} is {:?} {shape:?}, expected F32 [n, {width}]", t.dtype())));
+            }
+            if rows.is_some_and(|r| r != shape[0]) {
+                return Err(bad(format!("column {name} has {} rows, the others {}", shape[0], rows.unwrap_or(0))));
+            }
+            rows = Some(shape[0]);
+            let values: Vec<f32> =
+                t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            columns.push(values);
+        }
+        let terminated = columns.pop().unwrap_or_default();
+        if terminated.iter().any(|&t| t != 0.0 && t != 1.0) {
+            return Err(bad("column terminated holds values other than 0 and 1".into()));
+        }
+        let mut replay = Self::new(obs_dim, act_dim, capacity);
+        let n = rows.unwrap_or(0);
+        let keep = n.min(replay.capacity);
+        let skip = n - keep;
+        let tail = |c: &[f32], w: usize| c[skip * w..].to_vec();
+        replay
+            .insert_columns(
+                &tail(&columns[0], obs_dim),
+                &tail(&columns[1], act_dim),
+                &tail(&columns[2], 1),
+                &tail(&columns[3], 1),
+                &tail(&columns[4], obs_dim),
+                |i| terminated.get(skip + i).is_some_and(|&t| t == 1.0),
+            )
+            .map_err(|e| bad(e.to_string()))?;
+        replay.inserted = inserted.max(n as u64);
+        Ok(replay)
+    }
+
     /// Up to `count` stored states, evenly spaced over the buffer (for the λ search's state
     /// sample), flat `[n, obs_dim]`.
     pub fn state_sample(&self, count: usize) -> Vec<f32> {
@@ -368,5 +481,37 @@ mod tests {
         assert_eq!(short, Err(ReplayError::Dimension { field: "obs", expected: 2, got: 1 }));
         assert_eq!(by_columns.obs, before.obs, "refused columns change nothing");
         assert!(all_finite(&[1.0, -3.0, 0.0]) && !all_finite(&[1.0, f32::NAN]) && !all_finite(&[f32::NEG_INFINITY]));
+    }
+
+    #[test]
+    fn snapshots_round_trip_oldest_first_into_any_capacity_and_bad_ones_are_refused() {
+        let mut replay = Replay::new(2, 1, 5);
+        for v in 0..7 {
+            let (o, a, n) = t(v as f32);
+            let tr = Transition { obs: &o, action: &a, reward: v as f32, cost: 0.5, next_obs: &n, terminated: v == 4 };
+            replay.insert(&tr).expect("valid");
+        }
+        let bytes = replay.to_safetensors().expect("encode");
+        let same = Replay::from_safetensors(&bytes, 2, 1, 5).expect("decode");
+        assert_eq!((same.len(), same.inserted()), (5, 7));
+        assert_eq!(same.reward, vec![2.0, 3.0, 4.0, 5.0, 6.0], "oldest first after the wrap");
+        assert_eq!(same.terminated, vec![0.0, 0.0, 1.0, 0.0, 0.0]);
+        let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (mut x, mut y) = (Batch::default(), Batch::default());
+        same.sample_into(&mut a, 4, &mut x);
+        let reordered = Replay::from_safetensors(&same.to_safetensors().expect("encode"), 2, 1, 5).expect("decode");
+        reordered.sample_into(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3), 4, &mut y);
+        assert_eq!(x, y, "a snapshot of a snapshot is the same buffer");
+        let smaller = Replay::from_safetensors(&bytes, 2, 1, 3).expect("decode");
+        assert_eq!(smaller.reward, vec![4.0, 5.0, 6.0], "the newest rows are kept");
+
+        let err = Replay::from_safetensors(&bytes, 3, 1, 5).expect_err("other obs width");
+        assert!(err.to_string().contains("column obs"), "{err}");
+        let err = Replay::from_safetensors(&bytes[..bytes.len() / 2], 2, 1, 5).expect_err("truncated");
+        assert!(matches!(err, ReplayError::Snapshot(_)), "{err}");
+        let mut nan = replay.clone();
+        nan.reward[1] = f32::NAN;
+        let err = Replay::from_safetensors(&nan.to_safetensors().expect("encode"), 2, 1, 5).expect_err("NaN");
+        assert!(err.to_string().contains("non-finite"), "{err}");
     }
 }

@@ -357,6 +357,26 @@ mod checkpoints {
         assert!(!first.exists());
         let newest = checkpoint::latest(dir.path()).expect("latest").expect("some");
         assert_eq!(checkpoint::load(&newest).expect("load").0.updates(), agent.updates());
+        assert!(!stale.exists(), "a dead writer's temporary directory is removed");
+    }
+
+    #[test]
+    fn saving_twice_at_one_update_count_or_beside_a_newer_orphan_keeps_latest_loadable() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let (mut agent, replay) = trained(5);
+        // An orphan from a writer that crashed after its rename, before LATEST: newer by name.
+        let orphan = dir.path().join("ckpt-999999999999");
+        std::fs::create_dir(&orphan).expect("orphan");
+        let first = checkpoint::save(&agent, dir.path(), &BTreeMap::new(), 1).expect("save");
+        let again = checkpoint::save(&agent, dir.path(), &BTreeMap::new(), 1).expect("same update count");
+        assert_ne!(first, again, "the checkpoint LATEST named is not overwritten in place");
+        assert_eq!(checkpoint::latest(dir.path()).expect("latest"), Some(again.clone()));
+        checkpoint::load(&again).expect("keep = 1 never prunes the checkpoint LATEST names");
+        agent.update(&replay).expect("update");
+        let extra = [(checkpoint::REPLAY_FILE, &b"snapshot"[..])];
+        let third = checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 1, &extra).expect("save");
+        assert_eq!(std::fs::read(third.join(checkpoint::REPLAY_FILE)).expect("extra file"), b"snapshot");
+        assert!(checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 1, &[("../x", &b""[..])]).is_err());
     }
 
     #[test]
