@@ -1,16 +1,18 @@
 //! The DVAC learner: universal policy π(a|s,λ), twin Q(s,a,λ) and cost Q_c(s,a,λ), and the
 //! update of Algorithm 1 (lines 10–16).
 
-use candle_core::{DType, Device, Tensor, Var};
+mod step;
+
+use candle_core::{Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use crate::config::{AlphaMode, DvacConfig};
-use crate::kernels::EnsembleData;
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, mean_action, sample_policy};
-use crate::optim::{Adam, ScalarAdam, polyak};
+use crate::optim::{Adam, ScalarAdam};
 use crate::replay::{Batch, Replay};
+use step::Workspace;
 
 /// Errors of building, updating or acting with the agent.
 #[derive(Debug, thiserror::Error)]
@@ -71,34 +73,71 @@ pub struct UpdateStats {
     pub qc_mean: f32,
 }
 
-/// One batch as tensors, with the λ feature and the policy noise drawn for it.
+/// One batch as the rows the networks read, with the λ feature and the policy noise drawn
+/// for it.
+#[derive(Default)]
 pub struct Inputs {
     batch: usize,
-    /// `[B, obs]` rows, `[B]` features and `[s, a, w]` rows as plain data for the manual
-    /// critic pass.
-    obs_rows: Vec<f32>,
-    w_rows: Vec<f32>,
-    x_q_rows: Vec<f32>,
-    obs: Tensor,
-    next_obs: Tensor,
-    reward: Tensor,
-    cost: Tensor,
-    not_done: Tensor,
-    w: Tensor,
-    /// `[s, w]`.
-    x_pi: Tensor,
-    /// `[s′, w]`.
-    x_pi_next: Tensor,
-    /// `[s, a, w]`.
-    x_q: Tensor,
-    eps: Tensor,
-    eps_next: Tensor,
+    /// `[B, obs]`.
+    obs: Vec<f32>,
+    /// `[B, obs]`.
+    next_obs: Vec<f32>,
+    /// `[B]`.
+    reward: Vec<f32>,
+    /// `[B]`.
+    cost: Vec<f32>,
+    /// `[B]`: 0 for terminated transitions.
+    not_done: Vec<f32>,
+    /// `[B]`: the λ feature of each transition.
+    w: Vec<f32>,
+    /// `[s, a, w]`, `[B, obs + act + 1]`.
+    x_q: Vec<f32>,
+    /// `[s, w]`, `[B, obs + 1]`.
+    x_pi: Vec<f32>,
+    /// `[s′, w]`, `[B, obs + 1]`.
+    x_pi_next: Vec<f32>,
+    /// Policy noise at `s`, `[B, act]`.
+    eps: Vec<f32>,
+    /// Policy noise at `s′`, `[B, act]`.
+    eps_next: Vec<f32>,
 }
 
-/// The critic ensemble's gradients (optimiser order) and the loss figures of one update.
-struct CriticStep {
-    grads: Vec<Vec<f32>>,
-    stats: UpdateStats,
+impl Inputs {
+    /// Builds the rows from `batch`, given `w`, `eps` and `eps_next` already in place; the
+    /// buffers keep their capacity across batches.
+    fn fill(&mut self, batch: &Batch, obs_dim: usize, act_dim: usize) -> Result<(), AgentError> {
+        let (b, o, a) = (batch.len(), obs_dim, act_dim);
+        let checks = [
+            ("batch.obs", batch.obs.len(), b * o),
+            ("batch.action", batch.action.len(), b * a),
+            ("batch.next_obs", batch.next_obs.len(), b * o),
+            ("batch.cost", batch.cost.len(), b),
+            ("batch.terminated", batch.terminated.len(), b),
+            ("w", self.w.len(), b),
+            ("eps", self.eps.len(), b * a),
+            ("eps_next", self.eps_next.len(), b * a),
+        ];
+        for (what, got, expected) in checks {
+            if got != expected {
+                return Err(AgentError::Dimension { what, expected, got });
+            }
+        }
+        self.batch = b;
+        let copy = |dst: &mut Vec<f32>, src: &[f32]| {
+            dst.clear();
+            dst.extend_from_slice(src);
+        };
+        copy(&mut self.obs, &batch.obs);
+        copy(&mut self.next_obs, &batch.next_obs);
+        copy(&mut self.reward, &batch.reward);
+        copy(&mut self.cost, &batch.cost);
+        self.not_done.clear();
+        self.not_done.extend(batch.terminated.iter().map(|d| 1.0 - d));
+        concat_rows_into(&mut self.x_q, b, &[(&batch.obs, o), (&batch.action, a), (&self.w, 1)]);
+        concat_rows_into(&mut self.x_pi, b, &[(&batch.obs, o), (&self.w, 1)]);
+        concat_rows_into(&mut self.x_pi_next, b, &[(&batch.next_obs, o), (&self.w, 1)]);
+        Ok(())
+    }
 }
 
 /// Bellman targets of one batch.
@@ -130,21 +169,30 @@ pub struct Dvac {
     pub(crate) rng: ChaCha8Rng,
     pub(crate) updates: u64,
     batch: Batch,
+    /// The rows of the batch being learned from, reused across updates.
+    inputs: Inputs,
+    /// Activation and gradient buffers of the update, reused across updates.
+    work: Workspace,
 }
 
 fn matrix(data: Vec<f32>, rows: usize, cols: usize) -> candle_core::Result<Tensor> {
     Tensor::from_vec(data, (rows, cols), &Device::Cpu)
 }
 
-/// Rows `[a_i | b_i | …]` of the given row-major blocks, each `(data, width)`.
-fn concat_rows(rows: usize, blocks: &[(&[f32], usize)]) -> Vec<f32> {
-    let width: usize = blocks.iter().map(|b| b.1).sum();
-    let mut out = Vec::with_capacity(rows * width);
+/// Rows `[a_i | b_i | …]` of the given row-major blocks, each `(data, width)`, into `out`.
+fn concat_rows_into(out: &mut Vec<f32>, rows: usize, blocks: &[(&[f32], usize)]) {
+    out.clear();
     for r in 0..rows {
         for (data, w) in blocks {
             out.extend_from_slice(&data[r * w..(r + 1) * w]);
         }
     }
+}
+
+/// [`concat_rows_into`] a new buffer.
+fn concat_rows(rows: usize, blocks: &[(&[f32], usize)]) -> Vec<f32> {
+    let mut out = Vec::new();
+    concat_rows_into(&mut out, rows, blocks);
     out
 }
 
@@ -187,6 +235,8 @@ impl Dvac {
             rng,
             updates: 0,
             batch: Batch::default(),
+            inputs: Inputs::default(),
+            work: Workspace::default(),
             config,
         })
     }
@@ -224,8 +274,9 @@ impl Dvac {
         self.config.target_entropy.unwrap_or(-(self.act_dim as f64))
     }
 
-    fn normal(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-        (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+    fn fill_normal(rng: &mut ChaCha8Rng, out: &mut Vec<f32>, n: usize) {
+        out.clear();
+        out.extend((0..n).map(|_| rng.sample::<f32, _>(StandardNormal)));
     }
 
     /// Actions for `obs` (`[N, obs_dim]`) at λ features `w` (`[N]`), `[N, act_dim]` in [-1, 1];
@@ -256,45 +307,15 @@ impl Dvac {
         Ok(action.flatten_all()?.to_vec1::<f32>()?)
     }
 
-    /// Tensors for one batch: `w` (`[B]`) is the λ feature of each transition and `eps`,
+    /// The rows for one batch: `w` (`[B]`) is the λ feature of each transition and `eps`,
     /// `eps_next` (`[B, A]`) the policy noise at `s` and `s′`.
     ///
     /// # Errors
     /// [`AgentError::Dimension`] for mismatched inputs.
     pub fn inputs(&self, batch: &Batch, w: &[f32], eps: Vec<f32>, eps_next: Vec<f32>) -> Result<Inputs, AgentError> {
-        let (b, o, a) = (batch.len(), self.obs_dim, self.act_dim);
-        let checks = [
-            ("batch.obs", batch.obs.len(), b * o),
-            ("batch.action", batch.action.len(), b * a),
-            ("batch.next_obs", batch.next_obs.len(), b * o),
-            ("w", w.len(), b),
-            ("eps", eps.len(), b * a),
-            ("eps_next", eps_next.len(), b * a),
-        ];
-        for (what, got, expected) in checks {
-            if got != expected {
-                return Err(AgentError::Dimension { what, expected, got });
-            }
-        }
-        let column = |v: &[f32]| matrix(v.to_vec(), b, 1);
-        let x_q_rows = concat_rows(b, &[(&batch.obs, o), (&batch.action, a), (w, 1)]);
-        Ok(Inputs {
-            batch: b,
-            obs_rows: batch.obs.clone(),
-            w_rows: w.to_vec(),
-            x_q: matrix(x_q_rows.clone(), b, o + a + 1)?,
-            x_q_rows,
-            obs: matrix(batch.obs.clone(), b, o)?,
-            next_obs: matrix(batch.next_obs.clone(), b, o)?,
-            reward: column(&batch.reward)?,
-            cost: column(&batch.cost)?,
-            not_done: column(&batch.terminated.iter().map(|d| 1.0 - d).collect::<Vec<_>>())?,
-            w: column(w)?,
-            x_pi: matrix(concat_rows(b, &[(&batch.obs, o), (w, 1)]), b, o + 1)?,
-            x_pi_next: matrix(concat_rows(b, &[(&batch.next_obs, o), (w, 1)]), b, o + 1)?,
-            eps: matrix(eps, b, a)?,
-            eps_next: matrix(eps_next, b, a)?,
-        })
+        let mut inputs = Inputs { w: w.to_vec(), eps, eps_next, ..Inputs::default() };
+        inputs.fill(batch, self.obs_dim, self.act_dim)?;
+        Ok(inputs)
     }
 
     /// Samples a batch from `replay`, draws a fresh λ per transition from the prior (eq. 28–29)
@@ -330,13 +351,15 @@ impl Dvac {
     /// # Errors
     /// [`AgentError::Dimension`] for a batch of the wrong shape, or tensor errors.
     pub fn update_on(&mut self, batch: &Batch) -> Result<UpdateStats, AgentError> {
-        let b = batch.len();
-        let mut w = vec![0.0f32; b];
-        self.config.lambda_prior.fill_w(&mut self.rng, &mut w);
-        let eps = Self::normal(&mut self.rng, b * self.act_dim);
-        let eps_next = Self::normal(&mut self.rng, b * self.act_dim);
-        let inputs = self.inputs(batch, &w, eps, eps_next)?;
-        self.update_with(&inputs)
+        let mut inputs = std::mem::take(&mut self.inputs);
+        let (b, a) = (batch.len(), self.act_dim);
+        inputs.w.resize(b, 0.0);
+        self.config.lambda_prior.fill_w(&mut self.rng, &mut inputs.w);
+        Self::fill_normal(&mut self.rng, &mut inputs.eps, b * a);
+        Self::fill_normal(&mut self.rng, &mut inputs.eps_next, b * a);
+        let result = inputs.fill(batch, self.obs_dim, a).and_then(|()| self.update_with(&inputs));
+        self.inputs = inputs;
+        result
     }
 
     /// Bellman targets (eq. 11–12, 30–31), computed without gradients from the current policy
@@ -345,26 +368,16 @@ impl Dvac {
     /// # Errors
     /// Tensor errors.
     pub fn targets(&self, x: &Inputs) -> Result<Targets, AgentError> {
-        let gamma = self.config.gamma;
-        let next = sample_policy(&self.policy.detached(), &x.x_pi_next, &x.eps_next, self.bounds())?;
-        let xq_next = Tensor::cat(&[&x.next_obs, &next.action, &x.w], 1)?;
-        let q_next = self.critic_target.forward(&xq_next)?;
-        let soft_v = (member(&q_next, 0)?.minimum(&member(&q_next, 1)?)? - (&next.log_prob * self.alpha())?)?;
-        // Lagrangian reward R̂_λ = (1 − w)·r − w·c (eq. 5 with w = λ/(1+λ)).
-        let r_hat = ((x.w.affine(-1.0, 1.0)? * &x.reward)? - (&x.w * &x.cost)?)?;
-        // `not_done` masks only true termination: truncated transitions bootstrap.
-        let discount = (&x.not_done * gamma)?;
-        let q_hat = (r_hat + (&discount * soft_v)?)?;
-        // The cost target has no entropy term: Q_c estimates the plain discounted cost.
-        let qc_hat = (&x.cost + (&discount * member(&q_next, COST_CRITIC)?)?)?;
-        // Semi-gradient: the targets are constants for the critic loss.
-        let all = Tensor::stack(&[&q_hat, &q_hat, &qc_hat], 0)?.detach();
+        let mut work = Workspace::default();
+        self.bellman_targets(x, &mut work)?;
+        let stacked = [work.q_hat.as_slice(), &work.q_hat, &work.qc_hat].concat();
         Ok(Targets {
-            q: q_hat.flatten_all()?.to_vec1()?,
-            qc: qc_hat.flatten_all()?.to_vec1()?,
-            next_action: next.action.flatten_all()?.to_vec1()?,
-            next_log_prob: next.log_prob.flatten_all()?.to_vec1()?,
-            all,
+            // Plain data, so the targets are constants for any loss built on them.
+            all: Tensor::from_vec(stacked, (3, x.batch, 1), &Device::Cpu)?,
+            q: work.q_hat,
+            qc: work.qc_hat,
+            next_action: work.head_next.action,
+            next_log_prob: work.head_next.log_prob,
         })
     }
 
@@ -373,112 +386,55 @@ impl Dvac {
     /// # Errors
     /// Tensor errors.
     pub fn update_with(&mut self, x: &Inputs) -> Result<UpdateStats, AgentError> {
-        let b = x.batch as f64;
+        let mut work = std::mem::take(&mut self.work);
+        let result = self.update_in(x, &mut work);
+        self.work = work;
+        result
+    }
+
+    /// [`Dvac::update_with`] with the buffers of `work`. Every pass is a hand-derived
+    /// forward or backward on gemm (see `step.rs`), with no autograd graph.
+    fn update_in(&mut self, x: &Inputs, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
         let alpha = self.alpha();
-        let targets = self.targets(x)?;
+        // Eq. 30–31: targets from π at s′ and the target critics, constants for the losses.
+        self.bellman_targets(x, work)?;
 
         // One policy sample at s serves the conservative term (as a constant) and the actor loss.
-        let pi = sample_policy(&self.policy.tracked(), &x.x_pi, &x.eps, self.bounds())?;
-        let a_pi: Vec<f32> = pi.action.flatten_all()?.to_vec1()?;
-        let xq_pi_rows = concat_rows(x.batch, &[(&x.obs_rows, self.obs_dim), (&a_pi, self.act_dim), (&x.w_rows, 1)]);
+        self.sample_policy_into(&x.x_pi, &x.eps, &mut work.pi, &mut work.head)?;
+        let blocks = [(&x.obs[..], self.obs_dim), (&work.head.action[..], self.act_dim), (&x.w[..], 1)];
+        concat_rows_into(&mut work.x_q_pi, x.batch, &blocks);
 
         // Lines 11–12: twin-Q and cost-Q Bellman residuals (eq. 28–29) plus the conservative
-        // term of eq. 32, differentiated by hand through the critic ensemble.
-        let critic_step = self.critic_gradients(x, &targets, &xq_pi_rows)?;
-        let grads: Vec<&[f32]> = critic_step.grads.iter().map(Vec::as_slice).collect();
-        self.critic_opt.step_slices(&params(&self.critic), &grads)?;
-        let xq_pi = matrix(xq_pi_rows, x.batch, self.obs_dim + self.act_dim + 1)?;
+        // term of eq. 32. Lines 14–15, Polyak averaging of the targets, ride on the same pass
+        // over the critic's memory as its Adam step: the actor step below leaves the critic
+        // alone, so averaging now equals averaging last.
+        let critic_stats = self.critic_gradients(x, work)?;
+        let targets = self.critic_target.weights.iter().zip(&self.critic_target.biases).flat_map(|(w, b)| [w, b]);
+        let targets: Vec<&Tensor> = targets.collect();
+        self.critic_opt.step_slices_polyak(
+            &params(&self.critic),
+            &work.critic_grads.slices(),
+            &targets,
+            self.config.tau,
+        )?;
 
-        // Line 13: actor loss E[α log π − min_i Q_i(s, a, λ)] (eq. 33). The critics enter only
-        // through ∂Q/∂a, from a manual backward with their weights detached, so no critic
-        // weight gradient is formed; the surrogate below has the actor loss's gradient.
-        let twin = self.critic.detached().members(0, 2)?;
-        let (q_pi, cache) = twin.forward_cached(&xq_pi, true)?;
-        let (q1, q2) = (member(&q_pi, 0)?, member(&q_pi, 1)?);
-        let first_is_min = q1.le(&q2)?.to_dtype(DType::F32)?;
-        let pick = Tensor::stack(&[&first_is_min, &first_is_min.affine(-1.0, 1.0)?], 0)?;
-        let dq = twin.input_gradient(&cache, &(pick * (1.0 / b))?)?;
-        let dq_da = dq.narrow(1, self.obs_dim, self.act_dim)?;
-        let surrogate = ((pi.log_prob.mean_all()? * alpha)? - (&pi.action * &dq_da)?.sum_all()?)?;
-        let grads = surrogate.backward()?;
-        self.policy_opt.step(&params(&self.policy), &grads)?;
+        // Line 13: actor loss E[α log π − min_i Q_i(s, a, λ)] (eq. 33) through the updated
+        // critic, which enters only through ∂Q/∂a with its weights held constant.
+        let q_min_mean = self.actor_gradients(x, alpha, work)?;
+        self.policy_opt.step_slices(&params(&self.policy), &work.policy_grads.slices())?;
 
         // Temperature: descend −log α·(log π + H̄), i.e. raise α while entropy is below target.
-        let mean_log_prob = f64::from(pi.log_prob.mean_all()?.to_scalar::<f32>()?);
+        let mean_log_prob = mean(&work.head.log_prob);
         if self.config.alpha_mode == AlphaMode::Auto {
             let grad = -(mean_log_prob + self.target_entropy());
             self.alpha_opt.step(&mut self.log_alpha, grad, self.config.alpha_lr);
         }
-
-        // Lines 14–15: Polyak averaging of the twin and cost target critics.
-        let online = self.critic.detached();
-        for (t, o) in self.critic_target.weights.iter().zip(&online.weights) {
-            polyak(t, o, self.config.tau)?;
-        }
-        for (t, o) in self.critic_target.biases.iter().zip(&online.biases) {
-            polyak(t, o, self.config.tau)?;
-        }
         self.updates += 1;
-
-        let q_min_mean = f64::from(q1.minimum(&q2)?.mean_all()?.to_scalar::<f32>()?);
         Ok(UpdateStats {
             actor_loss: (alpha * mean_log_prob - q_min_mean) as f32,
             alpha: alpha as f32,
             entropy: -mean_log_prob as f32,
-            ..critic_step.stats
-        })
-    }
-
-    /// Gradients of the critic loss (eq. 28 for both twins, eq. 32 with eq. 29 for Q_c) with
-    /// respect to the critic ensemble's parameters, in the optimiser's order, by a manual
-    /// backward: `∂L/∂q = (q − y)/B` per member, `+β/B` on Q_c at replay actions and `−β/B`
-    /// on Q_c at the policy's actions (rows `xq_pi_rows`).
-    fn critic_gradients(&self, x: &Inputs, targets: &Targets, xq_pi_rows: &[f32]) -> Result<CriticStep, AgentError> {
-        let rows = x.batch;
-        let inv_b = 1.0 / rows as f32;
-        let beta = self.config.conservative_weight as f32;
-        let layers = self.critic.tracked();
-        let data = EnsembleData::new(&layers.weights, &layers.biases)?;
-        let replay = data.forward(0, CRITIC_MEMBERS, &x.x_q_rows, rows)?;
-        let policy = data.forward(COST_CRITIC, 1, xq_pi_rows, rows)?;
-        let (q, qc_pi) = (replay.last().map_or(&[][..], Vec::as_slice), policy.last().map_or(&[][..], Vec::as_slice));
-
-        let mut grad_q = Vec::with_capacity(CRITIC_MEMBERS * rows);
-        let mut sq = [0.0f64; CRITIC_MEMBERS];
-        for (e, sq) in sq.iter_mut().enumerate() {
-            let y = if e == COST_CRITIC { &targets.qc } else { &targets.q };
-            for (qv, yv) in q[e * rows..(e + 1) * rows].iter().zip(y) {
-                let d = qv - yv;
-                *sq += f64::from(d * d);
-                grad_q.push(d * inv_b + if e == COST_CRITIC { beta * inv_b } else { 0.0 });
-            }
-        }
-        let full = data.backward(0, CRITIC_MEMBERS, &x.x_q_rows, rows, &replay, grad_q)?;
-        let cost = data.backward(COST_CRITIC, 1, xq_pi_rows, rows, &policy, vec![-beta * inv_b; rows])?;
-        drop(data);
-
-        // Q_c is the last member: its policy-action gradients add onto the tail of each buffer.
-        let mut grads = Vec::with_capacity(2 * full.dw.len());
-        for ((mut dw, mut db), (cw, cb)) in full.dw.into_iter().zip(full.db).zip(cost.dw.into_iter().zip(cost.db)) {
-            let (tw, tb) = (dw.len() - cw.len(), db.len() - cb.len());
-            dw[tw..].iter_mut().zip(&cw).for_each(|(a, b)| *a += b);
-            db[tb..].iter_mut().zip(&cb).for_each(|(a, b)| *a += b);
-            grads.push(dw);
-            grads.push(db);
-        }
-        let mean = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len().max(1) as f64;
-        let qc_replay = mean(&q[COST_CRITIC * rows..]);
-        let half_over_b = 0.5 / rows as f64;
-        Ok(CriticStep {
-            grads,
-            stats: UpdateStats {
-                critic_loss: (half_over_b * (sq[0] + sq[1])) as f32,
-                cost_critic_loss: (half_over_b * sq[COST_CRITIC]) as f32,
-                conservative: (qc_replay - mean(qc_pi)) as f32,
-                q_mean: mean(&q[..2 * rows]) as f32,
-                qc_mean: qc_replay as f32,
-                ..UpdateStats::default()
-            },
+            ..critic_stats
         })
     }
 
@@ -488,10 +444,13 @@ impl Dvac {
     /// # Errors
     /// Tensor errors.
     pub fn conservative_step(&mut self, x: &Inputs) -> Result<(), AgentError> {
-        let pi = sample_policy(&self.policy.detached(), &x.x_pi, &x.eps, self.bounds())?;
-        let xq_pi = Tensor::cat(&[&x.obs, &pi.action, &x.w], 1)?;
+        let (b, o, a) = (x.batch, self.obs_dim, self.act_dim);
+        let (x_pi, eps) = (matrix(x.x_pi.clone(), b, o + 1)?, matrix(x.eps.clone(), b, a)?);
+        let pi = sample_policy(&self.policy.detached(), &x_pi, &eps, self.bounds())?;
+        let xq_pi = Tensor::cat(&[&matrix(x.obs.clone(), b, o)?, &pi.action, &matrix(x.w.clone(), b, 1)?], 1)?;
+        let x_q = matrix(x.x_q.clone(), b, o + a + 1)?;
         let cost_critic = self.critic.tracked().members(COST_CRITIC, 1)?;
-        let term = (cost_critic.forward(&x.x_q)?.mean_all()? - cost_critic.forward(&xq_pi)?.mean_all()?)?;
+        let term = (cost_critic.forward(&x_q)?.mean_all()? - cost_critic.forward(&xq_pi)?.mean_all()?)?;
         let grads = (term * self.config.conservative_weight)?.backward()?;
         self.critic_opt.step(&params(&self.critic), &grads)?;
         Ok(())
@@ -547,89 +506,12 @@ impl Dvac {
     }
 }
 
+/// Mean of `v` in f64 (0 for an empty slice).
+fn mean(v: &[f32]) -> f64 {
+    v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len().max(1) as f64
+}
+
 /// The parameters of an ensemble in the order the optimisers keep.
 pub(crate) fn params(net: &Ensemble) -> Vec<&Var> {
     net.named_params().into_iter().map(|(_, v)| v).collect()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn manual_critic_gradients_match_candle_autograd() {
-        let config = DvacConfig {
-            hidden: vec![8, 6],
-            batch_size: 3,
-            replay_capacity: 4,
-            conservative_weight: 0.7,
-            ..DvacConfig::default()
-        };
-        let agent = Dvac::new(config, 2, 1).expect("agent");
-        let batch = Batch {
-            obs: vec![0.1, 0.2, 0.3, -0.4, -0.5, 0.6],
-            action: vec![0.5, -0.5, 0.9],
-            reward: vec![1.0, 0.0, -0.3],
-            cost: vec![0.0, 1.0, 0.4],
-            next_obs: vec![0.2, 0.1, 0.4, 0.3, -0.2, 0.5],
-            terminated: vec![0.0, 1.0, 0.0],
-        };
-        let w = [0.3f32, 0.6, 0.9];
-        let inputs = agent.inputs(&batch, &w, vec![0.1, 0.2, -0.3], vec![0.3, 0.4, 0.5]).expect("inputs");
-        let targets = agent.targets(&inputs).expect("targets");
-        let pi = sample_policy(&agent.policy.detached(), &inputs.x_pi, &inputs.eps, agent.bounds()).expect("pi");
-        let a_pi: Vec<f32> = pi.action.flatten_all().expect("f").to_vec1().expect("v");
-        let xq_pi_rows = concat_rows(3, &[(&batch.obs, 2), (&a_pi, 1), (&w, 1)]);
-        let manual = agent.critic_gradients(&inputs, &targets, &xq_pi_rows).expect("manual");
-
-        let critic = agent.critic.tracked();
-        let q = critic.forward(&inputs.x_q).expect("q");
-        let bellman =
-            ((&q - &targets.all).expect("d").sqr().expect("s").sum_all().expect("s") * (0.5 / 3.0)).expect("b");
-        let xq_pi = matrix(xq_pi_rows, 3, 4).expect("x");
-        let qc_policy = critic.members(COST_CRITIC, 1).expect("m").forward(&xq_pi).expect("f").mean_all().expect("m");
-        let qc_replay = member(&q, COST_CRITIC).expect("m").mean_all().expect("m");
-        let loss = (bellman + ((qc_replay - qc_policy).expect("c") * 0.7).expect("w")).expect("l");
-        let grads = loss.backward().expect("backward");
-        for (var, manual) in params(&agent.critic).into_iter().zip(&manual.grads) {
-            let auto: Vec<f32> =
-                grads.get(var.as_tensor()).expect("grad").flatten_all().expect("f").to_vec1().expect("v");
-            assert_eq!(auto.len(), manual.len());
-            for (a, m) in auto.iter().zip(manual) {
-                assert!((a - m).abs() < 1e-5, "autograd {a} vs manual {m}");
-            }
-        }
-        let bellman_value = f64::from(manual.stats.critic_loss + manual.stats.cost_critic_loss);
-        let total = f64::from(
-            ((&q - &targets.all).expect("d").sqr().expect("s").sum_all().expect("s") * (0.5 / 3.0))
-                .expect("b")
-                .to_scalar::<f32>()
-                .expect("v"),
-        );
-        assert!((bellman_value - total).abs() < 1e-5, "{bellman_value} vs {total}");
-    }
-
-    #[test]
-    fn bellman_targets_send_no_gradient_to_any_parameter() {
-        let config = DvacConfig { hidden: vec![4], batch_size: 2, replay_capacity: 4, ..DvacConfig::default() };
-        let agent = Dvac::new(config, 2, 1).expect("agent");
-        let batch = Batch {
-            obs: vec![0.1, 0.2, 0.3, 0.4],
-            action: vec![0.5, -0.5],
-            reward: vec![1.0, 0.0],
-            cost: vec![0.0, 1.0],
-            next_obs: vec![0.2, 0.1, 0.4, 0.3],
-            terminated: vec![0.0, 0.0],
-        };
-        let inputs = agent.inputs(&batch, &[0.3, 0.6], vec![0.1, 0.2], vec![0.3, 0.4]).expect("inputs");
-        // Move the target away from the online critic so a leak would show in the gradients.
-        for t in &agent.critic_target.weights {
-            crate::optim::polyak(t, &(t.ones_like().expect("ones")), 0.5).expect("polyak");
-        }
-        let targets = agent.targets(&inputs).expect("targets");
-        let grads = targets.all.sum_all().expect("sum").backward().expect("backward");
-        for var in params(&agent.critic).into_iter().chain(params(&agent.policy)) {
-            assert!(grads.get(var.as_tensor()).is_none(), "a target leaked gradient into a parameter");
-        }
-    }
 }

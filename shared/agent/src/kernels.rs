@@ -153,7 +153,7 @@ pub(crate) fn matmul_new(a: MatRef<'_>, b: MatRef<'_>) -> candle_core::Result<Ve
     Ok(out)
 }
 
-fn storage_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
+pub(crate) fn storage_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
     match (storage, layout.contiguous_offsets()) {
         (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
         _ => candle_core::bail!("{op}: expects a contiguous f32 tensor"),
@@ -331,123 +331,231 @@ impl CustomOp3 for Linear {
     }
 }
 
-/// Read access to the parameters of an ensemble of MLPs, straight from candle's storage (the
-/// read locks are held while this lives), for the manual critic update.
-pub(crate) struct EnsembleData<'a> {
-    members: usize,
-    sizes: Vec<usize>,
-    weights: Vec<candle_core::StorageRef<'a>>,
-    weight_layouts: Vec<&'a Layout>,
-    biases: Vec<candle_core::StorageRef<'a>>,
-    bias_layouts: Vec<&'a Layout>,
-}
+/// Defines a safe elementwise kernel that runs compiled for AVX-512 where the CPU has it.
+///
+/// The crate is built for baseline x86-64 (SSE2), so the compiler vectorises plain loops four
+/// lanes wide; the body is compiled a second time with AVX-512F enabled (sixteen lanes) and
+/// picked at run time, as gemm does for its microkernels.
+macro_rules! vectorised {
+    ($(#[$doc:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$doc])*
+        $vis fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn generic($($arg: $ty),*) $body
 
-/// Per-layer gradients of an ensemble: `dw[l]` is `[E, in_l, out_l]`, `db[l]` is `[E, out_l]`.
-pub(crate) struct EnsembleGrads {
-    pub(crate) dw: Vec<Vec<f32>>,
-    pub(crate) db: Vec<Vec<f32>>,
-}
-
-fn cpu_f32<'s>(storage: &'s Storage, layout: &Layout) -> candle_core::Result<&'s [f32]> {
-    match storage {
-        Storage::Cpu(cpu) => storage_f32(cpu, layout, "ensemble"),
-        _ => candle_core::bail!("ensemble: CPU tensors only"),
-    }
-}
-
-impl<'a> EnsembleData<'a> {
-    /// Locks the storage of `weights` (`[E, in, out]`) and `biases` (`[E, 1, out]`).
-    pub(crate) fn new(weights: &'a [Tensor], biases: &'a [Tensor]) -> candle_core::Result<Self> {
-        let mut sizes = Vec::new();
-        let mut members = 0;
-        for (i, w) in weights.iter().enumerate() {
-            let (e, fan_in, fan_out) = w.dims3()?;
-            if i == 0 {
-                sizes.push(fan_in);
-                members = e;
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f")]
+            fn avx512($($arg: $ty),*) {
+                generic($($arg),*)
             }
-            sizes.push(fan_out);
-        }
-        let (mut ws, mut wl, mut bs, mut bl) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for (w, b) in weights.iter().zip(biases) {
-            let (s, l) = w.storage_and_layout();
-            ws.push(s);
-            wl.push(l);
-            let (s, l) = b.storage_and_layout();
-            bs.push(s);
-            bl.push(l);
-        }
-        Ok(Self { members, sizes, weights: ws, weight_layouts: wl, biases: bs, bias_layouts: bl })
-    }
 
-    /// Weights, biases and shape of layer `l` for members `first..first + count`.
-    fn layer(
-        &self,
-        l: usize,
-        first: usize,
-        count: usize,
-        rows: usize,
-    ) -> candle_core::Result<(&[f32], &[f32], LayerDims)> {
-        let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
-        let w = cpu_f32(&self.weights[l], self.weight_layouts[l])?;
-        let b = cpu_f32(&self.biases[l], self.bias_layouts[l])?;
-        if first + count > self.members {
-            candle_core::bail!("ensemble: members {first}..{} of {}", first + count, self.members);
-        }
-        let d = LayerDims { members: count, rows, fan_in, fan_out, shared_input: l == 0 };
-        Ok((
-            &w[first * fan_in * fan_out..(first + count) * fan_in * fan_out],
-            &b[first * fan_out..(first + count) * fan_out],
-            d,
-        ))
-    }
-
-    /// Layer outputs (ReLU on hidden layers) of members `first..first + count` for the shared
-    /// input `x: [rows, in]`; the last entry is the `[count, rows, out]` output.
-    pub(crate) fn forward(
-        &self,
-        first: usize,
-        count: usize,
-        x: &[f32],
-        rows: usize,
-    ) -> candle_core::Result<Vec<Vec<f32>>> {
-        let layers = self.sizes.len() - 1;
-        let mut outs: Vec<Vec<f32>> = Vec::with_capacity(layers);
-        for l in 0..layers {
-            let (w, b, d) = self.layer(l, first, count, rows)?;
-            let input = outs.last().map_or(x, Vec::as_slice);
-            let out = layer_forward(d, input, w, b, l + 1 < layers)?;
-            outs.push(out);
-        }
-        Ok(outs)
-    }
-
-    /// Parameter gradients of `Σ grad_out · output` for members `first..first + count`, given
-    /// the pass `outs` of [`EnsembleData::forward`] on the same input. No input gradient.
-    pub(crate) fn backward(
-        &self,
-        first: usize,
-        count: usize,
-        x: &[f32],
-        rows: usize,
-        outs: &[Vec<f32>],
-        grad_out: Vec<f32>,
-    ) -> candle_core::Result<EnsembleGrads> {
-        let layers = self.sizes.len() - 1;
-        let mut dw = vec![Vec::new(); layers];
-        let mut db = vec![Vec::new(); layers];
-        let mut g = grad_out;
-        for l in (0..layers).rev() {
-            let (w, _, d) = self.layer(l, first, count, rows)?;
-            let input = if l == 0 { x } else { outs[l - 1].as_slice() };
-            let grads = layer_backward(d, input, w, &g, l > 0)?;
-            if let Some(dx) = grads.dx {
-                g = relu_backward(&dx, &outs[l - 1]);
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: calling a function compiled with a target feature needs only that the
+                // CPU has the feature, which was checked just above.
+                return unsafe { avx512($($arg),*) };
             }
-            dw[l] = grads.dw;
-            db[l] = grads.db;
+            generic($($arg),*)
         }
-        Ok(EnsembleGrads { dw, db })
+    };
+}
+
+vectorised! {
+    /// `out[r, j] = act(out[r, j] + bias[j])` for the rows of `out` (width `bias.len()`):
+    /// the bias and activation of a layer whose matmul gemm has written into `out`.
+    pub(crate) fn bias_activation(out: &mut [f32], bias: &[f32], relu: bool) {
+        if bias.is_empty() {
+            return;
+        }
+        for row in out.chunks_exact_mut(bias.len()) {
+            if relu {
+                for (v, &b) in row.iter_mut().zip(bias) {
+                    *v = (*v + b).max(0.0);
+                }
+            } else {
+                for (v, &b) in row.iter_mut().zip(bias) {
+                    *v += b;
+                }
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// The ReLU backward in place, `g ← g · 1[out > 0]`, also summing the masked rows (width
+    /// `sums.len()`) into `sums` (`accumulate`) or over it: the bias gradient of the layer.
+    pub(crate) fn relu_mask_and_sum(g: &mut [f32], out: &[f32], sums: &mut [f32], accumulate: bool) {
+        if sums.is_empty() {
+            return;
+        }
+        if !accumulate {
+            sums.fill(0.0);
+        }
+        for (row, out) in g.chunks_exact_mut(sums.len()).zip(out.chunks_exact(sums.len())) {
+            for ((v, &o), s) in row.iter_mut().zip(out).zip(sums.iter_mut()) {
+                *v = if o > 0.0 { *v } else { 0.0 };
+                *s += *v;
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// The ReLU backward in place, `g ← g · 1[out > 0]`.
+    pub(crate) fn relu_mask(g: &mut [f32], out: &[f32]) {
+        for (v, &o) in g.iter_mut().zip(out) {
+            *v = if o > 0.0 { *v } else { 0.0 };
+        }
+    }
+}
+
+vectorised! {
+    /// Sums the rows of `g` (width `sums.len()`) into `sums` (`accumulate`) or over it.
+    pub(crate) fn row_sums(g: &[f32], sums: &mut [f32], accumulate: bool) {
+        if sums.is_empty() {
+            return;
+        }
+        if !accumulate {
+            sums.fill(0.0);
+        }
+        for row in g.chunks_exact(sums.len()) {
+            for (s, &v) in sums.iter_mut().zip(row) {
+                *s += v;
+            }
+        }
+    }
+}
+
+/// `Σ a_i b_i` with sixty-four partial sums (four vectors of sixteen lanes), so that the
+/// additions run in parallel and vectorise without reassociating a single sum.
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    const LANES: usize = 64;
+    let mut acc = [0.0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..LANES {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+vectorised! {
+    /// `out[r, c] = Σ_i x[r, i] · wt[c, i]` (added to `out` with `accumulate`) for `x`
+    /// `[rows, k]` and `wt` `[n, k]`, `out` `[rows, n]`: a product whose right side is thin
+    /// (a layer with one to a few outputs) as dot products of contiguous rows. gemm runs such
+    /// shapes at a few GFLOP/s.
+    pub(crate) fn dot_rows(out: &mut [f32], x: &[f32], wt: &[f32], k: usize, accumulate: bool) {
+        let n = wt.len() / k.max(1);
+        if k == 0 || n == 0 {
+            return;
+        }
+        for (out, x) in out.chunks_exact_mut(n).zip(x.chunks_exact(k)) {
+            for (o, w) in out.iter_mut().zip(wt.chunks_exact(k)) {
+                let v = dot(x, w);
+                *o = if accumulate { *o + v } else { v };
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// `out[r, :] = Σ_c g[r, c] · w[c, :]` for `g` `[rows, n]` and `w` `[n, width]`, `out`
+    /// `[rows, width]`: a product with a thin inner dimension (the input gradient of a layer
+    /// with a few outputs) as scaled row sums.
+    pub(crate) fn scaled_rows(out: &mut [f32], g: &[f32], w: &[f32], width: usize) {
+        let n = w.len() / width.max(1);
+        if width == 0 || n == 0 {
+            return;
+        }
+        for (out, g) in out.chunks_exact_mut(width).zip(g.chunks_exact(n)) {
+            out.fill(0.0);
+            for (&gc, w) in g.iter().zip(w.chunks_exact(width)) {
+                for (o, &wv) in out.iter_mut().zip(w) {
+                    *o += gc * wv;
+                }
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// `dwt[c, :] (+)= Σ_r g[r, c] · x[r, :]` for `x` `[rows, width]` and `g` `[rows, n]`:
+    /// the weight gradient `xᵀ g` of a layer with a few outputs, transposed (`[n, width]`).
+    pub(crate) fn thin_weight_grad(dwt: &mut [f32], x: &[f32], g: &[f32], width: usize, accumulate: bool) {
+        let n = dwt.len() / width.max(1);
+        if width == 0 || n == 0 {
+            return;
+        }
+        if !accumulate {
+            dwt.fill(0.0);
+        }
+        for (x, g) in x.chunks_exact(width).zip(g.chunks_exact(n)) {
+            for (dw, &gc) in dwt.chunks_exact_mut(width).zip(g) {
+                for (d, &xv) in dw.iter_mut().zip(x) {
+                    *d += gc * xv;
+                }
+            }
+        }
+    }
+}
+
+/// Coefficients of one Adam step, shared by every element.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct AdamCoefficients {
+    /// β₁.
+    pub beta1: f32,
+    /// β₂.
+    pub beta2: f32,
+    /// `lr · √(1 − β₂ᵗ) / (1 − β₁ᵗ)`.
+    pub step: f32,
+    /// `ε · √(1 − β₂ᵗ)`.
+    pub epsilon: f32,
+}
+
+vectorised! {
+    /// One Adam step in PyTorch's form, `p −= lr/(1−β₁ᵗ) · m / (√v/√(1−β₂ᵗ) + ε)`, with the bias
+    /// corrections folded into the step size and ε (one division per element instead of three).
+    /// Slices of unequal length are cut to the shortest; the caller checks them.
+    pub(crate) fn adam(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoefficients) {
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = c.beta1 * *m + (1.0 - c.beta1) * g;
+            *v = c.beta2 * *v + (1.0 - c.beta2) * g * g;
+            *p -= c.step * *m / (v.sqrt() + c.epsilon);
+        }
+    }
+}
+
+vectorised! {
+    /// [`adam`], then Polyak averaging of `target` towards the new parameter,
+    /// `target += τ (p − target)`, in the same pass over memory.
+    pub(crate) fn adam_polyak(
+        p: &mut [f32],
+        g: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        c: AdamCoefficients,
+        target: &mut [f32],
+        tau: f32,
+    ) {
+        let params = p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()).zip(target.iter_mut());
+        for ((((p, &g), m), v), t) in params {
+            *m = c.beta1 * *m + (1.0 - c.beta1) * g;
+            *v = c.beta2 * *v + (1.0 - c.beta2) * g * g;
+            *p -= c.step * *m / (v.sqrt() + c.epsilon);
+            *t += tau * (*p - *t);
+        }
+    }
+}
+
+vectorised! {
+    /// `target += τ (online − target)`.
+    pub(crate) fn polyak_average(target: &mut [f32], online: &[f32], tau: f32) {
+        for (t, &o) in target.iter_mut().zip(online) {
+            *t += tau * (o - *t);
+        }
     }
 }
 
@@ -468,5 +576,42 @@ mod tests {
         assert!(matmul_into(&mut dst, m, m, false).is_err(), "2x3 · 2x3 does not fit");
         let short = MatRef { data: &a[..5], rows: 2, cols: 3, row_stride: 3, col_stride: 1 };
         assert!(matmul_into(&mut dst, short, m.t(), false).is_err(), "a view past its slice is refused");
+    }
+}
+
+#[cfg(test)]
+mod shape_bench {
+    use super::*;
+
+    #[test]
+    #[ignore = "timing probe"]
+    fn shapes() {
+        let shapes: &[(&str, usize, usize, usize, bool, bool)] = &[
+            ("fwd l0 256x27.27x256", 256, 27, 256, false, false),
+            ("fwd l1 256^3", 256, 256, 256, false, false),
+            ("fwd l2 n=1", 256, 256, 1, false, false),
+            ("fwd pi l2 n=4", 256, 256, 4, false, false),
+            ("dW0 xT.g m=27", 27, 256, 256, true, false),
+            ("dW1 hT.g", 256, 256, 256, true, false),
+            ("dW2 hT.g n=1", 256, 256, 1, true, false),
+            ("dx1 g.WT", 256, 256, 256, false, true),
+            ("dx2 g.WT k=1", 256, 1, 256, false, true),
+            ("dx pi k=4", 256, 4, 256, false, true),
+            ("dxa n=2", 256, 256, 2, false, true),
+        ];
+        for &(name, m, k, n, ta, tb) in shapes {
+            let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
+            let mut dst = vec![0.0f32; m * n];
+            let ma = if ta { MatRef::row_major(&a, k, m).t() } else { MatRef::row_major(&a, m, k) };
+            let mb = if tb { MatRef::row_major(&b, n, k).t() } else { MatRef::row_major(&b, k, n) };
+            let iters = (200_000_000 / (m * n * k)).max(10);
+            let start = std::time::Instant::now();
+            for _ in 0..iters {
+                matmul_into(&mut dst, ma, mb, false).expect("mm");
+            }
+            let s = start.elapsed().as_secs_f64() / iters as f64;
+            println!("{name:24} {:8.2} us {:7.1} GFLOP/s", s * 1e6, 2.0 * (m * n * k) as f64 / s / 1e9);
+        }
     }
 }

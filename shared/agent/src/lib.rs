@@ -10,7 +10,9 @@
 pub mod checkpoint;
 pub mod config;
 mod dvac;
+mod ensemble;
 pub mod flops;
+mod head;
 mod kernels;
 pub mod nets;
 pub mod optim;

@@ -7,6 +7,8 @@ use std::cell::RefCell;
 
 use candle_core::{CpuStorage, InplaceOp1, InplaceOp2, Layout, Tensor, Var, backprop::GradStore};
 
+use crate::kernels::{AdamCoefficients, adam, adam_polyak, polyak_average};
+
 /// Adam's first and second moments of one parameter.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Moments {
@@ -48,9 +50,7 @@ fn f32_slice_mut<'a>(storage: &'a mut CpuStorage, layout: &Layout, op: &str) -> 
 
 struct AdamStep<'a> {
     moments: RefCell<&'a mut Moments>,
-    lr: f32,
-    correction1: f32,
-    correction2: f32,
+    coefficients: AdamCoefficients,
 }
 
 impl InplaceOp2 for AdamStep<'_> {
@@ -91,15 +91,55 @@ impl Adam {
                 self.moments.len()
             );
         }
-        self.steps += 1;
-        let t = self.steps as i32;
-        let correction1 = (1.0 - BETA1.powi(t)) as f32;
-        let correction2 = (1.0 - BETA2.powi(t)) as f32;
+        let coefficients = self.next_step();
         for ((param, moments), grad) in params.iter().zip(&mut self.moments).zip(grads) {
-            let step = AdamStep { moments: RefCell::new(moments), lr: self.lr as f32, correction1, correction2 };
+            let step = AdamStep { moments: RefCell::new(moments), coefficients };
             param.as_tensor().inplace_op1(&AdamSliceStep { grad, step })?;
         }
         Ok(())
+    }
+
+    /// [`Adam::step_slices`], then `target ← τ·param + (1−τ)·target` for each parameter's
+    /// target copy (same order), in the same pass over memory.
+    ///
+    /// # Errors
+    /// Candle errors, or lists that do not match the moments.
+    pub fn step_slices_polyak(
+        &mut self,
+        params: &[&Var],
+        grads: &[&[f32]],
+        targets: &[&Tensor],
+        tau: f64,
+    ) -> candle_core::Result<()> {
+        if params.len() != self.moments.len() || grads.len() != params.len() || targets.len() != params.len() {
+            candle_core::bail!(
+                "adam: {} parameters, {} gradients, {} targets, {} moment slots",
+                params.len(),
+                grads.len(),
+                targets.len(),
+                self.moments.len()
+            );
+        }
+        let coefficients = self.next_step();
+        for (((param, moments), grad), target) in params.iter().zip(&mut self.moments).zip(grads).zip(targets) {
+            let step = AdamStep { moments: RefCell::new(moments), coefficients };
+            let op = AdamPolyakStep { grad, step, target, tau: tau as f32 };
+            param.as_tensor().inplace_op1(&op)?;
+        }
+        Ok(())
+    }
+
+    /// Counts a step and returns its coefficients (bias corrections of step `t`).
+    fn next_step(&mut self) -> AdamCoefficients {
+        self.steps += 1;
+        let t = self.steps as i32;
+        let (correction1, correction2) = (1.0 - BETA1.powi(t), 1.0 - BETA2.powi(t));
+        AdamCoefficients {
+            beta1: BETA1 as f32,
+            beta2: BETA2 as f32,
+            step: (self.lr * correction2.sqrt() / correction1) as f32,
+            epsilon: (EPSILON * correction2.sqrt()) as f32,
+        }
     }
 
     /// One Adam step on `params` with their gradients from `grads`; a parameter without a
@@ -111,14 +151,11 @@ impl Adam {
         if params.len() != self.moments.len() {
             candle_core::bail!("adam: {} parameters for {} moment slots", params.len(), self.moments.len());
         }
-        self.steps += 1;
-        let t = self.steps as i32;
-        let correction1 = (1.0 - BETA1.powi(t)) as f32;
-        let correction2 = (1.0 - BETA2.powi(t)) as f32;
+        let coefficients = self.next_step();
         for (param, moments) in params.iter().zip(&mut self.moments) {
             let Some(grad) = grads.get(param.as_tensor()) else { continue };
             let grad = grad.contiguous()?;
-            let op = AdamStep { moments: RefCell::new(moments), lr: self.lr as f32, correction1, correction2 };
+            let op = AdamStep { moments: RefCell::new(moments), coefficients };
             param.as_tensor().inplace_op2(&grad, &op)?;
         }
         Ok(())
@@ -142,21 +179,59 @@ impl InplaceOp1 for AdamSliceStep<'_> {
     }
 }
 
+/// Adam on one parameter from a slice gradient, with Polyak averaging of its target copy.
+struct AdamPolyakStep<'a> {
+    grad: &'a [f32],
+    step: AdamStep<'a>,
+    target: &'a Tensor,
+    tau: f32,
+}
+
+impl InplaceOp1 for AdamPolyakStep<'_> {
+    fn name(&self) -> &'static str {
+        "adam-polyak-step"
+    }
+
+    fn cpu_fwd(&self, param: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let p = f32_slice_mut(param, layout, self.name())?;
+        // The target is a separate tensor (a snapshot), so its storage lock is free here.
+        self.target.inplace_op1(&PolyakInto { param: RefCell::new(p), op: self })
+    }
+}
+
+/// The inner half of [`AdamPolyakStep`]: holds the parameter while the target is locked.
+struct PolyakInto<'a, 'p> {
+    param: RefCell<&'p mut [f32]>,
+    op: &'p AdamPolyakStep<'a>,
+}
+
+impl InplaceOp1 for PolyakInto<'_, '_> {
+    fn name(&self) -> &'static str {
+        "adam-polyak-step"
+    }
+
+    fn cpu_fwd(&self, target: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let t = f32_slice_mut(target, layout, self.name())?;
+        let mut p = self.param.borrow_mut();
+        let mut moments = self.op.step.moments.borrow_mut();
+        let Moments { m, v } = &mut **moments;
+        let g = self.op.grad;
+        if p.len() != g.len() || p.len() != m.len() || p.len() != v.len() || p.len() != t.len() {
+            candle_core::bail!("adam-polyak-step: parameter, gradient, moments and target differ in length");
+        }
+        adam_polyak(&mut p, g, m, v, self.op.step.coefficients, t, self.op.tau);
+        Ok(())
+    }
+}
+
 impl AdamStep<'_> {
     fn apply(&self, p: &mut [f32], g: &[f32]) -> candle_core::Result<()> {
         let mut moments = self.moments.borrow_mut();
         let Moments { m, v } = &mut **moments;
-        if p.len() != g.len() || p.len() != m.len() {
+        if p.len() != g.len() || p.len() != m.len() || p.len() != v.len() {
             candle_core::bail!("adam-step: parameter, gradient and moments differ in length");
         }
-        let (b1, b2, eps) = (BETA1 as f32, BETA2 as f32, EPSILON as f32);
-        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            let m_hat = *m / self.correction1;
-            let v_hat = *v / self.correction2;
-            *p -= self.lr * m_hat / (v_hat.sqrt() + eps);
-        }
+        adam(p, g, m, v, self.coefficients);
         Ok(())
     }
 }
@@ -182,9 +257,7 @@ impl InplaceOp2 for PolyakStep {
         if t.len() != o.len() {
             candle_core::bail!("polyak-step: target and online parameters differ in length");
         }
-        for (t, &o) in t.iter_mut().zip(o) {
-            *t += self.tau * (o - *t);
-        }
+        polyak_average(t, o, self.tau);
         Ok(())
     }
 }

@@ -1,0 +1,317 @@
+//! The passes of one update, differentiated by hand on gemm: Bellman targets, the critic
+//! gradients and the actor gradients, with every buffer kept in a [`Workspace`] that lives
+//! across updates.
+
+use super::{Dvac, Inputs, concat_rows_into, mean};
+use crate::AgentError;
+use crate::UpdateStats;
+use crate::ensemble::{EnsembleData, EnsembleGrads, Pass, Scratch};
+use crate::head::Head;
+use crate::nets::{COST_CRITIC, CRITIC_MEMBERS};
+
+/// The buffers of one update; they grow on the first update and are reused after.
+#[derive(Default)]
+pub(crate) struct Workspace {
+    /// π at s′ (targets).
+    pi_next: Pass,
+    pub(crate) head_next: Head,
+    /// `[s′, a′, w]` rows.
+    x_q_next: Vec<f32>,
+    /// The target critics at `(s′, a′)`.
+    target: Pass,
+    /// Q̂ (eq. 30) and Q̂_c (eq. 31), `[B]` each.
+    pub(crate) q_hat: Vec<f32>,
+    pub(crate) qc_hat: Vec<f32>,
+    /// π at s, kept for the actor's backward.
+    pub(crate) pi: Pass,
+    pub(crate) head: Head,
+    /// `[s, a_π, w]` rows.
+    pub(crate) x_q_pi: Vec<f32>,
+    /// The critics at replay pairs and Q_c at the policy's actions.
+    critic_replay: Pass,
+    critic_policy: Pass,
+    grad_q: Vec<f32>,
+    grad_qc: Vec<f32>,
+    pub(crate) critic_grads: EnsembleGrads,
+    /// The updated twin Q at `(s, a_π)`, and the actor's gradients.
+    twin: Pass,
+    pick: Vec<f32>,
+    dq_da: Vec<f32>,
+    grad_head: Vec<f32>,
+    pub(crate) policy_grads: EnsembleGrads,
+    scratch: Scratch,
+}
+
+impl Dvac {
+    /// `a ~ π(·|s, λ)` for the rows `x_pi = [s, w]` and noise `eps`, into `pass` and `head`.
+    pub(crate) fn sample_policy_into(
+        &self,
+        x_pi: &[f32],
+        eps: &[f32],
+        pass: &mut Pass,
+        head: &mut Head,
+    ) -> Result<(), AgentError> {
+        let layers = self.policy.detached();
+        EnsembleData::new(&layers.weights, &layers.biases)?.forward(0, 1, x_pi, pass)?;
+        head.forward(pass.output(), eps, self.act_dim, self.bounds());
+        Ok(())
+    }
+
+    /// Bellman targets (eq. 11–12, 30–31) into `work.q_hat` and `work.qc_hat`, from the
+    /// current policy at s′ and the target critics; nothing here is differentiated (they are
+    /// constants of the critic loss: semi-gradient).
+    pub(crate) fn bellman_targets(&self, x: &Inputs, work: &mut Workspace) -> Result<(), AgentError> {
+        let b = x.batch;
+        self.sample_policy_into(&x.x_pi_next, &x.eps_next, &mut work.pi_next, &mut work.head_next)?;
+        let blocks = [(&x.next_obs[..], self.obs_dim), (&work.head_next.action[..], self.act_dim), (&x.w[..], 1)];
+        concat_rows_into(&mut work.x_q_next, b, &blocks);
+        let target = EnsembleData::new(&self.critic_target.weights, &self.critic_target.biases)?;
+        target.forward(0, CRITIC_MEMBERS, &work.x_q_next, &mut work.target)?;
+        let q_next = work.target.output();
+        let (alpha, gamma) = (self.alpha() as f32, self.config.gamma as f32);
+        work.q_hat.clear();
+        work.qc_hat.clear();
+        for r in 0..b {
+            let soft_v = q_next[r].min(q_next[b + r]) - alpha * work.head_next.log_prob[r];
+            // Lagrangian reward R̂_λ = (1 − w)·r − w·c (eq. 5 with w = λ/(1+λ)).
+            let w = x.w[r];
+            let r_hat = (1.0 - w) * x.reward[r] - w * x.cost[r];
+            // `not_done` masks only true termination: truncated transitions bootstrap.
+            let discount = gamma * x.not_done[r];
+            work.q_hat.push(r_hat + discount * soft_v);
+            // The cost target has no entropy term: Q_c estimates the plain discounted cost.
+            work.qc_hat.push(x.cost[r] + discount * q_next[COST_CRITIC * b + r]);
+        }
+        Ok(())
+    }
+
+    /// Gradients of the critic loss (eq. 28 for both twins, eq. 32 with eq. 29 for Q_c) with
+    /// respect to the critic ensemble's parameters into `work.critic_grads`, by a manual
+    /// backward: `∂L/∂q = (q − y)/B` per member, `+β/B` on Q_c at replay actions and `−β/B`
+    /// on Q_c at the policy's actions (rows `work.x_q_pi`). Returns the loss figures.
+    pub(crate) fn critic_gradients(&self, x: &Inputs, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
+        let rows = x.batch;
+        let inv_b = 1.0 / rows as f32;
+        let beta = self.config.conservative_weight as f32;
+        let layers = self.critic.detached();
+        let data = EnsembleData::new(&layers.weights, &layers.biases)?;
+        data.forward(0, CRITIC_MEMBERS, &x.x_q, &mut work.critic_replay)?;
+        data.forward(COST_CRITIC, 1, &work.x_q_pi, &mut work.critic_policy)?;
+
+        let q = work.critic_replay.output();
+        work.grad_q.clear();
+        let mut sq = [0.0f64; CRITIC_MEMBERS];
+        for (e, sq) in sq.iter_mut().enumerate() {
+            let (y, shift) = if e == COST_CRITIC { (&work.qc_hat, beta * inv_b) } else { (&work.q_hat, 0.0) };
+            for (qv, yv) in q[e * rows..(e + 1) * rows].iter().zip(y) {
+                let d = qv - yv;
+                *sq += f64::from(d * d);
+                work.grad_q.push(d * inv_b + shift);
+            }
+        }
+        data.backward(&work.critic_replay, &x.x_q, &work.grad_q, &mut work.scratch, &mut work.critic_grads, false)?;
+        work.grad_qc.clear();
+        work.grad_qc.resize(rows, -beta * inv_b);
+        // Q_c's gradients at the policy's actions add onto its replay-pair gradients.
+        let policy = &work.critic_policy;
+        data.backward(policy, &work.x_q_pi, &work.grad_qc, &mut work.scratch, &mut work.critic_grads, true)?;
+
+        let q = work.critic_replay.output();
+        let qc_replay = mean(&q[COST_CRITIC * rows..]);
+        let half_over_b = 0.5 / rows as f64;
+        Ok(UpdateStats {
+            critic_loss: (half_over_b * (sq[0] + sq[1])) as f32,
+            cost_critic_loss: (half_over_b * sq[COST_CRITIC]) as f32,
+            conservative: (qc_replay - mean(work.critic_policy.output())) as f32,
+            q_mean: mean(&q[..2 * rows]) as f32,
+            qc_mean: qc_replay as f32,
+            ..UpdateStats::default()
+        })
+    }
+
+    /// Gradients of the actor loss `E[α log π − min_i Q_i(s, a_π, λ)]` (eq. 33) with respect
+    /// to the policy's parameters into `work.policy_grads`, for the sample in `work.pi` and
+    /// `work.head`. The critics (as they are now) enter only through `∂ min Q/∂a`, from a
+    /// backward to the action columns of their input that forms no weight gradient. Returns
+    /// the mean of `min_i Q_i`.
+    pub(crate) fn actor_gradients(&self, x: &Inputs, alpha: f64, work: &mut Workspace) -> Result<f64, AgentError> {
+        let rows = x.batch;
+        let inv_b = 1.0 / rows as f32;
+        let layers = self.critic.detached();
+        let data = EnsembleData::new(&layers.weights, &layers.biases)?;
+        data.forward(0, 2, &work.x_q_pi, &mut work.twin)?;
+        let q = work.twin.output();
+        // ∂ min(Q₁, Q₂)/∂Q_i picks the smaller twin (the first on ties), over B for the mean.
+        work.pick.clear();
+        work.pick.resize(2 * rows, 0.0);
+        let mut q_min = 0.0f64;
+        for r in 0..rows {
+            let first_is_min = q[r] <= q[rows + r];
+            q_min += f64::from(q[r].min(q[rows + r]));
+            work.pick[if first_is_min { r } else { rows + r }] = inv_b;
+        }
+        work.dq_da.resize(rows * self.act_dim, 0.0);
+        let actions = self.obs_dim..self.obs_dim + self.act_dim;
+        data.input_gradient(&work.twin, &work.pick, actions, &mut work.scratch, &mut work.dq_da)?;
+        drop(data);
+
+        work.head.backward(&work.dq_da, (alpha / rows as f64) as f32, self.bounds(), &mut work.grad_head);
+        let policy = self.policy.detached();
+        let data = EnsembleData::new(&policy.weights, &policy.biases)?;
+        data.backward(&work.pi, &x.x_pi, &work.grad_head, &mut work.scratch, &mut work.policy_grads, false)?;
+        Ok(q_min / rows.max(1) as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::Tensor;
+
+    use super::*;
+    use crate::config::DvacConfig;
+    use crate::dvac::{concat_rows, matrix, member, params};
+    use crate::nets::sample_policy;
+    use crate::replay::Batch;
+
+    fn small_agent() -> Dvac {
+        let config = DvacConfig {
+            // A layer wider than `THIN` runs on gemm, the narrower ones on the thin kernels.
+            hidden: vec![12, 6],
+            batch_size: 3,
+            replay_capacity: 4,
+            conservative_weight: 0.7,
+            ..DvacConfig::default()
+        };
+        Dvac::new(config, 2, 1).expect("agent")
+    }
+
+    fn small_batch() -> Batch {
+        Batch {
+            obs: vec![0.1, 0.2, 0.3, -0.4, -0.5, 0.6],
+            action: vec![0.5, -0.5, 0.9],
+            reward: vec![1.0, 0.0, -0.3],
+            cost: vec![0.0, 1.0, 0.4],
+            next_obs: vec![0.2, 0.1, 0.4, 0.3, -0.2, 0.5],
+            terminated: vec![0.0, 1.0, 0.0],
+        }
+    }
+
+    /// The ensemble on candle's own ops (the fused layer forms no gradient for its first
+    /// input, which this test needs to reach the actions).
+    fn plain_forward(layers: &crate::nets::Layers, x: &Tensor) -> Tensor {
+        let members = layers.weights[0].dim(0).expect("members");
+        let (rows, cols) = x.dims2().expect("x");
+        let broadcast = x.unsqueeze(0).and_then(|u| u.broadcast_as((members, rows, cols)));
+        let mut h = broadcast.and_then(|b| b.contiguous()).expect("broadcast");
+        let last = layers.weights.len() - 1;
+        for (i, (w, b)) in layers.weights.iter().zip(&layers.biases).enumerate() {
+            let z = h.matmul(w).expect("mm").broadcast_add(b).expect("add");
+            h = if i == last { z } else { z.relu().expect("relu") };
+        }
+        h
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().expect("flat").to_vec1().expect("f32")
+    }
+
+    fn assert_close(auto: &[f32], manual: &[f32], tolerance: f32) {
+        assert_eq!(auto.len(), manual.len());
+        for (a, m) in auto.iter().zip(manual) {
+            assert!((a - m).abs() < tolerance, "autograd {a} vs manual {m}");
+        }
+    }
+
+    #[test]
+    fn manual_critic_gradients_match_candle_autograd() {
+        let agent = small_agent();
+        let batch = small_batch();
+        let w = [0.3f32, 0.6, 0.9];
+        let inputs = agent.inputs(&batch, &w, vec![0.1, 0.2, -0.3], vec![0.3, 0.4, 0.5]).expect("inputs");
+        let targets = agent.targets(&inputs).expect("targets");
+        let mut work = Workspace::default();
+        agent.bellman_targets(&inputs, &mut work).expect("targets");
+        agent.sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
+        work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
+        let stats = agent.critic_gradients(&inputs, &mut work).expect("manual");
+
+        let critic = agent.critic.tracked();
+        let q = critic.forward(&matrix(inputs.x_q.clone(), 3, 4).expect("x")).expect("q");
+        let bellman =
+            ((&q - &targets.all).expect("d").sqr().expect("s").sum_all().expect("s") * (0.5 / 3.0)).expect("b");
+        let xq_pi = matrix(work.x_q_pi.clone(), 3, 4).expect("x");
+        let qc_policy = critic.members(COST_CRITIC, 1).expect("m").forward(&xq_pi).expect("f").mean_all().expect("m");
+        let qc_replay = member(&q, COST_CRITIC).expect("m").mean_all().expect("m");
+        let loss = (&bellman + ((qc_replay - qc_policy).expect("c") * 0.7).expect("w")).expect("l");
+        let grads = loss.backward().expect("backward");
+        for (var, manual) in params(&agent.critic).into_iter().zip(work.critic_grads.slices()) {
+            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+        }
+        let bellman_value = f64::from(stats.critic_loss + stats.cost_critic_loss);
+        let total = f64::from(bellman.to_scalar::<f32>().expect("v"));
+        assert!((bellman_value - total).abs() < 1e-5, "{bellman_value} vs {total}");
+    }
+
+    #[test]
+    fn manual_policy_gradients_match_candle_autograd() {
+        let mut agent = small_agent();
+        // Large noise pushes the actions towards ±1, where the tanh terms matter.
+        agent.log_alpha = 0.4f64.ln();
+        let batch = small_batch();
+        let w = [0.2f32, 0.5, 0.8];
+        let eps = vec![1.3f32, -0.7, 2.1];
+        let inputs = agent.inputs(&batch, &w, eps.clone(), vec![0.0; 3]).expect("inputs");
+        let mut work = Workspace::default();
+        agent.sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
+        work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
+        let q_min_mean = agent.actor_gradients(&inputs, 0.4, &mut work).expect("manual");
+
+        // The actor loss of eq. 33 on candle's autograd, through the whole graph: policy,
+        // tanh-Gaussian head, and the twin critics with their weights detached.
+        let x_pi = matrix(inputs.x_pi.clone(), 3, 3).expect("x");
+        let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, 3, 1).expect("e"), agent.bounds())
+            .expect("sample");
+        assert_close(&values(&pi.action), &work.head.action, 1e-6);
+        assert_close(&values(&pi.log_prob), &work.head.log_prob, 1e-5);
+        let obs = matrix(batch.obs.clone(), 3, 2).expect("obs");
+        let w_column = matrix(w.to_vec(), 3, 1).expect("w");
+        let xq_pi = Tensor::cat(&[&obs, &pi.action, &w_column], 1).expect("cat");
+        let q = plain_forward(&agent.critic.detached().members(0, 2).expect("twin"), &xq_pi);
+        let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
+        let q_min_auto = f64::from(q_min.mean_all().expect("m").to_scalar::<f32>().expect("v"));
+        assert!((q_min_auto - q_min_mean).abs() < 1e-6, "{q_min_auto} vs {q_min_mean}");
+        let loss = ((pi.log_prob.mean_all().expect("m") * 0.4).expect("a") - q_min.mean_all().expect("m")).expect("l");
+        let grads = loss.backward().expect("backward");
+        for (var, manual) in params(&agent.policy).into_iter().zip(work.policy_grads.slices()) {
+            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+        }
+        // No gradient reaches the critic through the actor loss.
+        for var in params(&agent.critic) {
+            assert!(grads.get(var.as_tensor()).is_none(), "the actor loss sent a gradient into the critic");
+        }
+    }
+
+    #[test]
+    fn bellman_targets_send_no_gradient_to_any_parameter() {
+        let config = DvacConfig { hidden: vec![4], batch_size: 2, replay_capacity: 4, ..DvacConfig::default() };
+        let agent = Dvac::new(config, 2, 1).expect("agent");
+        let batch = Batch {
+            obs: vec![0.1, 0.2, 0.3, 0.4],
+            action: vec![0.5, -0.5],
+            reward: vec![1.0, 0.0],
+            cost: vec![0.0, 1.0],
+            next_obs: vec![0.2, 0.1, 0.4, 0.3],
+            terminated: vec![0.0, 0.0],
+        };
+        let inputs = agent.inputs(&batch, &[0.3, 0.6], vec![0.1, 0.2], vec![0.3, 0.4]).expect("inputs");
+        // Move the target away from the online critic so a leak would show in the gradients.
+        for t in &agent.critic_target.weights {
+            crate::optim::polyak(t, &(t.ones_like().expect("ones")), 0.5).expect("polyak");
+        }
+        let targets = agent.targets(&inputs).expect("targets");
+        let grads = targets.all.sum_all().expect("sum").backward().expect("backward");
+        for var in params(&agent.critic).into_iter().chain(params(&agent.policy)) {
+            assert!(grads.get(var.as_tensor()).is_none(), "a target leaked gradient into a parameter");
+        }
+    }
+}
