@@ -109,7 +109,11 @@ enum Command {
     },
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
+    dvac_transport::telemetry::exit_code("dvac-actor", try_main())
+}
+
+fn try_main() -> anyhow::Result<()> {
     dvac_transport::telemetry::init_logging();
     match Cli::parse().command {
         Command::Run {

@@ -66,6 +66,9 @@ pub struct ServiceSection {
     pub checkpoint_keep: usize,
     /// Where checkpoints go.
     pub checkpoint_dir: PathBuf,
+    /// Store the replay buffer with every checkpoint and restore it on resume (off by default,
+    /// as in Reverb and Acme: it costs `capacity × (2·obs + act + 3) × 4` bytes per checkpoint).
+    pub persist_replay: bool,
     /// Offer iceoryx2 shared memory to actors on the same host.
     pub shared_memory: bool,
     /// Namespace of the iceoryx2 service names (`dvac/<namespace>/transitions`), so that
@@ -113,6 +116,7 @@ impl Default for ServiceSection {
             actor_timeout_s: 10.0,
             tls_cert: None,
             tls_key: None,
+            persist_replay: false,
             auth_token: None,
         }
     }

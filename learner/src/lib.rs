@@ -25,7 +25,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use dvac_agent::{Dvac, checkpoint};
+use dvac_agent::{Dvac, Replay, checkpoint};
 use dvac_proto::v1::learner_server::LearnerServer;
 use serde::Serialize;
 use tokio::net::TcpListener;
@@ -65,6 +65,14 @@ pub enum LearnerError {
     /// A listener failed.
     #[error("listener: {0}")]
     Io(#[from] std::io::Error),
+    /// The stored replay snapshot is unusable.
+    #[error("cannot restore the replay from {path}: {reason}")]
+    Replay {
+        /// The snapshot file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
     /// The TLS certificate or key is unusable.
     #[error(transparent)]
     Tls(#[from] dvac_transport::grpc::TlsError),
@@ -146,8 +154,13 @@ pub(crate) async fn wait_true(mut rx: watch::Receiver<bool>) {
     let _ = rx.wait_for(|&v| v).await;
 }
 
-/// Resumes from the newest checkpoint under the config's checkpoint directory, or starts fresh.
-fn build_agent(config: &LearnerConfig, obs: usize, act: usize) -> Result<(Dvac, Counters), LearnerError> {
+/// Resumes from the newest checkpoint under the config's checkpoint directory, or starts fresh;
+/// with `service.persist_replay` also returns the replay stored beside it.
+fn build_agent(
+    config: &LearnerConfig,
+    obs: usize,
+    act: usize,
+) -> Result<(Dvac, Counters, Option<Replay>), LearnerError> {
     let dir = &config.service.checkpoint_dir;
     let resume_error = |source| LearnerError::Resume { dir: dir.clone(), source: Box::new(source) };
     match checkpoint::latest(dir).map_err(resume_error)? {
@@ -161,11 +174,21 @@ fn build_agent(config: &LearnerConfig, obs: usize, act: usize) -> Result<(Dvac, 
                 episodes: get(trainer::EPISODES),
                 policy_version: get(trainer::POLICY_VERSION),
             };
+            let snapshot = path.join(checkpoint::REPLAY_FILE);
+            let replay = if config.service.persist_replay && snapshot.is_file() {
+                let bytes = std::fs::read(&snapshot)?;
+                let replay = Replay::from_safetensors(&bytes, obs, act, config.agent.replay_capacity)
+                    .map_err(|e| LearnerError::Replay { path: snapshot.clone(), reason: e.to_string() })?;
+                Some(replay)
+            } else {
+                None
+            };
             tracing::info!(path = %path.display(), updates = agent.updates(), env_steps = counters.env_steps,
-                policy_version = counters.policy_version, "resuming from checkpoint");
-            Ok((agent, counters))
+                policy_version = counters.policy_version, replay = replay.as_ref().map_or(0, Replay::len),
+                "resuming from checkpoint");
+            Ok((agent, counters, replay))
         }
-        None => Ok((Dvac::new(config.agent.clone(), obs, act)?, Counters::default())),
+        None => Ok((Dvac::new(config.agent.clone(), obs, act)?, Counters::default(), None)),
     }
 }
 
@@ -181,10 +204,13 @@ impl Learner {
             task: config.run.task.clone(),
             known: dvac_core::task_names(),
         })?;
-        let (agent, counters) = build_agent(&config, obs, act)?;
+        let (agent, counters, replay) = build_agent(&config, obs, act)?;
         let base_updates = agent.updates();
         let learner_run_id = rand::random::<u64>().max(1);
         let shared = Arc::new(Shared::new(config, obs, act, counters, learner_run_id));
+        if let Some(replay) = replay {
+            shared.restore_replay(replay);
+        }
         shared.metrics.updates.inc_by(base_updates);
         shared.metrics.env_steps.inc_by(counters.env_steps);
         shared.metrics.episodes.inc_by(counters.episodes);

@@ -116,16 +116,7 @@ fn load_config(path: Option<&PathBuf>) -> anyhow::Result<LearnerConfig> {
 }
 
 fn main() -> std::process::ExitCode {
-    match try_main() {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(error) => {
-            // One line with the whole cause chain (`a: b: c`), so that a supervisor's log or a
-            // terminal shows the key or file at fault at a glance; never a backtrace.
-            let chain = format!("{error:#}");
-            eprintln!("dvac-learner: {}", chain.split_whitespace().collect::<Vec<_>>().join(" "));
-            std::process::ExitCode::FAILURE
-        }
-    }
+    dvac_transport::telemetry::exit_code("dvac-learner", try_main())
 }
 
 fn try_main() -> anyhow::Result<()> {

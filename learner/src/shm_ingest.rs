@@ -111,7 +111,7 @@ fn serve(shared: &Shared, server: &ShmServer, stop: &AtomicBool) {
                     let ack =
                         ShmAck { sequence: header.sequence, status: reject.reason.shm_status(), ..ShmAck::default() };
                     if let Some(p) = pending.pop_front() {
-                        answer(&shared, p.request, ack);
+                        answer(shared, p.request, ack);
                     }
                     progressed = true;
                     continue;
@@ -143,7 +143,7 @@ fn serve(shared: &Shared, server: &ShmServer, stop: &AtomicBool) {
                     ShmAck { sequence: header.sequence, status: reject.reason.shm_status(), ..ShmAck::default() }
                 }
             };
-            answer(&shared, p.request, ack);
+            answer(shared, p.request, ack);
             progressed = true;
         }
         if !progressed {

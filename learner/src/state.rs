@@ -246,6 +246,14 @@ impl Shared {
         self.lock().counters
     }
 
+    /// Replaces the (empty) replay with one restored from a checkpoint. Training still warms
+    /// up on new transitions before it updates (the limiter counts this process's inserts).
+    pub fn restore_replay(&self, replay: Replay) {
+        let len = replay.len();
+        self.lock().replay = replay;
+        self.metrics.replay_size.set(len as i64);
+    }
+
     /// Transitions in the replay.
     pub fn replay_len(&self) -> usize {
         self.lock().replay.len()

@@ -39,10 +39,25 @@ fn counters(shared: &Shared) -> BTreeMap<String, u64> {
     ])
 }
 
-/// Writes a checkpoint, counting the outcome; failures are logged, not fatal.
+/// Writes a checkpoint (with the replay buffer when `service.persist_replay`), counting the
+/// outcome; failures are logged, not fatal.
 pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
     let service = &shared.config.service;
-    match checkpoint::save(agent, &service.checkpoint_dir, &counters(shared), service.checkpoint_keep) {
+    let replay = if service.persist_replay {
+        // Encoded under the replay lock: ingest waits for the copy (tens of ms per 100k rows).
+        match shared.with_replay(dvac_agent::Replay::to_safetensors) {
+            Ok(bytes) => Some(bytes),
+            Err(e) => {
+                shared.metrics.checkpoint_errors.inc();
+                tracing::error!(error = %e, "replay snapshot failed; checkpoint skipped, training goes on");
+                return None;
+            }
+        }
+    } else {
+        None
+    };
+    let extra: Vec<(&str, &[u8])> = replay.as_deref().map(|b| vec![(checkpoint::REPLAY_FILE, b)]).unwrap_or_default();
+    match checkpoint::save_with(agent, &service.checkpoint_dir, &counters(shared), service.checkpoint_keep, &extra) {
         Ok(path) => {
             shared.metrics.checkpoints.inc();
             tracing::info!(path = %path.display(), updates = agent.updates(), "checkpoint written");

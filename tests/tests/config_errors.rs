@@ -148,7 +148,6 @@ fn bad_actor_flags_are_one_line_errors() {
 }
 
 #[test]
-#[ignore = "needs actor/src/main.rs to check the URL at start (today it retries forever)"]
 fn an_actor_with_a_learner_that_is_not_a_url_fails_at_once() {
     let mut cmd = Command::new(binary("dvac-actor"));
     cmd.args(["run", "--learner", "not-a-url"]);
@@ -157,7 +156,6 @@ fn an_actor_with_a_learner_that_is_not_a_url_fails_at_once() {
 }
 
 #[test]
-#[ignore = "needs actor/src/main.rs to print its error chain on one line"]
 fn the_serial_trainer_refuses_a_bad_config_in_one_line() {
     let dir = tempfile::tempdir().expect("tmp");
     let path = write_config(dir.path(), "serial.toml", "batch_sise = 64\n");

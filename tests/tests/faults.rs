@@ -126,6 +126,7 @@ fn a_killed_learner_restarts_where_it_was_and_actors_reconnect_by_themselves() {
         assert!(metric(&samples, "dvac_policy_version") >= version, "round {round}: policy version reset");
         assert!(metric(&samples, "dvac_updates_total") >= manifest.updates as f64, "round {round}: updates reset");
         assert!(metric(&samples, "dvac_env_steps_total") >= saved("env_steps"), "round {round}: env steps reset");
+        assert_eq!(metric(&samples, "dvac_replay_size"), 0.0, "replay persistence is off by default");
         // Both actors come back by themselves, over both transports.
         for series in [
             "dvac_transitions_received_total{transport=\"shm\"}",
@@ -255,4 +256,28 @@ fn a_checkpoint_from_another_config_or_format_is_refused_naming_what_differs() {
     std::fs::write(&manifest_path, manifest.to_string()).expect("write");
     let stderr = refused_start(&ckpt);
     assert!(stderr.contains("format version Some(99)"), "{stderr}");
+}
+
+#[test]
+fn with_replay_persistence_a_restarted_learner_gets_its_buffer_back() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = dir.path().join("learner.toml");
+    smoke_config_with(&config, &[("checkpoint_every_updates", "50"), ("persist_replay", "true")]);
+    let ckpt = dir.path().join("ckpt");
+    let mut learner = serve(&config, &ckpt, "127.0.0.1:0", &namespace("persist"), &[] as &[&str]);
+    let mut one = actor(1, &learner.grpc, "grpc", &[]);
+    scrape_until(&learner.metrics, "dvac_checkpoints_total", 1.0, 2 * MINUTE);
+    stop_all(std::slice::from_mut(&mut one), &mut learner.proc);
+    let (path, manifest) = latest_checkpoint(&ckpt);
+    let bytes = std::fs::read(path.join(checkpoint::REPLAY_FILE)).expect("a replay snapshot beside the weights");
+    let stored = dvac_agent::Replay::from_safetensors(&bytes, 24, 2, 100_000).expect("the snapshot loads");
+    // The actor stopped before the final checkpoint: the snapshot holds every inserted step.
+    assert_eq!(stored.len() as u64, manifest.counters["env_steps"].min(100_000), "the snapshot holds the run's steps");
+
+    let mut learner = serve(&config, &ckpt, "127.0.0.1:0", &namespace("persist2"), &[] as &[&str]);
+    let samples = scrape(&learner.metrics);
+    assert_eq!(metric(&samples, "dvac_replay_size"), stored.len() as f64, "the buffer is back before any actor");
+    learner.proc.terminate();
+    let (status, _) = learner.proc.wait(MINUTE);
+    assert!(status.success(), "learner: {status}");
 }

@@ -116,7 +116,11 @@ pub enum EndpointError {
 /// An invalid URI, TLS options for an `http://` URL, or unusable TLS files.
 pub fn endpoint_tls(url: &str, tls: Option<&ClientTls>) -> Result<Endpoint, EndpointError> {
     let endpoint = endpoint(url)?;
-    let https = endpoint.uri().scheme_str() == Some("https");
+    let https = match endpoint.uri().scheme_str() {
+        Some("https") => true,
+        Some("http") => false,
+        _ => return Err(TlsError::Scheme(format!("{url} is not an http:// or https:// URL")).into()),
+    };
     match (https, tls) {
         (true, tls) => {
             let config = tls.cloned().unwrap_or_default().config()?;
@@ -170,14 +174,16 @@ mod tests {
         let not_pem = dir.join("cert.pem");
         std::fs::write(&not_pem, "hello").expect("write");
         let tls = ServerTls { cert: not_pem.clone(), key: dir.join("missing.pem") };
-        let e = server(Some(&tls)).err().expect("not PEM");
+        let e = server(Some(&tls)).expect_err("not PEM");
         assert!(e.to_string().contains("cert.pem") && e.to_string().contains("CERTIFICATE"), "{e}");
         std::fs::write(&not_pem, "-----BEGIN CERTIFICATE-----\nAAAA\n-----END CERTIFICATE-----\n").expect("write");
-        let e = server(Some(&tls)).err().expect("missing key");
+        let e = server(Some(&tls)).expect_err("missing key");
         assert!(e.to_string().contains("missing.pem"), "{e}");
-        let e = endpoint_tls("http://127.0.0.1:1", Some(&ClientTls::default())).err().expect("http with TLS");
+        let e = endpoint_tls("http://127.0.0.1:1", Some(&ClientTls::default())).expect_err("http with TLS");
         assert!(e.to_string().contains("https"), "{e}");
         assert!(endpoint_tls("http://127.0.0.1:1", None).is_ok());
+        let e = endpoint_tls("not-a-url", None).expect_err("no scheme");
+        assert!(e.to_string().contains("http://"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -96,3 +96,18 @@ pub fn register<M: prometheus::core::Collector + Clone + 'static>(
     registry.register(Box::new(metric.clone())).expect("each metric is registered once");
     metric
 }
+
+/// The exit of a binary's `main`: success, or the error with its whole cause chain on one
+/// line of stderr (`name: a: b: c`, whitespace collapsed — a supervisor's log or a terminal
+/// shows the key or file at fault at a glance; never a backtrace) and exit status 1.
+pub fn exit_code<E: std::fmt::Display>(name: &str, result: Result<(), E>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(error) => {
+            // `{:#}` of an anyhow error joins its causes with ": ".
+            let chain = format!("{error:#}");
+            eprintln!("{name}: {}", chain.split_whitespace().collect::<Vec<_>>().join(" "));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
