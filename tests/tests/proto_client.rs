@@ -181,3 +181,38 @@ fn a_client_from_the_proto_alone_is_served_and_refused_correctly() {
     let (status, _) = learner.wait(Duration::from_secs(60));
     assert!(status.success(), "learner exits 0 on SIGTERM: {status}");
 }
+
+#[test]
+fn actors_and_streams_beyond_the_configured_limits_are_refused() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = dir.path().join("limits.toml");
+    dvac_tests::smoke_config_with(&config, &[("max_actors", "1"), ("max_streams", "1")]);
+    let namespace = format!("test-limits-{}", std::process::id());
+    let mut served = dvac_tests::serve(&config, &dir.path().join("ckpt"), "127.0.0.1:0", &namespace, &[] as &[&str]);
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
+    runtime.block_on(async {
+        let channel = tonic::transport::Endpoint::from_shared(served.grpc.clone())
+            .expect("url")
+            .connect()
+            .await
+            .expect("connect");
+        let mut client = LearnerClient::new(channel);
+        let register = |actor_id| RegisterRequest { actor_id, run_id: 7, ..RegisterRequest::default() };
+        client.register(register(1)).await.expect("the first actor");
+        let second = client.register(register(2)).await.expect_err("a second live actor");
+        assert_eq!(second.code(), Code::ResourceExhausted, "{}", second.message());
+        assert!(second.message().contains("max_actors"), "{}", second.message());
+
+        let request = || WeightsRequest { actor_id: 1, run_id: 7, have_version: 0 };
+        let _open = client.weights(request()).await.expect("one weight stream");
+        let refused = client.weights(request()).await.expect_err("a second weight stream");
+        assert_eq!(refused.code(), Code::ResourceExhausted, "{}", refused.message());
+        assert!(refused.message().contains("max_streams"), "{}", refused.message());
+    });
+    let samples = parse_prometheus(&http_get(&served.metrics));
+    assert_eq!(samples.get("dvac_streams_refused_total"), Some(&1.0));
+    assert_eq!(samples.get("dvac_registrations_total{outcome=\"refused\"}"), Some(&1.0));
+    served.proc.terminate();
+    let (status, _) = served.proc.wait(Duration::from_secs(60));
+    assert!(status.success(), "learner exits 0 on SIGTERM: {status}");
+}
