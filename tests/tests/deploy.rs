@@ -1,0 +1,80 @@
+//! The deploy files (Prometheus alert rules, the Grafana dashboard) only name metrics that a
+//! live learner and actor really export, and the dashboard is valid JSON with a query per panel.
+#![allow(missing_docs)]
+
+use std::collections::BTreeSet;
+use std::time::Duration;
+
+use dvac_tests::{actor, scrape, scrape_until, serve_learner};
+
+const DEPLOY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy");
+
+/// Every `dvac_…` identifier in `text`.
+fn metric_names(text: &str) -> BTreeSet<String> {
+    let mut names = BTreeSet::new();
+    let bytes = text.as_bytes();
+    let mut i = 0;
+    while let Some(pos) = text[i..].find("dvac_") {
+        let start = i + pos;
+        let boundary = start == 0 || !(bytes[start - 1].is_ascii_alphanumeric() || bytes[start - 1] == b'_');
+        let mut end = start;
+        while end < bytes.len()
+            && (bytes[end].is_ascii_lowercase() || bytes[end].is_ascii_digit() || bytes[end] == b'_')
+        {
+            end += 1;
+        }
+        if boundary {
+            names.insert(text[start..end].to_owned());
+        }
+        i = end;
+    }
+    names
+}
+
+fn exported(samples: &std::collections::BTreeMap<String, f64>) -> BTreeSet<String> {
+    samples.keys().map(|series| series.split('{').next().unwrap_or(series).to_owned()).collect()
+}
+
+#[test]
+fn alert_rules_and_dashboard_name_only_exported_metrics() {
+    let alerts = std::fs::read_to_string(format!("{DEPLOY}/prometheus/alerts.yml")).expect("alerts.yml");
+    let dashboard_text = std::fs::read_to_string(format!("{DEPLOY}/grafana/dvac-dashboard.json")).expect("dashboard");
+    let dashboard: serde_json::Value = serde_json::from_str(&dashboard_text).expect("the dashboard is JSON");
+    let panels = dashboard["panels"].as_array().expect("panels");
+    assert!(panels.len() >= 10, "a dashboard worth opening");
+    for panel in panels {
+        let targets = panel["targets"].as_array().expect("targets");
+        assert!(!targets.is_empty() && targets.iter().all(|t| t["expr"].is_string()), "{panel}");
+    }
+    let scrape_config = std::fs::read_to_string(format!("{DEPLOY}/prometheus/prometheus.yml")).expect("prometheus.yml");
+    assert!(scrape_config.contains("alerts.yml") && scrape_config.contains("job_name: dvac-learner"));
+
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut learner = serve_learner::<&str>(dir.path(), "deploy", &[]);
+    let mut one = actor(1, &learner.grpc, "grpc", &[]);
+    let actor_metrics = one.wait_json("actor", Duration::from_secs(60))["metrics"].as_str().expect("url").to_owned();
+    // Labelled series appear once observed: wait for updates and finished episodes.
+    scrape_until(&learner.metrics, "dvac_updates_total", 0.0, Duration::from_secs(120));
+    scrape_until(&learner.metrics, "dvac_episodes_total", 0.0, Duration::from_secs(120));
+    let mut names = exported(&scrape(&learner.metrics));
+    names.extend(exported(&scrape(&actor_metrics)));
+    for series in names.clone() {
+        for suffix in ["_bucket", "_sum", "_count"] {
+            if let Some(family) = series.strip_suffix(suffix) {
+                names.insert(family.to_owned());
+            }
+        }
+    }
+    for (file, text) in [("alerts.yml", &alerts), ("dvac-dashboard.json", &dashboard_text)] {
+        let used = metric_names(text);
+        assert!(used.len() >= 8, "{file} names metrics: {used:?}");
+        let missing: Vec<_> = used.iter().filter(|m| !names.contains(*m)).collect();
+        assert!(missing.is_empty(), "{file} names metrics nobody exports: {missing:?}");
+    }
+    one.terminate();
+    let (status, _) = one.wait(Duration::from_secs(60));
+    assert!(status.success(), "actor: {status}");
+    learner.proc.terminate();
+    let (status, _) = learner.proc.wait(Duration::from_secs(60));
+    assert!(status.success(), "learner: {status}");
+}
