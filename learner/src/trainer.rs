@@ -43,20 +43,33 @@ fn counters(shared: &Shared) -> BTreeMap<String, u64> {
 /// outcome; failures are logged, not fatal.
 pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
     let service = &shared.config.service;
-    let replay = if service.persist_replay {
-        // Encoded under the replay lock: ingest waits for the copy (tens of ms per 100k rows).
-        match shared.with_replay(dvac_agent::Replay::to_safetensors) {
-            Ok(bytes) => Some(bytes),
-            Err(e) => {
-                shared.metrics.checkpoint_errors.inc();
-                tracing::error!(error = %e, "replay snapshot failed; checkpoint skipped, training goes on");
-                return None;
-            }
+    // Under the replay lock: the state sample (for the λ search from the checkpoint alone) and,
+    // with persistence, the whole buffer (tens of ms per 100k rows; ingest waits for the copy).
+    let (states, replay) = shared.with_replay(|r| {
+        let states = checkpoint::encode_states(&r.state_sample(checkpoint::STATE_SAMPLE), r.obs_dim());
+        let replay = service.persist_replay.then(|| r.to_safetensors());
+        (states, replay)
+    });
+    let states = match states {
+        Ok(bytes) => bytes,
+        Err(e) => {
+            shared.metrics.checkpoint_errors.inc();
+            tracing::error!(error = %e, "state sample failed; checkpoint skipped, training goes on");
+            return None;
         }
-    } else {
-        None
     };
-    let extra: Vec<(&str, &[u8])> = replay.as_deref().map(|b| vec![(checkpoint::REPLAY_FILE, b)]).unwrap_or_default();
+    let replay = match replay.transpose() {
+        Ok(bytes) => bytes,
+        Err(e) => {
+            shared.metrics.checkpoint_errors.inc();
+            tracing::error!(error = %e, "replay snapshot failed; checkpoint skipped, training goes on");
+            return None;
+        }
+    };
+    let mut extra: Vec<(&str, &[u8])> = vec![(checkpoint::STATES_FILE, &states)];
+    if let Some(bytes) = &replay {
+        extra.push((checkpoint::REPLAY_FILE, bytes));
+    }
     match checkpoint::save_with(agent, &service.checkpoint_dir, &counters(shared), service.checkpoint_keep, &extra) {
         Ok(path) => {
             shared.metrics.checkpoints.inc();

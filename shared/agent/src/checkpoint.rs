@@ -29,6 +29,11 @@ pub const FORMAT_VERSION: u32 = 1;
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
 /// The optional replay-buffer snapshot beside the weights (see `Replay::to_safetensors`).
 pub const REPLAY_FILE: &str = "replay.safetensors";
+/// A fixed-size sample of replay states beside the weights, so that the λ search (method
+/// "replay") works from the checkpoint alone (see [`encode_states`]).
+pub const STATES_FILE: &str = "states.safetensors";
+/// States the learner stores in [`STATES_FILE`] (fewer while the replay holds fewer).
+pub const STATE_SAMPLE: usize = 4096;
 /// Manifest file of a checkpoint directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
 /// The hyperparameters, as TOML, beside the weights.
@@ -476,6 +481,50 @@ pub fn load_policy_weights(agent: &mut Dvac, bytes: &[u8]) -> Result<(), Checkpo
         var.set(&tensor)?;
     }
     Ok(())
+}
+
+/// `n × obs_dim` states (flat, row-major) as a safetensors file with one float32 tensor
+/// `states` of shape `[n, obs_dim]`.
+///
+/// # Errors
+/// [`CheckpointError::Tensor`] when `states` is not a whole number of rows.
+pub fn encode_states(states: &[f32], obs_dim: usize) -> Result<Vec<u8>, CheckpointError> {
+    let bad = |reason: String| CheckpointError::Tensor { name: "states".into(), reason };
+    if obs_dim == 0 || !states.len().is_multiple_of(obs_dim) {
+        return Err(bad(format!("{} values are not rows of {obs_dim}", states.len())));
+    }
+    let bytes = f32_bytes(states);
+    let view =
+        TensorView::new(Dtype::F32, vec![states.len() / obs_dim, obs_dim], &bytes).map_err(|e| bad(e.to_string()))?;
+    safetensors::serialize([("states", view)], None).map_err(|e| bad(e.to_string()))
+}
+
+/// The state sample stored in checkpoint `dir` ([`STATES_FILE`]): `(states, rows)`, flat
+/// `rows × obs_dim`, checked for shape and finiteness.
+///
+/// # Errors
+/// [`CheckpointError::Missing`] without the file (a checkpoint written before the learner
+/// stored samples), [`CheckpointError::Weights`] for a file that is not safetensors,
+/// [`CheckpointError::Tensor`] for a wrong shape, dtype or value.
+pub fn load_states(dir: &Path, obs_dim: usize) -> Result<(Vec<f32>, usize), CheckpointError> {
+    let path = dir.join(STATES_FILE);
+    if !path.is_file() {
+        return Err(CheckpointError::Missing(path));
+    }
+    let bytes = fs::read(&path).map_err(io(&path))?;
+    let file = SafeTensors::deserialize(&bytes)
+        .map_err(|e| CheckpointError::Weights { path: path.clone(), reason: e.to_string() })?;
+    let bad = |reason: String| CheckpointError::Tensor { name: "states".into(), reason };
+    let view = file.tensor("states").map_err(|_| bad("missing".into()))?;
+    let shape = view.shape().to_vec();
+    if view.dtype() != Dtype::F32 || shape.len() != 2 || shape[1] != obs_dim || shape[0] == 0 {
+        return Err(bad(format!("{:?} {shape:?}, expected F32 [n ≥ 1, {obs_dim}]", view.dtype())));
+    }
+    let values: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    if values.iter().any(|v| !v.is_finite()) {
+        return Err(bad("holds a non-finite value".into()));
+    }
+    Ok((values, shape[0]))
 }
 
 /// Refuses a checkpoint whose dimensions or network shapes differ from this run's, saying

@@ -380,6 +380,22 @@ mod checkpoints {
     }
 
     #[test]
+    fn a_state_sample_round_trips_and_bad_ones_are_refused() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let (agent, _) = trained(6);
+        let states: Vec<f32> = (0..12).map(|v| v as f32 * 0.5).collect();
+        let bytes = checkpoint::encode_states(&states, 3).expect("encode");
+        let path = checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 2, &[(checkpoint::STATES_FILE, &bytes)])
+            .expect("save");
+        assert_eq!(checkpoint::load_states(&path, 3).expect("load"), (states.clone(), 4));
+        let err = checkpoint::load_states(&path, 4).expect_err("other width");
+        assert!(err.to_string().contains("[4, 3]"), "{err}");
+        assert!(checkpoint::encode_states(&states[..11], 3).is_err(), "not whole rows");
+        let empty = checkpoint::save(&agent, &dir.path().join("other"), &BTreeMap::new(), 2).expect("save");
+        assert!(matches!(checkpoint::load_states(&empty, 3), Err(CheckpointError::Missing(_))));
+    }
+
+    #[test]
     fn an_unwritable_directory_is_a_clear_error() {
         let dir = tempfile::tempdir().expect("tmp");
         let blocker = dir.path().join("file");
