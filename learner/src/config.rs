@@ -290,6 +290,18 @@ mod tests {
     use super::*;
 
     #[test]
+    fn every_shipped_config_is_valid() {
+        let shipped = [
+            ("deploy/configs/smoke.toml", include_str!("../../deploy/configs/smoke.toml")),
+            ("deploy/configs/soak.toml", include_str!("../../deploy/configs/soak.toml")),
+            ("deploy/k8s/learner.toml", include_str!("../../deploy/k8s/learner.toml")),
+        ];
+        for (path, text) in shipped {
+            LearnerConfig::from_toml(text).unwrap_or_else(|e| panic!("{path}: {e}"));
+        }
+    }
+
+    #[test]
     fn defaults_are_valid_and_bad_keys_are_named() {
         LearnerConfig::default().validate().expect("defaults");
         let err = LearnerConfig::from_toml("[run]\ntask = \"PointGoal1\"\nbogus = 1\n").expect_err("unknown key");
