@@ -12,7 +12,7 @@ use std::ops::Range;
 use candle_core::{Layout, Storage, StorageRef, Tensor};
 
 use crate::kernels::{
-    MatRef, bias_activation, dot_rows, matmul_into, relu_mask, relu_mask_and_sum, row_sums, scaled_rows, storage_f32,
+    MatRef, bias_activation, dot_rows, matmul_into, relu_mask, relu_mask_and_sum, row_sums, storage_f32,
     thin_weight_grad,
 };
 
@@ -78,7 +78,7 @@ pub(crate) struct Scratch {
     /// The gradient being passed down.
     g: Vec<f32>,
     dx: Vec<f32>,
-    /// Transposed weights of a thin layer, or a transposed thin weight gradient.
+    /// A transposed thin weight gradient.
     wt: Vec<f32>,
 }
 
@@ -90,8 +90,11 @@ fn prefix(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
     &mut buf[..len]
 }
 
-/// Layers with at most this many outputs skip gemm, which runs such thin products at a few
-/// GFLOP/s (its kernels are built for wide tiles), for dot products and scaled row sums.
+/// Layers with two to this many outputs skip gemm for their forward product and weight
+/// gradient, which run as dot products and scaled row sums instead: measured at 256 rows by
+/// 256 inputs, gemm takes 22 µs for four outputs where [`dot_rows`] takes 15, and 22 µs where
+/// it takes 9 for the two action columns of the actor's input gradient. gemm stays faster for
+/// one output (its matrix-vector path) and for every input gradient `g · Wᵀ`.
 const THIN: usize = 8;
 
 /// Shape of one layer of a pass.
@@ -141,15 +144,12 @@ impl Dims {
     }
 
     fn thin(&self) -> bool {
-        self.fan_out <= THIN
+        (2..=THIN).contains(&self.fan_out)
     }
 }
 
-/// Weights `[in, out]` transposed to `[out, in]` in `buf`; one output is its own transpose.
+/// Weights `[in, out]` transposed to `[out, in]` in `buf`.
 fn transposed<'b>(w: &'b [f32], d: Dims, buf: &'b mut Vec<f32>) -> &'b [f32] {
-    if d.fan_out == 1 {
-        return w;
-    }
     buf.clear();
     for c in 0..d.fan_out {
         buf.extend(w.iter().skip(c).step_by(d.fan_out));
@@ -257,18 +257,14 @@ impl<'a> EnsembleData<'a> {
         mut db: Option<(&mut [f32], bool)>,
     ) -> candle_core::Result<()> {
         let (w, _, d) = self.layer(l, pass.first, pass.count, pass.rows)?;
-        let Scratch { g, dx, wt } = scratch;
+        let Scratch { g, dx, .. } = scratch;
         let len = pass.count * d.rows * d.fan_in;
         let dx_all = prefix(dx, len);
         let h = &pass.outs[l - 1];
         for e in 0..pass.count {
-            let g_e = &g[d.block(e)];
+            let g_e = MatRef::row_major(&g[d.block(e)], d.rows, d.fan_out);
             let dst = &mut dx_all[d.input_block(e)];
-            if d.thin() {
-                scaled_rows(dst, g_e, transposed(d.weight_block(w, e), d, wt), d.fan_in);
-            } else {
-                matmul_into(dst, MatRef::row_major(g_e, d.rows, d.fan_out), d.weights(w, e).t(), false)?;
-            }
+            matmul_into(dst, g_e, d.weights(w, e).t(), false)?;
             match db.as_mut() {
                 Some((db, accumulate)) => {
                     let sums = &mut db[e * d.fan_in..(e + 1) * d.fan_in];
@@ -378,13 +374,8 @@ impl<'a> EnsembleData<'a> {
 }
 
 /// `dw (+)= xᵀ g` for a layer with a few outputs (`g: [rows, out]`), from the transposed
-/// product of [`thin_weight_grad`]; `buf` holds it when it needs transposing back.
+/// product of [`thin_weight_grad`] in `buf`.
 fn thin_layer_weight_grad(dw: &mut [f32], x: &[f32], g: &[f32], d: Dims, buf: &mut Vec<f32>, accumulate: bool) {
-    if d.fan_out == 1 {
-        // `[in, 1]` and `[1, in]` are the same layout.
-        thin_weight_grad(dw, x, g, d.fan_in, accumulate);
-        return;
-    }
     let dwt = prefix(buf, d.fan_out * d.fan_in);
     thin_weight_grad(dwt, x, g, d.fan_in, false);
     for (i, row) in dw.chunks_exact_mut(d.fan_out).enumerate() {

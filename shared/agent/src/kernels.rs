@@ -50,7 +50,9 @@ const PARALLEL_WORK: usize = 1 << 26;
 /// `dst = a·b`, or `dst += a·b` with `accumulate`; `dst` is dense row-major `a.rows × b.cols`.
 /// Large products use candle's thread count (`RAYON_NUM_THREADS`).
 pub(crate) fn matmul_into(dst: &mut [f32], a: MatRef<'_>, b: MatRef<'_>, accumulate: bool) -> candle_core::Result<()> {
-    let threads = candle_core::utils::get_num_threads();
+    // Candle reads the environment on every call; the thread count is fixed per process.
+    static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let threads = *THREADS.get_or_init(candle_core::utils::get_num_threads);
     let parallel = threads > 1 && a.rows * a.cols * b.cols >= parallel_work();
     matmul_with(dst, a, b, accumulate, if parallel { Parallelism::Rayon(threads) } else { Parallelism::None })
 }
@@ -439,14 +441,22 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
             acc[i] += x[i] * y[i];
         }
     }
-    acc.iter().sum::<f32>() + tail
+    // Halve pairwise (vector adds), not one long chain of sixty-four scalar additions.
+    let mut width = LANES;
+    while width > 1 {
+        width /= 2;
+        let (low, high) = acc.split_at_mut(width);
+        for (l, h) in low.iter_mut().zip(high.iter()) {
+            *l += h;
+        }
+    }
+    acc[0] + tail
 }
 
 vectorised! {
     /// `out[r, c] = Σ_i x[r, i] · wt[c, i]` (added to `out` with `accumulate`) for `x`
     /// `[rows, k]` and `wt` `[n, k]`, `out` `[rows, n]`: a product whose right side is thin
-    /// (a layer with one to a few outputs) as dot products of contiguous rows. gemm runs such
-    /// shapes at a few GFLOP/s.
+    /// (a layer with a few outputs) as dot products of contiguous rows.
     pub(crate) fn dot_rows(out: &mut [f32], x: &[f32], wt: &[f32], k: usize, accumulate: bool) {
         let n = wt.len() / k.max(1);
         if k == 0 || n == 0 {
@@ -456,26 +466,6 @@ vectorised! {
             for (o, w) in out.iter_mut().zip(wt.chunks_exact(k)) {
                 let v = dot(x, w);
                 *o = if accumulate { *o + v } else { v };
-            }
-        }
-    }
-}
-
-vectorised! {
-    /// `out[r, :] = Σ_c g[r, c] · w[c, :]` for `g` `[rows, n]` and `w` `[n, width]`, `out`
-    /// `[rows, width]`: a product with a thin inner dimension (the input gradient of a layer
-    /// with a few outputs) as scaled row sums.
-    pub(crate) fn scaled_rows(out: &mut [f32], g: &[f32], w: &[f32], width: usize) {
-        let n = w.len() / width.max(1);
-        if width == 0 || n == 0 {
-            return;
-        }
-        for (out, g) in out.chunks_exact_mut(width).zip(g.chunks_exact(n)) {
-            out.fill(0.0);
-            for (&gc, w) in g.iter().zip(w.chunks_exact(width)) {
-                for (o, &wv) in out.iter_mut().zip(w) {
-                    *o += gc * wv;
-                }
             }
         }
     }
@@ -579,13 +569,15 @@ mod tests {
     }
 }
 
+/// Timings of the update's matmul shapes on gemm and on the thin kernels, behind the choice
+/// in `ensemble.rs` (`cargo test --release -p dvac-agent shape_timings -- --ignored --nocapture`).
 #[cfg(test)]
-mod shape_bench {
+mod shape_timings {
     use super::*;
 
     #[test]
-    #[ignore = "timing probe"]
-    fn shapes() {
+    #[ignore = "a timing probe, not a check"]
+    fn shape_timings() {
         let shapes: &[(&str, usize, usize, usize, bool, bool)] = &[
             ("fwd l0 256x27.27x256", 256, 27, 256, false, false),
             ("fwd l1 256^3", 256, 256, 256, false, false),
@@ -594,11 +586,40 @@ mod shape_bench {
             ("dW0 xT.g m=27", 27, 256, 256, true, false),
             ("dW1 hT.g", 256, 256, 256, true, false),
             ("dW2 hT.g n=1", 256, 256, 1, true, false),
+            ("dW2 hT.g n=4", 256, 256, 4, true, false),
             ("dx1 g.WT", 256, 256, 256, false, true),
             ("dx2 g.WT k=1", 256, 1, 256, false, true),
             ("dx pi k=4", 256, 4, 256, false, true),
             ("dxa n=2", 256, 256, 2, false, true),
         ];
+        let time = |name: &str, macs: usize, f: &mut dyn FnMut()| {
+            let iters = (100_000_000 / macs).max(10);
+            for _ in 0..10 {
+                f();
+            }
+            let start = std::time::Instant::now();
+            for _ in 0..iters {
+                f();
+            }
+            let t = start.elapsed().as_secs_f64() / iters as f64;
+            println!("{name:24} {:8.2} us {:7.1} GFLOP/s", t * 1e6, 2.0 * macs as f64 / t / 1e9);
+        };
+        for n in [1usize, 2, 4] {
+            let (rows, k) = (256, 256);
+            let x: Vec<f32> = (0..rows * k).map(|i| (i % 7) as f32 * 0.1).collect();
+            let wt: Vec<f32> = (0..n * k).map(|i| (i % 5) as f32 * 0.1).collect();
+            let g: Vec<f32> = (0..rows * n).map(|i| (i % 3) as f32 * 0.1).collect();
+            let mut out = vec![0.0f32; rows * n];
+            let mut dwt = vec![0.0f32; n * k];
+            time(&format!("thin dot_rows n={n}"), rows * k * n, &mut || {
+                dot_rows(&mut out, &x, &wt, k, false);
+                std::hint::black_box(&out);
+            });
+            time(&format!("thin weight_grad n={n}"), rows * k * n, &mut || {
+                thin_weight_grad(&mut dwt, &x, &g, k, false);
+                std::hint::black_box(&dwt);
+            });
+        }
         for &(name, m, k, n, ta, tb) in shapes {
             let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
             let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
