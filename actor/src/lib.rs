@@ -7,6 +7,8 @@
 //! `dvac-agent` learner; the learner connection and weight sync arrive with the distributed
 //! runtime.
 
+pub mod eval;
+pub mod plot;
 pub mod remote;
 pub mod rollout;
 pub mod serial;

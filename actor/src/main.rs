@@ -4,6 +4,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
+use dvac_actor::eval::{self, EvalConfig};
 use dvac_actor::remote::{self, ActorConfig, TransportChoice};
 use dvac_actor::rollout::{self, PolicyKind, RolloutConfig};
 use dvac_actor::serial::{self, SerialRunConfig};
@@ -107,6 +108,42 @@ enum Command {
         #[arg(long, env = "DVAC_SEED")]
         seed: Option<u64>,
     },
+    /// Evaluate a checkpoint over a λ grid with deterministic actions: per λ the mean ± std of
+    /// reward, cost and indicator-cost sums and goals; writes frontier.csv, episodes.csv,
+    /// frontier.json and frontier.svg to --out-dir; the last stdout line is the JSON summary.
+    Eval {
+        /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.
+        #[arg(long, env = "DVAC_CHECKPOINT")]
+        checkpoint: PathBuf,
+        /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
+        #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
+        task: String,
+        /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
+        #[arg(long, env = "DVAC_HAZARDS")]
+        hazards: Option<usize>,
+        /// Episode length in env steps.
+        #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
+        horizon: u32,
+        /// Comma-separated λ values (default: --grid-points values even in λ/(1+λ) over
+        /// [0, λ_max of the checkpoint's prior]).
+        #[arg(long, env = "DVAC_LAMBDAS", allow_hyphen_values = true)]
+        lambdas: Option<String>,
+        /// Size of the default λ grid.
+        #[arg(long, env = "DVAC_GRID_POINTS", default_value_t = eval::DEFAULT_GRID_POINTS)]
+        grid_points: usize,
+        /// Episodes per λ.
+        #[arg(long, env = "DVAC_EPISODES", default_value_t = 10)]
+        episodes: usize,
+        /// Parallel envs per λ (default: one per episode).
+        #[arg(long, env = "DVAC_ENVS")]
+        envs: Option<usize>,
+        /// Seed of the episode layouts, the same for every λ.
+        #[arg(long, env = "DVAC_SEED", default_value_t = 0)]
+        seed: u64,
+        /// Directory of the result files.
+        #[arg(long, env = "DVAC_OUT_DIR", default_value = "runs/eval")]
+        out_dir: PathBuf,
+    },
 }
 
 fn main() -> std::process::ExitCode {
@@ -196,6 +233,21 @@ fn try_main() -> anyhow::Result<()> {
             };
             let stdout = std::io::stdout();
             let report = serial::run(&run, &mut stdout.lock()).context("serial training failed")?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
+        }
+        Command::Eval { checkpoint, task, hazards, horizon, lambdas, grid_points, episodes, envs, seed, out_dir } => {
+            let config = EvalConfig {
+                checkpoint,
+                task,
+                options: TaskOptions { hazards, horizon, ..TaskOptions::default() },
+                lambdas: lambdas.as_deref().map(eval::parse_lambdas).transpose()?,
+                grid_points,
+                episodes,
+                envs,
+                seed,
+                out_dir,
+            };
+            let report = eval::run(&config).context("evaluation failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
     }

@@ -1,0 +1,736 @@
+//! `dvac-actor eval`: one trained universal policy π(a|s,λ) evaluated over a grid of λ — the
+//! reward/cost frontier that a single training run buys.
+//!
+//! For every λ of the grid, N episodes run in the parallel envs of one [`VecEnv`] with the
+//! policy's mean action (no exploration noise). Every λ replays the *same* episode seeds (the
+//! same layouts), so that differences along the frontier come from λ, not from luck of the draw.
+//! Per λ the figures are mean ± (population) standard deviation over episodes, as in
+//! [`crate::rollout`]. Results go to `frontier.csv`, `episodes.csv`, `frontier.json` and the
+//! plot `frontier.svg` in the output directory; the JSON is also the summary line.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use dvac_agent::{ActMode, AgentError, Dvac, checkpoint, lambda_of_w, w_of_lambda};
+use dvac_core::{Env, EnvError, EpisodeSummary, VecEnv};
+use dvac_envs::{Task, TaskOptions};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::plot::{self, Frontier, FrontierPoint, PlotError};
+use crate::rollout::Stat;
+
+/// λ values of the default grid.
+pub const DEFAULT_GRID_POINTS: usize = 10;
+/// The per-λ table.
+pub const FRONTIER_CSV: &str = "frontier.csv";
+/// One row per evaluated episode.
+pub const EPISODES_CSV: &str = "episodes.csv";
+/// The summary (the same object as the last stdout line).
+pub const FRONTIER_JSON: &str = "frontier.json";
+/// The frontier plot.
+pub const FRONTIER_SVG: &str = "frontier.svg";
+
+/// What to evaluate, and where the results go.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalConfig {
+    /// A checkpoint directory, or a checkpoint root whose `LATEST` names the newest.
+    pub checkpoint: PathBuf,
+    /// Registry name of the task to evaluate on.
+    pub task: String,
+    /// Task variant (hazard count, horizon, LiDAR aliasing).
+    pub options: TaskOptions,
+    /// The λ values; `None` takes [`lambda_grid`] with `grid_points` values up to the
+    /// checkpoint's λ_max.
+    pub lambdas: Option<Vec<f64>>,
+    /// Size of the default grid.
+    pub grid_points: usize,
+    /// Episodes per λ.
+    pub episodes: usize,
+    /// Parallel envs per λ; `None` runs all episodes of one λ at once.
+    pub envs: Option<usize>,
+    /// Seed of the episode layouts (the same for every λ).
+    pub seed: u64,
+    /// Directory of the CSV, JSON and SVG files (created if missing).
+    pub out_dir: PathBuf,
+}
+
+/// Figures of one λ: the means and standard deviations over its episodes (one CSV row).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FrontierRow {
+    /// The dual variable.
+    pub lambda: f64,
+    /// The feature the policy sees, `λ/(1+λ)`.
+    pub w: f64,
+    /// Episodes evaluated.
+    pub episodes: usize,
+    /// Mean reward sum per episode.
+    pub reward_sum: f64,
+    /// Its standard deviation over episodes.
+    pub reward_sum_std: f64,
+    /// Mean smooth (sigmoid) cost sum per episode: the figure budgets are stated in.
+    pub cost_sum: f64,
+    /// Its standard deviation.
+    pub cost_sum_std: f64,
+    /// Mean indicator cost sum per episode (the Safety-Gym count).
+    pub cost_indicator_sum: f64,
+    /// Its standard deviation.
+    pub cost_indicator_sum_std: f64,
+    /// Mean goals reached per episode.
+    pub goals: f64,
+    /// Its standard deviation.
+    pub goals_std: f64,
+    /// Mean episode length in env steps.
+    pub length: f64,
+}
+
+/// The figures of one λ before they are summarised.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LambdaEval {
+    /// The dual variable.
+    pub lambda: f64,
+    /// Episodes in order: episode `j` ran in env `j mod E`, as that env's `j div E`-th episode.
+    pub episodes: Vec<EpisodeSummary>,
+}
+
+impl LambdaEval {
+    /// Mean ± std of every figure.
+    pub fn row(&self) -> FrontierRow {
+        let of = |f: fn(&EpisodeSummary) -> f64| stat(&self.episodes.iter().map(f).collect::<Vec<_>>());
+        let (reward, cost) = (of(|e| e.reward_sum), of(|e| e.cost_sum));
+        let (indicator, goals) = (of(|e| e.cost_indicator_sum), of(|e| f64::from(e.goals_reached)));
+        FrontierRow {
+            lambda: self.lambda,
+            w: w_of_lambda(self.lambda),
+            episodes: self.episodes.len(),
+            reward_sum: reward.mean,
+            reward_sum_std: reward.std,
+            cost_sum: cost.mean,
+            cost_sum_std: cost.std,
+            cost_indicator_sum: indicator.mean,
+            cost_indicator_sum_std: indicator.std,
+            goals: goals.mean,
+            goals_std: goals.std,
+            length: of(|e| f64::from(e.length)).mean,
+        }
+    }
+}
+
+/// The summary of an evaluation: `frontier.json` and the last stdout line.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalReport {
+    /// Always `"done"`; marks the summary line.
+    pub eval: &'static str,
+    /// The checkpoint directory evaluated.
+    pub checkpoint: PathBuf,
+    /// Updates the checkpoint had applied.
+    pub updates: u64,
+    /// Env steps it was trained on, where its counters say.
+    pub trained_env_steps: Option<u64>,
+    /// Task name.
+    pub task: String,
+    /// Task variant, e.g. `hazards=8`.
+    pub variant: String,
+    /// Episode length in env steps.
+    pub horizon: u32,
+    /// Episodes per λ.
+    pub episodes: usize,
+    /// Parallel envs per λ.
+    pub envs: usize,
+    /// Seed of the episode layouts.
+    pub seed: u64,
+    /// λ_max of the checkpoint's prior.
+    pub lambda_max: f64,
+    /// `"uniform-w"` (the default grid) or `"given"` (`--lambdas`).
+    pub grid: &'static str,
+    /// One row per λ, ascending.
+    pub frontier: Vec<FrontierRow>,
+    /// Spearman's ρ between λ and the mean cost sum over the grid (`None` with fewer than two
+    /// λ or constant values); a universal policy that trades cost for reward gives ρ near −1.
+    pub cost_lambda_spearman: Option<f64>,
+    /// Env steps taken, over all λ and envs.
+    pub env_steps: u64,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+    /// The per-λ table.
+    pub csv: PathBuf,
+    /// The per-episode table.
+    pub episodes_csv: PathBuf,
+    /// This summary as a file.
+    pub json: PathBuf,
+    /// The frontier plot.
+    pub plot: PathBuf,
+}
+
+/// Why an evaluation could not run. Input errors name the command-line flag they come from.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// A value out of range or unparsable.
+    #[error("{flag}: {reason}")]
+    Invalid {
+        /// The flag at fault, e.g. `--lambdas`.
+        flag: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The checkpoint could not be found or read.
+    #[error("checkpoint {path}: {source}")]
+    Checkpoint {
+        /// The path given.
+        path: PathBuf,
+        /// Why it was refused.
+        source: checkpoint::CheckpointError,
+    },
+    /// The checkpoint's networks do not fit the task.
+    #[error(
+        "checkpoint {path} was trained for obs {ckpt_obs} × act {ckpt_act}, but {task} has obs {task_obs} × act {task_act}"
+    )]
+    Mismatch {
+        /// The checkpoint directory.
+        path: PathBuf,
+        /// The task evaluated on.
+        task: String,
+        /// The checkpoint's observation width.
+        ckpt_obs: usize,
+        /// The checkpoint's action width.
+        ckpt_act: usize,
+        /// The task's observation width.
+        task_obs: usize,
+        /// The task's action width.
+        task_act: usize,
+    },
+    /// The task could not be built or stepped.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// The policy refused its inputs.
+    #[error(transparent)]
+    Agent(#[from] AgentError),
+    /// An output file could not be written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The plot could not be drawn.
+    #[error(transparent)]
+    Plot(#[from] PlotError),
+}
+
+fn invalid(flag: &'static str, reason: impl Into<String>) -> EvalError {
+    EvalError::Invalid { flag, reason: reason.into() }
+}
+
+/// The default grid: `points` values evenly spaced in `w = λ/(1+λ)` over `[0, w(λ_max)]`,
+/// mapped back to λ, both ends included.
+///
+/// Even in `w` because `w` is what the networks see and the Lagrangian reward
+/// `(1−w)·r − w·c` is linear in it: equal steps in `w` are equal changes of the trade-off. It
+/// also matches the default prior (uniform in `w`), so every grid value is as well trained as
+/// any other. In λ the grid is dense near 0 and sparse near λ_max (for λ_max = 20: 0, 0.12,
+/// 0.27, 0.47, 0.73, 1.1, 1.7, 2.9, 5.5, 20). A λ_max of 0 or a single point gives `[0]`.
+pub fn lambda_grid(lambda_max: f64, points: usize) -> Vec<f64> {
+    if points <= 1 || lambda_max <= 0.0 || !lambda_max.is_finite() {
+        return vec![0.0];
+    }
+    let w_max = w_of_lambda(lambda_max);
+    let last = points - 1;
+    (0..points).map(|i| if i == last { lambda_max } else { lambda_of_w(w_max * i as f64 / last as f64) }).collect()
+}
+
+/// Parses `--lambdas` (comma-separated, e.g. `0,0.5,1`) into ascending, de-duplicated values.
+///
+/// # Errors
+/// [`EvalError::Invalid`] naming `--lambdas` for an empty list, a non-number, or a value that
+/// is negative or not finite.
+pub fn parse_lambdas(text: &str) -> Result<Vec<f64>, EvalError> {
+    let mut lambdas = Vec::new();
+    for item in text.split(',').map(str::trim) {
+        let lambda: f64 = item.parse().map_err(|_| invalid("--lambdas", format!("{item:?} is not a number")))?;
+        lambdas.push(lambda);
+    }
+    check_lambdas(lambdas)
+}
+
+/// Sorts and de-duplicates `lambdas` after checking each is finite and ≥ 0.
+fn check_lambdas(mut lambdas: Vec<f64>) -> Result<Vec<f64>, EvalError> {
+    if lambdas.is_empty() {
+        return Err(invalid("--lambdas", "needs at least one value"));
+    }
+    if let Some(bad) = lambdas.iter().find(|l| !(l.is_finite() && **l >= 0.0)) {
+        return Err(invalid("--lambdas", format!("every λ must be finite and ≥ 0, got {bad}")));
+    }
+    lambdas.sort_by(f64::total_cmp);
+    lambdas.dedup();
+    Ok(lambdas)
+}
+
+/// Mean and population standard deviation of `values` (zeros for none).
+pub fn stat(values: &[f64]) -> Stat {
+    if values.is_empty() {
+        return Stat { mean: 0.0, std: 0.0 };
+    }
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+    Stat { mean, std: var.sqrt() }
+}
+
+/// Average ranks (ties share the mean of their ranks), 1-based.
+fn ranks(values: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..values.len()).collect();
+    order.sort_by(|&a, &b| values[a].total_cmp(&values[b]));
+    let mut ranks = vec![0.0; values.len()];
+    let mut start = 0;
+    while start < order.len() {
+        let mut end = start + 1;
+        while end < order.len() && values[order[end]] == values[order[start]] {
+            end += 1;
+        }
+        let rank = (start + end + 1) as f64 / 2.0;
+        for &i in &order[start..end] {
+            ranks[i] = rank;
+        }
+        start = end;
+    }
+    ranks
+}
+
+/// Spearman's rank correlation of `x` and `y` (Pearson's on average ranks); `None` when fewer
+/// than two pairs or either side is constant.
+pub fn spearman(x: &[f64], y: &[f64]) -> Option<f64> {
+    if x.len() != y.len() || x.len() < 2 {
+        return None;
+    }
+    let (rx, ry) = (ranks(x), ranks(y));
+    let (mx, my) = (stat(&rx).mean, stat(&ry).mean);
+    let cov: f64 = rx.iter().zip(&ry).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let (vx, vy): (f64, f64) = (rx.iter().map(|a| (a - mx).powi(2)).sum(), ry.iter().map(|b| (b - my).powi(2)).sum());
+    (vx > 0.0 && vy > 0.0).then(|| cov / (vx * vy).sqrt())
+}
+
+/// The checkpoint directory `path` names: itself when it holds a manifest, else the one its
+/// `LATEST` names.
+///
+/// # Errors
+/// [`EvalError::Checkpoint`] when neither is there.
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, EvalError> {
+    if path.join(checkpoint::MANIFEST_FILE).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let err = |source| EvalError::Checkpoint { path: path.to_path_buf(), source };
+    checkpoint::latest(path).map_err(err)?.ok_or_else(|| err(checkpoint::CheckpointError::Missing(path.to_path_buf())))
+}
+
+/// Runs `episodes` deterministic episodes of `agent` at `lambda` in `envs` parallel envs of
+/// `task`, with episode seeds from `seed` (env `i` draws from stream `i`).
+///
+/// Env `i` runs `⌈(episodes − i)/E⌉` episodes, so every env's share is fixed in advance: an
+/// early-terminating episode does not let its env contribute more than its share (which would
+/// bias the mean toward short episodes). Envs past their share keep stepping, unrecorded.
+///
+/// # Errors
+/// [`EvalError::Env`] or [`EvalError::Agent`] from stepping or acting.
+pub fn evaluate_lambda(
+    agent: &Dvac,
+    task: &Task,
+    lambda: f64,
+    episodes: usize,
+    envs: usize,
+    seed: u64,
+) -> Result<LambdaEval, EvalError> {
+    let e = envs.clamp(1, episodes.max(1));
+    let boxed = (0..e).map(|_| Box::new(task.make_env()) as Box<dyn Env>).collect();
+    let mut vec = VecEnv::new(boxed, seed)?;
+    let quota: Vec<usize> = (0..e).map(|i| episodes / e + usize::from(i < episodes % e)).collect();
+    let mut done: Vec<Vec<EpisodeSummary>> = vec![Vec::new(); e];
+    let w = vec![w_of_lambda(lambda) as f32; e];
+    // Deterministic actions draw no noise; the generator only satisfies the signature.
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut obs = vec.reset()?.to_vec();
+    while done.iter().zip(&quota).any(|(d, &q)| d.len() < q) {
+        let actions = agent.act(&obs, &w, ActMode::Deterministic, &mut rng)?;
+        let step = vec.step(&actions)?;
+        for summary in step.finished {
+            let slot = &mut done[summary.env_index];
+            if slot.len() < quota[summary.env_index] {
+                slot.push(summary.clone());
+            }
+        }
+        obs.copy_from_slice(step.obs);
+    }
+    let rounds = quota.first().copied().unwrap_or(0);
+    let mut ordered = Vec::with_capacity(episodes);
+    for round in 0..rounds {
+        ordered.extend(done.iter().filter_map(|d| d.get(round).cloned()));
+    }
+    Ok(LambdaEval { lambda, episodes: ordered })
+}
+
+/// The per-λ table as CSV (header, then one row per λ; columns as [`FrontierRow`]'s fields).
+pub fn frontier_csv(rows: &[FrontierRow]) -> String {
+    let mut out = String::from(
+        "lambda,w,episodes,reward_sum,reward_sum_std,cost_sum,cost_sum_std,\
+         cost_indicator_sum,cost_indicator_sum_std,goals,goals_std,length\n",
+    );
+    for r in rows {
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            r.lambda,
+            r.w,
+            r.episodes,
+            r.reward_sum,
+            r.reward_sum_std,
+            r.cost_sum,
+            r.cost_sum_std,
+            r.cost_indicator_sum,
+            r.cost_indicator_sum_std,
+            r.goals,
+            r.goals_std,
+            r.length
+        );
+    }
+    out
+}
+
+/// One row per episode: `lambda,episode,env,seed,reward_sum,cost_sum,cost_indicator_sum,
+/// goals,length,terminated`.
+pub fn episodes_csv(evals: &[LambdaEval]) -> String {
+    let mut out =
+        String::from("lambda,episode,env,seed,reward_sum,cost_sum,cost_indicator_sum,goals,length,terminated\n");
+    for eval in evals {
+        for (j, e) in eval.episodes.iter().enumerate() {
+            let _ = writeln!(
+                out,
+                "{},{j},{},{},{},{},{},{},{},{}",
+                eval.lambda,
+                e.env_index,
+                e.seed,
+                e.reward_sum,
+                e.cost_sum,
+                e.cost_indicator_sum,
+                e.goals_reached,
+                e.length,
+                e.terminated
+            );
+        }
+    }
+    out
+}
+
+fn write(path: &Path, text: &str) -> Result<(), EvalError> {
+    std::fs::write(path, text).map_err(|source| EvalError::Io { path: path.to_path_buf(), source })
+}
+
+/// Loads the checkpoint and checks the inputs, before any env is stepped.
+fn prepare(config: &EvalConfig) -> Result<(PathBuf, Dvac, checkpoint::Manifest, Task), EvalError> {
+    if config.episodes == 0 {
+        return Err(invalid("--episodes", "must be at least 1"));
+    }
+    if config.envs == Some(0) {
+        return Err(invalid("--envs", "must be at least 1"));
+    }
+    if config.lambdas.is_none() && config.grid_points == 0 {
+        return Err(invalid("--grid-points", "must be at least 1"));
+    }
+    let dir = resolve_checkpoint(&config.checkpoint)?;
+    let (agent, manifest) =
+        checkpoint::load(&dir).map_err(|source| EvalError::Checkpoint { path: dir.clone(), source })?;
+    let task = dvac_envs::task(&config.task, &config.options)?;
+    let spec = task.spec();
+    if (agent.obs_dim(), agent.act_dim()) != (spec.obs_dim(), spec.act_dim()) {
+        return Err(EvalError::Mismatch {
+            path: dir,
+            task: config.task.clone(),
+            ckpt_obs: agent.obs_dim(),
+            ckpt_act: agent.act_dim(),
+            task_obs: spec.obs_dim(),
+            task_act: spec.act_dim(),
+        });
+    }
+    Ok((dir, agent, manifest, task))
+}
+
+/// Evaluates the checkpoint over the λ grid and writes the CSV, JSON and SVG files.
+///
+/// # Errors
+/// [`EvalError::Invalid`] for bad inputs (checked before any episode runs), a missing,
+/// corrupt or ill-fitting checkpoint, env or policy failures, unwritable outputs.
+pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
+    let lambdas = config.lambdas.clone().map(check_lambdas).transpose()?;
+    let (dir, agent, manifest, task) = prepare(config)?;
+    let lambda_max = manifest.config.lambda_prior.lambda_max();
+    let (grid, lambdas) = match lambdas {
+        Some(given) => ("given", given),
+        None => ("uniform-w", lambda_grid(lambda_max, config.grid_points)),
+    };
+    if let Some(&above) = lambdas.iter().find(|&&l| l > lambda_max) {
+        tracing::warn!(lambda = above, lambda_max, "λ above the training prior's range: the policy extrapolates.");
+    }
+    std::fs::create_dir_all(&config.out_dir)
+        .map_err(|source| EvalError::Io { path: config.out_dir.clone(), source })?;
+
+    let envs = config.envs.unwrap_or(config.episodes).min(config.episodes);
+    let start = Instant::now();
+    let mut evals = Vec::with_capacity(lambdas.len());
+    let mut env_steps = 0u64;
+    for &lambda in &lambdas {
+        let eval = evaluate_lambda(&agent, &task, lambda, config.episodes, envs, config.seed)?;
+        let row = eval.row();
+        tracing::info!(lambda, reward = row.reward_sum, cost = row.cost_sum, goals = row.goals, "λ evaluated.");
+        env_steps += eval.episodes.iter().map(|e| u64::from(e.length)).sum::<u64>();
+        evals.push(eval);
+    }
+    let rows: Vec<FrontierRow> = evals.iter().map(LambdaEval::row).collect();
+    let spec = task.spec();
+
+    let out = |name: &str| config.out_dir.join(name);
+    let (csv, episodes_file, json, svg) = (out(FRONTIER_CSV), out(EPISODES_CSV), out(FRONTIER_JSON), out(FRONTIER_SVG));
+    write(&csv, &frontier_csv(&rows))?;
+    write(&episodes_file, &episodes_csv(&evals))?;
+    let frontier = Frontier {
+        title: format!("{} ({}), {} episodes per λ", spec.task, spec.variant, config.episodes),
+        points: rows.iter().map(FrontierPoint::from).collect(),
+        baselines: Vec::new(),
+        searched: None,
+    };
+    plot::write_frontier_svg(&frontier, &svg)?;
+
+    let report = EvalReport {
+        eval: "done",
+        checkpoint: dir,
+        updates: manifest.updates,
+        trained_env_steps: manifest.counters.get("env_steps").copied(),
+        task: spec.task.clone(),
+        variant: spec.variant.clone(),
+        horizon: spec.horizon,
+        episodes: config.episodes,
+        envs,
+        seed: config.seed,
+        lambda_max,
+        grid,
+        cost_lambda_spearman: spearman(
+            &rows.iter().map(|r| r.lambda).collect::<Vec<_>>(),
+            &rows.iter().map(|r| r.cost_sum).collect::<Vec<_>>(),
+        ),
+        frontier: rows,
+        env_steps,
+        seconds: start.elapsed().as_secs_f64(),
+        csv,
+        episodes_csv: episodes_file,
+        json: json.clone(),
+        plot: svg,
+    };
+    let text =
+        serde_json::to_string_pretty(&report).map_err(|e| EvalError::Io { path: json.clone(), source: e.into() })?;
+    write(&json, &(text + "\n"))?;
+    Ok(report)
+}
+
+impl From<&FrontierRow> for FrontierPoint {
+    fn from(r: &FrontierRow) -> Self {
+        FrontierPoint {
+            lambda: r.lambda,
+            reward: r.reward_sum,
+            cost: r.cost_sum,
+            reward_std: r.reward_sum_std,
+            cost_std: r.cost_sum_std,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dvac_agent::DvacConfig;
+    use std::collections::BTreeMap;
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-9
+    }
+
+    #[test]
+    fn the_default_grid_is_even_in_w_and_spans_zero_to_lambda_max() {
+        let grid = lambda_grid(20.0, 10);
+        assert_eq!(grid.len(), 10);
+        assert_eq!(grid[0], 0.0);
+        assert_eq!(grid[9], 20.0, "the end is λ_max exactly");
+        let w: Vec<f64> = grid.iter().map(|&l| w_of_lambda(l)).collect();
+        let step = w_of_lambda(20.0) / 9.0;
+        assert!(w.windows(2).all(|p| close(p[1] - p[0], step)), "{w:?}");
+        assert!(close(grid[1], lambda_of_w(step)));
+        assert!((grid[8] - 5.5).abs() < 0.05, "{grid:?}");
+        assert_eq!(lambda_grid(0.0, 10), vec![0.0]);
+        assert_eq!(lambda_grid(5.0, 1), vec![0.0]);
+        assert_eq!(lambda_grid(3.0, 2), vec![0.0, 3.0]);
+    }
+
+    #[test]
+    fn stats_are_mean_and_population_std() {
+        let s = stat(&[2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]);
+        assert!(close(s.mean, 5.0) && close(s.std, 2.0), "{s:?}");
+        let one = stat(&[3.5]);
+        assert!(close(one.mean, 3.5) && one.std == 0.0);
+        assert_eq!(stat(&[]), Stat { mean: 0.0, std: 0.0 });
+    }
+
+    #[test]
+    fn spearman_ranks_with_ties() {
+        let x = [0.0, 1.0, 2.0, 3.0];
+        assert_eq!(spearman(&x, &[9.0, 5.0, 4.0, 1.0]), Some(-1.0));
+        assert_eq!(spearman(&x, &[1.0, 2.0, 30.0, 400.0]), Some(1.0));
+        // Ranks of y with a tie: 1, 2.5, 2.5, 4.
+        let rho = spearman(&x, &[1.0, 2.0, 2.0, 3.0]).expect("defined");
+        assert!(close(rho, 4.5 / (5.0f64 * 4.5).sqrt()), "{rho}");
+        assert_eq!(spearman(&x, &[1.0; 4]), None);
+        assert_eq!(spearman(&[1.0], &[1.0]), None);
+    }
+
+    #[test]
+    fn lambdas_parse_sorted_and_bad_ones_name_the_flag() {
+        assert_eq!(parse_lambdas("1, 0,0.5,1").expect("valid"), vec![0.0, 0.5, 1.0]);
+        for bad in ["-0.5", "0,nan", "inf", "", "0,,1", "x"] {
+            let message = parse_lambdas(bad).expect_err(bad).to_string();
+            assert!(message.starts_with("--lambdas: "), "{bad:?}: {message}");
+            assert!(!message.contains('\n'));
+        }
+    }
+
+    fn episode(env_index: usize, reward_sum: f64, cost_sum: f64) -> EpisodeSummary {
+        EpisodeSummary {
+            env_index,
+            seed: 7,
+            reward_sum,
+            cost_sum,
+            cost_indicator_sum: cost_sum / 2.0,
+            goals_reached: 1,
+            length: 100,
+            terminated: false,
+        }
+    }
+
+    #[test]
+    fn rows_and_csv_have_one_line_per_lambda_and_episode() {
+        let evals = vec![
+            LambdaEval { lambda: 0.0, episodes: vec![episode(0, 10.0, 4.0), episode(1, 14.0, 8.0)] },
+            LambdaEval { lambda: 1.5, episodes: vec![episode(0, 6.0, 1.0), episode(1, 6.0, 3.0)] },
+        ];
+        let rows: Vec<FrontierRow> = evals.iter().map(LambdaEval::row).collect();
+        assert_eq!(
+            (rows[0].reward_sum, rows[0].reward_sum_std, rows[0].cost_sum, rows[0].cost_sum_std),
+            (12.0, 2.0, 6.0, 2.0)
+        );
+        assert_eq!((rows[1].w, rows[1].cost_indicator_sum, rows[1].goals, rows[1].length), (0.6, 1.0, 1.0, 100.0));
+
+        let csv = frontier_csv(&rows);
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), 3);
+        let header: Vec<&str> = lines[0].split(',').collect();
+        assert_eq!(header[..4], ["lambda", "w", "episodes", "reward_sum"]);
+        assert!(lines.iter().all(|l| l.split(',').count() == header.len()));
+        assert_eq!(lines[1], "0,0,2,12,2,6,2,3,1,1,0,100");
+
+        let per_episode = episodes_csv(&evals);
+        assert_eq!(per_episode.lines().count(), 5);
+        assert_eq!(per_episode.lines().nth(4), Some("1.5,1,1,7,6,3,1.5,1,100,false"));
+
+        let json = serde_json::to_value(&rows[1]).expect("json");
+        let keys: Vec<&str> = json.as_object().expect("object").keys().map(String::as_str).collect();
+        assert_eq!(keys.len(), header.len(), "the JSON rows carry the CSV's columns: {keys:?}");
+        assert!(header.iter().all(|h| json.get(h).is_some()));
+    }
+
+    fn tiny_checkpoint(root: &Path, obs: usize, act: usize) -> PathBuf {
+        let config = DvacConfig { hidden: vec![16, 16], ..DvacConfig::default() };
+        let agent = Dvac::new(config, obs, act).expect("agent");
+        checkpoint::save(&agent, root, &BTreeMap::from([("env_steps".to_owned(), 123)]), 2).expect("save")
+    }
+
+    fn config(root: &Path, out: &Path) -> EvalConfig {
+        EvalConfig {
+            checkpoint: root.to_path_buf(),
+            task: "PointGoal1".into(),
+            options: TaskOptions { horizon: 40, ..TaskOptions::default() },
+            lambdas: Some(vec![0.0, 2.0]),
+            grid_points: DEFAULT_GRID_POINTS,
+            episodes: 3,
+            envs: Some(2),
+            seed: 11,
+            out_dir: out.to_path_buf(),
+        }
+    }
+
+    #[test]
+    fn episodes_split_over_envs_by_share_and_repeat_exactly() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let ckpt = tiny_checkpoint(dir.path(), 24, 2);
+        let (agent, _) = checkpoint::load(&ckpt).expect("load");
+        let task = dvac_envs::task("PointGoal1", &TaskOptions { horizon: 30, ..TaskOptions::default() }).expect("task");
+        let eval = evaluate_lambda(&agent, &task, 1.0, 5, 2, 3).expect("eval");
+        let envs: Vec<usize> = eval.episodes.iter().map(|e| e.env_index).collect();
+        assert_eq!(envs, [0, 1, 0, 1, 0], "env 0 runs 3 episodes, env 1 two");
+        assert!(eval.episodes.iter().all(|e| e.length == 30));
+        let seeds: std::collections::BTreeSet<u64> = eval.episodes.iter().map(|e| e.seed).collect();
+        assert_eq!(seeds.len(), 5, "every episode has its own layout");
+        assert_eq!(evaluate_lambda(&agent, &task, 1.0, 5, 2, 3).expect("again"), eval);
+        let other = evaluate_lambda(&agent, &task, 0.0, 5, 2, 3).expect("λ = 0");
+        let other_seeds: Vec<u64> = other.episodes.iter().map(|e| e.seed).collect();
+        assert_eq!(other_seeds, eval.episodes.iter().map(|e| e.seed).collect::<Vec<_>>(), "same layouts per λ");
+    }
+
+    #[test]
+    fn run_writes_every_file_from_a_checkpoint_root() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        tiny_checkpoint(&dir.path().join("ckpt"), 24, 2);
+        let out = dir.path().join("out");
+        let report = run(&config(&dir.path().join("ckpt"), &out)).expect("eval");
+        assert_eq!(report.frontier.len(), 2);
+        assert_eq!((report.grid, report.envs, report.trained_env_steps), ("given", 2, Some(123)));
+        assert_eq!(report.env_steps, 2 * 3 * 40);
+        assert_eq!(report.lambda_max, 20.0);
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join(FRONTIER_JSON)).expect("json")).expect("parses");
+        assert_eq!(json, serde_json::to_value(&report).expect("value"));
+        assert_eq!(std::fs::read_to_string(out.join(FRONTIER_CSV)).expect("csv").lines().count(), 3);
+        assert_eq!(std::fs::read_to_string(out.join(EPISODES_CSV)).expect("csv").lines().count(), 7);
+        assert!(std::fs::read_to_string(out.join(FRONTIER_SVG)).expect("svg").contains("λ=2"));
+
+        let mut grid = config(&dir.path().join("ckpt"), &out);
+        (grid.lambdas, grid.grid_points, grid.episodes) = (None, 3, 1);
+        let report = run(&grid).expect("default grid");
+        assert_eq!(report.grid, "uniform-w");
+        assert_eq!(report.frontier.iter().map(|r| r.lambda).collect::<Vec<_>>(), lambda_grid(20.0, 3));
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_before_any_episode() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let root = dir.path().join("ckpt");
+        tiny_checkpoint(&root, 24, 2);
+        let out = dir.path().join("out");
+        let message = |c: &EvalConfig| run(c).expect_err("refused").to_string();
+
+        let mut c = config(&root, &out);
+        c.episodes = 0;
+        assert_eq!(message(&c), "--episodes: must be at least 1");
+        let mut c = config(&root, &out);
+        c.envs = Some(0);
+        assert!(message(&c).starts_with("--envs"));
+        let mut c = config(&root, &out);
+        c.lambdas = Some(vec![0.0, f64::NAN]);
+        assert!(message(&c).starts_with("--lambdas"));
+        let mut c = config(&root, &out);
+        c.task = "PointButton1".into();
+        let m = message(&c);
+        assert!(m.contains("obs 24") && m.contains("PointButton1 has obs 56"), "{m}");
+        let mut c = config(&root, &out);
+        c.checkpoint = dir.path().join("nowhere");
+        let m = message(&c);
+        assert!(m.contains("nowhere") && m.contains("no checkpoint"), "{m}");
+        assert!(!out.exists(), "nothing written");
+    }
+}

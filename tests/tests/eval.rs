@@ -1,0 +1,101 @@
+//! The `dvac-actor eval` process, started as a user starts it, on a tiny saved checkpoint.
+#![allow(missing_docs)]
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use dvac_agent::{Dvac, DvacConfig, checkpoint};
+use dvac_tests::{binary, json_lines};
+
+/// A freshly initialised [16, 16] agent with PointGoal1's dims, saved under `root`.
+fn tiny_checkpoint(root: &Path) -> PathBuf {
+    // PointGoal1's widths (`dvac_core::TASK_DIMS`; this crate does not link dvac-core): a wrong
+    // pair fails the first test plainly with the eval's own dims message.
+    let (obs, act) = (24, 2);
+    let config = DvacConfig { hidden: vec![16, 16], ..DvacConfig::default() };
+    let agent = Dvac::new(config, obs, act).expect("agent");
+    checkpoint::save(&agent, root, &BTreeMap::from([("env_steps".to_owned(), 0)]), 1).expect("checkpoint")
+}
+
+fn eval(args: &[&str]) -> Output {
+    Command::new(binary("dvac-actor"))
+        .arg("eval")
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("dvac-actor starts")
+}
+
+#[test]
+fn eval_writes_the_frontier_as_csv_json_and_svg() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path().join("ckpt");
+    tiny_checkpoint(&root);
+    let out = dir.path().join("eval");
+    let (root_arg, out_arg) = (root.to_str().expect("utf-8"), out.to_str().expect("utf-8"));
+    let args = ["--checkpoint", root_arg, "--lambdas", "0,1,5", "--episodes", "2", "--horizon", "200"];
+    let output = eval(&[&args[..], &["--hazards", "12", "--out-dir", out_arg]].concat());
+    assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
+
+    let lines = json_lines(&String::from_utf8(output.stdout).expect("utf-8"));
+    let summary = lines.last().expect("a summary line");
+    assert_eq!(summary["eval"], "done");
+    assert_eq!((summary["task"].as_str(), summary["variant"].as_str()), (Some("PointGoal1"), Some("hazards=12")));
+    assert_eq!(summary["env_steps"], 3 * 2 * 200);
+    let frontier = summary["frontier"].as_array().expect("frontier");
+    let lambdas: Vec<f64> = frontier.iter().map(|r| r["lambda"].as_f64().expect("λ")).collect();
+    assert_eq!(lambdas, [0.0, 1.0, 5.0]);
+    for row in frontier {
+        assert_eq!(row["episodes"], 2);
+        for key in ["reward_sum", "reward_sum_std", "cost_sum", "cost_sum_std", "cost_indicator_sum", "goals"] {
+            assert!(row[key].as_f64().is_some_and(f64::is_finite), "{key} in {row}");
+        }
+    }
+
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("frontier.json")).expect("frontier.json"))
+            .expect("frontier.json parses");
+    assert_eq!(&file, summary, "the file holds the summary line");
+    let csv = std::fs::read_to_string(out.join("frontier.csv")).expect("frontier.csv");
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 4, "header and three λ: {csv}");
+    assert!(rows[0].starts_with("lambda,w,episodes,reward_sum,"), "{}", rows[0]);
+    assert!(rows[3].starts_with("5,"), "{}", rows[3]);
+    let episodes = std::fs::read_to_string(out.join("episodes.csv")).expect("episodes.csv");
+    assert_eq!(episodes.lines().count(), 1 + 3 * 2);
+    let svg = std::fs::read_to_string(out.join("frontier.svg")).expect("frontier.svg");
+    for label in ["λ=0", "λ=1", "λ=5", "reward sum per episode", "cost sum per episode (sigmoid)"] {
+        assert!(svg.contains(&format!("\n{label}\n")), "no {label:?} in the plot");
+    }
+
+    // Same seed, same layouts, deterministic actions: the same numbers again.
+    let again = eval(&[&args[..], &["--hazards", "12", "--out-dir", out_arg]].concat());
+    let again = json_lines(&String::from_utf8(again.stdout).expect("utf-8"));
+    assert_eq!(again.last().expect("summary")["frontier"], summary["frontier"]);
+}
+
+#[test]
+fn eval_refuses_bad_inputs_with_one_line() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path().join("ckpt");
+    tiny_checkpoint(&root);
+    let root_arg = root.to_str().expect("utf-8");
+    let missing = dir.path().join("missing");
+    let cases: [(&[&str], &str); 5] = [
+        (&["--checkpoint", root_arg, "--lambdas", "-0.5,1"], "--lambdas"),
+        (&["--checkpoint", root_arg, "--lambdas", "0,NaN"], "--lambdas"),
+        (&["--checkpoint", root_arg, "--episodes", "0"], "--episodes"),
+        (&["--checkpoint", root_arg, "--task", "PointButton1"], "PointButton1 has obs 56"),
+        (&["--checkpoint", missing.to_str().expect("utf-8")], "missing"),
+    ];
+    for (args, expected) in cases {
+        let output = eval(&[args, &["--out-dir", dir.path().join("out").to_str().expect("utf-8")]].concat());
+        assert!(!output.status.success(), "{args:?} succeeded");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        let lines: Vec<&str> = stderr.lines().collect();
+        assert_eq!(lines.len(), 1, "{args:?}: one line, got {stderr}");
+        assert!(lines[0].starts_with("dvac-actor: ") && lines[0].contains(expected), "{args:?}: {stderr}");
+    }
+    assert!(!dir.path().join("out").exists(), "nothing written on refusal");
+}
