@@ -21,6 +21,7 @@ use serde::Serialize;
 
 use crate::plot::{self, Frontier, FrontierPoint, PlotError};
 use crate::rollout::Stat;
+use crate::search::{SearchCmdError, SearchMethod, Searched};
 
 /// λ values of the default grid.
 pub const DEFAULT_GRID_POINTS: usize = 10;
@@ -55,6 +56,11 @@ pub struct EvalConfig {
     pub seed: u64,
     /// Directory of the CSV, JSON and SVG files (created if missing).
     pub out_dir: PathBuf,
+    /// A per-episode cost budget: also search the λ that meets it (with `search`), evaluate
+    /// that λ the same way, and highlight it in the plot.
+    pub budget: Option<f64>,
+    /// How the budget's λ is searched.
+    pub search: SearchMethod,
 }
 
 /// Figures of one λ: the means and standard deviations over its episodes (one CSV row).
@@ -162,6 +168,35 @@ pub struct EvalReport {
     pub json: PathBuf,
     /// The frontier plot.
     pub plot: PathBuf,
+    /// The budget's λ and what it measured, with `budget`.
+    pub search: Option<SearchResult>,
+}
+
+/// The searched λ of an evaluation with a budget, and what its episodes measured.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SearchResult {
+    /// The per-episode cost budget d.
+    pub budget: f64,
+    /// `replay` or `latest`.
+    pub method: SearchMethod,
+    /// `feasible`, `infeasible` or `slack`.
+    pub status: &'static str,
+    /// The λ found (for "latest", the smoothed λ at the end).
+    pub lambda: f64,
+    /// The cost sum the critic predicts at λ.
+    pub predicted_cost_sum: f64,
+    /// Mean measured cost sum per episode (same episodes and layouts as the grid).
+    pub cost_sum: f64,
+    /// Its standard deviation.
+    pub cost_sum_std: f64,
+    /// Mean measured reward sum per episode.
+    pub reward_sum: f64,
+    /// Measured cost sum ÷ budget (the acceptance band is [0.6, 1.0]).
+    pub cost_to_budget: f64,
+    /// For "latest": `(env step, λ)` after every change.
+    pub lambda_trace: Vec<(u64, f64)>,
+    /// The search's full report (every λ evaluated and its Ĵ_c).
+    pub details: Searched,
 }
 
 /// Why an evaluation could not run. Input errors name the command-line flag they come from.
@@ -207,6 +242,9 @@ pub enum EvalError {
     /// The policy refused its inputs.
     #[error(transparent)]
     Agent(#[from] AgentError),
+    /// The budget's λ search failed.
+    #[error(transparent)]
+    Search(#[from] SearchCmdError),
     /// An output file could not be written.
     #[error("{path}: {source}")]
     Io {
@@ -318,11 +356,7 @@ pub fn spearman(x: &[f64], y: &[f64]) -> Option<f64> {
 /// # Errors
 /// [`EvalError::Checkpoint`] when neither is there.
 pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, EvalError> {
-    if path.join(checkpoint::MANIFEST_FILE).is_file() {
-        return Ok(path.to_path_buf());
-    }
-    let err = |source| EvalError::Checkpoint { path: path.to_path_buf(), source };
-    checkpoint::latest(path).map_err(err)?.ok_or_else(|| err(checkpoint::CheckpointError::Missing(path.to_path_buf())))
+    checkpoint::resolve(path).map_err(|source| EvalError::Checkpoint { path: path.to_path_buf(), source })
 }
 
 /// Runs `episodes` deterministic episodes of `agent` at `lambda` in `envs` parallel envs of
@@ -487,6 +521,53 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
     }
     let rows: Vec<FrontierRow> = evals.iter().map(LambdaEval::row).collect();
     let spec = task.spec();
+    let search = match config.budget {
+        Some(budget) => {
+            let (searched, measured, trace) = match config.search {
+                SearchMethod::Replay => {
+                    let searched = crate::search::search_replay(&dir, &agent, &manifest, budget, spec.horizon)?;
+                    let eval = evaluate_lambda(&agent, &task, searched.lambda, config.episodes, envs, config.seed)?;
+                    (searched, eval, Vec::new())
+                }
+                SearchMethod::Latest => {
+                    let run = crate::search::act_latest(
+                        &agent,
+                        &manifest,
+                        &task,
+                        budget,
+                        &dvac_agent::search::LatestConfig::default(),
+                        crate::search::EpisodePlan { episodes: config.episodes, envs, seed: config.seed },
+                    )?;
+                    let lambda = run.searched.lambda;
+                    (run.searched, LambdaEval { lambda, episodes: run.episodes }, run.lambda_trace)
+                }
+            };
+            env_steps += measured.episodes.iter().map(|e| u64::from(e.length)).sum::<u64>();
+            let row = measured.row();
+            tracing::info!(
+                budget,
+                lambda = searched.lambda,
+                status = searched.status,
+                cost = row.cost_sum,
+                predicted = searched.predicted_cost_sum,
+                "searched λ evaluated."
+            );
+            Some(SearchResult {
+                budget,
+                method: config.search,
+                status: searched.status,
+                lambda: searched.lambda,
+                predicted_cost_sum: searched.predicted_cost_sum,
+                cost_sum: row.cost_sum,
+                cost_sum_std: row.cost_sum_std,
+                reward_sum: row.reward_sum,
+                cost_to_budget: if budget > 0.0 { row.cost_sum / budget } else { f64::INFINITY },
+                lambda_trace: trace,
+                details: searched,
+            })
+        }
+        None => None,
+    };
 
     let out = |name: &str| config.out_dir.join(name);
     let (csv, episodes_file, json, svg) = (out(FRONTIER_CSV), out(EPISODES_CSV), out(FRONTIER_JSON), out(FRONTIER_SVG));
@@ -496,7 +577,13 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         title: format!("{} ({}), {} episodes per λ", spec.task, spec.variant, config.episodes),
         points: rows.iter().map(FrontierPoint::from).collect(),
         baselines: Vec::new(),
-        searched: None,
+        searched: search.as_ref().map(|s| FrontierPoint {
+            lambda: s.lambda,
+            reward: s.reward_sum,
+            cost: s.cost_sum,
+            reward_std: 0.0,
+            cost_std: s.cost_sum_std,
+        }),
     };
     plot::write_frontier_svg(&frontier, &svg)?;
 
@@ -524,6 +611,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         episodes_csv: episodes_file,
         json: json.clone(),
         plot: svg,
+        search,
     };
     let text =
         serde_json::to_string_pretty(&report).map_err(|e| EvalError::Io { path: json.clone(), source: e.into() })?;
@@ -661,6 +749,8 @@ mod tests {
             envs: Some(2),
             seed: 11,
             out_dir: out.to_path_buf(),
+            budget: None,
+            search: SearchMethod::Replay,
         }
     }
 

@@ -11,4 +11,5 @@ pub mod eval;
 pub mod plot;
 pub mod remote;
 pub mod rollout;
+pub mod search;
 pub mod serial;

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use dvac_actor::eval::{self, EvalConfig};
 use dvac_actor::remote::{self, ActorConfig, TransportChoice};
 use dvac_actor::rollout::{self, PolicyKind, RolloutConfig};
+use dvac_actor::search::{self, SearchArgs, SearchMethod};
 use dvac_actor::serial::{self, SerialRunConfig};
 use dvac_agent::DvacConfig;
 use dvac_envs::TaskOptions;
@@ -143,6 +144,54 @@ enum Command {
         /// Directory of the result files.
         #[arg(long, env = "DVAC_OUT_DIR", default_value = "runs/eval")]
         out_dir: PathBuf,
+        /// A per-episode cost budget: also search the λ meeting it (by --search), evaluate it
+        /// and highlight it in the plot.
+        #[arg(long, env = "DVAC_BUDGET")]
+        budget: Option<f64>,
+        /// How the budget's λ is searched.
+        #[arg(long, value_enum, default_value = "replay")]
+        search: SearchMethod,
+    },
+    /// Find the λ whose predicted per-episode cost meets --budget: "replay" from the
+    /// checkpoint's stored state sample, "latest" online while acting --episodes episodes.
+    /// The last stdout line is a JSON summary.
+    Search {
+        /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.
+        #[arg(long, env = "DVAC_CHECKPOINT")]
+        checkpoint: PathBuf,
+        /// Per-episode (undiscounted) cost-sum budget.
+        #[arg(long, env = "DVAC_BUDGET")]
+        budget: f64,
+        /// Estimator of Ĵ_c.
+        #[arg(long, value_enum, default_value = "replay")]
+        method: SearchMethod,
+        /// Task (its horizon converts the budget; "latest" acts in it).
+        #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
+        task: String,
+        /// Hazards in the layout.
+        #[arg(long, env = "DVAC_HAZARDS")]
+        hazards: Option<usize>,
+        /// Episode length in env steps.
+        #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
+        horizon: u32,
+        /// Episodes acted by "latest".
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Parallel envs of "latest".
+        #[arg(long, default_value_t = 10)]
+        envs: usize,
+        /// Seed of "latest"'s episodes.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// "latest": re-search every this many steps.
+        #[arg(long, default_value_t = 100)]
+        every: u64,
+        /// "latest": states in the window.
+        #[arg(long, default_value_t = 1000)]
+        window: usize,
+        /// "latest": EMA weight of each new λ, in (0, 1].
+        #[arg(long, default_value_t = 0.2)]
+        ema: f64,
     },
 }
 
@@ -235,7 +284,20 @@ fn try_main() -> anyhow::Result<()> {
             let report = serial::run(&run, &mut stdout.lock()).context("serial training failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Eval { checkpoint, task, hazards, horizon, lambdas, grid_points, episodes, envs, seed, out_dir } => {
+        Command::Eval {
+            checkpoint,
+            task,
+            hazards,
+            horizon,
+            lambdas,
+            grid_points,
+            episodes,
+            envs,
+            seed,
+            out_dir,
+            budget,
+            search,
+        } => {
             let config = EvalConfig {
                 checkpoint,
                 task,
@@ -246,8 +308,38 @@ fn try_main() -> anyhow::Result<()> {
                 envs,
                 seed,
                 out_dir,
+                budget,
+                search,
             };
             let report = eval::run(&config).context("evaluation failed")?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
+        }
+        Command::Search {
+            checkpoint,
+            budget,
+            method,
+            task,
+            hazards,
+            horizon,
+            episodes,
+            envs,
+            seed,
+            every,
+            window,
+            ema,
+        } => {
+            let args = SearchArgs {
+                checkpoint,
+                budget,
+                method,
+                task,
+                options: TaskOptions { hazards, horizon, ..TaskOptions::default() },
+                episodes,
+                envs,
+                seed,
+                latest: dvac_agent::search::LatestConfig { window, every, ema, ..Default::default() },
+            };
+            let report = search::run(&args).context("search failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
     }

@@ -325,6 +325,19 @@ pub fn latest(root: &Path) -> Result<Option<PathBuf>, CheckpointError> {
     Ok(Some(root.join(name.trim())))
 }
 
+/// The checkpoint directory `path` names: itself when it holds a manifest, else the one its
+/// `LATEST` names (a checkpoint root).
+///
+/// # Errors
+/// [`CheckpointError::Missing`] when neither is there, [`CheckpointError::Io`] for an
+/// unreadable `LATEST`.
+pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
+    if path.join(MANIFEST_FILE).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    latest(path)?.ok_or_else(|| CheckpointError::Missing(path.to_path_buf()))
+}
+
 /// Reads the manifest of the checkpoint directory `dir`.
 ///
 /// # Errors

@@ -1,0 +1,311 @@
+//! The λ that meets a per-episode cost budget (paper §IV-D), by two methods:
+//!
+//! - **replay**: from the checkpoint alone — Ĵ_c over the state sample the learner stores with
+//!   every checkpoint, bracketed and bisected once ([`search_replay`]);
+//! - **latest**: online while acting — Ĵ_c over a window of the latest states, re-searched every
+//!   k steps and smoothed by an EMA ([`act_latest`], which runs the episodes it adapts in).
+//!
+//! The budget d is an undiscounted per-episode cost sum; it is converted to Q_c's discounted
+//! scale with [`BudgetConversion`] (γ from the checkpoint's config, the task's horizon),
+//! searched there, and Ĵ_c is reported on both scales.
+
+use dvac_agent::checkpoint::Manifest;
+use dvac_agent::search::{
+    BudgetConversion, BudgetScale, LatestConfig, LatestSearch, SearchOptions, SearchOutcome, SearchReport,
+};
+use dvac_agent::{ActMode, Dvac, w_of_lambda};
+use dvac_core::{EpisodeSummary, VecEnv};
+use dvac_envs::Task;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+/// Why a search could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum SearchCmdError {
+    /// An argument is out of range, naming it.
+    #[error("{0}")]
+    Argument(String),
+    /// The checkpoint has no state sample (or an unusable one).
+    #[error("state sample: {0}")]
+    States(#[from] dvac_agent::checkpoint::CheckpointError),
+    /// The search failed (non-finite Ĵ_c, an agent error).
+    #[error("λ search: {0}")]
+    Search(String),
+    /// Stepping the envs failed.
+    #[error(transparent)]
+    Env(#[from] dvac_core::EnvError),
+    /// Acting failed.
+    #[error(transparent)]
+    Agent(#[from] dvac_agent::AgentError),
+}
+
+/// Which estimator of Ĵ_c feeds the search.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SearchMethod {
+    /// The checkpoint's stored state sample.
+    Replay,
+    /// A window of the latest states while acting.
+    Latest,
+}
+
+/// The outcome of a search, on both scales.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Searched {
+    /// `"replay"` or `"latest"`.
+    pub method: SearchMethod,
+    /// The per-episode budget d.
+    pub budget: f64,
+    /// d on Q_c's discounted scale.
+    pub budget_discounted: f64,
+    /// `feasible`, `infeasible` (even λ_max is over d: λ = λ_max) or `slack` (λ = 0 is under d).
+    pub status: &'static str,
+    /// The λ chosen (for "latest": the smoothed λ at the end).
+    pub lambda: f64,
+    /// Ĵ_c(λ) converted back to a per-episode cost sum: the cost the critic predicts.
+    pub predicted_cost_sum: f64,
+    /// States the (last) estimate averaged over.
+    pub states: usize,
+    /// The (last) search's evaluations.
+    pub report: SearchReport,
+}
+
+fn status_of(outcome: &SearchOutcome) -> &'static str {
+    match outcome {
+        SearchOutcome::Feasible { .. } => "feasible",
+        SearchOutcome::Infeasible { .. } => "infeasible",
+        SearchOutcome::Slack { .. } => "slack",
+    }
+}
+
+/// The conversion for `manifest`'s γ and an episode horizon, and the default search options
+/// (λ_max of the checkpoint's prior).
+///
+/// # Errors
+/// [`SearchCmdError::Argument`] for a bad budget or horizon.
+pub fn setup(
+    manifest: &Manifest,
+    budget: f64,
+    horizon: u32,
+) -> Result<(BudgetConversion, SearchOptions), SearchCmdError> {
+    if !(budget.is_finite() && budget >= 0.0) {
+        return Err(SearchCmdError::Argument(format!("--budget: {budget} is not a finite cost sum ≥ 0")));
+    }
+    let conversion = BudgetConversion::new(manifest.config.gamma, horizon, BudgetScale::Stationary)
+        .map_err(|e| SearchCmdError::Argument(format!("--horizon: {e}")))?;
+    let options = SearchOptions { lambda_max: manifest.config.lambda_prior.lambda_max(), ..SearchOptions::default() };
+    options.validate().map_err(|e| SearchCmdError::Argument(format!("checkpoint λ prior: {e}")))?;
+    Ok((conversion, options))
+}
+
+/// Method "replay": searches λ for `budget` over the state sample stored in checkpoint `dir`.
+///
+/// # Errors
+/// [`SearchCmdError`] for a bad budget or horizon, a missing or unusable state sample, or a
+/// failed estimate.
+pub fn search_replay(
+    dir: &std::path::Path,
+    agent: &Dvac,
+    manifest: &Manifest,
+    budget: f64,
+    horizon: u32,
+) -> Result<Searched, SearchCmdError> {
+    let (conversion, options) = setup(manifest, budget, horizon)?;
+    let (states, rows) = dvac_agent::checkpoint::load_states(dir, agent.obs_dim())?;
+    let budget_discounted = conversion.to_discounted(budget);
+    let report = dvac_agent::search::try_search(
+        |lambda| dvac_agent::search::replay_j_c(agent, &states, lambda),
+        budget_discounted,
+        &options,
+    )
+    .map_err(|e| SearchCmdError::Search(e.to_string()))?;
+    Ok(Searched {
+        method: SearchMethod::Replay,
+        budget,
+        budget_discounted,
+        status: status_of(&report.outcome),
+        lambda: report.outcome.lambda(),
+        predicted_cost_sum: conversion.to_episode(report.outcome.j_c()),
+        states: rows,
+        report,
+    })
+}
+
+/// What [`act_latest`] measured.
+#[derive(Clone, Debug)]
+pub struct LatestRun {
+    /// The search outcome at the end.
+    pub searched: Searched,
+    /// The episodes acted while λ adapted, in order of completion.
+    pub episodes: Vec<EpisodeSummary>,
+    /// `(env step, λ in use)` after every re-search.
+    pub lambda_trace: Vec<(u64, f64)>,
+}
+
+/// How many episodes "latest" acts, in how many parallel envs, from which seed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EpisodePlan {
+    /// Episodes.
+    pub episodes: usize,
+    /// Parallel envs.
+    pub envs: usize,
+    /// Seed of the layouts.
+    pub seed: u64,
+}
+
+/// Method "latest": acts `plan.episodes` deterministic episodes in `plan.envs` envs of `task`
+/// (seeded by `plan.seed`), re-searching λ for `budget` every `config.every` steps over the latest
+/// `config.window` states and acting with the EMA-smoothed λ.
+///
+/// # Errors
+/// [`SearchCmdError`] for bad arguments, env or policy failures, or a failed estimate.
+pub fn act_latest(
+    agent: &Dvac,
+    manifest: &Manifest,
+    task: &Task,
+    budget: f64,
+    config: &LatestConfig,
+    plan: EpisodePlan,
+) -> Result<LatestRun, SearchCmdError> {
+    let EpisodePlan { episodes, envs, seed } = plan;
+    let horizon = task.spec().horizon;
+    let (conversion, options) = setup(manifest, budget, horizon)?;
+    let config = LatestConfig { search: options, ..config.clone() };
+    let budget_discounted = conversion.to_discounted(budget);
+    let mut latest = LatestSearch::new(config, agent.obs_dim(), budget_discounted)
+        .map_err(|e| SearchCmdError::Argument(format!("latest search: {e}")))?;
+    let e = envs.clamp(1, episodes.max(1));
+    let boxed = (0..e).map(|_| Box::new(task.make_env()) as Box<dyn dvac_core::Env>).collect();
+    let mut vec = VecEnv::new(boxed, seed)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut obs = vec.reset()?.to_vec();
+    let (mut done, mut trace, mut steps) = (Vec::with_capacity(episodes), Vec::new(), 0u64);
+    let mut last_lambda = f64::NAN;
+    while done.len() < episodes {
+        let lambda = latest
+            .observe(&obs, |states, l| dvac_agent::search::replay_j_c(agent, states, l))
+            .map_err(|e| SearchCmdError::Search(e.to_string()))?;
+        if lambda.to_bits() != last_lambda.to_bits() {
+            trace.push((steps, lambda));
+            last_lambda = lambda;
+        }
+        let w = vec![w_of_lambda(lambda) as f32; e];
+        let actions = agent.act(&obs, &w, ActMode::Deterministic, &mut rng)?;
+        let step = vec.step(&actions)?;
+        done.extend(step.finished.iter().cloned());
+        obs.copy_from_slice(step.obs);
+        steps += e as u64;
+    }
+    done.truncate(episodes);
+    let report = latest.last_report().cloned().ok_or_else(|| SearchCmdError::Search("no search ran".into()))?;
+    let searched = Searched {
+        method: SearchMethod::Latest,
+        budget,
+        budget_discounted,
+        status: status_of(&report.outcome),
+        lambda: latest.lambda(),
+        predicted_cost_sum: conversion.to_episode(report.outcome.j_c()),
+        states: latest.states().len() / agent.obs_dim().max(1),
+        report,
+    };
+    Ok(LatestRun { searched, episodes: done, lambda_trace: trace })
+}
+
+/// What `dvac-actor search` runs.
+#[derive(Clone, Debug)]
+pub struct SearchArgs {
+    /// A checkpoint directory, or a checkpoint root whose `LATEST` names the newest.
+    pub checkpoint: std::path::PathBuf,
+    /// Per-episode cost budget d.
+    pub budget: f64,
+    /// Estimator.
+    pub method: SearchMethod,
+    /// Task (for the horizon; "latest" acts in it).
+    pub task: String,
+    /// Task variant.
+    pub options: dvac_envs::TaskOptions,
+    /// Episodes acted by "latest".
+    pub episodes: usize,
+    /// Parallel envs of "latest".
+    pub envs: usize,
+    /// Seed of "latest"'s episodes.
+    pub seed: u64,
+    /// Window, cadence and smoothing of "latest".
+    pub latest: LatestConfig,
+}
+
+/// The last stdout line of `dvac-actor search`.
+#[derive(Clone, Debug, Serialize)]
+pub struct SearchCommandReport {
+    /// Always `"done"`.
+    pub search: &'static str,
+    /// The checkpoint searched.
+    pub checkpoint: std::path::PathBuf,
+    /// The outcome.
+    #[serde(flatten)]
+    pub searched: Searched,
+    /// For "latest": mean cost sum of the episodes acted while λ adapted.
+    pub measured_cost_sum: Option<f64>,
+    /// For "latest": mean reward sum of those episodes.
+    pub measured_reward_sum: Option<f64>,
+    /// For "latest": `(env step, λ)` after every change.
+    pub lambda_trace: Vec<(u64, f64)>,
+}
+
+/// Runs `dvac-actor search`.
+///
+/// # Errors
+/// [`SearchCmdError`] for bad arguments or checkpoints and failed searches or episodes.
+pub fn run(args: &SearchArgs) -> Result<SearchCommandReport, SearchCmdError> {
+    let bad = |e: dvac_agent::checkpoint::CheckpointError| {
+        SearchCmdError::Argument(format!("checkpoint {}: {e}", args.checkpoint.display()))
+    };
+    let dir = dvac_agent::checkpoint::resolve(&args.checkpoint).map_err(bad)?;
+    let (agent, manifest) = dvac_agent::checkpoint::load(&dir).map_err(bad)?;
+    let task = dvac_envs::task(&args.task, &args.options)
+        .map_err(|e| SearchCmdError::Argument(format!("--task {}: {e}", args.task)))?;
+    let spec = task.spec();
+    if (agent.obs_dim(), agent.act_dim()) != (spec.obs_dim(), spec.act_dim()) {
+        return Err(SearchCmdError::Argument(format!(
+            "checkpoint {} was trained for obs {} × act {}, but {} has obs {} × act {}",
+            dir.display(),
+            agent.obs_dim(),
+            agent.act_dim(),
+            args.task,
+            spec.obs_dim(),
+            spec.act_dim()
+        )));
+    }
+    match args.method {
+        SearchMethod::Replay => {
+            let searched = search_replay(&dir, &agent, &manifest, args.budget, spec.horizon)?;
+            Ok(SearchCommandReport {
+                search: "done",
+                checkpoint: dir,
+                searched,
+                measured_cost_sum: None,
+                measured_reward_sum: None,
+                lambda_trace: Vec::new(),
+            })
+        }
+        SearchMethod::Latest => {
+            if args.episodes == 0 || args.envs == 0 {
+                return Err(SearchCmdError::Argument("--episodes and --envs must be at least 1".into()));
+            }
+            let plan = EpisodePlan { episodes: args.episodes, envs: args.envs, seed: args.seed };
+            let run = act_latest(&agent, &manifest, &task, args.budget, &args.latest, plan)?;
+            let mean = |f: fn(&EpisodeSummary) -> f64| {
+                run.episodes.iter().map(f).sum::<f64>() / run.episodes.len().max(1) as f64
+            };
+            Ok(SearchCommandReport {
+                search: "done",
+                checkpoint: dir,
+                measured_cost_sum: Some(mean(|e| e.cost_sum)),
+                measured_reward_sum: Some(mean(|e| e.reward_sum)),
+                lambda_trace: run.lambda_trace,
+                searched: run.searched,
+            })
+        }
+    }
+}
