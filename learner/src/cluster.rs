@@ -87,6 +87,46 @@ pub struct ClusterReport {
     pub checkpoint: Option<PathBuf>,
     /// The metrics snapshot file (the live endpoint is gone once the cluster stops).
     pub metrics: PathBuf,
+    /// The final checkpoint over the λ grid: mean reward and cost sums per episode.
+    pub frontier: Vec<FrontierPoint>,
+    /// Spearman's ρ between λ and the cost sum over the grid (near −1: cost falls as λ rises).
+    pub cost_lambda_spearman: Option<f64>,
+    /// The λ the replay search found for `[eval] budget`, and what it measured.
+    pub search: Option<SearchPoint>,
+    /// The frontier plot (SVG).
+    pub plot: Option<PathBuf>,
+    /// The evaluation's full summary.
+    pub eval: Option<PathBuf>,
+}
+
+/// One λ of the frontier.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct FrontierPoint {
+    /// The dual variable.
+    pub lambda: f64,
+    /// Mean reward sum per episode.
+    pub reward_sum: f64,
+    /// Mean cost sum per episode.
+    pub cost_sum: f64,
+}
+
+/// The searched λ.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct SearchPoint {
+    /// The per-episode cost budget.
+    pub budget: f64,
+    /// `replay`.
+    pub method: String,
+    /// `feasible`, `infeasible` or `slack`.
+    pub status: String,
+    /// The λ found.
+    pub lambda: f64,
+    /// The cost sum the critic predicts there.
+    pub predicted_cost_sum: f64,
+    /// The measured mean cost sum per episode.
+    pub cost_sum: f64,
+    /// The measured mean reward sum per episode.
+    pub reward_sum: f64,
 }
 
 /// Why the cluster failed.
@@ -103,6 +143,9 @@ pub enum ClusterError {
         /// The OS error.
         source: std::io::Error,
     },
+    /// The evaluation after training failed.
+    #[error("evaluation after training failed ({0}); its log is in {1}")]
+    Eval(String, PathBuf),
     /// Every actor died before the budget was reached.
     #[error("all {0} actors exited before the budget was reached; see their logs in {1}")]
     ActorsDied(usize, PathBuf),
@@ -274,6 +317,14 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
     let report = learner.shutdown().await?;
     let metrics_path = config.run_dir.join("metrics.prom");
     write_file(&metrics_path, &metrics_text)?;
+    let evaluated = match (&report.checkpoint, config.learner.eval.enabled && !interrupted) {
+        (Some(_), true) => Some(evaluate(&config)?),
+        _ => None,
+    };
+    let (frontier, spearman, search, plot, eval) = match evaluated {
+        Some(e) => (e.frontier, e.cost_lambda_spearman, e.search, Some(e.plot), Some(e.json)),
+        None => (Vec::new(), None, None, None, None),
+    };
     Ok(ClusterReport {
         demo: if interrupted { "interrupted" } else { "done" },
         transport: config.transport.label(),
@@ -294,7 +345,54 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
         actors_exited_ok,
         checkpoint: report.checkpoint,
         metrics: metrics_path,
+        frontier,
+        cost_lambda_spearman: spearman,
+        search,
+        plot,
+        eval,
     })
+}
+
+/// The fields of `dvac-actor eval`'s summary the cluster report carries.
+#[derive(serde::Deserialize)]
+struct EvalSummary {
+    frontier: Vec<FrontierPoint>,
+    cost_lambda_spearman: Option<f64>,
+    search: Option<SearchPoint>,
+    plot: PathBuf,
+    json: PathBuf,
+}
+
+/// Runs `dvac-actor eval` on the run's final checkpoint: the λ grid, the replay search at
+/// `[eval] budget` and the searched λ's episodes, with the frontier plot.
+fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
+    let eval = &config.learner.eval;
+    let run = &config.learner.run;
+    let out_dir = config.run_dir.join("eval");
+    let log_path = config.run_dir.join("eval.log");
+    let log = std::fs::File::create(&log_path).map_err(io_error(format!("cannot create {}", log_path.display())))?;
+    eprintln!("evaluating the final checkpoint over {} λ values, {} episodes each …", eval.grid_points, eval.episodes);
+    let mut cmd = Command::new(&config.actor_bin);
+    cmd.arg("eval")
+        .arg("--checkpoint")
+        .arg(&config.learner.service.checkpoint_dir)
+        .args(["--task", &run.task, "--horizon", &run.horizon.to_string()])
+        .args(["--episodes", &eval.episodes.to_string(), "--grid-points", &eval.grid_points.to_string()])
+        .args(["--seed", &eval.seed.to_string(), "--budget", &eval.budget.to_string(), "--search", "replay"])
+        .arg("--out-dir")
+        .arg(&out_dir)
+        .stdin(Stdio::null())
+        .stderr(log);
+    if let Some(h) = run.hazards {
+        cmd.args(["--hazards", &h.to_string()]);
+    }
+    let output = cmd.output().map_err(io_error(format!("cannot start {}", config.actor_bin.display())))?;
+    if !output.status.success() {
+        return Err(ClusterError::Eval(format!("exit {}", output.status), log_path));
+    }
+    let text = String::from_utf8_lossy(&output.stdout);
+    let line = text.lines().rev().find(|l| l.trim_start().starts_with('{')).unwrap_or_default();
+    serde_json::from_str(line).map_err(|e| ClusterError::Eval(format!("unreadable summary: {e}"), log_path))
 }
 
 /// Prepares the run directory (checkpoints, config copy, a shared-memory namespace of the

@@ -39,6 +39,29 @@ impl Default for RunSection {
     }
 }
 
+/// What the local cluster launcher (`make demo`) does after training: evaluate the final
+/// checkpoint over a λ grid, search the λ meeting `budget` and evaluate it (`dvac-actor eval`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalSection {
+    /// Evaluate after training.
+    pub enabled: bool,
+    /// Per-episode cost-sum budget the λ search aims at.
+    pub budget: f64,
+    /// Episodes per λ.
+    pub episodes: usize,
+    /// λ values of the grid (even in λ/(1+λ) up to the prior's λ_max).
+    pub grid_points: usize,
+    /// Seed of the evaluation layouts.
+    pub seed: u64,
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        Self { enabled: true, budget: 25.0, episodes: 10, grid_points: 10, seed: 0 }
+    }
+}
+
 /// How the service behaves.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -132,6 +155,8 @@ pub struct LearnerConfig {
     pub service: ServiceSection,
     /// DVAC hyperparameters.
     pub agent: DvacConfig,
+    /// Evaluation after training (the cluster launcher).
+    pub eval: EvalSection,
 }
 
 fn value_error(key: &str, reason: impl Into<String>) -> ConfigError {
@@ -216,6 +241,16 @@ impl LearnerConfig {
         }
         if run.envs_per_actor == 0 || run.envs_per_actor > 1024 {
             return Err(value_error("run.envs_per_actor", "must be in 1..=1024"));
+        }
+        let eval = &self.eval;
+        if !(eval.budget.is_finite() && eval.budget >= 0.0) {
+            return Err(value_error("eval.budget", "must be a finite cost sum ≥ 0"));
+        }
+        if eval.episodes == 0 || eval.episodes > 10_000 {
+            return Err(value_error("eval.episodes", "must be in 1..=10000"));
+        }
+        if eval.grid_points < 2 || eval.grid_points > 100 {
+            return Err(value_error("eval.grid_points", "must be in 2..=100"));
         }
         if run.horizon == 0 {
             return Err(value_error("run.horizon", "must be ≥ 1"));
