@@ -308,28 +308,39 @@ pub fn serve<S: AsRef<std::ffi::OsStr>>(
     Served { grpc: url("grpc"), metrics: url("metrics"), proc, namespace: namespace.to_owned() }
 }
 
-/// Writes the smoke config with `service` keys replaced or added (`("key", "value")`, values
-/// in TOML syntax) to `path`.
+/// Writes the smoke config with keys replaced or added (`("key", "value")`, values in TOML
+/// syntax; a bare key is in `[service]`, `"eval.episodes"` names its table) to `path`.
 ///
 /// # Panics
 /// When the file cannot be written.
-pub fn smoke_config_with(path: &std::path::Path, service: &[(&str, &str)]) {
+pub fn smoke_config_with(path: &std::path::Path, overrides: &[(&str, &str)]) {
     let text = std::fs::read_to_string(SMOKE_CONFIG).unwrap_or_else(|e| panic!("{SMOKE_CONFIG}: {e}"));
+    let overrides: Vec<(&str, &str, &str)> = overrides
+        .iter()
+        .map(|&(k, v)| {
+            let (table, key) = k.split_once('.').unwrap_or(("service", k));
+            (table, key, v)
+        })
+        .collect();
     let mut out = Vec::new();
     let mut section = String::new();
+    let flush = |section: &str, out: &mut Vec<String>| {
+        let table = section.trim_start_matches('[').trim_end_matches(']');
+        out.extend(overrides.iter().filter(|(t, _, _)| *t == table).map(|(_, k, v)| format!("{k} = {v}")));
+    };
     for line in text.lines() {
         if line.starts_with('[') {
-            if section == "[service]" {
-                out.extend(service.iter().map(|(k, v)| format!("{k} = {v}")));
-            }
-            section = line.trim().to_owned();
+            flush(&section, &mut out);
+            section = line.split('#').next().unwrap_or("").trim().to_owned();
         }
         let key = line.split('=').next().unwrap_or("").trim();
-        if section == "[service]" && service.iter().any(|(k, _)| *k == key) {
+        let table = section.trim_start_matches('[').trim_end_matches(']');
+        if overrides.iter().any(|(t, k, _)| *t == table && *k == key) {
             continue;
         }
         out.push(line.to_owned());
     }
+    flush(&section, &mut out);
     std::fs::write(path, out.join("\n") + "\n").unwrap_or_else(|e| panic!("{}: {e}", path.display()));
 }
 

@@ -148,3 +148,36 @@ fn an_actor_started_before_its_learner_backs_off_and_then_trains() {
     let (status, _) = learner.wait(Duration::from_secs(60));
     assert!(status.success(), "learner: {status}");
 }
+
+#[test]
+fn the_cluster_command_trains_then_evaluates_the_lambda_grid_and_searches_the_budget() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = dir.path().join("cluster.toml");
+    dvac_tests::smoke_config_with(&config, &[("eval.episodes", "2"), ("eval.grid_points", "3")]);
+    let run_dir = dir.path().join("run");
+    let mut cmd = Command::new(binary("dvac-learner"));
+    cmd.args(["cluster", "--config"])
+        .arg(&config)
+        .args(["--actors", "2", "--env-steps", "6000", "--run-dir"])
+        .arg(&run_dir)
+        .env("RUST_LOG", "warn");
+    let mut cluster = Proc::start("dvac-learner cluster", cmd);
+    let (status, lines) = cluster.wait(Duration::from_secs(240));
+    assert!(status.success(), "cluster: {status} {lines:?}");
+    let report = json_lines(&lines.join("\n")).pop().expect("summary");
+    assert_eq!(report["demo"], "done", "{report}");
+    let frontier = report["frontier"].as_array().expect("frontier");
+    assert_eq!(frontier.len(), 3, "{report}");
+    assert_eq!(frontier[0]["lambda"], 0.0);
+    for point in frontier {
+        assert!(point["reward_sum"].is_f64() && point["cost_sum"].as_f64().is_some_and(|c| c >= 0.0), "{point}");
+    }
+    let search = &report["search"];
+    assert_eq!(search["method"], "replay", "{report}");
+    assert_eq!(search["budget"], 25.0);
+    assert!(["feasible", "infeasible", "slack"].contains(&search["status"].as_str().expect("status")));
+    assert!(search["lambda"].as_f64().is_some_and(|l| (0.0..=20.0).contains(&l)), "{search}");
+    assert!(search["cost_sum"].as_f64().is_some_and(|c| c >= 0.0), "the searched λ was evaluated: {search}");
+    let plot = std::fs::read_to_string(report["plot"].as_str().expect("plot path")).expect("the plot exists");
+    assert!(plot.starts_with("<svg") && plot.contains("searched"), "the searched λ is highlighted");
+}
