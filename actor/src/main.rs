@@ -25,6 +25,26 @@ struct Cli {
     command: Command,
 }
 
+/// A task and its variant.
+#[derive(clap::Args)]
+struct TaskArgs {
+    /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
+    #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
+    task: String,
+    /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
+    #[arg(long, env = "DVAC_HAZARDS")]
+    hazards: Option<usize>,
+    /// Episode length in env steps.
+    #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
+    horizon: u32,
+}
+
+impl TaskArgs {
+    fn options(&self) -> TaskOptions {
+        TaskOptions { hazards: self.hazards, horizon: self.horizon, ..TaskOptions::default() }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Act in a training cluster: register with the learner, roll out with the newest policy,
@@ -59,18 +79,11 @@ enum Command {
     /// Roll out a task with a scripted or random policy; one JSON line per episode on stdout,
     /// then a summary line.
     Rollout {
-        /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
-        #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
-        task: String,
+        #[command(flatten)]
+        task: TaskArgs,
         /// Acting policy.
         #[arg(long, env = "DVAC_POLICY", value_enum, default_value = "goal-seeker")]
         policy: PolicyKind,
-        /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
-        #[arg(long, env = "DVAC_HAZARDS")]
-        hazards: Option<usize>,
-        /// Episode length in env steps.
-        #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
-        horizon: u32,
         /// Envs stepped in lockstep.
         #[arg(long, env = "DVAC_ENVS", default_value_t = 4)]
         envs: usize,
@@ -116,15 +129,8 @@ enum Command {
         /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.
         #[arg(long, env = "DVAC_CHECKPOINT")]
         checkpoint: PathBuf,
-        /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
-        #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
-        task: String,
-        /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
-        #[arg(long, env = "DVAC_HAZARDS")]
-        hazards: Option<usize>,
-        /// Episode length in env steps.
-        #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
-        horizon: u32,
+        #[command(flatten)]
+        task: TaskArgs,
         /// Comma-separated λ values (default: --grid-points values even in λ/(1+λ) over
         /// [0, λ_max of the checkpoint's prior]).
         #[arg(long, env = "DVAC_LAMBDAS", allow_hyphen_values = true)]
@@ -165,15 +171,9 @@ enum Command {
         /// Estimator of Ĵ_c.
         #[arg(long, value_enum, default_value = "replay")]
         method: SearchMethod,
-        /// Task (its horizon converts the budget; "latest" acts in it).
-        #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
-        task: String,
-        /// Hazards in the layout.
-        #[arg(long, env = "DVAC_HAZARDS")]
-        hazards: Option<usize>,
-        /// Episode length in env steps.
-        #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
-        horizon: u32,
+        /// The task (its horizon converts the budget; "latest" acts in it).
+        #[command(flatten)]
+        task: TaskArgs,
         /// Episodes acted by "latest".
         #[arg(long, default_value_t = 10)]
         episodes: usize,
@@ -246,15 +246,8 @@ fn try_main() -> anyhow::Result<()> {
             })?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Rollout { task, policy, hazards, horizon, envs, episodes, seed } => {
-            let config = RolloutConfig {
-                task,
-                options: TaskOptions { hazards, horizon, ..TaskOptions::default() },
-                policy,
-                envs,
-                episodes,
-                seed,
-            };
+        Command::Rollout { task, policy, envs, episodes, seed } => {
+            let config = RolloutConfig { options: task.options(), task: task.task, policy, envs, episodes, seed };
             let stdout = std::io::stdout();
             let report = rollout::run(&config, &mut stdout.lock()).context("rollout failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
@@ -284,24 +277,11 @@ fn try_main() -> anyhow::Result<()> {
             let report = serial::run(&run, &mut stdout.lock()).context("serial training failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Eval {
-            checkpoint,
-            task,
-            hazards,
-            horizon,
-            lambdas,
-            grid_points,
-            episodes,
-            envs,
-            seed,
-            out_dir,
-            budget,
-            search,
-        } => {
+        Command::Eval { checkpoint, task, lambdas, grid_points, episodes, envs, seed, out_dir, budget, search } => {
             let config = EvalConfig {
                 checkpoint,
-                task,
-                options: TaskOptions { hazards, horizon, ..TaskOptions::default() },
+                options: task.options(),
+                task: task.task,
                 lambdas: lambdas.as_deref().map(eval::parse_lambdas).transpose()?,
                 grid_points,
                 episodes,
@@ -314,26 +294,13 @@ fn try_main() -> anyhow::Result<()> {
             let report = eval::run(&config).context("evaluation failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Search {
-            checkpoint,
-            budget,
-            method,
-            task,
-            hazards,
-            horizon,
-            episodes,
-            envs,
-            seed,
-            every,
-            window,
-            ema,
-        } => {
+        Command::Search { checkpoint, budget, method, task, episodes, envs, seed, every, window, ema } => {
             let args = SearchArgs {
                 checkpoint,
                 budget,
                 method,
-                task,
-                options: TaskOptions { hazards, horizon, ..TaskOptions::default() },
+                options: task.options(),
+                task: task.task,
                 episodes,
                 envs,
                 seed,

@@ -115,6 +115,25 @@ fn load_config(path: Option<&PathBuf>) -> anyhow::Result<LearnerConfig> {
     }
 }
 
+/// A cluster on loopback (free ports) with the actor binary next to this one unless given.
+fn local_cluster(
+    learner: LearnerConfig,
+    actors: usize,
+    transport: ClusterTransport,
+    run_dir: PathBuf,
+    actor_bin: Option<PathBuf>,
+) -> ClusterConfig {
+    ClusterConfig {
+        learner,
+        actors,
+        transport,
+        actor_bin: actor_bin.unwrap_or_else(|| cluster::sibling_binary("dvac-actor")),
+        run_dir,
+        grpc_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+        metrics_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+    }
+}
+
 fn main() -> std::process::ExitCode {
     dvac_transport::telemetry::exit_code("dvac-learner", try_main())
 }
@@ -194,15 +213,7 @@ fn try_main() -> anyhow::Result<()> {
                 config.run.env_steps = steps;
             }
             anyhow::ensure!(actors >= 1, "--actors must be ≥ 1");
-            let cluster = ClusterConfig {
-                learner: config,
-                actors,
-                transport,
-                actor_bin: actor_bin.unwrap_or_else(|| cluster::sibling_binary("dvac-actor")),
-                run_dir,
-                grpc_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
-                metrics_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
-            };
+            let cluster = local_cluster(config, actors, transport, run_dir, actor_bin);
             let report = runtime.block_on(async move {
                 let shutdown = dvac_transport::telemetry::shutdown_signal()?;
                 cluster::run(cluster, shutdown).await.context("cluster failed")
@@ -214,15 +225,7 @@ fn try_main() -> anyhow::Result<()> {
             anyhow::ensure!(kill_every_s.is_finite() && kill_every_s > 0.0, "--kill-every-s must be a positive number");
             anyhow::ensure!(actors >= 2, "--actors must be ≥ 2 (one is killed, the others keep training)");
             let soak = SoakConfig {
-                cluster: ClusterConfig {
-                    learner: load_config(config.as_ref())?,
-                    actors,
-                    transport,
-                    actor_bin: actor_bin.unwrap_or_else(|| cluster::sibling_binary("dvac-actor")),
-                    run_dir,
-                    grpc_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
-                    metrics_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
-                },
+                cluster: local_cluster(load_config(config.as_ref())?, actors, transport, run_dir, actor_bin),
                 duration: std::time::Duration::from_secs_f64(minutes * 60.0),
                 kill_every: std::time::Duration::from_secs_f64(kill_every_s),
             };

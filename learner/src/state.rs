@@ -648,20 +648,7 @@ mod tests {
     }
 
     fn batch(actor: u64, run: u64, seq: u64, n: usize) -> dvac_proto::v1::TransitionBatch {
-        let mut b = BatchBuilder::new(2, 1, n);
-        for _ in 0..n {
-            b.push(&Row {
-                obs: &[0.1, 0.2],
-                action: &[0.5],
-                reward: 1.0,
-                cost: 0.0,
-                next_obs: &[0.2, 0.3],
-                terminated: false,
-                truncated: false,
-                lambda: 1.0,
-            });
-        }
-        b.take_proto(actor, run, seq, 0)
+        steps(actor, run, seq, 1, n, None)
     }
 
     #[test]
