@@ -43,6 +43,10 @@ pub struct Metrics {
     pub loss: GaugeVec,
     /// Current temperature α.
     pub alpha: Gauge,
+    /// Mean critic values of the latest update's batch, by critic (`q`: twin Q at replay
+    /// pairs, `q_c`: cost critic at replay pairs, `conservative`: Q_c at replay actions minus at
+    /// the policy's) — the scale the λ search reads Q_c on.
+    pub critic_value: GaugeVec,
     /// Transitions held in the replay.
     pub replay_size: IntGauge,
     /// Sampled transitions per inserted transition (updates × batch / env steps).
@@ -141,6 +145,10 @@ impl Metrics {
                 &["actor"],
             ),
         );
+        let critic_value = telemetry::register(
+            &registry,
+            GaugeVec::new(Opts::new("dvac_critic_value", "Mean critic values of the latest batch."), &["critic"]),
+        );
         let open_streams = telemetry::register(
             &registry,
             IntGaugeVec::new(Opts::new("dvac_open_streams", "Open gRPC streams, by kind."), &["kind"]),
@@ -171,6 +179,7 @@ impl Metrics {
             ),
             loss,
             alpha: gauge("dvac_alpha", "Entropy temperature α."),
+            critic_value,
             replay_size: int_gauge("dvac_replay_size", "Transitions in the replay buffer."),
             samples_per_insert: gauge(
                 "dvac_samples_per_insert",

@@ -127,6 +127,9 @@ pub fn run(shared: &Arc<Shared>, mut agent: Dvac) -> TrainerOutcome {
         m.update_duration.observe(start.elapsed().as_secs_f64());
         m.updates.inc();
         m.alpha.set(f64::from(stats.alpha));
+        m.critic_value.with_label_values(&["q"]).set(f64::from(stats.q_mean));
+        m.critic_value.with_label_values(&["q_c"]).set(f64::from(stats.qc_mean));
+        m.critic_value.with_label_values(&["conservative"]).set(f64::from(stats.conservative));
         m.loss.with_label_values(&["critic"]).set(f64::from(stats.critic_loss));
         m.loss.with_label_values(&["cost_critic"]).set(f64::from(stats.cost_critic_loss));
         m.loss.with_label_values(&["actor"]).set(f64::from(stats.actor_loss));
