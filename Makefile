@@ -4,7 +4,7 @@ CARGO ?= cargo
 export CARGO_BUILD_JOBS ?= 2
 export RUST_TEST_THREADS ?= 2
 
-.PHONY: all mujoco build demo soak test lint fmt bench bench-envs bench-learner bench-transport clean
+.PHONY: all mujoco build demo results soak test lint fmt bench bench-envs bench-learner bench-transport clean
 
 all: build
 
@@ -24,6 +24,11 @@ demo: build
 	@rm -rf runs/demo
 	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner cluster --config deploy/configs/smoke.toml \
 	  --actors 2 --transport $(TRANSPORT) --run-dir runs/demo
+
+# The experiments of docs/RESULTS.md (DVAC vs SAC-PID at 3 budgets and SAC at λ = 0.6, the
+# adaptation to 4 / 12 hazards): about 25 minutes on two cores, into runs/results.
+results: build
+	@./deploy/results/run.sh
 
 # Soak: the smoke cluster for SOAK_MINUTES while actor 2 is killed (SIGKILL) and restarted
 # every SOAK_KILL_EVERY_S seconds; ends with one JSON line (`lost` must be 0, `rss_growth` small).

@@ -12,14 +12,15 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use dvac_agent::{ActMode, AgentError, Dvac, checkpoint, lambda_of_w, w_of_lambda};
+use dvac_agent::checkpoint::Manifest;
+use dvac_agent::{ActMode, AgentError, BudgetConversion, BudgetScale, Dvac, checkpoint, lambda_of_w, w_of_lambda};
 use dvac_core::{Env, EnvError, EpisodeSummary, VecEnv};
 use dvac_envs::{Task, TaskOptions};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::plot::{self, Frontier, FrontierPoint, PlotError};
+use crate::plot::{self, BaselinePoint, Frontier, FrontierPoint, PlotError};
 use crate::rollout::Stat;
 use crate::search::{SearchCmdError, SearchMethod, Searched};
 
@@ -33,6 +34,8 @@ pub const EPISODES_CSV: &str = "episodes.csv";
 pub const FRONTIER_JSON: &str = "frontier.json";
 /// The frontier plot.
 pub const FRONTIER_SVG: &str = "frontier.svg";
+/// Training curves drawn from `--training-log`.
+pub const TRAINING_SVG: &str = "training.svg";
 
 /// What to evaluate, and where the results go.
 #[derive(Clone, Debug, PartialEq)]
@@ -61,6 +64,11 @@ pub struct EvalConfig {
     pub budget: Option<f64>,
     /// How the budget's λ is searched.
     pub search: SearchMethod,
+    /// `frontier.json` files of other evaluations (e.g. SAC-PID runs) drawn as separate
+    /// markers on the plot.
+    pub baselines: Vec<PathBuf>,
+    /// A training log (`progress.jsonl` of a cluster run) to draw as training curves.
+    pub training_log: Option<PathBuf>,
 }
 
 /// Figures of one λ: the means and standard deviations over its episodes (one CSV row).
@@ -90,6 +98,9 @@ pub struct FrontierRow {
     pub goals_std: f64,
     /// Mean episode length in env steps.
     pub length: f64,
+    /// The cost sum the cost critic predicts for this λ: Ĵ_c over the checkpoint's state
+    /// sample (method "replay"), on the episode scale; `None` without a state sample.
+    pub predicted_cost_sum: Option<f64>,
 }
 
 /// The figures of one λ before they are summarised.
@@ -120,6 +131,7 @@ impl LambdaEval {
             goals: goals.mean,
             goals_std: goals.std,
             length: of(|e| f64::from(e.length)).mean,
+            predicted_cost_sum: None,
         }
     }
 }
@@ -149,10 +161,17 @@ pub struct EvalReport {
     pub seed: u64,
     /// λ_max of the checkpoint's prior.
     pub lambda_max: f64,
-    /// `"uniform-w"` (the default grid) or `"given"` (`--lambdas`).
+    /// The checkpoint's algorithm (`dvac`, `sac-pid`, `sac-lag`).
+    pub algorithm: &'static str,
+    /// `"uniform-w"` (the default grid), `"given"` (`--lambdas`) or `"trained"` (a baseline's
+    /// one λ).
     pub grid: &'static str,
     /// One row per λ, ascending.
     pub frontier: Vec<FrontierRow>,
+    /// The markers read from `baselines`.
+    pub baselines: Vec<BaselinePoint>,
+    /// The training curves drawn from `training_log` (SVG), if one was given.
+    pub training_plot: Option<PathBuf>,
     /// Spearman's ρ between λ and the mean cost sum over the grid (`None` with fewer than two
     /// λ or constant values); a universal policy that trades cost for reward gives ρ near −1.
     pub cost_lambda_spearman: Option<f64>,
@@ -408,12 +427,13 @@ pub fn evaluate_lambda(
 pub fn frontier_csv(rows: &[FrontierRow]) -> String {
     let mut out = String::from(
         "lambda,w,episodes,reward_sum,reward_sum_std,cost_sum,cost_sum_std,\
-         cost_indicator_sum,cost_indicator_sum_std,goals,goals_std,length\n",
+         cost_indicator_sum,cost_indicator_sum_std,goals,goals_std,length,predicted_cost_sum\n",
     );
     for r in rows {
+        let predicted = r.predicted_cost_sum.map(|p| p.to_string()).unwrap_or_default();
         let _ = writeln!(
             out,
-            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{predicted}",
             r.lambda,
             r.w,
             r.episodes,
@@ -498,10 +518,14 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
     let lambdas = config.lambdas.clone().map(check_lambdas).transpose()?;
     let (dir, agent, manifest, task) = prepare(config)?;
     let lambda_max = manifest.config.lambda_prior.lambda_max();
-    let (grid, lambdas) = match lambdas {
-        Some(given) => ("given", given),
-        None => ("uniform-w", lambda_grid(lambda_max, config.grid_points)),
+    let (grid, lambdas) = match (lambdas, agent.lambda()) {
+        (Some(given), _) => ("given", given),
+        // A baseline trained one λ: that is the policy to evaluate.
+        (None, Some(trained)) => ("trained", vec![trained]),
+        (None, None) => ("uniform-w", lambda_grid(lambda_max, config.grid_points)),
     };
+    let baselines: Vec<BaselinePoint> =
+        config.baselines.iter().map(|p| read_baseline(p)).collect::<Result<Vec<_>, _>>()?.concat();
     if let Some(&above) = lambdas.iter().find(|&&l| l > lambda_max) {
         tracing::warn!(lambda = above, lambda_max, "λ above the training prior's range: the policy extrapolates.");
     }
@@ -519,8 +543,13 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         env_steps += eval.episodes.iter().map(|e| u64::from(e.length)).sum::<u64>();
         evals.push(eval);
     }
-    let rows: Vec<FrontierRow> = evals.iter().map(LambdaEval::row).collect();
     let spec = task.spec();
+    let predicted = predicted_cost_sums(&dir, &agent, &manifest, &lambdas, spec.horizon);
+    let rows: Vec<FrontierRow> = evals
+        .iter()
+        .zip(predicted)
+        .map(|(e, predicted)| FrontierRow { predicted_cost_sum: predicted, ..e.row() })
+        .collect();
     let search = match config.budget {
         Some(budget) => {
             let (searched, measured, trace) = match config.search {
@@ -537,6 +566,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
                         budget,
                         &dvac_agent::search::LatestConfig::default(),
                         crate::search::EpisodePlan { episodes: config.episodes, envs, seed: config.seed },
+                        None,
                     )?;
                     let lambda = run.searched.lambda;
                     (run.searched, LambdaEval { lambda, episodes: run.episodes }, run.lambda_trace)
@@ -576,7 +606,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
     let frontier = Frontier {
         title: format!("{} ({}), {} episodes per λ", spec.task, spec.variant, config.episodes),
         points: rows.iter().map(FrontierPoint::from).collect(),
-        baselines: Vec::new(),
+        baselines: baselines.clone(),
         searched: search.as_ref().map(|s| FrontierPoint {
             lambda: s.lambda,
             reward: s.reward_sum,
@@ -586,6 +616,15 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         }),
     };
     plot::write_frontier_svg(&frontier, &svg)?;
+    let training_plot = match &config.training_log {
+        Some(log) => {
+            let text = std::fs::read_to_string(log).map_err(|source| EvalError::Io { path: log.clone(), source })?;
+            let path = out(TRAINING_SVG);
+            write(&path, &plot::training_curves_svg(&text, &plot::TRAINING_KEYS)?)?;
+            Some(path)
+        }
+        None => None,
+    };
 
     let report = EvalReport {
         eval: "done",
@@ -599,7 +638,9 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         envs,
         seed: config.seed,
         lambda_max,
+        algorithm: manifest.config.algorithm.name(),
         grid,
+        baselines,
         cost_lambda_spearman: spearman(
             &rows.iter().map(|r| r.lambda).collect::<Vec<_>>(),
             &rows.iter().map(|r| r.cost_sum).collect::<Vec<_>>(),
@@ -611,12 +652,70 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         episodes_csv: episodes_file,
         json: json.clone(),
         plot: svg,
+        training_plot,
         search,
     };
     let text =
         serde_json::to_string_pretty(&report).map_err(|e| EvalError::Io { path: json.clone(), source: e.into() })?;
     write(&json, &(text + "\n"))?;
     Ok(report)
+}
+
+/// Ĵ_c(λ) over the checkpoint's state sample for every λ, on the episode scale; `None` for
+/// every λ when the checkpoint has no state sample or the estimate fails (logged).
+fn predicted_cost_sums(
+    dir: &Path,
+    agent: &Dvac,
+    manifest: &Manifest,
+    lambdas: &[f64],
+    horizon: u32,
+) -> Vec<Option<f64>> {
+    let estimate = || -> Result<Vec<f64>, String> {
+        let conversion = BudgetConversion::new(manifest.config.gamma, horizon, BudgetScale::Stationary)
+            .map_err(|e| e.to_string())?;
+        let (states, _) = dvac_agent::checkpoint::load_states(dir, agent.obs_dim()).map_err(|e| e.to_string())?;
+        lambdas
+            .iter()
+            .map(|&l| {
+                dvac_agent::search::replay_j_c(agent, &states, l)
+                    .map(|j| conversion.to_episode(j))
+                    .map_err(|e| e.to_string())
+            })
+            .collect()
+    };
+    match estimate() {
+        Ok(values) => values.into_iter().map(Some).collect(),
+        Err(reason) => {
+            tracing::warn!(%reason, "no predicted cost sums (the cost critic over the state sample)");
+            vec![None; lambdas.len()]
+        }
+    }
+}
+
+/// One marker per row of another evaluation's `frontier.json`, labelled with its algorithm
+/// and λ (a SAC-PID run's trained λ, for instance).
+fn read_baseline(path: &Path) -> Result<Vec<BaselinePoint>, EvalError> {
+    let text = std::fs::read_to_string(path).map_err(|source| EvalError::Io { path: path.to_owned(), source })?;
+    let invalid = |reason: String| invalid("--baseline", format!("{}: {reason}", path.display()));
+    let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| invalid(e.to_string()))?;
+    let algorithm = json.get("algorithm").and_then(|a| a.as_str()).unwrap_or("baseline");
+    let rows = json.get("frontier").and_then(|f| f.as_array()).ok_or_else(|| invalid("no `frontier` array".into()))?;
+    rows.iter()
+        .map(|row| {
+            let field = |name: &str| {
+                row.get(name)
+                    .and_then(serde_json::Value::as_f64)
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| invalid(format!("a frontier row lacks a finite `{name}`")))
+            };
+            let lambda = field("lambda")?;
+            Ok(BaselinePoint {
+                label: format!("{algorithm} λ={}", plot::lambda_label(lambda)),
+                reward: field("reward_sum")?,
+                cost: field("cost_sum")?,
+            })
+        })
+        .collect()
 }
 
 impl From<&FrontierRow> for FrontierPoint {
@@ -751,6 +850,8 @@ mod tests {
             out_dir: out.to_path_buf(),
             budget: None,
             search: SearchMethod::Replay,
+            baselines: Vec::new(),
+            training_log: None,
         }
     }
 

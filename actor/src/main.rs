@@ -157,6 +157,13 @@ enum Command {
         /// How the budget's λ is searched.
         #[arg(long, value_enum, default_value = "replay")]
         search: SearchMethod,
+        /// Another evaluation's frontier.json (e.g. a SAC-PID run's) to draw as separate
+        /// markers; repeatable.
+        #[arg(long = "baseline")]
+        baselines: Vec<PathBuf>,
+        /// A cluster run's progress.jsonl: also draw its training curves (training.svg).
+        #[arg(long)]
+        training_log: Option<PathBuf>,
     },
     /// Find the λ whose predicted per-episode cost meets --budget: "replay" from the
     /// checkpoint's stored state sample, "latest" online while acting --episodes episodes.
@@ -192,6 +199,9 @@ enum Command {
         /// "latest": EMA weight of each new λ, in (0, 1].
         #[arg(long, default_value_t = 0.2)]
         ema: f64,
+        /// "latest": serve the λ in use and the predicted cost on /metrics here while acting.
+        #[arg(long, env = "DVAC_METRICS_ADDR")]
+        metrics_addr: Option<std::net::SocketAddr>,
     },
 }
 
@@ -277,7 +287,20 @@ fn try_main() -> anyhow::Result<()> {
             let report = serial::run(&run, &mut stdout.lock()).context("serial training failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Eval { checkpoint, task, lambdas, grid_points, episodes, envs, seed, out_dir, budget, search } => {
+        Command::Eval {
+            checkpoint,
+            task,
+            lambdas,
+            grid_points,
+            episodes,
+            envs,
+            seed,
+            out_dir,
+            budget,
+            search,
+            baselines,
+            training_log,
+        } => {
             let config = EvalConfig {
                 checkpoint,
                 options: task.options(),
@@ -290,11 +313,25 @@ fn try_main() -> anyhow::Result<()> {
                 out_dir,
                 budget,
                 search,
+                baselines,
+                training_log,
             };
             let report = eval::run(&config).context("evaluation failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Search { checkpoint, budget, method, task, episodes, envs, seed, every, window, ema } => {
+        Command::Search {
+            checkpoint,
+            budget,
+            method,
+            task,
+            episodes,
+            envs,
+            seed,
+            every,
+            window,
+            ema,
+            metrics_addr,
+        } => {
             let args = SearchArgs {
                 checkpoint,
                 budget,
@@ -305,8 +342,12 @@ fn try_main() -> anyhow::Result<()> {
                 envs,
                 seed,
                 latest: dvac_agent::search::LatestConfig { window, every, ema, ..Default::default() },
+                metrics_addr,
             };
-            let report = search::run(&args).context("search failed")?;
+            let serving = |addr: std::net::SocketAddr| {
+                println!("{}", serde_json::json!({"search": "serving", "metrics": format!("http://{addr}/metrics")}));
+            };
+            let report = search::run(&args, serving).context("search failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
     }

@@ -28,7 +28,7 @@ pub struct FrontierPoint {
 }
 
 /// A baseline drawn as its own marker (e.g. SAC-PID at one budget).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct BaselinePoint {
     /// Legend label.
     pub label: String,

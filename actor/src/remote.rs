@@ -727,10 +727,27 @@ impl Rollout {
                 if let Some(w) = newest
                     && w.version > world.version
                 {
-                    match checkpoint::load_policy_weights(&mut world.agent, &w.safetensors) {
-                        Ok(()) => {
+                    // The baselines' one λ comes with their weights; episodes started from now
+                    // on act with it.
+                    let prior = match w.lambda {
+                        Some(lambda) => {
+                            let prior = LambdaPrior::Fixed { lambda };
+                            prior.validate().map(|()| Some(prior)).map_err(|e| format!("weights' λ: {e}"))
+                        }
+                        None => Ok(None),
+                    };
+                    let loaded = prior.and_then(|prior| {
+                        checkpoint::load_policy_weights(&mut world.agent, &w.safetensors)
+                            .map(|()| prior)
+                            .map_err(|e| e.to_string())
+                    });
+                    match loaded {
+                        Ok(prior) => {
                             world.version = w.version;
                             self.metrics.policy_version.set(w.version as i64);
+                            if let Some(prior) = prior {
+                                world.prior = prior;
+                            }
                         }
                         Err(e) => {
                             self.metrics.weights_refused.inc();

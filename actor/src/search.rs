@@ -132,6 +132,55 @@ pub fn search_replay(
     })
 }
 
+/// The gauges of method "latest" while it acts, served on `/metrics` by
+/// `dvac-actor search --metrics-addr`.
+#[derive(Clone)]
+pub struct LatestMetrics {
+    /// The registry they are in.
+    pub registry: prometheus::Registry,
+    /// The smoothed λ the policy acts with now.
+    pub lambda: prometheus::Gauge,
+    /// The cost sum the critic predicts at the latest search's λ (episode scale).
+    pub predicted_cost_sum: prometheus::Gauge,
+    /// The budget d searched for.
+    pub budget: prometheus::Gauge,
+    /// Episodes finished while adapting.
+    pub episodes: prometheus::IntCounter,
+    /// Cost sum per finished episode.
+    pub episode_cost: prometheus::Histogram,
+}
+
+impl Default for LatestMetrics {
+    fn default() -> Self {
+        use dvac_transport::telemetry::{exponential, register};
+        let registry = prometheus::Registry::new();
+        let gauge = |name: &str, help: &str| register(&registry, prometheus::Gauge::new(name, help));
+        Self {
+            lambda: gauge("dvac_actor_search_lambda", "λ in use by the online (latest-state) search."),
+            predicted_cost_sum: gauge(
+                "dvac_actor_search_predicted_cost_sum",
+                "Per-episode cost sum the cost critic predicts at the latest search's λ.",
+            ),
+            budget: gauge("dvac_actor_search_budget", "Per-episode cost budget d the search aims at."),
+            episodes: register(
+                &registry,
+                prometheus::IntCounter::new("dvac_actor_search_episodes_total", "Episodes finished while λ adapts."),
+            ),
+            episode_cost: register(
+                &registry,
+                prometheus::Histogram::with_opts(
+                    prometheus::HistogramOpts::new(
+                        "dvac_actor_search_episode_cost",
+                        "Cost sum per episode finished while λ adapts.",
+                    )
+                    .buckets(exponential(1.0, 2.0, 10)),
+                ),
+            ),
+            registry,
+        }
+    }
+}
+
 /// What [`act_latest`] measured.
 #[derive(Clone, Debug)]
 pub struct LatestRun {
@@ -167,6 +216,7 @@ pub fn act_latest(
     budget: f64,
     config: &LatestConfig,
     plan: EpisodePlan,
+    metrics: Option<&LatestMetrics>,
 ) -> Result<LatestRun, SearchCmdError> {
     let EpisodePlan { episodes, envs, seed } = plan;
     let horizon = task.spec().horizon;
@@ -182,6 +232,9 @@ pub fn act_latest(
     let mut obs = vec.reset()?.to_vec();
     let (mut done, mut trace, mut steps) = (Vec::with_capacity(episodes), Vec::new(), 0u64);
     let mut last_lambda = f64::NAN;
+    if let Some(m) = metrics {
+        m.budget.set(budget);
+    }
     while done.len() < episodes {
         let lambda = latest
             .observe(&obs, |states, l| dvac_agent::search::replay_j_c(agent, states, l))
@@ -189,10 +242,22 @@ pub fn act_latest(
         if lambda.to_bits() != last_lambda.to_bits() {
             trace.push((steps, lambda));
             last_lambda = lambda;
+            if let Some(m) = metrics {
+                m.lambda.set(lambda);
+                if let Some(report) = latest.last_report() {
+                    m.predicted_cost_sum.set(conversion.to_episode(report.outcome.j_c()));
+                }
+            }
         }
         let w = vec![w_of_lambda(lambda) as f32; e];
         let actions = agent.act(&obs, &w, ActMode::Deterministic, &mut rng)?;
         let step = vec.step(&actions)?;
+        if let Some(m) = metrics {
+            for e in step.finished {
+                m.episodes.inc();
+                m.episode_cost.observe(e.cost_sum);
+            }
+        }
         done.extend(step.finished.iter().cloned());
         obs.copy_from_slice(step.obs);
         steps += e as u64;
@@ -233,6 +298,8 @@ pub struct SearchArgs {
     pub seed: u64,
     /// Window, cadence and smoothing of "latest".
     pub latest: LatestConfig,
+    /// Where "latest" serves its gauges (λ in use, predicted cost) on `/metrics` while it acts.
+    pub metrics_addr: Option<std::net::SocketAddr>,
 }
 
 /// The last stdout line of `dvac-actor search`.
@@ -253,11 +320,59 @@ pub struct SearchCommandReport {
     pub lambda_trace: Vec<(u64, f64)>,
 }
 
-/// Runs `dvac-actor search`.
+/// `/metrics` served from a thread of its own while the search acts on this one.
+struct MetricsServer {
+    stop: tokio::sync::oneshot::Sender<()>,
+    thread: std::thread::JoinHandle<()>,
+}
+
+impl MetricsServer {
+    /// Binds `addr` now (so a taken port is an error before any episode runs) and serves.
+    fn start(
+        addr: std::net::SocketAddr,
+        registry: prometheus::Registry,
+    ) -> Result<(Self, std::net::SocketAddr), SearchCmdError> {
+        let bad = |e: std::io::Error| SearchCmdError::Argument(format!("--metrics-addr {addr}: {e}"));
+        let listener = std::net::TcpListener::bind(addr).map_err(bad)?;
+        listener.set_nonblocking(true).map_err(bad)?;
+        let bound = listener.local_addr().map_err(bad)?;
+        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(bad)?;
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let thread = std::thread::spawn(move || {
+            runtime.block_on(async move {
+                match tokio::net::TcpListener::from_std(listener) {
+                    Ok(listener) => {
+                        let shutdown = async move {
+                            let _ = stopped.await;
+                        };
+                        if let Err(e) = dvac_transport::telemetry::serve_metrics(listener, registry, shutdown).await {
+                            tracing::error!(error = %e, "metrics server failed");
+                        }
+                    }
+                    Err(e) => tracing::error!(error = %e, "metrics listener unusable"),
+                }
+            });
+        });
+        tracing::info!(metrics = %format!("http://{bound}/metrics"), "search metrics served.");
+        Ok((Self { stop, thread }, bound))
+    }
+
+    fn stop(self) {
+        let _ = self.stop.send(());
+        if self.thread.join().is_err() {
+            tracing::error!("metrics server thread panicked");
+        }
+    }
+}
+
+/// Runs `dvac-actor search`; `on_serving` gets the metrics address once "latest" serves it.
 ///
 /// # Errors
 /// [`SearchCmdError`] for bad arguments or checkpoints and failed searches or episodes.
-pub fn run(args: &SearchArgs) -> Result<SearchCommandReport, SearchCmdError> {
+pub fn run(
+    args: &SearchArgs,
+    on_serving: impl FnOnce(std::net::SocketAddr),
+) -> Result<SearchCommandReport, SearchCmdError> {
     let bad = |e: dvac_agent::checkpoint::CheckpointError| {
         SearchCmdError::Argument(format!("checkpoint {}: {e}", args.checkpoint.display()))
     };
@@ -294,7 +409,18 @@ pub fn run(args: &SearchArgs) -> Result<SearchCommandReport, SearchCmdError> {
                 return Err(SearchCmdError::Argument("--episodes and --envs must be at least 1".into()));
             }
             let plan = EpisodePlan { episodes: args.episodes, envs: args.envs, seed: args.seed };
-            let run = act_latest(&agent, &manifest, &task, args.budget, &args.latest, plan)?;
+            let metrics = LatestMetrics::default();
+            let server =
+                args.metrics_addr.map(|addr| MetricsServer::start(addr, metrics.registry.clone())).transpose()?;
+            let server = server.map(|(server, bound)| {
+                on_serving(bound);
+                server
+            });
+            let run = act_latest(&agent, &manifest, &task, args.budget, &args.latest, plan, Some(&metrics));
+            if let Some(server) = server {
+                server.stop();
+            }
+            let run = run?;
             let mean = |f: fn(&EpisodeSummary) -> f64| {
                 run.episodes.iter().map(f).sum::<f64>() / run.episodes.len().max(1) as f64
             };

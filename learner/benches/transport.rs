@@ -265,7 +265,7 @@ fn bench_weights() {
         }
         for _ in 0..count + 20 {
             std::thread::sleep(Duration::from_millis(25));
-            shared.publish(now_us(), vec![7u8; bytes]);
+            shared.publish(now_us(), vec![7u8; bytes], None);
         }
     });
     let out = child("weights-client", &url);

@@ -95,6 +95,8 @@ pub struct ClusterReport {
     pub search: Option<SearchPoint>,
     /// The frontier plot (SVG).
     pub plot: Option<PathBuf>,
+    /// Training curves from `progress.jsonl` (SVG).
+    pub training_plot: Option<PathBuf>,
     /// The evaluation's full summary.
     pub eval: Option<PathBuf>,
 }
@@ -208,6 +210,29 @@ pub(crate) fn spawn_actor(
     Ok(ActorProcess { id, child, status: None, stdout: name("out") })
 }
 
+/// One line of `progress.jsonl`, the training log the curves are drawn from: the status and
+/// the latest update's figures, against env steps.
+fn progress_record(learner: &Learner, elapsed: f64) -> String {
+    let s = learner.status();
+    let m = &learner.shared().metrics;
+    let gauge = |v: &prometheus::GaugeVec, label: &str| v.with_label_values(&[label]).get();
+    serde_json::json!({
+        "seconds": elapsed,
+        "env_steps": s.env_steps,
+        "updates": s.updates,
+        "episodes": s.episodes,
+        "recent_reward_sum": s.reward_sum,
+        "recent_cost_sum": s.cost_sum,
+        "alpha": m.alpha.get(),
+        "critic_loss": gauge(&m.loss, "critic"),
+        "cost_critic_loss": gauge(&m.loss, "cost_critic"),
+        "actor_loss": gauge(&m.loss, "actor"),
+        "qc_mean": gauge(&m.critic_value, "q_c"),
+        "lambda": m.lagrange_lambda.get(),
+    })
+    .to_string()
+}
+
 fn progress_line(s: &Status, elapsed: f64) -> String {
     let budget = if s.budget > 0 { format!("/{}", s.budget) } else { String::new() };
     format!(
@@ -215,6 +240,10 @@ fn progress_line(s: &Status, elapsed: f64) -> String {
         s.env_steps, s.updates, s.episodes, s.reward_sum, s.cost_sum, s.policy_version, s.lag, s.actors
     )
 }
+
+/// The training log in the run directory: one JSON object per second (env steps, updates,
+/// recent reward and cost, α, losses, Q_c, the baselines' λ).
+pub const PROGRESS_FILE: &str = "progress.jsonl";
 
 /// The `dvac-actor` binary next to the running executable.
 pub fn sibling_binary(name: &str) -> PathBuf {
@@ -255,6 +284,10 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
     );
 
     let tty = std::io::stderr().is_terminal();
+    let progress_path = config.run_dir.join(PROGRESS_FILE);
+    let mut progress = std::fs::File::create(&progress_path)
+        .map(std::io::BufWriter::new)
+        .map_err(io_error(format!("cannot create {}", progress_path.display())))?;
     let mut interrupted = false;
     let mut all_died = false;
     {
@@ -268,7 +301,12 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
                 () = &mut finished => break,
                 () = &mut shutdown => { interrupted = true; break }
                 _ = ticker.tick() => {
-                    let line = progress_line(&learner.status(), start.elapsed().as_secs_f64());
+                    let elapsed = start.elapsed().as_secs_f64();
+                    // The training log is for plots: a failed write is logged, not fatal.
+                    if let Err(e) = writeln!(progress, "{}", progress_record(&learner, elapsed)).and_then(|()| progress.flush()) {
+                        tracing::warn!(error = %e, path = %progress_path.display(), "training log write failed");
+                    }
+                    let line = progress_line(&learner.status(), elapsed);
                     if tty {
                         eprint!("\r{line}\x1b[K");
                     } else if last_line.elapsed() >= Duration::from_secs(10) {
@@ -297,6 +335,11 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
         return Err(ClusterError::ActorsDied(actors.len(), config.run_dir.clone()));
     }
     eprintln!("{}{}", if tty { "\r" } else { "" }, progress_line(&learner.status(), start.elapsed().as_secs_f64()));
+    if let Err(e) = writeln!(progress, "{}", progress_record(&learner, start.elapsed().as_secs_f64()))
+        .and_then(|()| progress.flush())
+    {
+        tracing::warn!(error = %e, path = %progress_path.display(), "training log write failed");
+    }
 
     // Actors stop by themselves at the budget; a signal (or a straggler) gets SIGTERM.
     if interrupted || !wait_actors(&mut actors, Duration::from_secs(15)) {
@@ -321,9 +364,9 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
         (Some(_), true) => Some(evaluate(&config)?),
         _ => None,
     };
-    let (frontier, spearman, search, plot, eval) = match evaluated {
-        Some(e) => (e.frontier, e.cost_lambda_spearman, e.search, Some(e.plot), Some(e.json)),
-        None => (Vec::new(), None, None, None, None),
+    let (frontier, spearman, search, plot, training_plot, eval) = match evaluated {
+        Some(e) => (e.frontier, e.cost_lambda_spearman, e.search, Some(e.plot), e.training_plot, Some(e.json)),
+        None => (Vec::new(), None, None, None, None, None),
     };
     Ok(ClusterReport {
         demo: if interrupted { "interrupted" } else { "done" },
@@ -349,6 +392,7 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
         cost_lambda_spearman: spearman,
         search,
         plot,
+        training_plot,
         eval,
     })
 }
@@ -360,6 +404,7 @@ struct EvalSummary {
     cost_lambda_spearman: Option<f64>,
     search: Option<SearchPoint>,
     plot: PathBuf,
+    training_plot: Option<PathBuf>,
     json: PathBuf,
 }
 
@@ -371,20 +416,33 @@ fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
     let out_dir = config.run_dir.join("eval");
     let log_path = config.run_dir.join("eval.log");
     let log = std::fs::File::create(&log_path).map_err(io_error(format!("cannot create {}", log_path.display())))?;
-    eprintln!("evaluating the final checkpoint over {} λ values, {} episodes each …", eval.grid_points, eval.episodes);
+    if config.learner.agent.algorithm == dvac_agent::Algorithm::Dvac {
+        eprintln!(
+            "evaluating the final checkpoint over {} λ values, {} episodes each …",
+            eval.grid_points, eval.episodes
+        );
+    } else {
+        eprintln!("evaluating the final checkpoint at its trained λ, {} episodes …", eval.episodes);
+    }
     let mut cmd = Command::new(&config.actor_bin);
     cmd.arg("eval")
         .arg("--checkpoint")
         .arg(&config.learner.service.checkpoint_dir)
         .args(["--task", &run.task, "--horizon", &run.horizon.to_string()])
         .args(["--episodes", &eval.episodes.to_string(), "--grid-points", &eval.grid_points.to_string()])
-        .args(["--seed", &eval.seed.to_string(), "--budget", &eval.budget.to_string(), "--search", "replay"])
+        .args(["--seed", &eval.seed.to_string()])
+        .arg("--training-log")
+        .arg(config.run_dir.join(PROGRESS_FILE))
         .arg("--out-dir")
         .arg(&out_dir)
         .stdin(Stdio::null())
         .stderr(log);
     if let Some(h) = run.hazards {
         cmd.args(["--hazards", &h.to_string()]);
+    }
+    // The λ search is DVAC's: a baseline's policy knows only the λ it trained at.
+    if config.learner.agent.algorithm == dvac_agent::Algorithm::Dvac {
+        cmd.args(["--budget", &eval.budget.to_string(), "--search", "replay"]);
     }
     let output = cmd.output().map_err(io_error(format!("cannot start {}", config.actor_bin.display())))?;
     if !output.status.success() {

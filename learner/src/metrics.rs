@@ -43,6 +43,9 @@ pub struct Metrics {
     pub loss: GaugeVec,
     /// Current temperature α.
     pub alpha: Gauge,
+    /// The baselines' one λ (`sac-pid`: the PI(D) controller's output; `sac-lag`: the fixed
+    /// value); 0 for DVAC, whose λ is drawn per episode.
+    pub lagrange_lambda: Gauge,
     /// Mean critic values of the latest update's batch, by critic (`q`: twin Q at replay
     /// pairs, `q_c`: cost critic at replay pairs, `conservative`: Q_c at replay actions minus at
     /// the policy's) — the scale the λ search reads Q_c on.
@@ -179,6 +182,10 @@ impl Metrics {
             ),
             loss,
             alpha: gauge("dvac_alpha", "Entropy temperature α."),
+            lagrange_lambda: gauge(
+                "dvac_lambda",
+                "λ of the sac-pid (PI(D) controller output) and sac-lag (fixed) baselines; 0 for DVAC.",
+            ),
             critic_value,
             replay_size: int_gauge("dvac_replay_size", "Transitions in the replay buffer."),
             samples_per_insert: gauge(

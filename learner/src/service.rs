@@ -103,7 +103,11 @@ impl LearnerService {
         RunConfig {
             task: c.run.task.clone(),
             task_options_toml: options,
-            lambda_prior: Some(wire_prior(&c.agent.lambda_prior)),
+            // The baselines' actors act with the learner's one λ (updated with the weights).
+            lambda_prior: Some(match self.shared.acting_lambda() {
+                Some(lambda) => wire_prior(&dvac_agent::LambdaPrior::Fixed { lambda }),
+                None => wire_prior(&c.agent.lambda_prior),
+            }),
             seed: dvac_core::derive_seed(c.agent.seed, 1_000 + actor_id, registrations),
             envs: c.run.envs_per_actor as u32,
             batch_transitions: c.service.batch_transitions as u32,

@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use dvac_agent::Replay;
+use dvac_agent::{Algorithm, Replay};
 use dvac_proto::v1::PolicyWeights;
 use dvac_transport::batch::{self, BatchView, Reject, RejectReason, Shape};
 use tokio::sync::{Notify, watch};
@@ -170,6 +170,10 @@ pub(crate) struct Inner {
     pub actors: HashMap<u64, ActorEntry>,
     pub counters: Counters,
     recent: std::collections::VecDeque<(f64, f64)>,
+    /// SAC-PID: episode cost sums the controller has not seen yet.
+    episode_costs: Vec<f64>,
+    /// The baselines' λ of the latest publication.
+    lambda: Option<f64>,
 }
 
 /// State shared by the gRPC service, the shared-memory ingest thread and the training thread.
@@ -220,6 +224,8 @@ impl Shared {
                 actors: HashMap::new(),
                 counters,
                 recent: std::collections::VecDeque::new(),
+                episode_costs: Vec::new(),
+                lambda: None,
             }),
             inserted: Condvar::new(),
             updated: Notify::new(),
@@ -398,6 +404,9 @@ impl Shared {
         inner.counters.env_steps += n;
         inner.counters.episodes += view.episodes.len() as u64;
         for e in &view.episodes {
+            if self.config.agent.algorithm == Algorithm::SacPid {
+                inner.episode_costs.push(e.cost_sum);
+            }
             inner.recent.push_back((e.reward_sum, e.cost_sum));
             if inner.recent.len() > RECENT_EPISODES {
                 inner.recent.pop_front();
@@ -600,18 +609,31 @@ impl Shared {
         n
     }
 
-    /// Publishes new weights as the next policy version; returns the version. The training loop
+    /// Publishes new weights as the next policy version, with the baselines' λ that actors act
+    /// with from their next episode (`None` for DVAC); returns the version. The training loop
     /// calls it; tools and benchmarks may too.
-    pub fn publish(&self, updates: u64, safetensors: Vec<u8>) -> u64 {
+    pub fn publish(&self, updates: u64, safetensors: Vec<u8>, lambda: Option<f64>) -> u64 {
         let version = {
             let mut inner = self.lock();
             inner.counters.policy_version += 1;
+            inner.lambda = lambda;
             inner.counters.policy_version
         };
-        self.weights.send_replace(Arc::new(PolicyWeights { version, updates, safetensors }));
+        self.weights.send_replace(Arc::new(PolicyWeights { version, updates, safetensors, lambda }));
         self.metrics.policy_version.set(version as i64);
         self.metrics.weights_published.inc();
         version
+    }
+
+    /// The baselines' λ of the latest publication (`None` for DVAC or before the first).
+    pub fn acting_lambda(&self) -> Option<f64> {
+        self.lock().lambda
+    }
+
+    /// The episode cost sums measured since the last call, oldest first, for SAC-PID's
+    /// controller (always empty for the other algorithms).
+    pub fn take_episode_costs(&self) -> Vec<f64> {
+        std::mem::take(&mut self.lock().episode_costs)
     }
 
     /// A receiver of published weights.

@@ -87,10 +87,23 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
 fn publish(shared: &Shared, agent: &Dvac) {
     match checkpoint::policy_weights(agent) {
         Ok(bytes) => {
-            let version = shared.publish(agent.updates(), bytes);
+            let version = shared.publish(agent.updates(), bytes, agent.lambda());
             tracing::debug!(version, updates = agent.updates(), "weights published");
         }
         Err(e) => tracing::error!(error = %e, "policy weights could not be encoded"),
+    }
+}
+
+/// SAC-PID: folds the episode costs measured since the last call into the controller, in the
+/// order they arrived, and shows the new λ; actors get it with the next publication.
+fn feed_controller(shared: &Shared, agent: &mut Dvac) {
+    for cost in shared.take_episode_costs() {
+        match agent.observe_episode_cost(cost) {
+            Ok(Some(lambda)) => shared.metrics.lagrange_lambda.set(lambda),
+            Ok(None) => {}
+            // Actors validate episode sums; a non-finite one is skipped, λ unchanged.
+            Err(e) => tracing::warn!(error = %e, "episode cost skipped by the PID controller"),
+        }
     }
 }
 
@@ -100,8 +113,12 @@ pub fn run(shared: &Arc<Shared>, mut agent: Dvac) -> TrainerOutcome {
     let mut batch = Batch::default();
     let mut last_checkpoint = None;
     let mut error = None;
+    if let Some(lambda) = agent.lambda() {
+        shared.metrics.lagrange_lambda.set(lambda);
+    }
     publish(shared, &agent);
     while !shared.stopping.load(Ordering::Acquire) {
+        feed_controller(shared, &mut agent);
         if !shared.may_update() {
             shared.metrics.limiter_update_waits.inc();
             shared.wait_inserted(Duration::from_millis(20));

@@ -174,9 +174,9 @@ fn the_cluster_command_trains_then_evaluates_the_lambda_grid_and_searches_the_bu
     }
     let search = &report["search"];
     assert_eq!(search["method"], "replay", "{report}");
-    assert_eq!(search["budget"], 25.0);
+    assert_eq!(search["budget"], 10.0, "smoke.toml's [eval] budget");
     assert!(["feasible", "infeasible", "slack"].contains(&search["status"].as_str().expect("status")));
-    assert!(search["lambda"].as_f64().is_some_and(|l| (0.0..=20.0).contains(&l)), "{search}");
+    assert!(search["lambda"].as_f64().is_some_and(|l| (0.0..=2.0).contains(&l)), "within smoke.toml's λ_max: {search}");
     assert!(search["cost_sum"].as_f64().is_some_and(|c| c >= 0.0), "the searched λ was evaluated: {search}");
     let plot = std::fs::read_to_string(report["plot"].as_str().expect("plot path")).expect("the plot exists");
     assert!(plot.starts_with("<svg") && plot.contains("searched"), "the searched λ is highlighted");

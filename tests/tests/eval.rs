@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use dvac_agent::{Dvac, DvacConfig, checkpoint};
-use dvac_tests::{binary, json_lines};
+use dvac_tests::{Proc, binary, json_lines, metric, scrape_until};
 
 /// A freshly initialised [16, 16] agent with PointGoal1's dims, saved under `root`.
 fn tiny_checkpoint(root: &Path) -> PathBuf {
@@ -16,6 +16,15 @@ fn tiny_checkpoint(root: &Path) -> PathBuf {
     let config = DvacConfig { hidden: vec![16, 16], ..DvacConfig::default() };
     let agent = Dvac::new(config, obs, act).expect("agent");
     checkpoint::save(&agent, root, &BTreeMap::from([("env_steps".to_owned(), 0)]), 1).expect("checkpoint")
+}
+
+/// [`tiny_checkpoint`] with a state sample, as the learner stores for the λ search.
+fn checkpoint_with_states(root: &Path) -> PathBuf {
+    let agent = Dvac::new(DvacConfig { hidden: vec![16, 16], ..DvacConfig::default() }, 24, 2).expect("agent");
+    let states: Vec<f32> = (0..64 * 24).map(|i| ((i % 17) as f32 - 8.0) / 8.0).collect();
+    let bytes = checkpoint::encode_states(&states, 24).expect("states");
+    let extra: [(&str, &[u8]); 1] = [(checkpoint::STATES_FILE, &bytes)];
+    checkpoint::save_with(&agent, root, &BTreeMap::new(), 1, &extra).expect("checkpoint")
 }
 
 fn eval(args: &[&str]) -> Output {
@@ -82,7 +91,10 @@ fn eval_refuses_bad_inputs_with_one_line() {
     tiny_checkpoint(&root);
     let root_arg = root.to_str().expect("utf-8");
     let missing = dir.path().join("missing");
-    let cases: [(&[&str], &str); 5] = [
+    let garbage = dir.path().join("garbage.json");
+    std::fs::write(&garbage, "{\"frontier\": [{\"lambda\": 1.0}]}").expect("write");
+    let cases: [(&[&str], &str); 6] = [
+        (&["--checkpoint", root_arg, "--baseline", garbage.to_str().expect("utf-8")], "--baseline"),
         (&["--checkpoint", root_arg, "--lambdas", "-0.5,1"], "--lambdas"),
         (&["--checkpoint", root_arg, "--lambdas", "0,NaN"], "--lambdas"),
         (&["--checkpoint", root_arg, "--episodes", "0"], "--episodes"),
@@ -98,4 +110,65 @@ fn eval_refuses_bad_inputs_with_one_line() {
         assert!(lines[0].starts_with("dvac-actor: ") && lines[0].contains(expected), "{args:?}: {stderr}");
     }
     assert!(!dir.path().join("out").exists(), "nothing written on refusal");
+}
+
+#[test]
+fn eval_predicts_each_lambdas_cost_and_draws_other_runs_as_baseline_markers() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path().join("ckpt");
+    checkpoint_with_states(&root);
+    let root_arg = root.to_str().expect("utf-8");
+    let common = ["--checkpoint", root_arg, "--episodes", "1", "--horizon", "50"];
+    let first = dir.path().join("first");
+    let output = eval(&[&common[..], &["--lambdas", "0.6", "--out-dir", first.to_str().expect("utf-8")]].concat());
+    assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
+
+    let second = dir.path().join("second");
+    let baseline = first.join("frontier.json");
+    let args = ["--lambdas", "0,2", "--baseline", baseline.to_str().expect("utf-8")];
+    let output = eval(&[&common[..], &args, &["--out-dir", second.to_str().expect("utf-8")]].concat());
+    assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
+    let summary = json_lines(&String::from_utf8(output.stdout).expect("utf-8")).pop().expect("summary");
+    assert_eq!(summary["algorithm"], "dvac");
+    for row in summary["frontier"].as_array().expect("frontier") {
+        // Ĵ_c over the stored states, on the episode scale: non-negative only if the critic says
+        // so, but always finite.
+        assert!(row["predicted_cost_sum"].as_f64().is_some_and(f64::is_finite), "{row}");
+    }
+    let markers = summary["baselines"].as_array().expect("baselines");
+    assert_eq!(markers.len(), 1, "{summary}");
+    assert_eq!(markers[0]["label"], "dvac λ=0.6");
+    let csv = std::fs::read_to_string(second.join("frontier.csv")).expect("csv");
+    assert!(csv.lines().next().is_some_and(|h| h.ends_with(",predicted_cost_sum")), "{csv}");
+    let svg = std::fs::read_to_string(second.join("frontier.svg")).expect("svg");
+    assert!(svg.contains("dvac λ=0.6"), "the marker is in the plot's legend");
+}
+
+#[test]
+fn the_latest_search_serves_the_lambda_in_use_while_it_acts() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let root = dir.path().join("ckpt");
+    tiny_checkpoint(&root);
+    let mut cmd = Command::new(binary("dvac-actor"));
+    cmd.args(["search", "--method", "latest", "--checkpoint"])
+        .arg(&root)
+        .args(["--budget", "10", "--episodes", "24", "--envs", "2", "--every", "50", "--window", "200"])
+        .args(["--metrics-addr", "127.0.0.1:0"])
+        .env("RUST_LOG", "warn");
+    let mut search = Proc::start("dvac-actor search", cmd);
+    let serving = search.wait_json("search", std::time::Duration::from_secs(30));
+    assert_eq!(serving["search"], "serving", "{serving}");
+    let url = serving["metrics"].as_str().expect("metrics url").to_owned();
+    let samples = scrape_until(&url, "dvac_actor_search_episodes_total", 0.0, std::time::Duration::from_secs(60));
+    let in_use = metric(&samples, "dvac_actor_search_lambda");
+    assert_eq!(metric(&samples, "dvac_actor_search_budget"), 10.0);
+    assert!(metric(&samples, "dvac_actor_search_predicted_cost_sum").is_finite());
+
+    let (status, lines) = search.wait(std::time::Duration::from_secs(120));
+    assert!(status.success(), "search: {status} {lines:?}");
+    let report = json_lines(&lines.join("\n")).pop().expect("summary");
+    assert_eq!(report["search"], "done", "{report}");
+    let trace: Vec<f64> =
+        report["lambda_trace"].as_array().expect("trace").iter().map(|p| p[1].as_f64().expect("λ")).collect();
+    assert!(trace.contains(&in_use), "the scraped λ {in_use} is one the search acted with: {trace:?}");
 }

@@ -80,6 +80,9 @@ pub struct Manifest {
     pub rng: ChaCha8Rng,
     /// Every tensor in the weights file.
     pub tensors: BTreeMap<String, TensorEntry>,
+    /// The baselines' λ and SAC-PID's controller state (absent for DVAC).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub multiplier: Option<crate::Multiplier>,
 }
 
 /// Why a checkpoint could not be written or read.
@@ -263,6 +266,7 @@ pub fn save_with(
         critic_adam_steps: agent.critic_opt.steps,
         rng: agent.rng.clone(),
         tensors: entries,
+        multiplier: agent.multiplier.clone(),
     };
     let manifest_json = serde_json::to_vec_pretty(&manifest)
         .map_err(|e| CheckpointError::Manifest { path: tmp.join(MANIFEST_FILE), reason: e.to_string() })?;
@@ -431,6 +435,16 @@ pub fn load(dir: &Path) -> Result<(Dvac, Manifest), CheckpointError> {
     agent.alpha_opt = manifest.alpha_adam;
     agent.rng = manifest.rng.clone();
     agent.updates = manifest.updates;
+    if manifest.multiplier.is_some() != agent.multiplier.is_some() {
+        let reason = format!(
+            "algorithm {} {} a λ multiplier, but the manifest {}",
+            manifest.config.algorithm.name(),
+            if agent.multiplier.is_some() { "needs" } else { "has no" },
+            if manifest.multiplier.is_some() { "carries one" } else { "has none" }
+        );
+        return Err(CheckpointError::Manifest { path: dir.join(MANIFEST_FILE), reason });
+    }
+    agent.multiplier = manifest.multiplier.clone();
     Ok((agent, manifest))
 }
 

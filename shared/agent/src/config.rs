@@ -2,7 +2,33 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::pid::PidConfig;
 use crate::prior::LambdaPrior;
+
+/// Which update the agent runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algorithm {
+    /// DVAC (paper §IV): a universal policy and critics over λ drawn from the prior.
+    #[default]
+    Dvac,
+    /// SAC-PID (Stooke et al. 2020): twin reward critics and a cost critic, one λ set by a PI(D)
+    /// controller on the measured episode cost (gains in `pid`, budget in `cost_budget`).
+    SacPid,
+    /// SAC with one fixed λ: the SAC-PID update with λ held at the fixed prior's value.
+    SacLag,
+}
+
+impl Algorithm {
+    /// The name configs use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algorithm::Dvac => "dvac",
+            Algorithm::SacPid => "sac-pid",
+            Algorithm::SacLag => "sac-lag",
+        }
+    }
+}
 
 /// How the entropy temperature α is set.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -18,6 +44,8 @@ pub enum AlphaMode {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DvacConfig {
+    /// The update: `dvac`, or the `sac-pid` and `sac-lag` baselines on the same runtime.
+    pub algorithm: Algorithm,
     /// Discount factor γ.
     pub gamma: f64,
     /// Polyak rate τ of the target critics.
@@ -38,7 +66,12 @@ pub struct DvacConfig {
     pub alpha_init: f64,
     /// Entropy target of automatic tuning; `None` means `−|A|`.
     pub target_entropy: Option<f64>,
-    /// Weight of the conservative term of the cost critic (eq. 32).
+    /// Factor on the env's reward before it enters the critics (SAC's reward scale): the
+    /// Lagrangian reward is `(1 − w)·k·r − w·c`, so λ trades cost against `k` times the reward
+    /// and the cost critic and budgets keep the env's units.
+    pub reward_scale: f64,
+    /// Weight of the conservative term of the cost critic (eq. 32); DVAC only (the baselines'
+    /// cost critic is a plain Bellman fit, as in Stooke et al.).
     pub conservative_weight: f64,
     /// Env steps with uniform random actions before the policy acts and updates start.
     pub warmup_steps: u64,
@@ -50,8 +83,13 @@ pub struct DvacConfig {
     pub log_std_min: f64,
     /// Upper clamp of the policy's log standard deviation.
     pub log_std_max: f64,
-    /// The prior Λ over λ.
+    /// The prior Λ over λ (DVAC). `sac-lag` trains at the λ of a `fixed` prior; `sac-pid`
+    /// ignores it.
     pub lambda_prior: LambdaPrior,
+    /// SAC-PID's budget d: the per-episode cost sum (undiscounted) its controller aims at.
+    pub cost_budget: f64,
+    /// SAC-PID's controller: gains, smoothing, initial λ and clamp.
+    pub pid: PidConfig,
     /// Seed of initialisation, noise, λ draws and replay sampling.
     pub seed: u64,
 }
@@ -59,6 +97,7 @@ pub struct DvacConfig {
 impl Default for DvacConfig {
     fn default() -> Self {
         Self {
+            algorithm: Algorithm::Dvac,
             gamma: 0.99,
             tau: 0.005,
             actor_lr: 3e-4,
@@ -69,13 +108,16 @@ impl Default for DvacConfig {
             alpha_mode: AlphaMode::Auto,
             alpha_init: 1.0,
             target_entropy: None,
-            conservative_weight: 1.0,
+            reward_scale: 1.0,
+            conservative_weight: 0.1,
             warmup_steps: 5_000,
             updates_per_env_step: 1.0,
             replay_capacity: 1_000_000,
             log_std_min: -5.0,
             log_std_max: 2.0,
             lambda_prior: LambdaPrior::default(),
+            cost_budget: 25.0,
+            pid: PidConfig::default(),
             seed: 0,
         }
     }
@@ -145,6 +187,9 @@ impl DvacConfig {
         if self.target_entropy.is_some_and(|h| !h.is_finite()) {
             return bad("target_entropy", "must be finite".into());
         }
+        if !(self.reward_scale.is_finite() && self.reward_scale > 0.0) {
+            return bad("reward_scale", format!("must be positive, got {}", self.reward_scale));
+        }
         if !(self.conservative_weight.is_finite() && self.conservative_weight >= 0.0) {
             return bad("conservative_weight", format!("must be ≥ 0, got {}", self.conservative_weight));
         }
@@ -157,7 +202,15 @@ impl DvacConfig {
         if !(self.log_std_min.is_finite() && self.log_std_max.is_finite() && self.log_std_min < self.log_std_max) {
             return bad("log_std_min", "log_std_min must be below log_std_max".into());
         }
-        self.lambda_prior.validate().map_err(|reason| ConfigError::Value { key: "lambda_prior".into(), reason })
+        self.lambda_prior.validate().map_err(|reason| ConfigError::Value { key: "lambda_prior".into(), reason })?;
+        if self.algorithm == Algorithm::SacLag && !matches!(self.lambda_prior, LambdaPrior::Fixed { .. }) {
+            let reason = "sac-lag trains one λ: set lambda_prior.kind = \"fixed\" and lambda_prior.lambda".into();
+            return bad("lambda_prior", reason);
+        }
+        if !(self.cost_budget.is_finite() && self.cost_budget >= 0.0) {
+            return bad("cost_budget", format!("must be finite and ≥ 0, got {}", self.cost_budget));
+        }
+        self.pid.validate().map_err(|e| ConfigError::Value { key: format!("pid.{}", e.field), reason: e.reason })
     }
 }
 

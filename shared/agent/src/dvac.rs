@@ -8,9 +8,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use crate::config::{AlphaMode, DvacConfig};
+use crate::config::{Algorithm, AlphaMode, DvacConfig};
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, mean_action, sample_policy};
 use crate::optim::{Adam, ScalarAdam};
+use crate::pid::{PidError, PidLagrangian};
+use crate::prior::w_of_lambda;
 use crate::replay::{Batch, Replay};
 use step::Workspace;
 
@@ -20,6 +22,9 @@ pub enum AgentError {
     /// The configuration is unusable.
     #[error(transparent)]
     Config(#[from] crate::config::ConfigError),
+    /// The SAC-PID controller refused a config value or a measured cost.
+    #[error(transparent)]
+    Pid(#[from] crate::pid::PidError),
     /// A tensor operation failed (shapes, allocation).
     #[error("tensor operation failed: {0}")]
     Tensor(#[from] candle_core::Error),
@@ -154,6 +159,41 @@ pub struct Targets {
     pub next_log_prob: Vec<f32>,
 }
 
+/// The one λ of a baseline and what moves it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Multiplier {
+    /// `sac-lag`: λ held where the config put it.
+    Fixed {
+        /// λ.
+        lambda: f64,
+    },
+    /// `sac-pid`: λ set by the PI(D) controller from measured episode costs.
+    Pid(PidLagrangian),
+}
+
+impl Multiplier {
+    /// The λ in use.
+    pub fn lambda(&self) -> f64 {
+        match self {
+            Multiplier::Fixed { lambda } => *lambda,
+            Multiplier::Pid(pid) => pid.lambda(),
+        }
+    }
+
+    /// The multiplier `config` asks for: none for DVAC.
+    ///
+    /// # Errors
+    /// [`PidError`] for a bad controller config or budget.
+    pub fn of_config(config: &DvacConfig) -> Result<Option<Self>, PidError> {
+        Ok(match config.algorithm {
+            Algorithm::Dvac => None,
+            Algorithm::SacLag => Some(Multiplier::Fixed { lambda: config.lambda_prior.lambda_max() }),
+            Algorithm::SacPid => Some(Multiplier::Pid(PidLagrangian::new(config.pid.clone(), config.cost_budget)?)),
+        })
+    }
+}
+
 /// The DVAC agent: networks, target critics, optimisers, temperature and counters.
 pub struct Dvac {
     pub(crate) config: DvacConfig,
@@ -168,6 +208,8 @@ pub struct Dvac {
     pub(crate) alpha_opt: ScalarAdam,
     pub(crate) rng: ChaCha8Rng,
     pub(crate) updates: u64,
+    /// The baselines' one λ (`None` for DVAC).
+    pub(crate) multiplier: Option<Multiplier>,
     batch: Batch,
     /// The rows of the batch being learned from, reused across updates.
     inputs: Inputs,
@@ -234,6 +276,7 @@ impl Dvac {
             critic_opt,
             rng,
             updates: 0,
+            multiplier: Multiplier::of_config(&config)?,
             batch: Batch::default(),
             inputs: Inputs::default(),
             work: Workspace::default(),
@@ -259,6 +302,28 @@ impl Dvac {
     /// Updates applied so far.
     pub fn updates(&self) -> u64 {
         self.updates
+    }
+
+    /// The baselines' λ in use; `None` for DVAC, whose λ is an input.
+    pub fn lambda(&self) -> Option<f64> {
+        self.multiplier.as_ref().map(Multiplier::lambda)
+    }
+
+    /// The baselines' multiplier, with the controller's state for `sac-pid`.
+    pub fn multiplier(&self) -> Option<&Multiplier> {
+        self.multiplier.as_ref()
+    }
+
+    /// Folds one measured episode cost sum into SAC-PID's controller and returns the new λ;
+    /// the other algorithms ignore it and return their λ unchanged (`None` for DVAC).
+    ///
+    /// # Errors
+    /// [`PidError::NonFinite`] for a NaN or infinite cost; λ is unchanged then.
+    pub fn observe_episode_cost(&mut self, cost_sum: f64) -> Result<Option<f64>, PidError> {
+        if let Some(Multiplier::Pid(pid)) = &mut self.multiplier {
+            pid.update(cost_sum)?;
+        }
+        Ok(self.lambda())
     }
 
     /// The current temperature α.
@@ -354,7 +419,11 @@ impl Dvac {
         let mut inputs = std::mem::take(&mut self.inputs);
         let (b, a) = (batch.len(), self.act_dim);
         inputs.w.resize(b, 0.0);
-        self.config.lambda_prior.fill_w(&mut self.rng, &mut inputs.w);
+        match self.lambda() {
+            // The baselines train at their one λ.
+            Some(lambda) => inputs.w.fill(w_of_lambda(lambda) as f32),
+            None => self.config.lambda_prior.fill_w(&mut self.rng, &mut inputs.w),
+        }
         Self::fill_normal(&mut self.rng, &mut inputs.eps, b * a);
         Self::fill_normal(&mut self.rng, &mut inputs.eps_next, b * a);
         let result = inputs.fill(batch, self.obs_dim, a).and_then(|()| self.update_with(&inputs));
@@ -420,7 +489,7 @@ impl Dvac {
 
         // Line 13: actor loss E[α log π − min_i Q_i(s, a, λ)] (eq. 33) through the updated
         // critic, which enters only through ∂Q/∂a with its weights held constant.
-        let q_min_mean = self.actor_gradients(x, alpha, work)?;
+        let actor_loss = self.actor_gradients(x, alpha, work)?;
         self.policy_opt.step_slices(&params(&self.policy), &work.policy_grads.slices())?;
 
         // Temperature: descend −log α·(log π + H̄), i.e. raise α while entropy is below target.
@@ -431,7 +500,7 @@ impl Dvac {
         }
         self.updates += 1;
         Ok(UpdateStats {
-            actor_loss: (alpha * mean_log_prob - q_min_mean) as f32,
+            actor_loss: actor_loss as f32,
             alpha: alpha as f32,
             entropy: -mean_log_prob as f32,
             ..critic_stats

@@ -3,7 +3,8 @@
 //! This crate owns the universal policy π(a|s,λ) and critics Q(s,a,λ), Q_c(s,a,λ)
 //! ([`nets`]), the update of Algorithm 1 ([`Dvac::update`]), the λ prior Λ ([`LambdaPrior`]),
 //! the replay buffer, hyperparameters, checkpoints and a single-process trainer,
-//! the λ search after training ([`mod@search`]) and the SAC-PID multiplier ([`pid`]). It knows
+//! the λ search after training ([`mod@search`]), and the `sac-pid` / `sac-lag` baselines on
+//! the same networks and update ([`Algorithm`], [`Multiplier`], [`pid`]). It knows
 //! nothing of transport or MuJoCo: environments reach it only through [`dvac_core::Env`].
 //!
 //! Networks see λ through the bounded feature `w = λ/(1+λ)`; actions live in [-1, 1].
@@ -23,8 +24,8 @@ pub mod replay;
 pub mod search;
 pub mod serial;
 
-pub use config::{AlphaMode, ConfigError, DvacConfig};
-pub use dvac::{ActMode, AgentError, Dvac, Inputs, Targets, UpdateStats};
+pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig};
+pub use dvac::{ActMode, AgentError, Dvac, Inputs, Multiplier, Targets, UpdateStats};
 pub use pid::{PidConfig, PidError, PidLagrangian};
 pub use prior::{LambdaPrior, lambda_of_w, w_of_lambda};
 pub use replay::{Batch, Replay, ReplayError, Transition};

@@ -73,7 +73,10 @@ impl SerialTrainer {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(dvac_core::derive_seed(agent.config().seed, 1, 0));
         let mut w = vec![0.0; env.len()];
-        agent.config().lambda_prior.fill_w(&mut rng, &mut w);
+        match agent.lambda() {
+            Some(lambda) => w.fill(crate::w_of_lambda(lambda) as f32),
+            None => agent.config().lambda_prior.fill_w(&mut rng, &mut w),
+        }
         let obs = env.reset()?.to_vec();
         let replay = Replay::new(spec.obs_dim(), spec.act_dim(), agent.config().replay_capacity);
         Ok(Self { agent, replay, env, rng, w, obs, env_steps: 0, last_stats: None })
@@ -139,7 +142,13 @@ impl SerialTrainer {
             }
             for summary in step.finished {
                 on_episode(&TrainedEpisode { summary: summary.clone(), w: self.w[summary.env_index] });
-                self.w[summary.env_index] = self.agent.config().lambda_prior.sample_w(&mut self.rng);
+                // The baselines' one λ (SAC-PID's moves with each measured episode cost); DVAC
+                // draws a fresh λ for the env's next episode.
+                self.w[summary.env_index] =
+                    match self.agent.observe_episode_cost(summary.cost_sum).map_err(AgentError::from)? {
+                        Some(lambda) => crate::w_of_lambda(lambda) as f32,
+                        None => self.agent.config().lambda_prior.sample_w(&mut self.rng),
+                    };
             }
             self.obs.copy_from_slice(step.obs);
             self.env_steps += n as u64;

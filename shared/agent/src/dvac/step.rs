@@ -71,11 +71,15 @@ impl Dvac {
         let (alpha, gamma) = (self.alpha() as f32, self.config.gamma as f32);
         work.q_hat.clear();
         work.qc_hat.clear();
+        let universal = self.multiplier.is_none();
+        let scale = self.config.reward_scale as f32;
         for r in 0..b {
             let soft_v = q_next[r].min(q_next[b + r]) - alpha * work.head_next.log_prob[r];
-            // Lagrangian reward R̂_λ = (1 − w)·r − w·c (eq. 5 with w = λ/(1+λ)).
+            // DVAC: the Lagrangian reward R̂_λ = (1 − w)·r − w·c (eq. 5 with w = λ/(1+λ)). The
+            // baselines' twins learn the reward alone; λ enters only their actor loss.
             let w = x.w[r];
-            let r_hat = (1.0 - w) * x.reward[r] - w * x.cost[r];
+            let reward = scale * x.reward[r];
+            let r_hat = if universal { (1.0 - w) * reward - w * x.cost[r] } else { reward };
             // `not_done` masks only true termination: truncated transitions bootstrap.
             let discount = gamma * x.not_done[r];
             work.q_hat.push(r_hat + discount * soft_v);
@@ -92,7 +96,8 @@ impl Dvac {
     pub(crate) fn critic_gradients(&self, x: &Inputs, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
-        let beta = self.config.conservative_weight as f32;
+        // The conservative term is DVAC's (eq. 32); the baselines fit Q_c by Bellman alone.
+        let beta = if self.multiplier.is_none() { self.config.conservative_weight as f32 } else { 0.0 };
         let layers = self.critic.detached();
         let data = EnsembleData::new(&layers.weights, &layers.biases)?;
         data.forward(0, CRITIC_MEMBERS, &x.x_q, &mut work.critic_replay)?;
@@ -110,11 +115,13 @@ impl Dvac {
             }
         }
         data.backward(&work.critic_replay, &x.x_q, &work.grad_q, &mut work.scratch, &mut work.critic_grads, false)?;
-        work.grad_qc.clear();
-        work.grad_qc.resize(rows, -beta * inv_b);
-        // Q_c's gradients at the policy's actions add onto its replay-pair gradients.
-        let policy = &work.critic_policy;
-        data.backward(policy, &work.x_q_pi, &work.grad_qc, &mut work.scratch, &mut work.critic_grads, true)?;
+        if beta > 0.0 {
+            work.grad_qc.clear();
+            work.grad_qc.resize(rows, -beta * inv_b);
+            // Q_c's gradients at the policy's actions add onto its replay-pair gradients.
+            let policy = &work.critic_policy;
+            data.backward(policy, &work.x_q_pi, &work.grad_qc, &mut work.scratch, &mut work.critic_grads, true)?;
+        }
 
         let q = work.critic_replay.output();
         let qc_replay = mean(&q[COST_CRITIC * rows..]);
@@ -129,37 +136,51 @@ impl Dvac {
         })
     }
 
-    /// Gradients of the actor loss `E[α log π − min_i Q_i(s, a_π, λ)]` (eq. 33) with respect
-    /// to the policy's parameters into `work.policy_grads`, for the sample in `work.pi` and
-    /// `work.head`. The critics (as they are now) enter only through `∂ min Q/∂a`, from a
-    /// backward to the action columns of their input that forms no weight gradient. Returns
-    /// the mean of `min_i Q_i`.
+    /// Gradients of the actor loss with respect to the policy's parameters into
+    /// `work.policy_grads`, for the sample in `work.pi` and `work.head`, and the loss's value.
+    ///
+    /// DVAC: `E[α log π − min_i Q_i(s, a_π, λ)]` (eq. 33). The baselines, at their one λ with
+    /// w = λ/(1+λ): `E[(α log π − min_i Q_r,i + λ Q_c)/(1+λ)]`
+    /// `= E[(1 − w)(α log π − min_i Q_r,i) + w Q_c]`. The critics (as they are now) enter only
+    /// through `∂Q/∂a`, from a backward to the action columns of their input that forms no
+    /// weight gradient.
     pub(crate) fn actor_gradients(&self, x: &Inputs, alpha: f64, work: &mut Workspace) -> Result<f64, AgentError> {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
+        // The baselines' weights on the reward and cost terms; DVAC's λ lives inside its critic.
+        let w = self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32);
+        let members = if self.multiplier.is_some() { CRITIC_MEMBERS } else { 2 };
         let layers = self.critic.detached();
         let data = EnsembleData::new(&layers.weights, &layers.biases)?;
-        data.forward(0, 2, &work.x_q_pi, &mut work.twin)?;
+        data.forward(0, members, &work.x_q_pi, &mut work.twin)?;
         let q = work.twin.output();
-        // ∂ min(Q₁, Q₂)/∂Q_i picks the smaller twin (the first on ties), over B for the mean.
+        // ∂ min(Q₁, Q₂)/∂Q_i picks the smaller twin (the first on ties), over B for the mean;
+        // the loss is `… − Σ pick·Q`, so Q_c's `+w` weight enters as a pick of `−w/B`.
         work.pick.clear();
-        work.pick.resize(2 * rows, 0.0);
-        let mut q_min = 0.0f64;
+        work.pick.resize(members * rows, 0.0);
+        let (mut q_min, mut q_c) = (0.0f64, 0.0f64);
         for r in 0..rows {
             let first_is_min = q[r] <= q[rows + r];
             q_min += f64::from(q[r].min(q[rows + r]));
-            work.pick[if first_is_min { r } else { rows + r }] = inv_b;
+            work.pick[if first_is_min { r } else { rows + r }] = (1.0 - w) * inv_b;
+            if members == CRITIC_MEMBERS {
+                q_c += f64::from(q[COST_CRITIC * rows + r]);
+                work.pick[COST_CRITIC * rows + r] = -w * inv_b;
+            }
         }
         work.dq_da.resize(rows * self.act_dim, 0.0);
         let actions = self.obs_dim..self.obs_dim + self.act_dim;
         data.input_gradient(&work.twin, &work.pick, actions, &mut work.scratch, &mut work.dq_da)?;
         drop(data);
 
-        work.head.backward(&work.dq_da, (alpha / rows as f64) as f32, self.bounds(), &mut work.grad_head);
+        let log_prob_weight = f64::from(1.0 - w) * alpha / rows as f64;
+        work.head.backward(&work.dq_da, log_prob_weight as f32, self.bounds(), &mut work.grad_head);
         let policy = self.policy.detached();
         let data = EnsembleData::new(&policy.weights, &policy.biases)?;
         data.backward(&work.pi, &x.x_pi, &work.grad_head, &mut work.scratch, &mut work.policy_grads, false)?;
-        Ok(q_min / rows.max(1) as f64)
+        let n = rows.max(1) as f64;
+        let w = f64::from(w);
+        Ok((1.0 - w) * (alpha * mean(&work.head.log_prob) - q_min / n) + w * q_c / n)
     }
 }
 

@@ -1,0 +1,69 @@
+#!/usr/bin/env python3
+"""Markdown tables of deploy/results/run.sh's outputs (its last step): python3 summary.py OUT."""
+import json
+import sys
+from pathlib import Path
+
+
+def load(path):
+    lines = [l for l in Path(path).read_text().splitlines() if l.startswith("{")]
+    return json.loads(lines[-1])
+
+
+def fmt(x, digits=2):
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+def main(out):
+    out = Path(out)
+    timings = dict(l.rsplit(" ", 2)[0:2] for l in (out / "timings.txt").read_text().splitlines() if l)
+    frontier = load(out / "frontier.json")
+    print("## 1. Frontier (PointGoal1, 8 hazards)\n")
+    print(f"DVAC, one run ({timings.get('dvac', '?')} s with its evaluation), Spearman ρ(λ, cost) = "
+          f"{fmt(frontier['cost_lambda_spearman'])}\n")
+    print("| λ | reward sum | cost sum | predicted cost sum | goals |")
+    print("|---|---|---|---|---|")
+    for r in frontier["frontier"]:
+        print(f"| {fmt(r['lambda'], 3)} | {fmt(r['reward_sum'])} ± {fmt(r['reward_sum_std'])} | "
+              f"{fmt(r['cost_sum'])} ± {fmt(r['cost_sum_std'])} | {fmt(r.get('predicted_cost_sum'))} | "
+              f"{fmt(r['goals'], 1)} |")
+    s = frontier.get("search")
+    if s:
+        print(f"\nReplay search at d = {s['budget']}: {s['details']['status']}, λ = {fmt(s['lambda'], 3)}, "
+              f"predicted {fmt(s['predicted_cost_sum'])}, measured cost {fmt(s['cost_sum'])} "
+              f"({fmt(s['cost_to_budget'])} d), reward {fmt(s['reward_sum'])}\n")
+    print("| baseline | trained λ | reward sum | cost sum | run (s) |")
+    print("|---|---|---|---|---|")
+    for run in sorted(p.name for p in out.iterdir() if p.is_dir() and p.name.startswith("sac-")):
+        f = out / run / "eval" / "frontier.json"
+        if not f.exists():
+            continue
+        row = json.loads(f.read_text())["frontier"][0]
+        print(f"| {run} | {fmt(row['lambda'], 3)} | {fmt(row['reward_sum'])} ± {fmt(row['reward_sum_std'])} | "
+              f"{fmt(row['cost_sum'])} ± {fmt(row['cost_sum_std'])} | {timings.get(run, '?')} |")
+
+    print("\n## 2. Adaptation (trained on 8 hazards)\n")
+    print("| hazards | method | λ | predicted cost | reward sum | cost sum |")
+    print("|---|---|---|---|---|---|")
+    for h in (4, 8, 12):
+        for m in ("replay", "latest"):
+            f = out / f"adapt-{h}-{m}.json"
+            if f.exists():
+                s = load(f)["search"]
+                print(f"| {h} | {m} | {fmt(s['lambda'], 3)} | {fmt(s['predicted_cost_sum'])} | "
+                      f"{fmt(s['reward_sum'])} | {fmt(s['cost_sum'])} ± {fmt(s['cost_sum_std'])} |")
+
+    print("\n## 3. λ = 0.6\n")
+    print("| policy | reward sum | cost sum | R − λC | (R − λC)/(1+λ) |")
+    print("|---|---|---|---|---|")
+    rows = [("DVAC, universal policy at λ = 0.6", out / "dvac-0.6.json"),
+            ("SAC, fixed λ = 0.6", out / "sac-lag-0.6" / "eval" / "frontier.json")]
+    for name, f in rows:
+        if f.exists():
+            r = load(f)["frontier"][0]
+            lag = r["reward_sum"] - 0.6 * r["cost_sum"]
+            print(f"| {name} | {fmt(r['reward_sum'])} | {fmt(r['cost_sum'])} | {fmt(lag)} | {fmt(lag / 1.6)} |")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "runs/results")

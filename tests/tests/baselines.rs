@@ -1,0 +1,57 @@
+//! The SAC-PID baseline on the real runtime: `dvac-learner cluster` with two actor processes
+//! over shared memory, `agent.algorithm = "sac-pid"`, then the evaluation of its one λ.
+#![allow(missing_docs)]
+
+use std::process::Command;
+use std::time::Duration;
+
+use dvac_tests::{Proc, binary, json_lines, parse_prometheus};
+
+#[test]
+fn sac_pid_raises_lambda_over_budget_and_actors_act_with_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = dir.path().join("sac-pid.toml");
+    // A budget far under what early (random) episodes cost: the controller must raise λ.
+    dvac_tests::smoke_config_with(
+        &config,
+        &[
+            ("agent.algorithm", "\"sac-pid\""),
+            ("agent.cost_budget", "1.0"),
+            ("agent.pid", "{ kp = 0.05, ki = 0.01, kd = 0.0, lambda_max = 50.0 }"),
+            ("eval.episodes", "2"),
+        ],
+    );
+    let run_dir = dir.path().join("run");
+    let mut cmd = Command::new(binary("dvac-learner"));
+    cmd.args(["cluster", "--config"])
+        .arg(&config)
+        .args(["--actors", "2", "--env-steps", "24000", "--run-dir"])
+        .arg(&run_dir)
+        .env("RUST_LOG", "warn");
+    let mut cluster = Proc::start("dvac-learner cluster", cmd);
+    let (status, lines) = cluster.wait(Duration::from_secs(300));
+    assert!(status.success(), "cluster: {status} {lines:?}");
+    let report = json_lines(&lines.join("\n")).pop().expect("summary");
+
+    let metrics = parse_prometheus(&std::fs::read_to_string(run_dir.join("metrics.prom")).expect("metrics snapshot"));
+    let lambda = metrics.get("dvac_lambda").copied().expect("dvac_lambda exported");
+    assert!(lambda > 0.5, "episode costs far over budget raised the controller's λ: {lambda}");
+    // Episodes that started after the first raised λ arrived were acted (and reported) with it.
+    let raised: f64 = metrics
+        .iter()
+        .filter(|(k, _)| k.starts_with("dvac_episode_cost_by_lambda_count{") && !k.contains("\"0-0.5\""))
+        .map(|(_, v)| v)
+        .sum();
+    assert!(raised > 0.0, "some episodes ran at the controller's λ > 0.5: {metrics:?}");
+
+    // The checkpoint evaluates at its trained λ only.
+    let frontier = report["frontier"].as_array().expect("frontier");
+    assert_eq!(frontier.len(), 1, "one λ for a baseline: {report}");
+    let eval: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(report["eval"].as_str().expect("eval path")).expect("frontier.json"),
+    )
+    .expect("json");
+    assert_eq!((eval["algorithm"].as_str(), eval["grid"].as_str()), (Some("sac-pid"), Some("trained")), "{eval}");
+    let trained = frontier[0]["lambda"].as_f64().expect("λ");
+    assert!((trained - lambda).abs() < 1e-6 * lambda.max(1.0), "eval λ {trained}, final controller λ {lambda}");
+}
