@@ -710,7 +710,7 @@ fn read_baseline(path: &Path) -> Result<Vec<BaselinePoint>, EvalError> {
             };
             let lambda = field("lambda")?;
             Ok(BaselinePoint {
-                label: format!("{algorithm} λ={}", plot::lambda_label(lambda)),
+                label: format!("{algorithm} {}", plot::lambda_label(lambda)),
                 reward: field("reward_sum")?,
                 cost: field("cost_sum")?,
             })

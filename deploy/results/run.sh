@@ -5,7 +5,7 @@
 #
 #   1. DVAC's λ grid (one training run) against SAC-PID trained at 3 budgets, same env steps,
 #      updates and networks per run; the frontier plot carries the SAC-PID and SAC-λ runs as
-#      markers.
+#      markers. DVAC once more with conservative_weight 0.
 #   2. Adaptation: the DVAC checkpoint trained on 8 hazards searched for one budget on 4 and 12
 #      hazards, by the replay and the latest-state methods; reward and cost sums per cell.
 #   3. λ = 0.6: DVAC's universal policy at 0.6 against SAC trained at a fixed λ = 0.6.
@@ -30,7 +30,7 @@ timed() { # name, command…
   start=$(date +%s%N)
   "$@"
   local ms=$((($(date +%s%N) - start) / 1000000))
-  printf '%s %d.%03d s\n' "$name" $((ms / 1000)) $((ms % 1000)) | tee -a "$TIMINGS"
+  printf '%s %d.%03d s\n' "$name" $((ms / 1000)) $((ms % 1000)) | tee -a "$TIMINGS" >&2
 }
 
 cluster() { # name, config
@@ -38,8 +38,11 @@ cluster() { # name, config
   timed "$1" "$BIN/dvac-learner" cluster --config "$2" --actors 2 --run-dir "$OUT/$1" > "$OUT/$1.json"
 }
 
-# 1. DVAC (the smoke config) and the baselines.
-cluster dvac deploy/configs/smoke.toml
+# 1. DVAC and the baselines; DVAC again without the conservative term (eq. 32), to see what it
+#    does to the cost critic's calibration (the `predicted_cost_sum` column).
+cluster dvac deploy/configs/results-dvac.toml
+sed "s/^conservative_weight = .*/conservative_weight = 0.0/" deploy/configs/results-dvac.toml > "$OUT/dvac-cw0.toml"
+cluster dvac-cw0 "$OUT/dvac-cw0.toml"
 for d in $PID_BUDGETS; do
   sed "s/^cost_budget = .*/cost_budget = $d/" deploy/configs/results-sac-pid.toml > "$OUT/sac-pid-$d.toml"
   cluster "sac-pid-$d" "$OUT/sac-pid-$d.toml"

@@ -137,11 +137,11 @@ fn eval_predicts_each_lambdas_cost_and_draws_other_runs_as_baseline_markers() {
     }
     let markers = summary["baselines"].as_array().expect("baselines");
     assert_eq!(markers.len(), 1, "{summary}");
-    assert_eq!(markers[0]["label"], "dvac λ=0.6");
+    assert_eq!(markers[0]["label"], "dvac λ=0.60");
     let csv = std::fs::read_to_string(second.join("frontier.csv")).expect("csv");
     assert!(csv.lines().next().is_some_and(|h| h.ends_with(",predicted_cost_sum")), "{csv}");
     let svg = std::fs::read_to_string(second.join("frontier.svg")).expect("svg");
-    assert!(svg.contains("dvac λ=0.6"), "the marker is in the plot's legend");
+    assert!(svg.contains("dvac λ=0.60"), "the marker is in the plot's legend");
 }
 
 #[test]
