@@ -819,7 +819,7 @@ mod tests {
         let header: Vec<&str> = lines[0].split(',').collect();
         assert_eq!(header[..4], ["lambda", "w", "episodes", "reward_sum"]);
         assert!(lines.iter().all(|l| l.split(',').count() == header.len()));
-        assert_eq!(lines[1], "0,0,2,12,2,6,2,3,1,1,0,100");
+        assert_eq!(lines[1], "0,0,2,12,2,6,2,3,1,1,0,100,", "no predicted cost without a state sample");
 
         let per_episode = episodes_csv(&evals);
         assert_eq!(per_episode.lines().count(), 5);

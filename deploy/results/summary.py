@@ -6,8 +6,12 @@ from pathlib import Path
 
 
 def load(path):
-    lines = [l for l in Path(path).read_text().splitlines() if l.startswith("{")]
-    return json.loads(lines[-1])
+    """A JSON file, or the last JSON line of a command's stdout."""
+    text = Path(path).read_text()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return json.loads([l for l in text.splitlines() if l.startswith("{")][-1])
 
 
 def fmt(x, digits=2):
