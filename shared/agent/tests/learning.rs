@@ -77,7 +77,8 @@ fn bellman_targets_match_a_hand_computation() {
             let (q1, q2, qc) = (target_q(&agent, 0, &x), target_q(&agent, 1, &x), target_q(&agent, 2, &x));
             let r_hat = (1.0 - wf) * r - wf * c;
             let q_hat = r_hat + gamma * not_done * (q1.min(q2) - alpha * f64::from(t.next_log_prob[row]));
-            let qc_hat = c + gamma * not_done * qc;
+            // Costs are non-negative: so is the cost target.
+            let qc_hat = (c + gamma * not_done * qc).max(0.0);
             assert!((f64::from(t.q[row]) - q_hat).abs() < 1e-5, "row {row} α {alpha}: Q̂ {} vs {q_hat}", t.q[row]);
             assert!((f64::from(t.qc[row]) - qc_hat).abs() < 1e-5, "row {row}: Q̂c {} vs {qc_hat}", t.qc[row]);
         }

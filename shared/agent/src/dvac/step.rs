@@ -83,8 +83,11 @@ impl Dvac {
             // `not_done` masks only true termination: truncated transitions bootstrap.
             let discount = gamma * x.not_done[r];
             work.q_hat.push(r_hat + discount * soft_v);
-            // The cost target has no entropy term: Q_c estimates the plain discounted cost.
-            work.qc_hat.push(x.cost[r] + discount * q_next[COST_CRITIC * b + r]);
+            // The cost target has no entropy term: Q_c estimates the plain discounted cost. Costs
+            // are non-negative, so is their discounted sum: the target is held at ≥ 0. Without
+            // it a critic the policy exploits (it picks actions where Q, and so −w·Q_c, is
+            // optimistic) drifts below any possible cost; measured: Q_c ≈ −4 on replay pairs.
+            work.qc_hat.push((x.cost[r] + discount * q_next[COST_CRITIC * b + r]).max(0.0));
         }
         Ok(())
     }
