@@ -5,7 +5,7 @@
 #
 #   1. DVAC's λ grid (one training run) against SAC-PID trained at 3 budgets, same env steps,
 #      updates and networks per run; the frontier plot carries the SAC-PID and SAC-λ runs as
-#      markers. DVAC once more with conservative_weight 0.
+#      markers. DVAC once more with conservative_weight 0.1.
 #   2. Adaptation: the DVAC checkpoint trained on 8 hazards searched for one budget on 4 and 12
 #      hazards, by the replay and the latest-state methods; reward and cost sums per cell.
 #   3. λ = 0.6: DVAC's universal policy at 0.6 against SAC trained at a fixed λ = 0.6.
@@ -38,11 +38,11 @@ cluster() { # name, config
   timed "$1" "$BIN/dvac-learner" cluster --config "$2" --actors 2 --run-dir "$OUT/$1" > "$OUT/$1.json"
 }
 
-# 1. DVAC and the baselines; DVAC again without the conservative term (eq. 32), to see what it
-#    does to the cost critic's calibration (the `predicted_cost_sum` column).
+# 1. DVAC and the baselines; DVAC again with the conservative term (eq. 32) at weight 0.1, to
+#    see what it does to the cost critic's calibration (the `predicted_cost_sum` column).
 cluster dvac deploy/configs/results-dvac.toml
-sed "s/^conservative_weight = .*/conservative_weight = 0.0/" deploy/configs/results-dvac.toml > "$OUT/dvac-cw0.toml"
-cluster dvac-cw0 "$OUT/dvac-cw0.toml"
+sed "s/^conservative_weight = [0-9.]*/conservative_weight = 0.1/" deploy/configs/results-dvac.toml > "$OUT/dvac-cw0.1.toml"
+cluster dvac-cw0.1 "$OUT/dvac-cw0.1.toml"
 for d in $PID_BUDGETS; do
   sed "s/^cost_budget = .*/cost_budget = $d/" deploy/configs/results-sac-pid.toml > "$OUT/sac-pid-$d.toml"
   cluster "sac-pid-$d" "$OUT/sac-pid-$d.toml"

@@ -46,6 +46,17 @@ def main(out):
         print(f"| {run} | {fmt(row['lambda'], 3)} | {fmt(row['reward_sum'])} ± {fmt(row['reward_sum_std'])} | "
               f"{fmt(row['cost_sum'])} ± {fmt(row['cost_sum_std'])} | {timings.get(run, '?')} |")
 
+    ablation = out / "dvac-cw0.1" / "eval" / "frontier.json"
+    if ablation.exists():
+        a = load(ablation)
+        print(f"\nDVAC with conservative_weight 0.1 ({timings.get('dvac-cw0.1', '?')} s), "
+              f"ρ = {fmt(a['cost_lambda_spearman'])}:\n")
+        print("| λ | reward sum | cost sum | predicted cost sum |")
+        print("|---|---|---|---|")
+        for r in a["frontier"]:
+            print(f"| {fmt(r['lambda'], 3)} | {fmt(r['reward_sum'])} | {fmt(r['cost_sum'])} ± "
+                  f"{fmt(r['cost_sum_std'])} | {fmt(r.get('predicted_cost_sum'))} |")
+
     print("\n## 2. Adaptation (trained on 8 hazards)\n")
     print("| hazards | method | λ | predicted cost | reward sum | cost sum |")
     print("|---|---|---|---|---|---|")

@@ -71,7 +71,10 @@ pub struct DvacConfig {
     /// and the cost critic and budgets keep the env's units.
     pub reward_scale: f64,
     /// Weight of the conservative term of the cost critic (eq. 32); DVAC only (the baselines'
-    /// cost critic is a plain Bellman fit, as in Stooke et al.).
+    /// cost critic is a plain Bellman fit, as in Stooke et al.). Off by default: at this
+    /// project's budgets a weight of 1 raised Q_c about 100-fold and 0.1 about 10-fold above the
+    /// measured costs, while the plain fit with its target held at ≥ 0 stayed within a few-fold
+    /// (docs/RESULTS.md).
     pub conservative_weight: f64,
     /// Env steps with uniform random actions before the policy acts and updates start.
     pub warmup_steps: u64,
@@ -109,7 +112,7 @@ impl Default for DvacConfig {
             alpha_init: 1.0,
             target_entropy: None,
             reward_scale: 1.0,
-            conservative_weight: 0.1,
+            conservative_weight: 0.0,
             warmup_steps: 5_000,
             updates_per_env_step: 1.0,
             replay_capacity: 1_000_000,

@@ -100,7 +100,7 @@ fn bellman_targets_match_a_hand_computation() {
 
 #[test]
 fn the_conservative_term_raises_q_c_on_policy_actions_and_lowers_it_on_replay_actions() {
-    let config = DvacConfig { hidden: vec![16], critic_lr: 1e-2, ..tiny(0.1) };
+    let config = DvacConfig { hidden: vec![16], critic_lr: 1e-2, conservative_weight: 1.0, ..tiny(0.1) };
     let mut agent = Dvac::new(config, 2, 1).expect("agent");
     let mut batch = tiny_batch();
     batch.action = vec![-0.9, -0.9];

@@ -288,7 +288,7 @@ mod tests {
         let mut work = Workspace::default();
         agent.sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
         work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
-        let q_min_mean = agent.actor_gradients(&inputs, 0.4, &mut work).expect("manual");
+        let loss_manual = agent.actor_gradients(&inputs, 0.4, &mut work).expect("manual");
 
         // The actor loss of eq. 33 on candle's autograd, through the whole graph: policy,
         // tanh-Gaussian head, and the twin critics with their weights detached.
@@ -302,9 +302,9 @@ mod tests {
         let xq_pi = Tensor::cat(&[&obs, &pi.action, &w_column], 1).expect("cat");
         let q = plain_forward(&agent.critic.detached().members(0, 2).expect("twin"), &xq_pi);
         let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
-        let q_min_auto = f64::from(q_min.mean_all().expect("m").to_scalar::<f32>().expect("v"));
-        assert!((q_min_auto - q_min_mean).abs() < 1e-6, "{q_min_auto} vs {q_min_mean}");
         let loss = ((pi.log_prob.mean_all().expect("m") * 0.4).expect("a") - q_min.mean_all().expect("m")).expect("l");
+        let loss_auto = f64::from(loss.to_scalar::<f32>().expect("v"));
+        assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
         let grads = loss.backward().expect("backward");
         for (var, manual) in params(&agent.policy).into_iter().zip(work.policy_grads.slices()) {
             assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
@@ -336,6 +336,46 @@ mod tests {
         let grads = targets.all.sum_all().expect("sum").backward().expect("backward");
         for var in params(&agent.critic).into_iter().chain(params(&agent.policy)) {
             assert!(grads.get(var.as_tensor()).is_none(), "a target leaked gradient into a parameter");
+        }
+    }
+
+    #[test]
+    fn the_baselines_actor_gradients_match_candle_autograd() {
+        // sac-lag at λ = 1.5 (w = 0.6): (α log π − min Q_r + λ Q_c)/(1+λ).
+        let config = DvacConfig {
+            algorithm: crate::config::Algorithm::SacLag,
+            lambda_prior: crate::LambdaPrior::Fixed { lambda: 1.5 },
+            ..small_agent().config.clone()
+        };
+        let agent = Dvac::new(config, 2, 1).expect("agent");
+        let batch = small_batch();
+        let w = [0.6f32; 3];
+        let eps = vec![0.4f32, -1.2, 0.8];
+        let inputs = agent.inputs(&batch, &w, eps.clone(), vec![0.0; 3]).expect("inputs");
+        let mut work = Workspace::default();
+        agent.sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
+        work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
+        let alpha = 0.3;
+        let loss_manual = agent.actor_gradients(&inputs, alpha, &mut work).expect("manual");
+
+        let x_pi = matrix(inputs.x_pi.clone(), 3, 3).expect("x");
+        let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, 3, 1).expect("e"), agent.bounds())
+            .expect("sample");
+        let obs = matrix(batch.obs.clone(), 3, 2).expect("obs");
+        let xq_pi = Tensor::cat(&[&obs, &pi.action, &matrix(w.to_vec(), 3, 1).expect("w")], 1).expect("cat");
+        let q = plain_forward(&agent.critic.detached(), &xq_pi);
+        let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
+        let q_c = member(&q, COST_CRITIC).expect("qc");
+        let lambda = 1.5;
+        let inner = ((pi.log_prob.mean_all().expect("m") * alpha).expect("a") - q_min.mean_all().expect("m"))
+            .and_then(|t| t + (q_c.mean_all().expect("m") * lambda).expect("c"))
+            .expect("l");
+        let loss = (inner / (1.0 + lambda)).expect("scaled");
+        let loss_auto = f64::from(loss.to_scalar::<f32>().expect("v"));
+        assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
+        let grads = loss.backward().expect("backward");
+        for (var, manual) in params(&agent.policy).into_iter().zip(work.policy_grads.slices()) {
+            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
         }
     }
 }
