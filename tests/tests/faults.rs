@@ -126,7 +126,13 @@ fn a_killed_learner_restarts_where_it_was_and_actors_reconnect_by_themselves() {
         assert!(metric(&samples, "dvac_policy_version") >= version, "round {round}: policy version reset");
         assert!(metric(&samples, "dvac_updates_total") >= manifest.updates as f64, "round {round}: updates reset");
         assert!(metric(&samples, "dvac_env_steps_total") >= saved("env_steps"), "round {round}: env steps reset");
-        assert_eq!(metric(&samples, "dvac_replay_size"), 0.0, "replay persistence is off by default");
+        // Replay persistence is off by default: the replay holds only what this process has
+        // received (the actors may already be back; one batch of 64 may sit between the two
+        // gauges' updates), never the thousands of rows the killed process held.
+        let received: f64 =
+            samples.iter().filter(|(k, _)| k.starts_with("dvac_transitions_received_total")).map(|(_, v)| v).sum();
+        let replay = metric(&samples, "dvac_replay_size");
+        assert!(replay <= received + 64.0, "round {round}: replay {replay} but {received} received since restart");
         // Both actors come back by themselves, over both transports.
         for series in [
             "dvac_transitions_received_total{transport=\"shm\"}",
