@@ -30,6 +30,7 @@ pub fn status_of(reject: &Reject) -> Status {
         | RejectReason::NonFinite
         | RejectReason::BadFlag
         | RejectReason::BadLambda
+        | RejectReason::NegativeCost
         | RejectReason::BadEpisode
         | RejectReason::OutOfOrder
         | RejectReason::Malformed => Status::invalid_argument(message),

@@ -24,6 +24,8 @@ pub enum RejectReason {
     BadFlag,
     /// A λ is negative.
     BadLambda,
+    /// A cost is negative: costs are ≥ 0 (the cost critic's target and every budget rely on it).
+    NegativeCost,
     /// An episode summary is inconsistent (env index out of range, non-finite sums, …).
     BadEpisode,
     /// More transitions than the run allows per batch, or a message over the size limit.
@@ -42,11 +44,12 @@ pub enum RejectReason {
 
 impl RejectReason {
     /// Every reason, for registering metric labels up front.
-    pub const ALL: [RejectReason; 11] = [
+    pub const ALL: [RejectReason; 12] = [
         RejectReason::WrongDims,
         RejectReason::NonFinite,
         RejectReason::BadFlag,
         RejectReason::BadLambda,
+        RejectReason::NegativeCost,
         RejectReason::BadEpisode,
         RejectReason::TooLarge,
         RejectReason::UnknownActor,
@@ -63,6 +66,7 @@ impl RejectReason {
             RejectReason::NonFinite => "non_finite",
             RejectReason::BadFlag => "bad_flag",
             RejectReason::BadLambda => "bad_lambda",
+            RejectReason::NegativeCost => "negative_cost",
             RejectReason::BadEpisode => "bad_episode",
             RejectReason::TooLarge => "too_large",
             RejectReason::UnknownActor => "unknown_actor",
@@ -438,6 +442,9 @@ pub fn validate(b: &BatchView<'_>, shape: &Shape) -> Result<(), Reject> {
     if let Some(i) = b.lambda.iter().position(|&l| l < 0.0) {
         return Err(Reject::new(RejectReason::BadLambda, format!("lambda[{i}] = {} is negative", b.lambda[i])));
     }
+    if let Some(i) = b.cost.iter().position(|&c| c < 0.0) {
+        return Err(Reject::new(RejectReason::NegativeCost, format!("cost[{i}] = {} is negative", b.cost[i])));
+    }
     if b.episodes.len() > n {
         return Err(Reject::new(RejectReason::BadEpisode, format!("{} episodes in {n} transitions", b.episodes.len())));
     }
@@ -677,6 +684,9 @@ mod tests {
         let mut m = valid(4);
         m.lambda[3] = -1.0;
         assert_eq!(reason(&m), Some(RejectReason::BadLambda));
+        let mut m = valid(4);
+        m.cost[2] = -0.5;
+        assert_eq!(reason(&m), Some(RejectReason::NegativeCost));
         let mut m = valid(4);
         m.action[0] = 1.5;
         assert_eq!(reason(&m), Some(RejectReason::WrongDims));

@@ -65,6 +65,8 @@ pub enum Corruption {
     ActionRange { at: Index, value: f32 },
     /// A negative λ.
     NegativeLambda { at: Index, value: f32 },
+    /// A negative cost.
+    NegativeCost { at: Index, value: f32 },
     /// A flag byte that is neither 0 nor 1.
     Flag { truncated: bool, at: Index, byte: u8 },
     /// The run allows fewer transitions per batch than this one has.
@@ -100,6 +102,8 @@ pub fn corruption() -> impl Strategy<Value = Corruption> {
             .prop_map(|(at, value)| Corruption::ActionRange { at, value }),
         (any::<Index>(), prop_oneof![Just(-f32::MIN_POSITIVE), Just(f32::MIN), -1e30f32..-1e-30])
             .prop_map(|(at, value)| Corruption::NegativeLambda { at, value }),
+        (any::<Index>(), prop_oneof![Just(-f32::MIN_POSITIVE), Just(f32::MIN), -1e30f32..-1e-30])
+            .prop_map(|(at, value)| Corruption::NegativeCost { at, value }),
         (any::<bool>(), any::<Index>(), 2u8..=255).prop_map(|(truncated, at, byte)| Corruption::Flag {
             truncated,
             at,
@@ -154,6 +158,11 @@ pub fn corrupt(case: &Case, c: &Corruption) -> (TransitionBatch, Shape, RejectRe
             let i = at.index(n);
             m.lambda[i] = *value;
             RejectReason::BadLambda
+        }
+        Corruption::NegativeCost { at, value } => {
+            let i = at.index(n);
+            m.cost[i] = *value;
+            RejectReason::NegativeCost
         }
         Corruption::Flag { truncated, at, byte } => {
             let flags = if *truncated { &mut m.truncated } else { &mut m.terminated };

@@ -74,7 +74,7 @@ pub fn action_value() -> impl Strategy<Value = f32> {
     prop_oneof![Just(1.0f32), Just(-1.0f32), -1.0f32..=1.0f32]
 }
 
-/// λ ≥ 0, up to `f32::MAX`, with -0.0 (not negative) too.
+/// λ ≥ 0, up to `f32::MAX`, with -0.0 (not negative) too; costs take the same values.
 pub fn lambda() -> impl Strategy<Value = f32> {
     prop_oneof![
         prop::num::f32::POSITIVE | prop::num::f32::NORMAL | prop::num::f32::SUBNORMAL | prop::num::f32::ZERO,
@@ -87,7 +87,7 @@ pub fn row(obs_dim: usize, act_dim: usize) -> impl Strategy<Value = OwnedRow> {
         prop::collection::vec(finite(), obs_dim),
         prop::collection::vec(action_value(), act_dim),
         finite(),
-        finite(),
+        lambda(),
         prop::collection::vec(finite(), obs_dim),
         any::<bool>(),
         any::<bool>(),
