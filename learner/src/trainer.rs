@@ -97,6 +97,10 @@ fn publish(shared: &Shared, agent: &Dvac) {
 /// SAC-PID: folds the episode costs measured since the last call into the controller, in the
 /// order they arrived, and shows the new λ; actors get it with the next publication.
 fn feed_controller(shared: &Shared, agent: &mut Dvac) {
+    // Only SAC-PID queues costs: the others skip the lock on every update.
+    if agent.config().algorithm != dvac_agent::Algorithm::SacPid {
+        return;
+    }
     for cost in shared.take_episode_costs() {
         match agent.observe_episode_cost(cost) {
             Ok(Some(lambda)) => shared.metrics.lagrange_lambda.set(lambda),
