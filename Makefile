@@ -16,13 +16,15 @@ build: mujoco
 
 # The main job: a local training cluster — one learner and two actor processes over iceoryx2
 # shared memory (TRANSPORT=grpc for gRPC over loopback) — trains DVAC on PointGoal1 with
-# deploy/configs/smoke.toml, shows progress on stderr, writes checkpoints, logs and a metrics
-# snapshot to runs/demo (cleared first: a learner resumes from the checkpoints it finds), and
-# ends with one JSON line.
+# deploy/configs/dvac.toml (about 3 minutes on two cores, then the λ grid, the search and the
+# plots), shows progress on stderr, writes checkpoints, logs and a metrics snapshot to
+# runs/demo (cleared first: a learner resumes from the checkpoints it finds), and ends with
+# one JSON line. CONFIG=deploy/configs/smoke.toml is the one-minute smoke run.
+CONFIG ?= deploy/configs/dvac.toml
 TRANSPORT ?= shm
 demo: build
 	@rm -rf runs/demo
-	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner cluster --config deploy/configs/smoke.toml \
+	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner cluster --config $(CONFIG) \
 	  --actors 2 --transport $(TRANSPORT) --run-dir runs/demo
 
 # The experiments of docs/RESULTS.md (DVAC vs SAC-PID at 3 budgets and SAC at λ = 0.6, the

@@ -69,6 +69,30 @@ pub struct EvalConfig {
     pub baselines: Vec<PathBuf>,
     /// A training log (`progress.jsonl` of a cluster run) to draw as training curves.
     pub training_log: Option<PathBuf>,
+    /// How the evaluated episodes act: the policy's mean action (the default, what a deployed
+    /// policy runs) or samples from π (the behaviour the critics were trained on).
+    pub actions: EvalActions,
+}
+
+/// How evaluated episodes pick their actions.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalActions {
+    /// The mean action `tanh(μ(s, λ))`, no noise.
+    #[default]
+    Deterministic,
+    /// Samples `a ~ π(·|s, λ)`, seeded by the episode seed (reproducible).
+    Sampled,
+}
+
+impl EvalActions {
+    /// The agent's acting mode.
+    pub fn mode(self) -> ActMode {
+        match self {
+            Self::Deterministic => ActMode::Deterministic,
+            Self::Sampled => ActMode::Sample,
+        }
+    }
 }
 
 /// Figures of one λ: the means and standard deviations over its episodes (one CSV row).
@@ -159,6 +183,8 @@ pub struct EvalReport {
     pub envs: usize,
     /// Seed of the episode layouts.
     pub seed: u64,
+    /// `deterministic` (mean actions) or `sampled`.
+    pub actions: EvalActions,
     /// λ_max of the checkpoint's prior.
     pub lambda_max: f64,
     /// The checkpoint's algorithm (`dvac`, `sac-pid`, `sac-lag`).
@@ -378,8 +404,9 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, EvalError> {
     checkpoint::resolve(path).map_err(|source| EvalError::Checkpoint { path: path.to_path_buf(), source })
 }
 
-/// Runs `episodes` deterministic episodes of `agent` at `lambda` in `envs` parallel envs of
-/// `task`, with episode seeds from `seed` (env `i` draws from stream `i`).
+/// Runs `episodes` episodes of `agent` at `lambda` in `envs` parallel envs of `task`, acting
+/// by `actions`, with episode seeds from `seed` (env `i` draws from stream `i`; sampled
+/// actions draw their noise from a generator seeded by `seed` too).
 ///
 /// Env `i` runs `⌈(episodes − i)/E⌉` episodes, so every env's share is fixed in advance: an
 /// early-terminating episode does not let its env contribute more than its share (which would
@@ -394,6 +421,7 @@ pub fn evaluate_lambda(
     episodes: usize,
     envs: usize,
     seed: u64,
+    actions: EvalActions,
 ) -> Result<LambdaEval, EvalError> {
     let e = envs.clamp(1, episodes.max(1));
     let boxed = (0..e).map(|_| Box::new(task.make_env()) as Box<dyn Env>).collect();
@@ -401,12 +429,12 @@ pub fn evaluate_lambda(
     let quota: Vec<usize> = (0..e).map(|i| episodes / e + usize::from(i < episodes % e)).collect();
     let mut done: Vec<Vec<EpisodeSummary>> = vec![Vec::new(); e];
     let w = vec![w_of_lambda(lambda) as f32; e];
-    // Deterministic actions draw no noise; the generator only satisfies the signature.
+    // Deterministic actions draw no noise; sampled ones draw it from here, reproducibly.
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut obs = vec.reset()?.to_vec();
     while done.iter().zip(&quota).any(|(d, &q)| d.len() < q) {
-        let actions = agent.act(&obs, &w, ActMode::Deterministic, &mut rng)?;
-        let step = vec.step(&actions)?;
+        let acts = agent.act(&obs, &w, actions.mode(), &mut rng)?;
+        let step = vec.step(&acts)?;
         for summary in step.finished {
             let slot = &mut done[summary.env_index];
             if slot.len() < quota[summary.env_index] {
@@ -537,7 +565,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
     let mut evals = Vec::with_capacity(lambdas.len());
     let mut env_steps = 0u64;
     for &lambda in &lambdas {
-        let eval = evaluate_lambda(&agent, &task, lambda, config.episodes, envs, config.seed)?;
+        let eval = evaluate_lambda(&agent, &task, lambda, config.episodes, envs, config.seed, config.actions)?;
         let row = eval.row();
         tracing::info!(lambda, reward = row.reward_sum, cost = row.cost_sum, goals = row.goals, "λ evaluated.");
         env_steps += eval.episodes.iter().map(|e| u64::from(e.length)).sum::<u64>();
@@ -555,7 +583,15 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
             let (searched, measured, trace) = match config.search {
                 SearchMethod::Replay => {
                     let searched = crate::search::search_replay(&dir, &agent, &manifest, budget, spec.horizon)?;
-                    let eval = evaluate_lambda(&agent, &task, searched.lambda, config.episodes, envs, config.seed)?;
+                    let eval = evaluate_lambda(
+                        &agent,
+                        &task,
+                        searched.lambda,
+                        config.episodes,
+                        envs,
+                        config.seed,
+                        config.actions,
+                    )?;
                     (searched, eval, Vec::new())
                 }
                 SearchMethod::Latest => {
@@ -637,6 +673,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         episodes: config.episodes,
         envs,
         seed: config.seed,
+        actions: config.actions,
         lambda_max,
         algorithm: manifest.config.algorithm.name(),
         grid,
@@ -852,6 +889,7 @@ mod tests {
             search: SearchMethod::Replay,
             baselines: Vec::new(),
             training_log: None,
+            actions: EvalActions::Deterministic,
         }
     }
 
@@ -861,16 +899,31 @@ mod tests {
         let ckpt = tiny_checkpoint(dir.path(), 24, 2);
         let (agent, _) = checkpoint::load(&ckpt).expect("load");
         let task = dvac_envs::task("PointGoal1", &TaskOptions { horizon: 30, ..TaskOptions::default() }).expect("task");
-        let eval = evaluate_lambda(&agent, &task, 1.0, 5, 2, 3).expect("eval");
+        let eval = evaluate_lambda(&agent, &task, 1.0, 5, 2, 3, EvalActions::Deterministic).expect("eval");
         let envs: Vec<usize> = eval.episodes.iter().map(|e| e.env_index).collect();
         assert_eq!(envs, [0, 1, 0, 1, 0], "env 0 runs 3 episodes, env 1 two");
         assert!(eval.episodes.iter().all(|e| e.length == 30));
         let seeds: std::collections::BTreeSet<u64> = eval.episodes.iter().map(|e| e.seed).collect();
         assert_eq!(seeds.len(), 5, "every episode has its own layout");
-        assert_eq!(evaluate_lambda(&agent, &task, 1.0, 5, 2, 3).expect("again"), eval);
-        let other = evaluate_lambda(&agent, &task, 0.0, 5, 2, 3).expect("λ = 0");
+        assert_eq!(evaluate_lambda(&agent, &task, 1.0, 5, 2, 3, EvalActions::Deterministic).expect("again"), eval);
+        let other = evaluate_lambda(&agent, &task, 0.0, 5, 2, 3, EvalActions::Deterministic).expect("λ = 0");
         let other_seeds: Vec<u64> = other.episodes.iter().map(|e| e.seed).collect();
         assert_eq!(other_seeds, eval.episodes.iter().map(|e| e.seed).collect::<Vec<_>>(), "same layouts per λ");
+    }
+
+    #[test]
+    fn sampled_actions_repeat_by_seed_and_differ_from_the_mean() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let ckpt = tiny_checkpoint(dir.path(), 24, 2);
+        let (agent, _) = checkpoint::load(&ckpt).expect("load");
+        let task = dvac_envs::task("PointGoal1", &TaskOptions { horizon: 30, ..TaskOptions::default() }).expect("task");
+        let sampled = evaluate_lambda(&agent, &task, 1.0, 4, 2, 3, EvalActions::Sampled).expect("sampled");
+        assert_eq!(evaluate_lambda(&agent, &task, 1.0, 4, 2, 3, EvalActions::Sampled).expect("again"), sampled);
+        let mean = evaluate_lambda(&agent, &task, 1.0, 4, 2, 3, EvalActions::Deterministic).expect("mean");
+        let seeds = |e: &LambdaEval| e.episodes.iter().map(|x| x.seed).collect::<Vec<_>>();
+        assert_eq!(seeds(&sampled), seeds(&mean), "the same layouts");
+        let rewards = |e: &LambdaEval| e.episodes.iter().map(|x| x.reward_sum).collect::<Vec<_>>();
+        assert_ne!(rewards(&sampled), rewards(&mean), "noise changes the trajectories");
     }
 
     #[test]

@@ -164,6 +164,10 @@ enum Command {
         /// A cluster run's progress.jsonl: also draw its training curves (training.svg).
         #[arg(long)]
         training_log: Option<PathBuf>,
+        /// How episodes act: the policy's mean action, or samples from π (the behaviour the
+        /// critics were trained on; seeded by --seed).
+        #[arg(long, value_enum, default_value = "deterministic")]
+        actions: eval::EvalActions,
     },
     /// Find the λ whose predicted per-episode cost meets --budget: "replay" from the
     /// checkpoint's stored state sample, "latest" online while acting --episodes episodes.
@@ -300,6 +304,7 @@ fn try_main() -> anyhow::Result<()> {
             search,
             baselines,
             training_log,
+            actions,
         } => {
             let config = EvalConfig {
                 checkpoint,
@@ -315,6 +320,7 @@ fn try_main() -> anyhow::Result<()> {
                 search,
                 baselines,
                 training_log,
+                actions,
             };
             let report = eval::run(&config).context("evaluation failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);

@@ -727,13 +727,15 @@ impl Rollout {
                 if let Some(w) = newest
                     && w.version > world.version
                 {
-                    // The baselines' one λ comes with their weights; episodes started from now
-                    // on act with it.
-                    let prior = match w.lambda {
-                        Some(lambda) => {
-                            let prior = LambdaPrior::Fixed { lambda };
-                            prior.validate().map(|()| Some(prior)).map_err(|e| format!("weights' λ: {e}"))
-                        }
+                    // The baselines' one λ, or DVAC's curriculum as far as it has opened, comes
+                    // with the weights; episodes started from now on draw from it.
+                    let prior = match (w.lambda, w.lambda_max) {
+                        (Some(lambda), _) => Some(LambdaPrior::Fixed { lambda }),
+                        (None, Some(lambda_max)) => Some(world.prior.with_lambda_max(lambda_max)),
+                        (None, None) => None,
+                    };
+                    let prior = match prior {
+                        Some(p) => p.validate().map(|()| Some(p)).map_err(|e| format!("weights' prior: {e}")),
                         None => Ok(None),
                     };
                     let loaded = prior.and_then(|prior| {

@@ -8,16 +8,19 @@
 #      markers. DVAC once more with conservative_weight 0.1.
 #   2. Adaptation: the DVAC checkpoint trained on 8 hazards searched for one budget on 4 and 12
 #      hazards, by the replay and the latest-state methods; reward and cost sums per cell.
-#   3. λ = 0.6: DVAC's universal policy at 0.6 against SAC trained at a fixed λ = 0.6.
+#   3. λ = 0.6: DVAC's universal policy at 0.6 against SAC trained at a fixed λ = 0.6 (the
+#      paper's comparison; 0.6 is past this budget's prior, λ ≤ 0.3), and the same at λ = 0.15.
+#   4. Budget sweep: the replay and latest searches at budgets across the frontier, each
+#      searched λ evaluated — how well Ĵ_c is calibrated.
 #
-# Env: OUT (default runs/results), PID_BUDGETS (default "5 10 20"), BUDGET (default 10: the
-# adaptation budget), EPISODES (default 10).
+# Env: OUT (default runs/results), PID_BUDGETS (default "30 45 60"), BUDGET (default 60: the
+# search and adaptation budget), EPISODES (default 20).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-runs/results}
-PID_BUDGETS=${PID_BUDGETS:-5 10 20}
-BUDGET=${BUDGET:-10}
-EPISODES=${EPISODES:-10}
+PID_BUDGETS=${PID_BUDGETS:-30 45 60}
+BUDGET=${BUDGET:-60}
+EPISODES=${EPISODES:-20}
 BIN=${BIN:-target/release}
 export RUST_LOG=${RUST_LOG:-warn}
 mkdir -p "$OUT"
@@ -40,18 +43,20 @@ cluster() { # name, config
 
 # 1. DVAC and the baselines; DVAC again with the conservative term (eq. 32) at weight 0.1, to
 #    see what it does to the cost critic's calibration (the `predicted_cost_sum` column).
-cluster dvac deploy/configs/results-dvac.toml
-sed "s/^conservative_weight = [0-9.]*/conservative_weight = 0.1/" deploy/configs/results-dvac.toml > "$OUT/dvac-cw0.1.toml"
+cluster dvac deploy/configs/dvac.toml
+sed "s/^conservative_weight = [0-9.]*/conservative_weight = 0.1/" deploy/configs/dvac.toml > "$OUT/dvac-cw0.1.toml"
 cluster dvac-cw0.1 "$OUT/dvac-cw0.1.toml"
 for d in $PID_BUDGETS; do
   sed "s/^cost_budget = .*/cost_budget = $d/" deploy/configs/results-sac-pid.toml > "$OUT/sac-pid-$d.toml"
   cluster "sac-pid-$d" "$OUT/sac-pid-$d.toml"
 done
 cluster sac-lag-0.6 deploy/configs/results-sac-lag.toml
+sed "s/^lambda = 0.6/lambda = 0.15/" deploy/configs/results-sac-lag.toml > "$OUT/sac-lag-0.15.toml"
+cluster sac-lag-0.15 "$OUT/sac-lag-0.15.toml"
 
 baselines=()
 for d in $PID_BUDGETS; do baselines+=(--baseline "$OUT/sac-pid-$d/eval/frontier.json"); done
-baselines+=(--baseline "$OUT/sac-lag-0.6/eval/frontier.json")
+baselines+=(--baseline "$OUT/sac-lag-0.6/eval/frontier.json" --baseline "$OUT/sac-lag-0.15/eval/frontier.json")
 timed frontier "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --episodes "$EPISODES" \
   --budget "$BUDGET" --search replay --training-log "$OUT/dvac/progress.jsonl" "${baselines[@]}" \
   --out-dir "$OUT/frontier" > "$OUT/frontier.json"
@@ -65,8 +70,18 @@ for h in 4 8 12; do
   done
 done
 
-# 3. λ = 0.6 on the universal policy (SAC-λ's own figures are in sac-lag-0.6/eval).
-timed dvac-0.6 "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --lambdas 0.6 \
-  --episodes "$EPISODES" --out-dir "$OUT/dvac-0.6" > "$OUT/dvac-0.6.json"
+# 3. λ = 0.6 and 0.15 on the universal policy (SAC-λ's own figures are in sac-lag-*/eval).
+for l in 0.6 0.15; do
+  timed "dvac-$l" "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --lambdas "$l" \
+    --episodes "$EPISODES" --out-dir "$OUT/dvac-$l" > "$OUT/dvac-$l.json"
+done
+
+# 4. The budget sweep, on the training layout.
+for d in ${SWEEP_BUDGETS:-20 30 40 50 60 70 80}; do
+  for m in replay latest; do
+    "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --lambdas 0 --episodes "$EPISODES" \
+      --budget "$d" --search "$m" --out-dir "$OUT/sweep-$d-$m" > "$OUT/sweep-$d-$m.json"
+  done
+done
 
 python3 deploy/results/summary.py "$OUT" | tee "$OUT/summary.md"

@@ -68,16 +68,29 @@ def main(out):
                 print(f"| {h} | {m} | {fmt(s['lambda'], 3)} | {fmt(s['predicted_cost_sum'])} | "
                       f"{fmt(s['reward_sum'])} | {fmt(s['cost_sum'])} ± {fmt(s['cost_sum_std'])} |")
 
-    print("\n## 3. λ = 0.6\n")
-    print("| policy | reward sum | cost sum | R − λC | (R − λC)/(1+λ) |")
-    print("|---|---|---|---|---|")
-    rows = [("DVAC, universal policy at λ = 0.6", out / "dvac-0.6.json"),
-            ("SAC, fixed λ = 0.6", out / "sac-lag-0.6" / "eval" / "frontier.json")]
-    for name, f in rows:
-        if f.exists():
-            r = load(f)["frontier"][0]
-            lag = r["reward_sum"] - 0.6 * r["cost_sum"]
-            print(f"| {name} | {fmt(r['reward_sum'])} | {fmt(r['cost_sum'])} | {fmt(lag)} | {fmt(lag / 1.6)} |")
+    print("\n## 3. Fixed λ against the universal policy\n")
+    print("| policy | reward sum | cost sum | R − λC | (R − λC)/(1+λ) | run (s) |")
+    print("|---|---|---|---|---|---|")
+    for lam in ("0.6", "0.15"):
+        rows = [(f"DVAC, universal policy at λ = {lam}", out / f"dvac-{lam}.json", "dvac"),
+                (f"SAC, fixed λ = {lam}", out / f"sac-lag-{lam}" / "eval" / "frontier.json", f"sac-lag-{lam}")]
+        for name, f, run in rows:
+            if f.exists():
+                r = load(f)["frontier"][0]
+                lag = r["reward_sum"] - float(lam) * r["cost_sum"]
+                print(f"| {name} | {fmt(r['reward_sum'])} | {fmt(r['cost_sum'])} | {fmt(lag)} | "
+                      f"{fmt(lag / (1 + float(lam)))} | {timings.get(run, '?')} |")
+
+    sweep = sorted(out.glob("sweep-*-*.json"), key=lambda p: (float(p.name.split("-")[1]), p.name))
+    if sweep:
+        print("\n## 4. Budget sweep (training layout)\n")
+        print("| budget d | method | status | λ | predicted cost | measured cost | cost / d | reward sum |")
+        print("|---|---|---|---|---|---|---|---|")
+        for f in sweep:
+            s = load(f)["search"]
+            print(f"| {fmt(s['budget'], 0)} | {s['method']} | {s['details']['status']} | {fmt(s['lambda'], 3)} | "
+                  f"{fmt(s['predicted_cost_sum'])} | {fmt(s['cost_sum'])} ± {fmt(s['cost_sum_std'])} | "
+                  f"{fmt(s['cost_to_budget'])} | {fmt(s['reward_sum'])} |")
 
 
 if __name__ == "__main__":

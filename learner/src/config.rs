@@ -328,6 +328,9 @@ mod tests {
     fn every_shipped_config_is_valid() {
         let shipped = [
             ("deploy/configs/smoke.toml", include_str!("../../deploy/configs/smoke.toml")),
+            ("deploy/configs/dvac.toml", include_str!("../../deploy/configs/dvac.toml")),
+            ("deploy/configs/results-sac-pid.toml", include_str!("../../deploy/configs/results-sac-pid.toml")),
+            ("deploy/configs/results-sac-lag.toml", include_str!("../../deploy/configs/results-sac-lag.toml")),
             ("deploy/configs/soak.toml", include_str!("../../deploy/configs/soak.toml")),
             ("deploy/k8s/learner.toml", include_str!("../../deploy/k8s/learner.toml")),
         ];

@@ -208,6 +208,8 @@ impl Learner {
         let base_updates = agent.updates();
         let learner_run_id = rand::random::<u64>().max(1);
         let shared = Arc::new(Shared::new(config, obs, act, counters, learner_run_id));
+        // Actors registering before the first publication act with the agent's prior too.
+        shared.set_acting_prior(agent.acting_prior());
         if let Some(replay) = replay {
             shared.restore_replay(replay);
         }

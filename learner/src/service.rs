@@ -104,11 +104,9 @@ impl LearnerService {
         RunConfig {
             task: c.run.task.clone(),
             task_options_toml: options,
-            // The baselines' actors act with the learner's one λ (updated with the weights).
-            lambda_prior: Some(match self.shared.acting_lambda() {
-                Some(lambda) => wire_prior(&dvac_agent::LambdaPrior::Fixed { lambda }),
-                None => wire_prior(&c.agent.lambda_prior),
-            }),
+            // The baselines' one λ, or DVAC's curriculum as far as it has opened (both then
+            // follow with the weights).
+            lambda_prior: Some(wire_prior(&self.shared.acting_prior().unwrap_or_else(|| c.agent.lambda_prior.clone()))),
             seed: dvac_core::derive_seed(c.agent.seed, 1_000 + actor_id, registrations),
             envs: c.run.envs_per_actor as u32,
             batch_transitions: c.service.batch_transitions as u32,

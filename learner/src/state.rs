@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use dvac_agent::{Algorithm, Replay};
+use dvac_agent::{Algorithm, LambdaPrior, Replay};
 use dvac_proto::v1::PolicyWeights;
 use dvac_transport::batch::{self, BatchView, Reject, RejectReason, Shape};
 use tokio::sync::{Notify, watch};
@@ -172,8 +172,8 @@ pub(crate) struct Inner {
     recent: std::collections::VecDeque<(f64, f64)>,
     /// SAC-PID: episode cost sums the controller has not seen yet.
     episode_costs: Vec<f64>,
-    /// The baselines' λ of the latest publication.
-    lambda: Option<f64>,
+    /// The acting prior of the latest publication, where it is not the configured one.
+    acting: Option<LambdaPrior>,
 }
 
 /// State shared by the gRPC service, the shared-memory ingest thread and the training thread.
@@ -225,7 +225,7 @@ impl Shared {
                 counters,
                 recent: std::collections::VecDeque::new(),
                 episode_costs: Vec::new(),
-                lambda: None,
+                acting: None,
             }),
             inserted: Condvar::new(),
             updated: Notify::new(),
@@ -609,25 +609,40 @@ impl Shared {
         n
     }
 
-    /// Publishes new weights as the next policy version, with the baselines' λ that actors act
-    /// with from their next episode (`None` for DVAC); returns the version. The training loop
+    /// Publishes new weights as the next policy version, with the prior actors act with from
+    /// their next episode where it is not the configured one ([`Dvac::acting_prior`]: the
+    /// baselines' one λ, DVAC's opening curriculum); returns the version. The training loop
     /// calls it; tools and benchmarks may too.
-    pub fn publish(&self, updates: u64, safetensors: Vec<u8>, lambda: Option<f64>) -> u64 {
+    ///
+    /// [`Dvac::acting_prior`]: dvac_agent::Dvac::acting_prior
+    pub fn publish(&self, updates: u64, safetensors: Vec<u8>, acting: Option<LambdaPrior>) -> u64 {
+        let (lambda, lambda_max) = match &acting {
+            Some(LambdaPrior::Fixed { lambda }) => (Some(*lambda), None),
+            Some(other) => (None, Some(other.lambda_max())),
+            None => (None, None),
+        };
         let version = {
             let mut inner = self.lock();
             inner.counters.policy_version += 1;
-            inner.lambda = lambda;
+            inner.acting = acting;
             inner.counters.policy_version
         };
-        self.weights.send_replace(Arc::new(PolicyWeights { version, updates, safetensors, lambda }));
+        self.weights.send_replace(Arc::new(PolicyWeights { version, updates, safetensors, lambda, lambda_max }));
         self.metrics.policy_version.set(version as i64);
         self.metrics.weights_published.inc();
         version
     }
 
-    /// The baselines' λ of the latest publication (`None` for DVAC or before the first).
-    pub fn acting_lambda(&self) -> Option<f64> {
-        self.lock().lambda
+    /// Sets the acting prior registering actors get before the first publication (the
+    /// agent's, from [`dvac_agent::Dvac::acting_prior`]).
+    pub fn set_acting_prior(&self, acting: Option<LambdaPrior>) {
+        self.lock().acting = acting;
+    }
+
+    /// The acting prior of the latest publication, or of [`Shared::set_acting_prior`] before
+    /// it (`None`: the configured prior).
+    pub fn acting_prior(&self) -> Option<LambdaPrior> {
+        self.lock().acting.clone()
     }
 
     /// The episode cost sums measured since the last call, oldest first, for SAC-PID's
@@ -799,5 +814,23 @@ mod tests {
         assert_eq!(s.check(&BatchView::from_proto(&stale)).map_err(|r| r.reason), Err(RejectReason::StaleRun));
         assert_eq!(s.replay_len(), 5);
         assert_eq!(s.register(1, 8), Ok("reconnect"));
+    }
+
+    #[test]
+    fn publications_carry_the_acting_prior_to_the_wire() {
+        let s = shared(1.0);
+        let mut weights = s.subscribe_weights();
+        assert_eq!(s.acting_prior(), None);
+        s.publish(1, vec![1], Some(LambdaPrior::UniformW { lambda_max: 0.15 }));
+        let w = weights.borrow_and_update().clone();
+        assert_eq!((w.lambda, w.lambda_max), (None, Some(0.15)), "a curriculum sends its upper end");
+        assert_eq!(s.acting_prior(), Some(LambdaPrior::UniformW { lambda_max: 0.15 }));
+        s.publish(2, vec![1], Some(LambdaPrior::Fixed { lambda: 0.6 }));
+        let w = weights.borrow_and_update().clone();
+        assert_eq!((w.lambda, w.lambda_max), (Some(0.6), None), "a baseline sends its λ");
+        s.publish(3, vec![1], None);
+        let w = weights.borrow_and_update().clone();
+        assert_eq!((w.version, w.lambda, w.lambda_max), (3, None, None));
+        assert_eq!(s.acting_prior(), None);
     }
 }

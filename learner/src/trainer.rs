@@ -87,7 +87,7 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
 fn publish(shared: &Shared, agent: &Dvac) {
     match checkpoint::policy_weights(agent) {
         Ok(bytes) => {
-            let version = shared.publish(agent.updates(), bytes, agent.lambda());
+            let version = shared.publish(agent.updates(), bytes, agent.acting_prior());
             tracing::debug!(version, updates = agent.updates(), "weights published");
         }
         Err(e) => tracing::error!(error = %e, "policy weights could not be encoded"),

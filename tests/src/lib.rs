@@ -309,7 +309,8 @@ pub fn serve<S: AsRef<std::ffi::OsStr>>(
 }
 
 /// Writes the smoke config with keys replaced or added (`("key", "value")`, values in TOML
-/// syntax; a bare key is in `[service]`, `"eval.episodes"` names its table) to `path`.
+/// syntax; a bare key is in `[service]`, `"eval.episodes"` names its table and
+/// `"agent.lambda_prior.lambda_max"` a nested one: the table is all before the last dot) to `path`.
 ///
 /// # Panics
 /// When the file cannot be written.
@@ -318,7 +319,7 @@ pub fn smoke_config_with(path: &std::path::Path, overrides: &[(&str, &str)]) {
     let overrides: Vec<(&str, &str, &str)> = overrides
         .iter()
         .map(|&(k, v)| {
-            let (table, key) = k.split_once('.').unwrap_or(("service", k));
+            let (table, key) = k.rsplit_once('.').unwrap_or(("service", k));
             (table, key, v)
         })
         .collect();

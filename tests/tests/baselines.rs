@@ -55,3 +55,46 @@ fn sac_pid_raises_lambda_over_budget_and_actors_act_with_it() {
     let trained = frontier[0]["lambda"].as_f64().expect("λ");
     assert!((trained - lambda).abs() < 1e-6 * lambda.max(1.0), "eval λ {trained}, final controller λ {lambda}");
 }
+
+#[test]
+fn a_lambda_curriculum_reaches_the_actors_with_the_weights() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = dir.path().join("curriculum.toml");
+    // λ = 0 alone for the first 1,500 updates, then the whole prior (λ ≤ 20: two thirds of its
+    // draws are λ > 0.5). Actors registered during the hold got λ_max = 0 in their RunConfig:
+    // only the weights can tell them the prior has opened.
+    dvac_tests::smoke_config_with(
+        &config,
+        &[
+            ("agent.lambda_curriculum_start", "1500"),
+            ("agent.lambda_curriculum_updates", "1"),
+            ("agent.lambda_prior.lambda_max", "20.0"),
+            ("eval.episodes", "1"),
+            ("eval.grid_points", "2"),
+        ],
+    );
+    let run_dir = dir.path().join("run");
+    let mut cmd = Command::new(binary("dvac-learner"));
+    cmd.args(["cluster", "--config"])
+        .arg(&config)
+        .args(["--actors", "2", "--env-steps", "32000", "--run-dir"])
+        .arg(&run_dir)
+        .env("RUST_LOG", "warn");
+    let mut cluster = Proc::start("dvac-learner cluster", cmd);
+    let (status, lines) = cluster.wait(Duration::from_secs(300));
+    assert!(status.success(), "cluster: {status} {lines:?}");
+
+    let metrics = parse_prometheus(&std::fs::read_to_string(run_dir.join("metrics.prom")).expect("metrics snapshot"));
+    let count = |high: bool| -> f64 {
+        metrics
+            .iter()
+            .filter(|(k, _)| k.starts_with("dvac_episode_cost_by_lambda_count{") && (k.contains("\"0-0.5\"") != high))
+            .map(|(_, v)| v)
+            .sum()
+    };
+    let updates = metrics.get("dvac_updates_total").copied().unwrap_or(0.0);
+    assert!(updates > 3000.0, "the run went well past the hold: {updates} updates");
+    // The first round of 8 episodes started at λ = 0; later ones drew from the opened prior.
+    assert!(count(false) >= 8.0, "the hold's episodes ran at λ = 0: {metrics:?}");
+    assert!(count(true) > 0.0, "episodes after the hold drew λ > 0.5 from the opened prior: {metrics:?}");
+}

@@ -89,6 +89,18 @@ pub struct DvacConfig {
     /// The prior Λ over λ (DVAC). `sac-lag` trains at the λ of a `fixed` prior; `sac-pid`
     /// ignores it.
     pub lambda_prior: LambdaPrior,
+    /// A λ curriculum (DVAC): after `lambda_curriculum_start` updates at λ = 0 alone, the
+    /// prior opens linearly over this many updates to its full range
+    /// ([`LambdaPrior::widened`]), for the learner's per-transition draws and, through the
+    /// published weights, the actors' per-episode draws. Both 0 (the default): the whole prior
+    /// from the first update. Measured on PointGoal1 (docs/RESULTS.md): from the first update,
+    /// any λ ≥ 0.05 traps SAC in standing still (reward 0.3 against 26 at λ ≤ 0.02 after 150k
+    /// steps), and a universal prior reaching that far traps every λ with it; learning to reach
+    /// goals first and pricing cost after gives the frontier.
+    pub lambda_curriculum_updates: u64,
+    /// Updates at λ = 0 alone before the curriculum opens the prior (see
+    /// `lambda_curriculum_updates`).
+    pub lambda_curriculum_start: u64,
     /// SAC-PID's budget d: the per-episode cost sum (undiscounted) its controller aims at.
     pub cost_budget: f64,
     /// SAC-PID's controller: gains, smoothing, initial λ and clamp.
@@ -119,6 +131,8 @@ impl Default for DvacConfig {
             log_std_min: -5.0,
             log_std_max: 2.0,
             lambda_prior: LambdaPrior::default(),
+            lambda_curriculum_updates: 0,
+            lambda_curriculum_start: 0,
             cost_budget: 25.0,
             pid: PidConfig::default(),
             seed: 0,

@@ -12,7 +12,7 @@ use crate::config::{Algorithm, AlphaMode, DvacConfig};
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, mean_action, sample_policy};
 use crate::optim::{Adam, ScalarAdam};
 use crate::pid::{PidError, PidLagrangian};
-use crate::prior::w_of_lambda;
+use crate::prior::{LambdaPrior, w_of_lambda};
 use crate::replay::{Batch, Replay};
 use step::Workspace;
 
@@ -410,8 +410,38 @@ impl Dvac {
         Ok(())
     }
 
-    /// One update on `batch` (from [`Dvac::sample`]): draws a fresh λ per transition from the
-    /// prior (eq. 28–29) and the policy noise, then applies Algorithm 1 lines 10–16.
+    /// The prior λ is drawn from at this update count: the configured one, opened by the λ
+    /// curriculum. Until `lambda_curriculum_start` updates it is the prior's low end alone
+    /// (λ = 0 for `uniform-w`, λ_min for `log-uniform`); over the next
+    /// `lambda_curriculum_updates` it widens linearly ([`LambdaPrior::widened`]) to the whole
+    /// prior. Without a curriculum (both 0) it is the prior itself.
+    pub fn prior(&self) -> LambdaPrior {
+        let (start, span) = (self.config.lambda_curriculum_start, self.config.lambda_curriculum_updates);
+        if !self.has_curriculum() {
+            return self.config.lambda_prior.clone();
+        }
+        let past = self.updates.saturating_sub(start) as f64;
+        self.config.lambda_prior.widened(if span == 0 { 1.0 } else { past / span as f64 })
+    }
+
+    /// What actors act with where it can differ from the configured prior: the baselines' one
+    /// λ (as a `fixed` prior), or, under a λ curriculum, [`Dvac::prior`] as far as it has
+    /// opened (the whole prior once it has). `None`: the configured prior, always. It travels
+    /// with every weight publication.
+    pub fn acting_prior(&self) -> Option<LambdaPrior> {
+        match self.lambda() {
+            Some(lambda) => Some(LambdaPrior::Fixed { lambda }),
+            None if self.has_curriculum() => Some(self.prior()),
+            None => None,
+        }
+    }
+
+    fn has_curriculum(&self) -> bool {
+        self.config.lambda_curriculum_start > 0 || self.config.lambda_curriculum_updates > 0
+    }
+
+    /// One update on `batch` (from [`Dvac::sample`]): draws a fresh λ per transition from
+    /// [`Dvac::prior`] (eq. 28–29) and the policy noise, then applies Algorithm 1 lines 10–16.
     ///
     /// # Errors
     /// [`AgentError::Dimension`] for a batch of the wrong shape, or tensor errors.
@@ -422,7 +452,7 @@ impl Dvac {
         match self.lambda() {
             // The baselines train at their one λ.
             Some(lambda) => inputs.w.fill(w_of_lambda(lambda) as f32),
-            None => self.config.lambda_prior.fill_w(&mut self.rng, &mut inputs.w),
+            None => self.prior().fill_w(&mut self.rng, &mut inputs.w),
         }
         Self::fill_normal(&mut self.rng, &mut inputs.eps, b * a);
         Self::fill_normal(&mut self.rng, &mut inputs.eps_next, b * a);
@@ -583,4 +613,50 @@ fn mean(v: &[f32]) -> f64 {
 /// The parameters of an ensemble in the order the optimisers keep.
 pub(crate) fn params(net: &Ensemble) -> Vec<&Var> {
     net.named_params().into_iter().map(|(_, v)| v).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn agent_with(config: DvacConfig) -> Dvac {
+        Dvac::new(DvacConfig { hidden: vec![4], batch_size: 2, replay_capacity: 4, ..config }, 2, 1).expect("agent")
+    }
+
+    #[test]
+    fn the_curriculum_holds_lambda_at_zero_then_opens_the_prior() {
+        let full = LambdaPrior::UniformW { lambda_max: 0.3 };
+        let config = DvacConfig {
+            lambda_prior: full.clone(),
+            lambda_curriculum_start: 100,
+            lambda_curriculum_updates: 50,
+            ..DvacConfig::default()
+        };
+        let mut agent = agent_with(config);
+        let w_max = |p: &LambdaPrior| w_of_lambda(p.lambda_max());
+        for (updates, fraction) in [(0, 0.0), (100, 0.0), (125, 0.5), (150, 1.0), (10_000, 1.0)] {
+            agent.updates = updates;
+            let prior = agent.prior();
+            assert!((w_max(&prior) - fraction * w_of_lambda(0.3)).abs() < 1e-12, "{updates}: {prior:?}");
+            // Actors hear of it with every publication, also once it is fully open.
+            assert_eq!(agent.acting_prior(), Some(prior));
+        }
+        assert_eq!(agent.prior(), full, "fully open is the prior itself");
+        agent.updates = 10;
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut batch_w = vec![1.0f32; 64];
+        agent.prior().fill_w(&mut rng, &mut batch_w);
+        assert!(batch_w.iter().all(|&w| w == 0.0), "the hold draws λ = 0 only: {batch_w:?}");
+
+        // Without a curriculum DVAC's actors use the configured prior; the baselines their λ.
+        let plain = agent_with(DvacConfig { lambda_prior: full.clone(), ..DvacConfig::default() });
+        assert_eq!((plain.prior(), plain.acting_prior()), (full, None));
+        let lag = agent_with(DvacConfig {
+            algorithm: Algorithm::SacLag,
+            lambda_prior: LambdaPrior::Fixed { lambda: 0.6 },
+            lambda_curriculum_start: 100,
+            ..DvacConfig::default()
+        });
+        assert_eq!(lag.acting_prior(), Some(LambdaPrior::Fixed { lambda: 0.6 }), "baselines ignore the curriculum");
+    }
 }

@@ -77,6 +77,40 @@ impl LambdaPrior {
         }
     }
 
+    /// The prior opened to `fraction` ∈ [0, 1] of its range, for a λ curriculum: `uniform-w`
+    /// draws `w ~ U[0, fraction·w_max]`, `log-uniform` keeps λ_min and moves its upper end
+    /// `fraction` of the way from λ_min to λ_max in log λ; `fixed` is unchanged. At fraction 1
+    /// it is the prior itself; at 0, `uniform-w` is λ = 0 alone.
+    pub fn widened(&self, fraction: f64) -> LambdaPrior {
+        if fraction.is_nan() || fraction >= 1.0 {
+            return self.clone();
+        }
+        let f = fraction.max(0.0);
+        match *self {
+            LambdaPrior::UniformW { lambda_max } => {
+                LambdaPrior::UniformW { lambda_max: lambda_of_w(f * w_of_lambda(lambda_max)) }
+            }
+            LambdaPrior::LogUniform { lambda_min, lambda_max } => {
+                let (lo, hi) = (lambda_min.ln(), lambda_max.ln());
+                LambdaPrior::LogUniform { lambda_min, lambda_max: (lo + f * (hi - lo)).exp().max(lambda_min) }
+            }
+            LambdaPrior::Fixed { lambda } => LambdaPrior::Fixed { lambda },
+        }
+    }
+
+    /// The same kind with its upper end moved to `lambda_max` (how an actor applies the
+    /// learner's curriculum): `uniform-w` and `log-uniform` take it as their λ_max (the latter
+    /// no lower than its λ_min); `fixed` is unchanged.
+    pub fn with_lambda_max(&self, lambda_max: f64) -> LambdaPrior {
+        match *self {
+            LambdaPrior::UniformW { .. } => LambdaPrior::UniformW { lambda_max },
+            LambdaPrior::LogUniform { lambda_min, .. } => {
+                LambdaPrior::LogUniform { lambda_min, lambda_max: lambda_max.max(lambda_min) }
+            }
+            LambdaPrior::Fixed { lambda } => LambdaPrior::Fixed { lambda },
+        }
+    }
+
     /// Draws one `w = λ/(1+λ)`.
     pub fn sample_w<R: Rng + ?Sized>(&self, rng: &mut R) -> f32 {
         let w = match *self {
@@ -123,6 +157,28 @@ mod tests {
         let fixed = LambdaPrior::Fixed { lambda: 0.6 };
         assert_eq!(fixed.sample_w(&mut rng), (0.6f64 / 1.6) as f32);
         assert_eq!(fixed.lambda_max(), 0.6);
+    }
+
+    #[test]
+    fn a_widened_prior_opens_from_its_low_end_to_itself() {
+        let uniform = LambdaPrior::UniformW { lambda_max: 2.0 };
+        assert_eq!(uniform.widened(1.0), uniform);
+        assert_eq!(uniform.widened(0.0), LambdaPrior::UniformW { lambda_max: 0.0 });
+        let LambdaPrior::UniformW { lambda_max: half } = uniform.widened(0.5) else { panic!("kind kept") };
+        assert!((w_of_lambda(half) - w_of_lambda(2.0) / 2.0).abs() < 1e-12, "half of w_max: λ {half}");
+        assert_eq!(uniform.widened(7.0), uniform, "fractions clamp to 1");
+        let log = LambdaPrior::LogUniform { lambda_min: 0.1, lambda_max: 10.0 };
+        assert_eq!(log.widened(0.0), LambdaPrior::LogUniform { lambda_min: 0.1, lambda_max: 0.1 });
+        let LambdaPrior::LogUniform { lambda_max: mid, .. } = log.widened(0.5) else { panic!("kind kept") };
+        assert!((mid - 1.0).abs() < 1e-9, "the geometric middle, got {mid}");
+        let fixed = LambdaPrior::Fixed { lambda: 0.6 };
+        assert_eq!(fixed.widened(0.0), fixed);
+        assert_eq!(uniform.with_lambda_max(0.5), LambdaPrior::UniformW { lambda_max: 0.5 });
+        assert_eq!(log.with_lambda_max(0.01), LambdaPrior::LogUniform { lambda_min: 0.1, lambda_max: 0.1 });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let narrow = uniform.widened(0.25);
+        let w_max = (0.25 * w_of_lambda(2.0)) as f32;
+        assert!((0..2000).all(|_| narrow.sample_w(&mut rng) <= w_max + 1e-6));
     }
 
     #[test]

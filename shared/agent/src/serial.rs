@@ -75,7 +75,7 @@ impl SerialTrainer {
         let mut w = vec![0.0; env.len()];
         match agent.lambda() {
             Some(lambda) => w.fill(crate::w_of_lambda(lambda) as f32),
-            None => agent.config().lambda_prior.fill_w(&mut rng, &mut w),
+            None => agent.prior().fill_w(&mut rng, &mut w),
         }
         let obs = env.reset()?.to_vec();
         let replay = Replay::new(spec.obs_dim(), spec.act_dim(), agent.config().replay_capacity);
@@ -147,7 +147,7 @@ impl SerialTrainer {
                 self.w[summary.env_index] =
                     match self.agent.observe_episode_cost(summary.cost_sum).map_err(AgentError::from)? {
                         Some(lambda) => crate::w_of_lambda(lambda) as f32,
-                        None => self.agent.config().lambda_prior.sample_w(&mut self.rng),
+                        None => self.agent.prior().sample_w(&mut self.rng),
                     };
             }
             self.obs.copy_from_slice(step.obs);
