@@ -92,7 +92,10 @@ impl LambdaPrior {
             }
             LambdaPrior::LogUniform { lambda_min, lambda_max } => {
                 let (lo, hi) = (lambda_min.ln(), lambda_max.ln());
-                LambdaPrior::LogUniform { lambda_min, lambda_max: (lo + f * (hi - lo)).exp().max(lambda_min) }
+                // exp(ln x) need not round back to x: the ends are kept exact.
+                let upper =
+                    if f == 0.0 { lambda_min } else { (lo + f * (hi - lo)).exp().clamp(lambda_min, lambda_max) };
+                LambdaPrior::LogUniform { lambda_min, lambda_max: upper }
             }
             LambdaPrior::Fixed { lambda } => LambdaPrior::Fixed { lambda },
         }
