@@ -229,6 +229,7 @@ fn progress_record(learner: &Learner, elapsed: f64) -> String {
         "actor_loss": gauge(&m.loss, "actor"),
         "qc_mean": gauge(&m.critic_value, "q_c"),
         "lambda": m.lagrange_lambda.get(),
+        "lambda_prior_max": m.lambda_prior_max.get(),
     })
     .to_string()
 }

@@ -46,6 +46,8 @@ pub struct Metrics {
     /// The baselines' one λ (`sac-pid`: the PI(D) controller's output; `sac-lag`: the fixed
     /// value); 0 for DVAC, whose λ is drawn per episode.
     pub lagrange_lambda: Gauge,
+    /// DVAC: the upper end of the λ prior drawn from now (opens under the λ curriculum).
+    pub lambda_prior_max: Gauge,
     /// Mean critic values of the latest update's batch, by critic (`q`: twin Q at replay
     /// pairs, `q_c`: cost critic at replay pairs, `conservative`: Q_c at replay actions minus at
     /// the policy's) — the scale the λ search reads Q_c on.
@@ -185,6 +187,11 @@ impl Metrics {
             lagrange_lambda: gauge(
                 "dvac_lambda",
                 "λ of the sac-pid (PI(D) controller output) and sac-lag (fixed) baselines; 0 for DVAC.",
+            ),
+            lambda_prior_max: gauge(
+                "dvac_lambda_prior_max",
+                "DVAC: the largest λ the prior draws now (the λ curriculum opens it; 0 during its hold); \
+                 0 for the baselines.",
             ),
             critic_value,
             replay_size: int_gauge("dvac_replay_size", "Transitions in the replay buffer."),

@@ -85,6 +85,9 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
 }
 
 fn publish(shared: &Shared, agent: &Dvac) {
+    if agent.lambda().is_none() {
+        shared.metrics.lambda_prior_max.set(agent.prior().lambda_max());
+    }
     match checkpoint::policy_weights(agent) {
         Ok(bytes) => {
             let version = shared.publish(agent.updates(), bytes, agent.acting_prior());

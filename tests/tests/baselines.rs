@@ -97,4 +97,10 @@ fn a_lambda_curriculum_reaches_the_actors_with_the_weights() {
     // The first round of 8 episodes started at λ = 0; later ones drew from the opened prior.
     assert!(count(false) >= 8.0, "the hold's episodes ran at λ = 0: {metrics:?}");
     assert!(count(true) > 0.0, "episodes after the hold drew λ > 0.5 from the opened prior: {metrics:?}");
+    let prior_max = metrics.get("dvac_lambda_prior_max").copied();
+    assert_eq!(prior_max, Some(20.0), "the gauge shows the fully opened prior");
+    // The training log shows it opening: 0 during the hold, 20 at the end.
+    let log = std::fs::read_to_string(run_dir.join("progress.jsonl")).expect("progress.jsonl");
+    let opened: Vec<f64> = json_lines(&log).iter().filter_map(|l| l["lambda_prior_max"].as_f64()).collect();
+    assert!(opened.first() == Some(&0.0) && opened.last() == Some(&20.0), "{opened:?}");
 }
