@@ -1,39 +1,50 @@
-//! The SAC-PID baseline on the real runtime: `dvac-learner cluster` with two actor processes
-//! over shared memory, `agent.algorithm = "sac-pid"`, then the evaluation of its one λ.
+//! λ on the real runtime, `dvac-learner cluster` with two actor processes over shared memory:
+//! the SAC-PID baseline (`agent.algorithm = "sac-pid"`) and the evaluation of its one λ, and
+//! DVAC's λ curriculum reaching the actors.
 #![allow(missing_docs)]
 
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
 use dvac_tests::{Proc, binary, json_lines, parse_prometheus};
 
-#[test]
-fn sac_pid_raises_lambda_over_budget_and_actors_act_with_it() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let config = dir.path().join("sac-pid.toml");
-    // A budget far under what early (random) episodes cost: the controller must raise λ.
-    dvac_tests::smoke_config_with(
-        &config,
-        &[
-            ("agent.algorithm", "\"sac-pid\""),
-            ("agent.cost_budget", "1.0"),
-            ("agent.pid", "{ kp = 0.05, ki = 0.01, kd = 0.0, lambda_max = 50.0 }"),
-            ("eval.episodes", "2"),
-        ],
-    );
-    let run_dir = dir.path().join("run");
+/// The smoke config with `overrides` trained for `env_steps` by a 2-actor cluster in `dir`:
+/// its summary line, its metrics snapshot and its run directory.
+fn cluster(
+    dir: &Path,
+    overrides: &[(&str, &str)],
+    env_steps: u64,
+) -> (serde_json::Value, BTreeMap<String, f64>, PathBuf) {
+    let config = dir.join("config.toml");
+    dvac_tests::smoke_config_with(&config, overrides);
+    let run_dir = dir.join("run");
     let mut cmd = Command::new(binary("dvac-learner"));
     cmd.args(["cluster", "--config"])
         .arg(&config)
-        .args(["--actors", "2", "--env-steps", "24000", "--run-dir"])
+        .args(["--actors", "2", "--env-steps", &env_steps.to_string(), "--run-dir"])
         .arg(&run_dir)
         .env("RUST_LOG", "warn");
     let mut cluster = Proc::start("dvac-learner cluster", cmd);
     let (status, lines) = cluster.wait(Duration::from_secs(300));
     assert!(status.success(), "cluster: {status} {lines:?}");
     let report = json_lines(&lines.join("\n")).pop().expect("summary");
-
     let metrics = parse_prometheus(&std::fs::read_to_string(run_dir.join("metrics.prom")).expect("metrics snapshot"));
+    (report, metrics, run_dir)
+}
+
+#[test]
+fn sac_pid_raises_lambda_over_budget_and_actors_act_with_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    // A budget far under what early (random) episodes cost: the controller must raise λ.
+    let overrides = [
+        ("agent.algorithm", "\"sac-pid\""),
+        ("agent.cost_budget", "1.0"),
+        ("agent.pid", "{ kp = 0.05, ki = 0.01, kd = 0.0, lambda_max = 50.0 }"),
+        ("eval.episodes", "2"),
+    ];
+    let (report, metrics, _) = cluster(dir.path(), &overrides, 24_000);
     let lambda = metrics.get("dvac_lambda").copied().expect("dvac_lambda exported");
     assert!(lambda > 0.5, "episode costs far over budget raised the controller's λ: {lambda}");
     // Episodes that started after the first raised λ arrived were acted (and reported) with it.
@@ -59,32 +70,17 @@ fn sac_pid_raises_lambda_over_budget_and_actors_act_with_it() {
 #[test]
 fn a_lambda_curriculum_reaches_the_actors_with_the_weights() {
     let dir = tempfile::tempdir().expect("tmp");
-    let config = dir.path().join("curriculum.toml");
     // λ = 0 alone for the first 1,500 updates, then the whole prior (λ ≤ 20: two thirds of its
     // draws are λ > 0.5). Actors registered during the hold got λ_max = 0 in their RunConfig:
     // only the weights can tell them the prior has opened.
-    dvac_tests::smoke_config_with(
-        &config,
-        &[
-            ("agent.lambda_curriculum_start", "1500"),
-            ("agent.lambda_curriculum_updates", "1"),
-            ("agent.lambda_prior.lambda_max", "20.0"),
-            ("eval.episodes", "1"),
-            ("eval.grid_points", "2"),
-        ],
-    );
-    let run_dir = dir.path().join("run");
-    let mut cmd = Command::new(binary("dvac-learner"));
-    cmd.args(["cluster", "--config"])
-        .arg(&config)
-        .args(["--actors", "2", "--env-steps", "32000", "--run-dir"])
-        .arg(&run_dir)
-        .env("RUST_LOG", "warn");
-    let mut cluster = Proc::start("dvac-learner cluster", cmd);
-    let (status, lines) = cluster.wait(Duration::from_secs(300));
-    assert!(status.success(), "cluster: {status} {lines:?}");
-
-    let metrics = parse_prometheus(&std::fs::read_to_string(run_dir.join("metrics.prom")).expect("metrics snapshot"));
+    let overrides = [
+        ("agent.lambda_curriculum_start", "1500"),
+        ("agent.lambda_curriculum_updates", "1"),
+        ("agent.lambda_prior.lambda_max", "20.0"),
+        ("eval.episodes", "1"),
+        ("eval.grid_points", "2"),
+    ];
+    let (_, metrics, run_dir) = cluster(dir.path(), &overrides, 32_000);
     let count = |high: bool| -> f64 {
         metrics
             .iter()
