@@ -315,13 +315,23 @@ impl Dvac {
     }
 
     /// Folds one measured episode cost sum into SAC-PID's controller and returns the new λ;
-    /// the other algorithms ignore it and return their λ unchanged (`None` for DVAC).
+    /// the other algorithms ignore it and return their λ unchanged (`None` for DVAC). During
+    /// the hold of `lambda_curriculum_start` updates the controller is held too: λ stays at
+    /// `lambda_init` and the cost is not folded in, so SAC-PID gets the same λ = 0 start as a
+    /// DVAC curriculum when both are configured alike.
     ///
     /// # Errors
     /// [`PidError::NonFinite`] for a NaN or infinite cost; λ is unchanged then.
     pub fn observe_episode_cost(&mut self, cost_sum: f64) -> Result<Option<f64>, PidError> {
+        let held = self.updates < self.config.lambda_curriculum_start;
         if let Some(Multiplier::Pid(pid)) = &mut self.multiplier {
-            pid.update(cost_sum)?;
+            if held {
+                if !cost_sum.is_finite() {
+                    return Err(PidError::NonFinite(cost_sum));
+                }
+            } else {
+                pid.update(cost_sum)?;
+            }
         }
         Ok(self.lambda())
     }
@@ -651,6 +661,17 @@ mod tests {
         // Without a curriculum DVAC's actors use the configured prior; the baselines their λ.
         let plain = agent_with(DvacConfig { lambda_prior: full.clone(), ..DvacConfig::default() });
         assert_eq!((plain.prior(), plain.acting_prior()), (full, None));
+        let mut pid = agent_with(DvacConfig {
+            algorithm: Algorithm::SacPid,
+            cost_budget: 1.0,
+            lambda_curriculum_start: 100,
+            ..DvacConfig::default()
+        });
+        assert_eq!(pid.observe_episode_cost(50.0), Ok(Some(0.0)), "SAC-PID's controller waits out the hold");
+        assert!(pid.observe_episode_cost(f64::NAN).is_err(), "a NaN cost is still refused");
+        pid.updates = 100;
+        let raised = pid.observe_episode_cost(50.0).expect("finite").expect("a λ");
+        assert!(raised > 0.0, "after the hold the cost over budget raises λ: {raised}");
         let lag = agent_with(DvacConfig {
             algorithm: Algorithm::SacLag,
             lambda_prior: LambdaPrior::Fixed { lambda: 0.6 },
