@@ -86,19 +86,16 @@ impl LambdaPrior {
             return self.clone();
         }
         let f = fraction.max(0.0);
-        match *self {
-            LambdaPrior::UniformW { lambda_max } => {
-                LambdaPrior::UniformW { lambda_max: lambda_of_w(f * w_of_lambda(lambda_max)) }
-            }
+        let upper = match *self {
+            LambdaPrior::UniformW { lambda_max } => lambda_of_w(f * w_of_lambda(lambda_max)),
             LambdaPrior::LogUniform { lambda_min, lambda_max } => {
                 let (lo, hi) = (lambda_min.ln(), lambda_max.ln());
                 // exp(ln x) need not round back to x: the ends are kept exact.
-                let upper =
-                    if f == 0.0 { lambda_min } else { (lo + f * (hi - lo)).exp().clamp(lambda_min, lambda_max) };
-                LambdaPrior::LogUniform { lambda_min, lambda_max: upper }
+                if f == 0.0 { lambda_min } else { (lo + f * (hi - lo)).exp().clamp(lambda_min, lambda_max) }
             }
-            LambdaPrior::Fixed { lambda } => LambdaPrior::Fixed { lambda },
-        }
+            LambdaPrior::Fixed { .. } => return self.clone(),
+        };
+        self.with_lambda_max(upper)
     }
 
     /// The same kind with its upper end moved to `lambda_max` (how an actor applies the
@@ -110,7 +107,7 @@ impl LambdaPrior {
             LambdaPrior::LogUniform { lambda_min, .. } => {
                 LambdaPrior::LogUniform { lambda_min, lambda_max: lambda_max.max(lambda_min) }
             }
-            LambdaPrior::Fixed { lambda } => LambdaPrior::Fixed { lambda },
+            LambdaPrior::Fixed { .. } => self.clone(),
         }
     }
 
