@@ -34,8 +34,12 @@ pub const EPISODES_CSV: &str = "episodes.csv";
 pub const FRONTIER_JSON: &str = "frontier.json";
 /// The frontier plot.
 pub const FRONTIER_SVG: &str = "frontier.svg";
+/// The frontier plot as an image.
+pub const FRONTIER_PNG: &str = "frontier.png";
 /// Training curves drawn from `--training-log`.
 pub const TRAINING_SVG: &str = "training.svg";
+/// The training curves as an image.
+pub const TRAINING_PNG: &str = "training.png";
 
 /// What to evaluate, and where the results go.
 #[derive(Clone, Debug, PartialEq)]
@@ -189,6 +193,8 @@ pub struct EvalReport {
     pub lambda_max: f64,
     /// The checkpoint's algorithm (`dvac`, `sac-pid`, `sac-lag`).
     pub algorithm: &'static str,
+    /// The per-episode cost budget a `sac-pid` checkpoint's controller was trained to.
+    pub trained_budget: Option<f64>,
     /// `"uniform-w"` (the default grid), `"given"` (`--lambdas`) or `"trained"` (a baseline's
     /// one λ).
     pub grid: &'static str,
@@ -198,6 +204,8 @@ pub struct EvalReport {
     pub baselines: Vec<BaselinePoint>,
     /// The training curves drawn from `training_log` (SVG), if one was given.
     pub training_plot: Option<PathBuf>,
+    /// The same curves as a PNG.
+    pub training_plot_png: Option<PathBuf>,
     /// Spearman's ρ between λ and the mean cost sum over the grid (`None` with fewer than two
     /// λ or constant values); a universal policy that trades cost for reward gives ρ near −1.
     pub cost_lambda_spearman: Option<f64>,
@@ -211,8 +219,10 @@ pub struct EvalReport {
     pub episodes_csv: PathBuf,
     /// This summary as a file.
     pub json: PathBuf,
-    /// The frontier plot.
+    /// The frontier plot (SVG).
     pub plot: PathBuf,
+    /// The frontier plot as a PNG.
+    pub plot_png: PathBuf,
     /// The budget's λ and what it measured, with `budget`.
     pub search: Option<SearchResult>,
 }
@@ -504,8 +514,8 @@ pub fn episodes_csv(evals: &[LambdaEval]) -> String {
     out
 }
 
-fn write(path: &Path, text: &str) -> Result<(), EvalError> {
-    std::fs::write(path, text).map_err(|source| EvalError::Io { path: path.to_path_buf(), source })
+fn write(path: &Path, contents: impl AsRef<[u8]>) -> Result<(), EvalError> {
+    std::fs::write(path, contents).map_err(|source| EvalError::Io { path: path.to_path_buf(), source })
 }
 
 /// Loads the checkpoint and checks the inputs, before any env is stepped.
@@ -637,8 +647,8 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
 
     let out = |name: &str| config.out_dir.join(name);
     let (csv, episodes_file, json, svg) = (out(FRONTIER_CSV), out(EPISODES_CSV), out(FRONTIER_JSON), out(FRONTIER_SVG));
-    write(&csv, &frontier_csv(&rows))?;
-    write(&episodes_file, &episodes_csv(&evals))?;
+    write(&csv, frontier_csv(&rows))?;
+    write(&episodes_file, episodes_csv(&evals))?;
     let frontier = Frontier {
         title: format!("{} ({}), {} episodes per λ", spec.task, spec.variant, config.episodes),
         points: rows.iter().map(FrontierPoint::from).collect(),
@@ -650,16 +660,20 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
             reward_std: 0.0,
             cost_std: s.cost_sum_std,
         }),
+        search_note: search.as_ref().map(|s| s.status).filter(|&status| status != crate::search::FEASIBLE).map(str::to_owned),
     };
-    plot::write_frontier_svg(&frontier, &svg)?;
-    let training_plot = match &config.training_log {
+    let png = out(FRONTIER_PNG);
+    write(&svg, plot::frontier_svg(&frontier)?)?;
+    write(&png, plot::frontier_png(&frontier)?)?;
+    let (training_plot, training_plot_png) = match &config.training_log {
         Some(log) => {
             let text = std::fs::read_to_string(log).map_err(|source| EvalError::Io { path: log.clone(), source })?;
-            let path = out(TRAINING_SVG);
-            write(&path, &plot::training_curves_svg(&text, &plot::TRAINING_KEYS)?)?;
-            Some(path)
+            let (svg, png) = (out(TRAINING_SVG), out(TRAINING_PNG));
+            write(&svg, plot::training_curves_svg(&text, &plot::TRAINING_KEYS)?)?;
+            write(&png, plot::training_curves_png(&text, &plot::TRAINING_KEYS)?)?;
+            (Some(svg), Some(png))
         }
-        None => None,
+        None => (None, None),
     };
 
     let report = EvalReport {
@@ -676,6 +690,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         actions: config.actions,
         lambda_max,
         algorithm: manifest.config.algorithm.name(),
+        trained_budget: (manifest.config.algorithm == dvac_agent::Algorithm::SacPid).then_some(manifest.config.cost_budget),
         grid,
         baselines,
         cost_lambda_spearman: spearman(
@@ -689,12 +704,14 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         episodes_csv: episodes_file,
         json: json.clone(),
         plot: svg,
+        plot_png: png,
         training_plot,
+        training_plot_png,
         search,
     };
     let text =
         serde_json::to_string_pretty(&report).map_err(|e| EvalError::Io { path: json.clone(), source: e.into() })?;
-    write(&json, &(text + "\n"))?;
+    write(&json, text + "\n")?;
     Ok(report)
 }
 
@@ -729,13 +746,17 @@ fn predicted_cost_sums(
     }
 }
 
-/// One marker per row of another evaluation's `frontier.json`, labelled with its algorithm
-/// and λ (a SAC-PID run's trained λ, for instance).
+/// One marker per row of another evaluation's `frontier.json`, labelled with its algorithm,
+/// the budget it was trained to if any, and λ (`sac-pid d=30 λ=0.71`, say).
 fn read_baseline(path: &Path) -> Result<Vec<BaselinePoint>, EvalError> {
     let text = std::fs::read_to_string(path).map_err(|source| EvalError::Io { path: path.to_owned(), source })?;
     let invalid = |reason: String| invalid("--baseline", format!("{}: {reason}", path.display()));
     let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| invalid(e.to_string()))?;
     let algorithm = json.get("algorithm").and_then(|a| a.as_str()).unwrap_or("baseline");
+    let budget = match json.get("trained_budget").and_then(serde_json::Value::as_f64) {
+        Some(d) => format!(" d={d}"),
+        None => String::new(),
+    };
     let rows = json.get("frontier").and_then(|f| f.as_array()).ok_or_else(|| invalid("no `frontier` array".into()))?;
     rows.iter()
         .map(|row| {
@@ -747,7 +768,7 @@ fn read_baseline(path: &Path) -> Result<Vec<BaselinePoint>, EvalError> {
             };
             let lambda = field("lambda")?;
             Ok(BaselinePoint {
-                label: format!("{algorithm} {}", plot::lambda_label(lambda)),
+                label: format!("{algorithm}{budget} {}", plot::lambda_label(lambda)),
                 reward: field("reward_sum")?,
                 cost: field("cost_sum")?,
             })

@@ -1,16 +1,15 @@
-//! Plots of evaluation and training results, as SVG through `plotters`.
+//! Plots of evaluation and training results, as SVG and PNG through `plotters`.
 //!
-//! SVG only, no PNG: plotters' bitmap backend needs a real font to draw text, either through
-//! its `ttf` feature (font-kit, which links the fontconfig and freetype C libraries) or its
-//! `ab_glyph` feature — and enabling `ab_glyph` replaces the font layer of *every* backend,
-//! so that even SVG text would fail unless a font file were found and registered at run time.
-//! SVG with the built-in text metrics needs neither; convert with any SVG tool where a PNG is
-//! wanted.
+//! Text is laid out and drawn with DejaVu Sans, embedded in the binary and registered with
+//! plotters' `ab_glyph` font layer on first use, so neither format depends on the fonts (or the
+//! fontconfig and freetype libraries) of the machine that draws it. PNGs are plotters' RGB
+//! bitmap encoded with the `png` crate.
 
-use std::path::Path;
+use std::sync::OnceLock;
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::register_font;
 
 /// One λ of the frontier: mean reward and cost sums per episode with their standard deviations.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -49,6 +48,9 @@ pub struct Frontier {
     pub baselines: Vec<BaselinePoint>,
     /// The λ a budget search picked, highlighted.
     pub searched: Option<FrontierPoint>,
+    /// Said beside the searched λ's label when the search found no crossing (`infeasible`,
+    /// `slack`); `None` for a met budget.
+    pub search_note: Option<String>,
 }
 
 /// Why a plot could not be drawn.
@@ -57,17 +59,9 @@ pub enum PlotError {
     /// Nothing to plot, or a value that is not finite.
     #[error("cannot plot: {0}")]
     Data(String),
-    /// The drawing backend failed.
+    /// The drawing backend or the PNG encoder failed.
     #[error("plotting failed: {0}")]
     Draw(String),
-    /// The file could not be written.
-    #[error("{path}: {source}")]
-    Io {
-        /// The file.
-        path: std::path::PathBuf,
-        /// The OS error.
-        source: std::io::Error,
-    },
 }
 
 /// x-axis caption of the frontier plot.
@@ -84,7 +78,8 @@ const BASELINE_COLORS: [RGBColor; 5] = [
     RGBColor(140, 86, 75),
     RGBColor(127, 127, 127),
 ];
-const SIZE: (u32, u32) = (800, 600);
+/// Width and height of the frontier plot in pixels (SVG user units).
+pub const SIZE: (u32, u32) = (800, 600);
 
 fn draw_err(e: impl std::fmt::Display) -> PlotError {
     PlotError::Draw(e.to_string())
@@ -103,6 +98,33 @@ pub fn lambda_label(lambda: f64) -> String {
     format!("λ={lambda:.digits$}")
 }
 
+/// The searched λ's label: `searched λ=0.06`, or `searched λ=0.30 (infeasible)`.
+fn searched_label(lambda: f64, note: Option<&str>) -> String {
+    match note {
+        Some(note) => format!("searched {} ({note})", lambda_label(lambda)),
+        None => format!("searched {}", lambda_label(lambda)),
+    }
+}
+
+/// The left end of a point's cost whisker, cut at 0: a cost sum is never negative, so mean − std
+/// below it would only stretch the axis.
+fn cost_low(p: &FrontierPoint) -> f64 {
+    let low = p.cost - p.cost_std;
+    if p.cost >= 0.0 { low.max(0.0) } else { low }
+}
+
+/// An env-step count for an axis: `0`, `5k`, `250k`, `1.5M`.
+fn steps_label(steps: &f64) -> String {
+    let s = *steps;
+    if s.abs() >= 1e6 {
+        format!("{}M", (s / 1e5).round() / 10.0)
+    } else if s.abs() >= 1e3 {
+        format!("{}k", (s / 1e2).round() / 10.0)
+    } else {
+        format!("{}", s.round())
+    }
+}
+
 fn check(frontier: &Frontier) -> Result<(), PlotError> {
     if frontier.points.is_empty() && frontier.baselines.is_empty() {
         return Err(PlotError::Data("no points".into()));
@@ -116,6 +138,60 @@ fn check(frontier: &Frontier) -> Result<(), PlotError> {
     Ok(())
 }
 
+/// Registers the embedded DejaVu Sans as plotters' `sans-serif`, once per process.
+fn fonts() -> Result<(), PlotError> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let registered = *REGISTERED.get_or_init(|| {
+        register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular()).is_ok()
+            && register_font("sans-serif", FontStyle::Bold, dejavu::sans::bold()).is_ok()
+    });
+    if registered { Ok(()) } else { Err(PlotError::Draw("the embedded font did not load".into())) }
+}
+
+/// What `draw` paints on a white `size` canvas, as SVG text.
+fn render_svg(
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<SVGBackend<'_>, Shift>) -> Result<(), PlotError>,
+) -> Result<String, PlotError> {
+    fonts()?;
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        draw(&root)?;
+        root.present().map_err(draw_err)?;
+    }
+    Ok(svg)
+}
+
+/// What `draw` paints on a white `size` canvas, as the bytes of an 8-bit RGB PNG file.
+fn render_png(
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> Result<(), PlotError>,
+) -> Result<Vec<u8>, PlotError> {
+    fonts()?;
+    let (width, height) = size;
+    let pixels = usize::try_from(u64::from(width) * u64::from(height) * 3)
+        .map_err(|_| PlotError::Data(format!("a {width}×{height} image is too large")))?;
+    let mut rgb = vec![0u8; pixels];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        draw(&root)?;
+        root.present().map_err(draw_err)?;
+    }
+    let mut file = Vec::new();
+    let mut encoder = png::Encoder::new(&mut file, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Best);
+    encoder.set_adaptive_filter(png::AdaptiveFilterType::Adaptive);
+    let mut writer = encoder.write_header().map_err(draw_err)?;
+    writer.write_image_data(&rgb).map_err(draw_err)?;
+    writer.finish().map_err(draw_err)?;
+    Ok(file)
+}
+
 /// The frontier plot as SVG text: reward sum (y) against cost sum (x), one labelled marker per
 /// λ joined in order of λ, ±1 std whiskers, baselines as triangles, the searched λ ringed.
 ///
@@ -123,30 +199,23 @@ fn check(frontier: &Frontier) -> Result<(), PlotError> {
 /// [`PlotError::Data`] for no points or non-finite values; [`PlotError::Draw`].
 pub fn frontier_svg(frontier: &Frontier) -> Result<String, PlotError> {
     check(frontier)?;
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, SIZE).into_drawing_area();
-        draw_frontier(&root, frontier)?;
-        root.present().map_err(draw_err)?;
-    }
-    Ok(svg)
+    render_svg(SIZE, |root| draw_frontier(root, frontier))
 }
 
-/// [`frontier_svg`] written to `path`.
+/// [`frontier_svg`]'s plot as a PNG file's bytes, [`SIZE`] pixels.
 ///
 /// # Errors
-/// As [`frontier_svg`], and [`PlotError::Io`].
-pub fn write_frontier_svg(frontier: &Frontier, path: &Path) -> Result<(), PlotError> {
-    let svg = frontier_svg(frontier)?;
-    std::fs::write(path, svg).map_err(|source| PlotError::Io { path: path.to_path_buf(), source })
+/// As [`frontier_svg`].
+pub fn frontier_png(frontier: &Frontier) -> Result<Vec<u8>, PlotError> {
+    check(frontier)?;
+    render_png(SIZE, |root| draw_frontier(root, frontier))
 }
 
 fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &Frontier) -> Result<(), PlotError> {
-    root.fill(&WHITE).map_err(draw_err)?;
     let mut points = frontier.points.clone();
     points.sort_by(|a, b| a.lambda.total_cmp(&b.lambda));
     let all = points.iter().chain(&frontier.searched);
-    let xs = all.clone().flat_map(|p| [p.cost - p.cost_std, p.cost + p.cost_std]);
+    let xs = all.clone().flat_map(|p| [cost_low(p), p.cost + p.cost_std]);
     let ys = all.flat_map(|p| [p.reward - p.reward_std, p.reward + p.reward_std]);
     let x = padded_range(xs.chain(frontier.baselines.iter().map(|b| b.cost)));
     let y = padded_range(ys.chain(frontier.baselines.iter().map(|b| b.reward)));
@@ -162,7 +231,7 @@ fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &F
 
     let whisker = FRONTIER_COLOR.mix(0.35).stroke_width(1);
     for p in points.iter().filter(|p| p.cost_std > 0.0 || p.reward_std > 0.0) {
-        let h = [(p.cost - p.cost_std, p.reward), (p.cost + p.cost_std, p.reward)];
+        let h = [(cost_low(p), p.reward), (p.cost + p.cost_std, p.reward)];
         let v = [(p.cost, p.reward - p.reward_std), (p.cost, p.reward + p.reward_std)];
         chart.draw_series([PathElement::new(h, whisker), PathElement::new(v, whisker)]).map_err(draw_err)?;
     }
@@ -193,7 +262,7 @@ fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &F
             .draw_series(std::iter::once(
                 EmptyElement::at((s.cost, s.reward))
                     + Circle::new((0, 0), 9, ring)
-                    + Text::new(format!("searched {}", lambda_label(s.lambda)), (10, 6), ("sans-serif", 13)),
+                    + Text::new(searched_label(s.lambda, frontier.search_note.as_deref()), (10, 6), ("sans-serif", 13)),
             ))
             .map_err(draw_err)?
             .label("searched λ")
@@ -209,7 +278,7 @@ fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &F
 }
 
 /// Keys of a training log that [`training_curves_svg`] plots when present, in panel order.
-pub const TRAINING_KEYS: [&str; 9] = [
+pub const TRAINING_KEYS: [&str; 10] = [
     "reward_sum",
     "recent_reward_sum",
     "cost_sum",
@@ -219,18 +288,22 @@ pub const TRAINING_KEYS: [&str; 9] = [
     "cost_critic_loss",
     "actor_loss",
     "qc_mean",
+    "lambda_prior_max",
 ];
 
-/// Training curves from a JSON-lines log: one panel per key of `keys` that some line carries
-/// as a number, against that line's `env_steps`. Lines without `env_steps`, or not JSON
-/// objects, are skipped.
-///
-/// # Errors
-/// [`PlotError::Data`] when no line has `env_steps` and one of the keys; [`PlotError::Draw`].
-pub fn training_curves_svg(log: &str, keys: &[&str]) -> Result<String, PlotError> {
+/// One panel of training curves: a log key and its `(env_steps, value)` points.
+type Curve<'k> = (&'k str, Vec<(f64, f64)>);
+
+/// Height of one training-curve panel in pixels.
+const PANEL_HEIGHT: u32 = 220;
+
+/// The curves of a JSON-lines log: one per key of `keys` that some line carries as a finite
+/// number, against that line's `env_steps`. Lines without `env_steps`, or not JSON objects, are
+/// skipped.
+fn training_curves<'k>(log: &str, keys: &[&'k str]) -> Result<Vec<Curve<'k>>, PlotError> {
     let records: Vec<serde_json::Value> =
         log.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).collect();
-    let series: Vec<(&str, Vec<(f64, f64)>)> = keys
+    let curves: Vec<Curve<'k>> = keys
         .iter()
         .map(|&key| {
             let points = records
@@ -240,34 +313,54 @@ pub fn training_curves_svg(log: &str, keys: &[&str]) -> Result<String, PlotError
                 .collect();
             (key, points)
         })
-        .filter(|(_, points): &(&str, Vec<(f64, f64)>)| !points.is_empty())
+        .filter(|(_, points): &Curve<'k>| !points.is_empty())
         .collect();
-    if series.is_empty() {
+    if curves.is_empty() {
         return Err(PlotError::Data(format!("no line has env_steps and one of {}", keys.join(", "))));
     }
-    let mut svg = String::new();
-    {
-        let height = 220 * u32::try_from(series.len()).unwrap_or(1);
-        let root = SVGBackend::with_string(&mut svg, (800, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(draw_err)?;
-        for (area, (key, points)) in root.split_evenly((series.len(), 1)).iter().zip(&series) {
-            let x = padded_range(points.iter().map(|p| p.0));
-            let y = padded_range(points.iter().map(|p| p.1));
-            let mut chart = ChartBuilder::on(area)
-                .caption(*key, ("sans-serif", 16))
-                .margin(10)
-                .x_label_area_size(35)
-                .y_label_area_size(60)
-                .build_cartesian_2d(x, y)
-                .map_err(draw_err)?;
-            chart.configure_mesh().x_desc("env steps").draw().map_err(draw_err)?;
-            chart
-                .draw_series(LineSeries::new(points.iter().copied(), FRONTIER_COLOR.stroke_width(2)))
-                .map_err(draw_err)?;
-        }
-        root.present().map_err(draw_err)?;
+    Ok(curves)
+}
+
+/// Canvas size for `panels` stacked training-curve panels.
+fn training_size(panels: usize) -> (u32, u32) {
+    (SIZE.0, PANEL_HEIGHT.saturating_mul(u32::try_from(panels).unwrap_or(u32::MAX)))
+}
+
+fn draw_training<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, curves: &[Curve<'_>]) -> Result<(), PlotError> {
+    for (area, (key, points)) in root.split_evenly((curves.len(), 1)).iter().zip(curves) {
+        let x = padded_range(points.iter().map(|p| p.0));
+        let y = padded_range(points.iter().map(|p| p.1));
+        let mut chart = ChartBuilder::on(area)
+            .caption(*key, ("sans-serif", 16))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(x, y)
+            .map_err(draw_err)?;
+        chart.configure_mesh().x_desc("env steps").x_label_formatter(&steps_label).draw().map_err(draw_err)?;
+        chart.draw_series(LineSeries::new(points.iter().copied(), FRONTIER_COLOR.stroke_width(2))).map_err(draw_err)?;
     }
-    Ok(svg)
+    Ok(())
+}
+
+/// Training curves from a JSON-lines log as SVG text: one panel per key of `keys` that some line
+/// carries as a number, against that line's `env_steps`. Lines without `env_steps`, or not JSON
+/// objects, are skipped.
+///
+/// # Errors
+/// [`PlotError::Data`] when no line has `env_steps` and one of the keys; [`PlotError::Draw`].
+pub fn training_curves_svg(log: &str, keys: &[&str]) -> Result<String, PlotError> {
+    let curves = training_curves(log, keys)?;
+    render_svg(training_size(curves.len()), |root| draw_training(root, &curves))
+}
+
+/// [`training_curves_svg`]'s plot as a PNG file's bytes, 800 pixels wide and 220 per panel.
+///
+/// # Errors
+/// As [`training_curves_svg`].
+pub fn training_curves_png(log: &str, keys: &[&str]) -> Result<Vec<u8>, PlotError> {
+    let curves = training_curves(log, keys)?;
+    render_png(training_size(curves.len()), |root| draw_training(root, &curves))
 }
 
 #[cfg(test)]
@@ -284,6 +377,7 @@ mod tests {
             points: vec![point(0.0, 20.0, 40.0), point(1.0, 15.0, 20.0), point(20.0, 5.0, 3.0)],
             baselines: vec![BaselinePoint { label: "SAC-PID d=10".into(), reward: 12.0, cost: 11.0 }],
             searched: Some(point(0.8, 16.0, 22.0)),
+            search_note: None,
         }
     }
 
@@ -302,6 +396,9 @@ mod tests {
             assert!(svg.contains(&format!(">\n{label}\n</text>")), "no text {label:?} in the plot");
         }
         assert!(svg.contains("<polygon") || svg.contains("<polyline"), "the baseline triangle");
+        let infeasible = Frontier { search_note: Some("infeasible".into()), ..frontier() };
+        let svg = frontier_svg(&infeasible).expect("plot");
+        assert!(svg.contains(">\nsearched λ=0.80 (infeasible)\n</text>"), "an unmet budget says so in the plot");
     }
 
     #[test]
@@ -318,11 +415,57 @@ mod tests {
 
     #[test]
     fn empty_or_non_finite_data_is_refused() {
-        let empty = Frontier { title: String::new(), points: vec![], baselines: vec![], searched: None };
+        let empty =
+            Frontier { title: String::new(), points: vec![], baselines: vec![], searched: None, search_note: None };
         assert!(matches!(frontier_svg(&empty), Err(PlotError::Data(_))));
         let mut nan = frontier();
         nan.points[1].cost = f64::NAN;
         assert!(matches!(frontier_svg(&nan), Err(PlotError::Data(_))));
+    }
+
+    /// Width, height and RGB pixels of a PNG file's bytes.
+    fn decode(png_bytes: &[u8]) -> (u32, u32, Vec<[u8; 3]>) {
+        let mut reader = png::Decoder::new(png_bytes).read_info().expect("a PNG header");
+        let mut buf = vec![0; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut buf).expect("a PNG frame");
+        assert_eq!((info.color_type, info.bit_depth), (png::ColorType::Rgb, png::BitDepth::Eight));
+        let pixels = buf[..info.buffer_size()].chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
+        (info.width, info.height, pixels)
+    }
+
+    /// Near-black pixels in the top `rows` rows: the caption's text.
+    fn dark_pixels(width: u32, pixels: &[[u8; 3]], rows: u32) -> usize {
+        let band = usize::try_from(width * rows).expect("band");
+        pixels[..band].iter().filter(|p| p.iter().all(|&c| c < 96)).count()
+    }
+
+    #[test]
+    fn the_frontier_png_shows_the_markers_and_the_caption() {
+        let (width, height, pixels) = decode(&frontier_png(&frontier()).expect("png"));
+        assert_eq!((width, height), SIZE);
+        let marker = [FRONTIER_COLOR.0, FRONTIER_COLOR.1, FRONTIER_COLOR.2];
+        let blue = pixels.iter().filter(|&&p| p == marker).count();
+        assert!(blue > 3 * 40, "the line and three markers are drawn in the frontier colour: {blue} pixels");
+        let white = pixels.iter().filter(|p| p.iter().all(|&c| c == 255)).count();
+        assert!(white > pixels.len() / 2, "the background is white: {white} of {}", pixels.len());
+        let untitled = Frontier { title: String::new(), ..frontier() };
+        let (_, _, bare) = decode(&frontier_png(&untitled).expect("png"));
+        let (titled, plain) = (dark_pixels(width, &pixels, 40), dark_pixels(width, &bare, 40));
+        assert!(titled > plain + 100, "the embedded font draws the caption: {titled} dark pixels against {plain}");
+        let mut nan = frontier();
+        nan.searched = Some(point(f64::NAN, 1.0, 1.0));
+        assert!(matches!(frontier_png(&nan), Err(PlotError::Data(_))));
+    }
+
+    #[test]
+    fn step_counts_and_whiskers_read_plainly() {
+        assert_eq!(steps_label(&0.0), "0");
+        assert_eq!(steps_label(&250.0), "250");
+        assert_eq!(steps_label(&50_000.0), "50k");
+        assert_eq!(steps_label(&1_500.0), "1.5k");
+        assert_eq!(steps_label(&2_500_000.0), "2.5M");
+        assert_eq!(cost_low(&point(0.0, 1.0, 0.4)), 0.0, "std 1 around 0.4 stops at 0");
+        assert_eq!(cost_low(&point(0.0, 1.0, 3.0)), 2.0);
     }
 
     #[test]
@@ -340,5 +483,10 @@ mod tests {
         assert!(svg.contains("\nalpha\n") && svg.contains("\ncritic_loss\n"), "{svg}");
         assert!(!svg.contains("actor_loss"));
         assert!(matches!(training_curves_svg("{\"x\":1}", &TRAINING_KEYS), Err(PlotError::Data(_))));
+        let (width, height, pixels) = decode(&training_curves_png(log, &TRAINING_KEYS).expect("png"));
+        assert_eq!((width, height), (SIZE.0, 2 * PANEL_HEIGHT), "one panel per key present");
+        let line = [FRONTIER_COLOR.0, FRONTIER_COLOR.1, FRONTIER_COLOR.2];
+        assert!(pixels.iter().filter(|&&p| p == line).count() > 100, "both curves are drawn");
+        assert!(matches!(training_curves_png("", &TRAINING_KEYS), Err(PlotError::Data(_))));
     }
 }

@@ -71,9 +71,12 @@ pub struct Searched {
     pub report: SearchReport,
 }
 
+/// The status of a search whose budget some λ in [0, λ_max] meets.
+pub const FEASIBLE: &str = "feasible";
+
 fn status_of(outcome: &SearchOutcome) -> &'static str {
     match outcome {
-        SearchOutcome::Feasible { .. } => "feasible",
+        SearchOutcome::Feasible { .. } => FEASIBLE,
         SearchOutcome::Infeasible { .. } => "infeasible",
         SearchOutcome::Slack { .. } => "slack",
     }

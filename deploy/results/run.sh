@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The experiments of docs/RESULTS.md at a budget two cores afford, from release binaries
 # (`make results`). Every run's directory holds its config, logs, progress.jsonl, checkpoints
-# and eval/ (frontier.csv/json/svg, training.svg); timings go to runs/results/timings.txt.
+# and eval/ (frontier.csv/json/svg/png, training.svg/png); timings go to runs/results/timings.txt.
 #
 #   1. DVAC's λ grid (one training run) against SAC-PID trained at 3 budgets, same env steps,
 #      updates and networks per run; the frontier plot carries the SAC-PID and SAC-λ runs as

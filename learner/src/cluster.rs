@@ -95,8 +95,12 @@ pub struct ClusterReport {
     pub search: Option<SearchPoint>,
     /// The frontier plot (SVG).
     pub plot: Option<PathBuf>,
+    /// The frontier plot as a PNG.
+    pub plot_png: Option<PathBuf>,
     /// Training curves from `progress.jsonl` (SVG).
     pub training_plot: Option<PathBuf>,
+    /// The training curves as a PNG.
+    pub training_plot_png: Option<PathBuf>,
     /// The evaluation's full summary.
     pub eval: Option<PathBuf>,
 }
@@ -365,10 +369,7 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
         (Some(_), true) => Some(evaluate(&config)?),
         _ => None,
     };
-    let (frontier, spearman, search, plot, training_plot, eval) = match evaluated {
-        Some(e) => (e.frontier, e.cost_lambda_spearman, e.search, Some(e.plot), e.training_plot, Some(e.json)),
-        None => (Vec::new(), None, None, None, None, None),
-    };
+    let evaluated = evaluated.unwrap_or_default();
     Ok(ClusterReport {
         demo: if interrupted { "interrupted" } else { "done" },
         transport: config.transport.label(),
@@ -389,24 +390,29 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
         actors_exited_ok,
         checkpoint: report.checkpoint,
         metrics: metrics_path,
-        frontier,
-        cost_lambda_spearman: spearman,
-        search,
-        plot,
-        training_plot,
-        eval,
+        frontier: evaluated.frontier,
+        cost_lambda_spearman: evaluated.cost_lambda_spearman,
+        search: evaluated.search,
+        plot: evaluated.plot,
+        plot_png: evaluated.plot_png,
+        training_plot: evaluated.training_plot,
+        training_plot_png: evaluated.training_plot_png,
+        eval: evaluated.json,
     })
 }
 
-/// The fields of `dvac-actor eval`'s summary the cluster report carries.
-#[derive(serde::Deserialize)]
+/// The fields of `dvac-actor eval`'s summary the cluster report carries (all empty when the
+/// run was not evaluated).
+#[derive(Default, serde::Deserialize)]
 struct EvalSummary {
     frontier: Vec<FrontierPoint>,
     cost_lambda_spearman: Option<f64>,
     search: Option<SearchPoint>,
-    plot: PathBuf,
+    plot: Option<PathBuf>,
+    plot_png: Option<PathBuf>,
     training_plot: Option<PathBuf>,
-    json: PathBuf,
+    training_plot_png: Option<PathBuf>,
+    json: Option<PathBuf>,
 }
 
 /// Runs `dvac-actor eval` on the run's final checkpoint: the λ grid, the replay search at

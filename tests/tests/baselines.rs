@@ -63,6 +63,7 @@ fn sac_pid_raises_lambda_over_budget_and_actors_act_with_it() {
     )
     .expect("json");
     assert_eq!((eval["algorithm"].as_str(), eval["grid"].as_str()), (Some("sac-pid"), Some("trained")), "{eval}");
+    assert_eq!(eval["trained_budget"].as_f64(), Some(1.0), "the controller's budget, for the plot's label: {eval}");
     let trained = frontier[0]["lambda"].as_f64().expect("λ");
     assert!((trained - lambda).abs() < 1e-6 * lambda.max(1.0), "eval λ {trained}, final controller λ {lambda}");
 }

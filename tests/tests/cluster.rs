@@ -180,4 +180,8 @@ fn the_cluster_command_trains_then_evaluates_the_lambda_grid_and_searches_the_bu
     assert!(search["cost_sum"].as_f64().is_some_and(|c| c >= 0.0), "the searched λ was evaluated: {search}");
     let plot = std::fs::read_to_string(report["plot"].as_str().expect("plot path")).expect("the plot exists");
     assert!(plot.starts_with("<svg") && plot.contains("searched"), "the searched λ is highlighted");
+    for key in ["plot_png", "training_plot_png"] {
+        let png = std::fs::read(report[key].as_str().expect("png path")).expect("the PNG exists");
+        assert!(png.starts_with(b"\x89PNG\r\n\x1a\n") && png.len() > 10_000, "{key} is a drawn PNG: {} bytes", png.len());
+    }
 }

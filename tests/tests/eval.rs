@@ -125,7 +125,22 @@ fn eval_predicts_each_lambdas_cost_and_draws_other_runs_as_baseline_markers() {
 
     let second = dir.path().join("second");
     let baseline = first.join("frontier.json");
-    let args = ["--lambdas", "0,2", "--baseline", baseline.to_str().expect("utf-8")];
+    // The same run relabelled as a SAC-PID checkpoint's evaluation: its label names the budget.
+    let mut pid: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&baseline).expect("frontier.json")).expect("json");
+    assert_eq!(pid["trained_budget"], serde_json::Value::Null, "a DVAC checkpoint has no trained budget");
+    pid["algorithm"] = "sac-pid".into();
+    pid["trained_budget"] = 30.0.into();
+    let pid_file = dir.path().join("pid.json");
+    std::fs::write(&pid_file, pid.to_string()).expect("write");
+    let args = [
+        "--lambdas",
+        "0,2",
+        "--baseline",
+        baseline.to_str().expect("utf-8"),
+        "--baseline",
+        pid_file.to_str().expect("utf-8"),
+    ];
     let output = eval(&[&common[..], &args, &["--out-dir", second.to_str().expect("utf-8")]].concat());
     assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
     let summary = json_lines(&String::from_utf8(output.stdout).expect("utf-8")).pop().expect("summary");
@@ -136,12 +151,15 @@ fn eval_predicts_each_lambdas_cost_and_draws_other_runs_as_baseline_markers() {
         assert!(row["predicted_cost_sum"].as_f64().is_some_and(f64::is_finite), "{row}");
     }
     let markers = summary["baselines"].as_array().expect("baselines");
-    assert_eq!(markers.len(), 1, "{summary}");
+    assert_eq!(markers.len(), 2, "{summary}");
     assert_eq!(markers[0]["label"], "dvac λ=0.60");
+    assert_eq!(markers[1]["label"], "sac-pid d=30 λ=0.60");
     let csv = std::fs::read_to_string(second.join("frontier.csv")).expect("csv");
     assert!(csv.lines().next().is_some_and(|h| h.ends_with(",predicted_cost_sum")), "{csv}");
     let svg = std::fs::read_to_string(second.join("frontier.svg")).expect("svg");
-    assert!(svg.contains("dvac λ=0.60"), "the marker is in the plot's legend");
+    assert!(svg.contains("dvac λ=0.60") && svg.contains("sac-pid d=30 λ=0.60"), "the markers are in the legend");
+    let png = std::fs::read(second.join("frontier.png")).expect("png");
+    assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"), "frontier.png is a PNG");
 }
 
 #[test]
