@@ -660,7 +660,11 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
             reward_std: 0.0,
             cost_std: s.cost_sum_std,
         }),
-        search_note: search.as_ref().map(|s| s.status).filter(|&status| status != crate::search::FEASIBLE).map(str::to_owned),
+        search_note: search
+            .as_ref()
+            .map(|s| s.status)
+            .filter(|&status| status != crate::search::FEASIBLE)
+            .map(str::to_owned),
     };
     let png = out(FRONTIER_PNG);
     write(&svg, plot::frontier_svg(&frontier)?)?;
@@ -690,7 +694,8 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         actions: config.actions,
         lambda_max,
         algorithm: manifest.config.algorithm.name(),
-        trained_budget: (manifest.config.algorithm == dvac_agent::Algorithm::SacPid).then_some(manifest.config.cost_budget),
+        trained_budget: (manifest.config.algorithm == dvac_agent::Algorithm::SacPid)
+            .then_some(manifest.config.cost_budget),
         grid,
         baselines,
         cost_lambda_spearman: spearman(

@@ -182,6 +182,10 @@ fn the_cluster_command_trains_then_evaluates_the_lambda_grid_and_searches_the_bu
     assert!(plot.starts_with("<svg") && plot.contains("searched"), "the searched λ is highlighted");
     for key in ["plot_png", "training_plot_png"] {
         let png = std::fs::read(report[key].as_str().expect("png path")).expect("the PNG exists");
-        assert!(png.starts_with(b"\x89PNG\r\n\x1a\n") && png.len() > 10_000, "{key} is a drawn PNG: {} bytes", png.len());
+        assert!(
+            png.starts_with(b"\x89PNG\r\n\x1a\n") && png.len() > 10_000,
+            "{key} is a drawn PNG: {} bytes",
+            png.len()
+        );
     }
 }
