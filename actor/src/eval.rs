@@ -68,6 +68,8 @@ pub struct EvalConfig {
     pub budget: Option<f64>,
     /// How the budget's λ is searched.
     pub search: SearchMethod,
+    /// Settings of `search` = latest (window, re-search interval, EMA).
+    pub latest: dvac_agent::search::LatestConfig,
     /// `frontier.json` files of other evaluations (e.g. SAC-PID runs) drawn as separate
     /// markers on the plot.
     pub baselines: Vec<PathBuf>,
@@ -195,8 +197,8 @@ pub struct EvalReport {
     pub algorithm: &'static str,
     /// The per-episode cost budget a `sac-pid` checkpoint's controller was trained to.
     pub trained_budget: Option<f64>,
-    /// `"uniform-w"` (the default grid), `"given"` (`--lambdas`) or `"trained"` (a baseline's
-    /// one λ).
+    /// `"uniform-w"` (the default grid), `"given"` (`--lambdas`), `"trained"` (a baseline's
+    /// one λ) or `"none"` (`--grid-points 0` with a budget: the searched λ alone).
     pub grid: &'static str,
     /// One row per λ, ascending.
     pub frontier: Vec<FrontierRow>,
@@ -311,6 +313,16 @@ pub enum EvalError {
     /// The plot could not be drawn.
     #[error(transparent)]
     Plot(#[from] PlotError),
+}
+
+/// The `eval` flag of a [`LatestConfig`](dvac_agent::search::LatestConfig) field.
+fn latest_flag(field: &str) -> &'static str {
+    match field {
+        "window" => "--window",
+        "every" => "--every",
+        "ema" => "--ema",
+        _ => "--search",
+    }
 }
 
 fn invalid(flag: &'static str, reason: impl Into<String>) -> EvalError {
@@ -526,8 +538,11 @@ fn prepare(config: &EvalConfig) -> Result<(PathBuf, Dvac, checkpoint::Manifest, 
     if config.envs == Some(0) {
         return Err(invalid("--envs", "must be at least 1"));
     }
-    if config.lambdas.is_none() && config.grid_points == 0 {
-        return Err(invalid("--grid-points", "must be at least 1"));
+    if config.lambdas.is_none() && config.grid_points == 0 && config.budget.is_none() {
+        return Err(invalid("--grid-points", "must be at least 1 (0 only with --budget: the searched λ alone)"));
+    }
+    if config.budget.is_some() && config.search == SearchMethod::Latest {
+        config.latest.validate().map_err(|e| EvalError::Invalid { flag: latest_flag(e.field), reason: e.reason })?;
     }
     let dir = resolve_checkpoint(&config.checkpoint)?;
     let (agent, manifest) =
@@ -558,6 +573,8 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
     let lambda_max = manifest.config.lambda_prior.lambda_max();
     let (grid, lambdas) = match (lambdas, agent.lambda()) {
         (Some(given), _) => ("given", given),
+        // `--grid-points 0 --budget d`: only the searched λ is evaluated.
+        (None, _) if config.grid_points == 0 => ("none", Vec::new()),
         // A baseline trained one λ: that is the policy to evaluate.
         (None, Some(trained)) => ("trained", vec![trained]),
         (None, None) => ("uniform-w", lambda_grid(lambda_max, config.grid_points)),
@@ -610,7 +627,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
                         &manifest,
                         &task,
                         budget,
-                        &dvac_agent::search::LatestConfig::default(),
+                        &config.latest,
                         crate::search::EpisodePlan { episodes: config.episodes, envs, seed: config.seed },
                         None,
                     )?;
@@ -913,6 +930,7 @@ mod tests {
             out_dir: out.to_path_buf(),
             budget: None,
             search: SearchMethod::Replay,
+            latest: dvac_agent::search::LatestConfig::default(),
             baselines: Vec::new(),
             training_log: None,
             actions: EvalActions::Deterministic,
@@ -997,6 +1015,15 @@ mod tests {
         c.task = "PointButton1".into();
         let m = message(&c);
         assert!(m.contains("obs 24") && m.contains("PointButton1 has obs 56"), "{m}");
+        let mut c = config(&root, &out);
+        (c.lambdas, c.grid_points) = (None, 0);
+        assert!(message(&c).starts_with("--grid-points: must be at least 1 (0 only with --budget"));
+        let mut c = config(&root, &out);
+        (c.budget, c.search, c.latest.every) = (Some(10.0), SearchMethod::Latest, 0);
+        assert!(message(&c).starts_with("--every"), "{}", message(&c));
+        let mut c = config(&root, &out);
+        (c.budget, c.search, c.latest.ema) = (Some(10.0), SearchMethod::Latest, 1.5);
+        assert!(message(&c).starts_with("--ema"), "{}", message(&c));
         let mut c = config(&root, &out);
         c.checkpoint = dir.path().join("nowhere");
         let m = message(&c);

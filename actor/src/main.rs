@@ -135,7 +135,7 @@ enum Command {
         /// [0, λ_max of the checkpoint's prior]).
         #[arg(long, env = "DVAC_LAMBDAS", allow_hyphen_values = true)]
         lambdas: Option<String>,
-        /// Size of the default λ grid.
+        /// Size of the default λ grid (0 with --budget: evaluate the searched λ alone).
         #[arg(long, env = "DVAC_GRID_POINTS", default_value_t = eval::DEFAULT_GRID_POINTS)]
         grid_points: usize,
         /// Episodes per λ.
@@ -157,6 +157,8 @@ enum Command {
         /// How the budget's λ is searched.
         #[arg(long, value_enum, default_value = "replay")]
         search: SearchMethod,
+        #[command(flatten)]
+        latest: LatestArgs,
         /// Another evaluation's frontier.json (e.g. a SAC-PID run's) to draw as separate
         /// markers; repeatable.
         #[arg(long = "baseline")]
@@ -194,19 +196,33 @@ enum Command {
         /// Seed of "latest"'s episodes.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// "latest": re-search every this many steps.
-        #[arg(long, default_value_t = 100)]
-        every: u64,
-        /// "latest": states in the window.
-        #[arg(long, default_value_t = 1000)]
-        window: usize,
-        /// "latest": EMA weight of each new λ, in (0, 1].
-        #[arg(long, default_value_t = 0.2)]
-        ema: f64,
+        #[command(flatten)]
+        latest: LatestArgs,
         /// "latest": serve the λ in use and the predicted cost on /metrics here while acting.
         #[arg(long, env = "DVAC_METRICS_ADDR")]
         metrics_addr: Option<std::net::SocketAddr>,
     },
+}
+
+/// Settings of the "latest" search (`search --method latest`, `eval --search latest`).
+#[derive(Clone, Copy, Debug, clap::Args)]
+struct LatestArgs {
+    /// "latest": re-search every this many steps, where one step acts every env once.
+    #[arg(long, default_value_t = 100)]
+    every: u64,
+    /// "latest": states in the window (each step adds one per env).
+    #[arg(long, default_value_t = 1000)]
+    window: usize,
+    /// "latest": EMA weight of each new λ, in (0, 1].
+    #[arg(long, default_value_t = 0.2)]
+    ema: f64,
+}
+
+impl LatestArgs {
+    fn config(self) -> dvac_agent::search::LatestConfig {
+        let Self { every, window, ema } = self;
+        dvac_agent::search::LatestConfig { window, every, ema, ..Default::default() }
+    }
 }
 
 fn main() -> std::process::ExitCode {
@@ -302,6 +318,7 @@ fn try_main() -> anyhow::Result<()> {
             out_dir,
             budget,
             search,
+            latest,
             baselines,
             training_log,
             actions,
@@ -318,6 +335,7 @@ fn try_main() -> anyhow::Result<()> {
                 out_dir,
                 budget,
                 search,
+                latest: latest.config(),
                 baselines,
                 training_log,
                 actions,
@@ -325,19 +343,7 @@ fn try_main() -> anyhow::Result<()> {
             let report = eval::run(&config).context("evaluation failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Search {
-            checkpoint,
-            budget,
-            method,
-            task,
-            episodes,
-            envs,
-            seed,
-            every,
-            window,
-            ema,
-            metrics_addr,
-        } => {
+        Command::Search { checkpoint, budget, method, task, episodes, envs, seed, latest, metrics_addr } => {
             let args = SearchArgs {
                 checkpoint,
                 budget,
@@ -347,7 +353,7 @@ fn try_main() -> anyhow::Result<()> {
                 episodes,
                 envs,
                 seed,
-                latest: dvac_agent::search::LatestConfig { window, every, ema, ..Default::default() },
+                latest: latest.config(),
                 metrics_addr,
             };
             let serving = |addr: std::net::SocketAddr| {

@@ -126,7 +126,7 @@ fn steps_label(steps: &f64) -> String {
 }
 
 fn check(frontier: &Frontier) -> Result<(), PlotError> {
-    if frontier.points.is_empty() && frontier.baselines.is_empty() {
+    if frontier.points.is_empty() && frontier.baselines.is_empty() && frontier.searched.is_none() {
         return Err(PlotError::Data("no points".into()));
     }
     let points = frontier.points.iter().chain(&frontier.searched);
@@ -278,7 +278,7 @@ fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &F
 }
 
 /// Keys of a training log that [`training_curves_svg`] plots when present, in panel order.
-pub const TRAINING_KEYS: [&str; 10] = [
+pub const TRAINING_KEYS: [&str; 11] = [
     "reward_sum",
     "recent_reward_sum",
     "cost_sum",
@@ -288,6 +288,7 @@ pub const TRAINING_KEYS: [&str; 10] = [
     "cost_critic_loss",
     "actor_loss",
     "qc_mean",
+    "lambda",
     "lambda_prior_max",
 ];
 

@@ -59,11 +59,13 @@ pub struct Searched {
     pub budget: f64,
     /// d on Q_c's discounted scale.
     pub budget_discounted: f64,
-    /// `feasible`, `infeasible` (even λ_max is over d: λ = λ_max) or `slack` (λ = 0 is under d).
+    /// `feasible`, `infeasible` (even λ_max is over d: λ = λ_max) or `slack` (λ = 0 is under d);
+    /// for "latest", of its last search.
     pub status: &'static str,
     /// The λ chosen (for "latest": the smoothed λ at the end).
     pub lambda: f64,
-    /// Ĵ_c(λ) converted back to a per-episode cost sum: the cost the critic predicts.
+    /// Ĵ_c at `lambda` converted back to a per-episode cost sum: the cost the critic predicts
+    /// for the λ reported (for "latest": over the final window).
     pub predicted_cost_sum: f64,
     /// States the (last) estimate averaged over.
     pub states: usize,
@@ -162,7 +164,7 @@ impl Default for LatestMetrics {
             lambda: gauge("dvac_actor_search_lambda", "λ in use by the online (latest-state) search."),
             predicted_cost_sum: gauge(
                 "dvac_actor_search_predicted_cost_sum",
-                "Per-episode cost sum the cost critic predicts at the latest search's λ.",
+                "Per-episode cost sum the cost critic predicts for the λ in use, over the window.",
             ),
             budget: gauge("dvac_actor_search_budget", "Per-episode cost budget d the search aims at."),
             episodes: register(
@@ -238,6 +240,10 @@ pub fn act_latest(
     if let Some(m) = metrics {
         m.budget.set(budget);
     }
+    // Ĵ_c of the smoothed λ in use, which the last raw search need not have evaluated.
+    let predict = |states: &[f32], lambda: f64| {
+        dvac_agent::search::replay_j_c(agent, states, lambda).map_err(|e| SearchCmdError::Search(e.to_string()))
+    };
     while done.len() < episodes {
         let lambda = latest
             .observe(&obs, |states, l| dvac_agent::search::replay_j_c(agent, states, l))
@@ -247,9 +253,7 @@ pub fn act_latest(
             last_lambda = lambda;
             if let Some(m) = metrics {
                 m.lambda.set(lambda);
-                if let Some(report) = latest.last_report() {
-                    m.predicted_cost_sum.set(conversion.to_episode(report.outcome.j_c()));
-                }
+                m.predicted_cost_sum.set(conversion.to_episode(predict(latest.states(), lambda)?));
             }
         }
         let w = vec![w_of_lambda(lambda) as f32; e];
@@ -273,7 +277,7 @@ pub fn act_latest(
         budget_discounted,
         status: status_of(&report.outcome),
         lambda: latest.lambda(),
-        predicted_cost_sum: conversion.to_episode(report.outcome.j_c()),
+        predicted_cost_sum: conversion.to_episode(predict(latest.states(), latest.lambda())?),
         states: latest.states().len() / agent.obs_dim().max(1),
         report,
     };

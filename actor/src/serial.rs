@@ -73,9 +73,12 @@ pub enum SerialError {
     Io(#[from] std::io::Error),
 }
 
+/// A checkpoint with its state sample, as the learner writes them, so that `search` and
+/// `eval --budget` work on serial runs too.
 fn save(trainer: &SerialTrainer, dir: &Path) -> Result<PathBuf, SerialError> {
     let counters = BTreeMap::from([("env_steps".to_owned(), trainer.env_steps())]);
-    Ok(checkpoint::save(trainer.agent(), dir, &counters, 3)?)
+    let states = checkpoint::states_file(trainer.replay())?;
+    Ok(checkpoint::save_with(trainer.agent(), dir, &counters, 3, &[(checkpoint::STATES_FILE, &states)])?)
 }
 
 /// Trains, printing one JSON progress line per `report_every` env steps to `progress`.

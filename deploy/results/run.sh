@@ -65,7 +65,7 @@ timed frontier "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --epi
 for h in 4 8 12; do
   for m in replay latest; do
     timed "adapt-$h-$m" "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --hazards "$h" \
-      --lambdas 0 --episodes "$EPISODES" --budget "$BUDGET" --search "$m" \
+      --grid-points 0 --episodes "$EPISODES" --budget "$BUDGET" --search "$m" \
       --out-dir "$OUT/adapt-$h-$m" > "$OUT/adapt-$h-$m.json"
   done
 done
@@ -79,7 +79,7 @@ done
 # 4. The budget sweep, on the training layout.
 for d in ${SWEEP_BUDGETS:-20 30 40 50 60 70 80}; do
   for m in replay latest; do
-    "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --lambdas 0 --episodes "$EPISODES" \
+    "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --grid-points 0 --episodes "$EPISODES" \
       --budget "$d" --search "$m" --out-dir "$OUT/sweep-$d-$m" > "$OUT/sweep-$d-$m.json"
   done
 done

@@ -220,6 +220,8 @@ fn progress_record(learner: &Learner, elapsed: f64) -> String {
     let s = learner.status();
     let m = &learner.shared().metrics;
     let gauge = |v: &prometheus::GaugeVec, label: &str| v.with_label_values(&[label]).get();
+    // A baseline has one λ, DVAC a prior: each logs its own (null for the other).
+    let universal = learner.shared().config.agent.algorithm == dvac_agent::Algorithm::Dvac;
     serde_json::json!({
         "seconds": elapsed,
         "env_steps": s.env_steps,
@@ -232,8 +234,8 @@ fn progress_record(learner: &Learner, elapsed: f64) -> String {
         "cost_critic_loss": gauge(&m.loss, "cost_critic"),
         "actor_loss": gauge(&m.loss, "actor"),
         "qc_mean": gauge(&m.critic_value, "q_c"),
-        "lambda": m.lagrange_lambda.get(),
-        "lambda_prior_max": m.lambda_prior_max.get(),
+        "lambda": (!universal).then(|| m.lagrange_lambda.get()),
+        "lambda_prior_max": universal.then(|| m.lambda_prior_max.get()),
     })
     .to_string()
 }

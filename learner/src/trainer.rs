@@ -46,7 +46,7 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
     // Under the replay lock: the state sample (for the λ search from the checkpoint alone) and,
     // with persistence, the whole buffer (tens of ms per 100k rows; ingest waits for the copy).
     let (states, replay) = shared.with_replay(|r| {
-        let states = checkpoint::encode_states(&r.state_sample(checkpoint::STATE_SAMPLE), r.obs_dim());
+        let states = checkpoint::states_file(r);
         let replay = service.persist_replay.then(|| r.to_safetensors());
         (states, replay)
     });
@@ -85,8 +85,10 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
 }
 
 fn publish(shared: &Shared, agent: &Dvac) {
-    if agent.lambda().is_none() {
-        shared.metrics.lambda_prior_max.set(agent.prior().lambda_max());
+    // The baselines' λ changes between controller steps too: SAC-λ's when its hold ends.
+    match agent.lambda() {
+        Some(lambda) => shared.metrics.lagrange_lambda.set(lambda),
+        None => shared.metrics.lambda_prior_max.set(agent.prior().lambda_max()),
     }
     match checkpoint::policy_weights(agent) {
         Ok(bytes) => {
@@ -120,9 +122,6 @@ pub fn run(shared: &Arc<Shared>, mut agent: Dvac) -> TrainerOutcome {
     let mut batch = Batch::default();
     let mut last_checkpoint = None;
     let mut error = None;
-    if let Some(lambda) = agent.lambda() {
-        shared.metrics.lagrange_lambda.set(lambda);
-    }
     publish(shared, &agent);
     while !shared.stopping.load(Ordering::Acquire) {
         feed_controller(shared, &mut agent);

@@ -44,9 +44,14 @@ fn sac_pid_raises_lambda_over_budget_and_actors_act_with_it() {
         ("agent.pid", "{ kp = 0.05, ki = 0.01, kd = 0.0, lambda_max = 50.0 }"),
         ("eval.episodes", "2"),
     ];
-    let (report, metrics, _) = cluster(dir.path(), &overrides, 24_000);
+    let (report, metrics, run_dir) = cluster(dir.path(), &overrides, 24_000);
     let lambda = metrics.get("dvac_lambda").copied().expect("dvac_lambda exported");
     assert!(lambda > 0.5, "episode costs far over budget raised the controller's λ: {lambda}");
+    // The training log carries the controller's λ (what training.svg draws), not DVAC's prior.
+    let log = json_lines(&std::fs::read_to_string(run_dir.join("progress.jsonl")).expect("progress.jsonl"));
+    let logged: Vec<f64> = log.iter().filter_map(|l| l["lambda"].as_f64()).collect();
+    assert!(logged.len() == log.len() && logged.last().is_some_and(|&l| l > 0.5), "{logged:?}");
+    assert!(log.iter().all(|l| l["lambda_prior_max"].is_null()), "a baseline has no prior to log");
     // Episodes that started after the first raised λ arrived were acted (and reported) with it.
     let raised: f64 = metrics
         .iter()

@@ -189,4 +189,22 @@ fn the_latest_search_serves_the_lambda_in_use_while_it_acts() {
     let trace: Vec<f64> =
         report["lambda_trace"].as_array().expect("trace").iter().map(|p| p[1].as_f64().expect("λ")).collect();
     assert!(trace.contains(&in_use), "the scraped λ {in_use} is one the search acted with: {trace:?}");
+
+    // `eval` runs the same search with the same settings, and with `--grid-points 0` nothing else.
+    let out = dir.path().join("latest-eval");
+    let root_arg = root.to_str().expect("utf-8");
+    let args = ["--checkpoint", root_arg, "--grid-points", "0", "--budget", "10", "--search", "latest"];
+    let latest = ["--every", "50", "--window", "200", "--episodes", "4", "--envs", "2"];
+    let output = eval(&[&args[..], &latest, &["--out-dir", out.to_str().expect("utf-8")]].concat());
+    assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
+    let summary = json_lines(&String::from_utf8(output.stdout).expect("utf-8")).pop().expect("summary");
+    assert_eq!((summary["grid"].as_str(), summary["frontier"].as_array().map(Vec::len)), (Some("none"), Some(0)));
+    let searched = &summary["search"];
+    assert_eq!(searched["method"], "latest", "{summary}");
+    assert_eq!(searched["details"]["states"], 200, "the window of --window states: {searched}");
+    assert!(searched["lambda_trace"].as_array().is_some_and(|t| !t.is_empty()), "{searched}");
+    assert!(searched["cost_sum"].as_f64().is_some_and(|c| c >= 0.0), "the searched λ's episodes: {searched}");
+    assert!(std::fs::read(out.join("frontier.png")).is_ok_and(|p| p.starts_with(b"\x89PNG")), "the plot");
+    let refused = eval(&[&args[..], &["--every", "0", "--out-dir", out.to_str().expect("utf-8")]].concat());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--every"), "a bad setting names its flag");
 }

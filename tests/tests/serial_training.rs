@@ -30,6 +30,21 @@ fn serial_training_writes_progress_and_a_checkpoint() {
     assert_eq!(agent.updates(), 500);
     assert_eq!(manifest.counters["env_steps"], 3000);
     assert_eq!((manifest.obs_dim, manifest.act_dim), (24, 2));
+
+    // The checkpoint carries its state sample, so the replay search works from it alone.
+    let output = Command::new(binary("dvac-actor"))
+        .args(["search", "--method", "replay", "--budget", "10", "--checkpoint", path])
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("dvac-actor starts");
+    assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
+    let search = json_lines(&String::from_utf8(output.stdout).expect("utf-8")).pop().expect("summary");
+    assert_eq!((search["search"].as_str(), search["method"].as_str()), (Some("done"), Some("replay")), "{search}");
+    assert_eq!(search["states"], 3000, "every stored state of the 3,000-step buffer: {search}");
+    assert!(["feasible", "infeasible", "slack"].contains(&search["status"].as_str().expect("status")), "{search}");
+    let lambda = search["lambda"].as_f64().expect("λ");
+    assert!((0.0..=20.0).contains(&lambda), "within serial-smoke.toml's λ_max: {search}");
+    assert!(search["predicted_cost_sum"].as_f64().is_some_and(f64::is_finite), "{search}");
 }
 
 #[test]

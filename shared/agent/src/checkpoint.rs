@@ -526,6 +526,15 @@ pub fn encode_states(states: &[f32], obs_dim: usize) -> Result<Vec<u8>, Checkpoi
     safetensors::serialize([("states", view)], None).map_err(|e| bad(e.to_string()))
 }
 
+/// The [`STATES_FILE`] every checkpoint carries: [`STATE_SAMPLE`] states (fewer while the
+/// buffer holds fewer) evenly spaced over `replay`, encoded by [`encode_states`].
+///
+/// # Errors
+/// As [`encode_states`].
+pub fn states_file(replay: &crate::replay::Replay) -> Result<Vec<u8>, CheckpointError> {
+    encode_states(&replay.state_sample(STATE_SAMPLE), replay.obs_dim())
+}
+
 /// The state sample stored in checkpoint `dir` ([`STATES_FILE`]): `(states, rows)`, flat
 /// `rows × obs_dim`, checked for shape and finiteness.
 ///

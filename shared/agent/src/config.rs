@@ -99,8 +99,9 @@ pub struct DvacConfig {
     /// goals first and pricing cost after gives the frontier.
     pub lambda_curriculum_updates: u64,
     /// Updates at λ = 0 alone before the curriculum opens the prior (see
-    /// `lambda_curriculum_updates`). SAC-PID holds its controller for as long (λ stays at
-    /// `pid.lambda_init`), so the baseline can be given the same start.
+    /// `lambda_curriculum_updates`). The baselines hold for as long, so they can be given the
+    /// same start: SAC-PID's controller stays at `pid.lambda_init`, SAC-λ trains and acts at
+    /// λ = 0 before its fixed λ.
     pub lambda_curriculum_start: u64,
     /// SAC-PID's budget d: the per-episode cost sum (undiscounted) its controller aims at.
     pub cost_budget: f64,

@@ -304,9 +304,15 @@ impl Dvac {
         self.updates
     }
 
-    /// The baselines' λ in use; `None` for DVAC, whose λ is an input.
+    /// The baselines' λ in use; `None` for DVAC, whose λ is an input. During the hold of
+    /// `lambda_curriculum_start` updates `sac-lag` trains and acts at λ = 0 (and `sac-pid` at its
+    /// held `lambda_init`), so a baseline can be given DVAC's λ = 0 start.
     pub fn lambda(&self) -> Option<f64> {
-        self.multiplier.as_ref().map(Multiplier::lambda)
+        let held = self.updates < self.config.lambda_curriculum_start;
+        self.multiplier.as_ref().map(|m| match m {
+            Multiplier::Fixed { .. } if held => 0.0,
+            m => m.lambda(),
+        })
     }
 
     /// The baselines' multiplier, with the controller's state for `sac-pid`.
@@ -672,12 +678,15 @@ mod tests {
         pid.updates = 100;
         let raised = pid.observe_episode_cost(50.0).expect("finite").expect("a λ");
         assert!(raised > 0.0, "after the hold the cost over budget raises λ: {raised}");
-        let lag = agent_with(DvacConfig {
+        let mut lag = agent_with(DvacConfig {
             algorithm: Algorithm::SacLag,
             lambda_prior: LambdaPrior::Fixed { lambda: 0.6 },
             lambda_curriculum_start: 100,
             ..DvacConfig::default()
         });
-        assert_eq!(lag.acting_prior(), Some(LambdaPrior::Fixed { lambda: 0.6 }), "baselines ignore the curriculum");
+        assert_eq!(lag.acting_prior(), Some(LambdaPrior::Fixed { lambda: 0.0 }), "SAC-λ holds at λ = 0 too");
+        lag.updates = 100;
+        assert_eq!(lag.acting_prior(), Some(LambdaPrior::Fixed { lambda: 0.6 }), "then trains at its λ");
+        assert_eq!(lag.lambda(), Some(0.6));
     }
 }
