@@ -214,32 +214,6 @@ pub(crate) fn spawn_actor(
     Ok(ActorProcess { id, child, status: None, stdout: name("out") })
 }
 
-/// One line of `progress.jsonl`, the training log the curves are drawn from: the status and
-/// the latest update's figures, against env steps.
-fn progress_record(learner: &Learner, elapsed: f64) -> String {
-    let s = learner.status();
-    let m = &learner.shared().metrics;
-    let gauge = |v: &prometheus::GaugeVec, label: &str| v.with_label_values(&[label]).get();
-    // A baseline has one λ, DVAC a prior: each logs its own (null for the other).
-    let universal = learner.shared().config.agent.algorithm == dvac_agent::Algorithm::Dvac;
-    serde_json::json!({
-        "seconds": elapsed,
-        "env_steps": s.env_steps,
-        "updates": s.updates,
-        "episodes": s.episodes,
-        "recent_reward_sum": s.reward_sum,
-        "recent_cost_sum": s.cost_sum,
-        "alpha": m.alpha.get(),
-        "critic_loss": gauge(&m.loss, "critic"),
-        "cost_critic_loss": gauge(&m.loss, "cost_critic"),
-        "actor_loss": gauge(&m.loss, "actor"),
-        "qc_mean": gauge(&m.critic_value, "q_c"),
-        "lambda": (!universal).then(|| m.lagrange_lambda.get()),
-        "lambda_prior_max": universal.then(|| m.lambda_prior_max.get()),
-    })
-    .to_string()
-}
-
 fn progress_line(s: &Status, elapsed: f64) -> String {
     let budget = if s.budget > 0 { format!("/{}", s.budget) } else { String::new() };
     format!(
@@ -248,9 +222,8 @@ fn progress_line(s: &Status, elapsed: f64) -> String {
     )
 }
 
-/// The training log in the run directory: one JSON object per second (env steps, updates,
-/// recent reward and cost, α, losses, Q_c, the baselines' λ).
-pub const PROGRESS_FILE: &str = "progress.jsonl";
+/// The training log in the run directory (see [`crate::progress`]).
+pub use crate::progress::PROGRESS_FILE;
 
 /// The `dvac-actor` binary next to the running executable.
 pub fn sibling_binary(name: &str) -> PathBuf {
@@ -291,10 +264,6 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
     );
 
     let tty = std::io::stderr().is_terminal();
-    let progress_path = config.run_dir.join(PROGRESS_FILE);
-    let mut progress = std::fs::File::create(&progress_path)
-        .map(std::io::BufWriter::new)
-        .map_err(io_error(format!("cannot create {}", progress_path.display())))?;
     let mut interrupted = false;
     let mut all_died = false;
     {
@@ -309,10 +278,6 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
                 () = &mut shutdown => { interrupted = true; break }
                 _ = ticker.tick() => {
                     let elapsed = start.elapsed().as_secs_f64();
-                    // The training log is for plots: a failed write is logged, not fatal.
-                    if let Err(e) = writeln!(progress, "{}", progress_record(&learner, elapsed)).and_then(|()| progress.flush()) {
-                        tracing::warn!(error = %e, path = %progress_path.display(), "training log write failed");
-                    }
                     let line = progress_line(&learner.status(), elapsed);
                     if tty {
                         eprint!("\r{line}\x1b[K");
@@ -342,11 +307,6 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
         return Err(ClusterError::ActorsDied(actors.len(), config.run_dir.clone()));
     }
     eprintln!("{}{}", if tty { "\r" } else { "" }, progress_line(&learner.status(), start.elapsed().as_secs_f64()));
-    if let Err(e) = writeln!(progress, "{}", progress_record(&learner, start.elapsed().as_secs_f64()))
-        .and_then(|()| progress.flush())
-    {
-        tracing::warn!(error = %e, path = %progress_path.display(), "training log write failed");
-    }
 
     // Actors stop by themselves at the budget; a signal (or a straggler) gets SIGTERM.
     if interrupted || !wait_actors(&mut actors, Duration::from_secs(15)) {
@@ -468,6 +428,7 @@ pub(crate) async fn start_learner(config: &mut ClusterConfig) -> Result<(Learner
     std::fs::create_dir_all(&config.run_dir)
         .map_err(io_error(format!("cannot create {}", config.run_dir.display())))?;
     config.learner.service.checkpoint_dir = config.run_dir.join("checkpoints");
+    config.learner.service.progress_log = Some(config.run_dir.join(PROGRESS_FILE));
     config.learner.service.shared_memory = config.transport == ClusterTransport::Shm;
     // A namespace of its own, so that clusters (and test runs) on one host never meet.
     config.learner.service.shm_namespace = format!("cluster-{}", std::process::id());

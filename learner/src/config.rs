@@ -109,6 +109,10 @@ pub struct ServiceSection {
     /// PEM private key of `tls_cert`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tls_key: Option<PathBuf>,
+    /// A JSON-lines training log written once a second (`dvac-actor eval --training-log` draws
+    /// it); none by default, `<run dir>/progress.jsonl` for a local cluster.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub progress_log: Option<PathBuf>,
 }
 
 impl ServiceSection {
@@ -139,6 +143,7 @@ impl Default for ServiceSection {
             actor_timeout_s: 10.0,
             tls_cert: None,
             tls_key: None,
+            progress_log: None,
             persist_replay: false,
             auth_token: None,
         }

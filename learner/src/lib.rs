@@ -12,6 +12,7 @@
 pub mod cluster;
 pub mod config;
 pub mod metrics;
+pub mod progress;
 pub mod service;
 pub mod shm_ingest;
 pub mod soak;
@@ -33,6 +34,7 @@ use tokio::sync::watch;
 use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::LearnerConfig;
+use crate::progress::ProgressLog;
 use crate::service::LearnerService;
 use crate::state::{Counters, Shared};
 use crate::trainer::TrainerOutcome;
@@ -76,6 +78,14 @@ pub enum LearnerError {
     /// The TLS certificate or key is unusable.
     #[error(transparent)]
     Tls(#[from] dvac_transport::grpc::TlsError),
+    /// The training log (`service.progress_log`) cannot be created.
+    #[error("cannot create the training log {path}: {source}")]
+    ProgressLog {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
     /// A thread panicked.
     #[error("the {0} thread panicked")]
     Panicked(&'static str),
@@ -144,6 +154,7 @@ pub struct Learner {
     shm_stop: Arc<AtomicBool>,
     grpc: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
     metrics_server: tokio::task::JoinHandle<std::io::Result<()>>,
+    gauges: tokio::task::JoinHandle<()>,
     shutdown: watch::Sender<bool>,
     grpc_addr: SocketAddr,
     metrics_addr: SocketAddr,
@@ -206,6 +217,13 @@ impl Learner {
         })?;
         let (agent, counters, replay) = build_agent(&config, obs, act)?;
         let base_updates = agent.updates();
+        let mut progress = match &config.service.progress_log {
+            Some(path) => Some(
+                ProgressLog::create(path).map_err(|source| LearnerError::ProgressLog { path: path.clone(), source })?,
+            ),
+            None => None,
+        };
+        let started = Instant::now();
         let learner_run_id = rand::random::<u64>().max(1);
         let shared = Arc::new(Shared::new(config, obs, act, counters, learner_run_id));
         // Actors registering before the first publication act with the agent's prior too.
@@ -245,17 +263,22 @@ impl Learner {
             wait_true(shutdown_rx),
         ));
 
-        // Gauges that are states rather than events, refreshed every second; a status line
-        // every 30 s for the logs.
+        // Gauges that are states rather than events, refreshed every second, with a line of the
+        // training log; a status line every 30 s for the logs. The log's last line comes after
+        // the trainer has stopped, so it holds the final counts.
         let gauges_shared = Arc::clone(&shared);
         let mut gauges_stop = shutdown.subscribe();
-        tokio::spawn(async move {
+        let gauges = tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_secs(1));
             let mut n = 0u64;
+            let updates = |s: &Shared| base_updates + s.updates_here();
             loop {
                 tokio::select! {
                     _ = tick.tick() => {}
                     _ = gauges_stop.wait_for(|&v| v) => break,
+                }
+                if let Some(log) = &mut progress {
+                    log.write(&gauges_shared, updates(&gauges_shared), started.elapsed().as_secs_f64());
                 }
                 gauges_shared.reap();
                 let actors = gauges_shared.connected_actors();
@@ -274,6 +297,9 @@ impl Learner {
                     );
                 }
             }
+            if let Some(log) = &mut progress {
+                log.write(&gauges_shared, updates(&gauges_shared), started.elapsed().as_secs_f64());
+            }
         });
         let trainer_shared = Arc::clone(&shared);
         let trainer = std::thread::Builder::new()
@@ -288,6 +314,7 @@ impl Learner {
             shm_stop,
             grpc,
             metrics_server,
+            gauges,
             shutdown,
             grpc_addr,
             metrics_addr,
@@ -376,6 +403,10 @@ impl Learner {
         }
         if tokio::time::timeout(Duration::from_secs(5), &mut self.metrics_server).await.is_err() {
             self.metrics_server.abort();
+        }
+        // The training log's final line.
+        if tokio::time::timeout(Duration::from_secs(5), &mut self.gauges).await.is_err() {
+            self.gauges.abort();
         }
         let counters = self.shared.counters();
         let report = LearnerReport {

@@ -54,6 +54,10 @@ enum Command {
         /// PEM private key of --tls-cert.
         #[arg(long, env = "DVAC_TLS_KEY", requires = "tls_cert")]
         tls_key: Option<PathBuf>,
+        /// Write the JSON-lines training log here, a line per second (overrides the config's
+        /// `service.progress_log`; `dvac-actor eval --training-log` draws it).
+        #[arg(long, env = "DVAC_PROGRESS_LOG")]
+        progress_log: Option<PathBuf>,
     },
     /// A local cluster: this learner plus N actor processes on loopback. Progress on stderr;
     /// the last line on stdout is a JSON summary.
@@ -158,6 +162,7 @@ fn try_main() -> anyhow::Result<()> {
             auth_token_file,
             tls_cert,
             tls_key,
+            progress_log,
         } => {
             let mut config = load_config(config.as_ref())?;
             if let Some(namespace) = shm_namespace {
@@ -169,6 +174,9 @@ fn try_main() -> anyhow::Result<()> {
             }
             if let Some(steps) = env_steps {
                 config.run.env_steps = steps;
+            }
+            if progress_log.is_some() {
+                config.service.progress_log = progress_log;
             }
             if tls_cert.is_some() {
                 config.service.tls_cert = tls_cert;

@@ -16,8 +16,12 @@ fn namespace(tag: &str) -> String {
     format!("test-{tag}-{}", std::process::id())
 }
 
+/// A served learner with the budget, writing its training log to `dir/progress.jsonl`.
 fn learner(dir: &Path, env_steps: u64, tag: &str) -> (Proc, serde_json::Value, String) {
-    let served = serve_learner(dir, tag, &["--env-steps", &env_steps.to_string()]);
+    let log = dir.join("progress.jsonl");
+    let args =
+        ["--env-steps", &env_steps.to_string(), "--progress-log", log.to_str().expect("utf-8")].map(str::to_owned);
+    let served = serve_learner(dir, tag, &args);
     let listening = serde_json::json!({ "grpc": served.grpc, "metrics": served.metrics });
     (served.proc, listening, served.namespace)
 }
@@ -77,6 +81,12 @@ fn cluster_trains_to_the_budget(transport: &str) {
     let checkpoint = report["checkpoint"].as_str().expect("checkpoint");
     let (agent, manifest) = dvac_agent::checkpoint::load(Path::new(checkpoint)).expect("final checkpoint loads");
     assert_eq!(agent.updates(), report["updates"].as_u64().expect("updates"));
+    // `serve --progress-log` kept the training log; its last line holds the final counts.
+    let log = json_lines(&std::fs::read_to_string(dir.path().join("progress.jsonl")).expect("progress.jsonl"));
+    assert!(log.len() >= 2, "a line a second and a final one: {log:?}");
+    let last = log.last().expect("a line");
+    assert_eq!((&last["env_steps"], &last["updates"]), (&report["env_steps"], &report["updates"]), "{last}");
+    assert!(log.iter().all(|l| l["alpha"].is_f64() && l["lambda"].is_null()), "DVAC logs its prior, not one λ");
     assert_eq!(manifest.counters["policy_version"], report["policy_version"].as_u64().expect("version"));
     assert!(!shm_service_exists(&ns), "no shared-memory service is left behind");
 }

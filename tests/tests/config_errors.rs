@@ -125,6 +125,20 @@ fn a_missing_config_file_is_named() {
 }
 
 #[test]
+fn an_unwritable_training_log_is_named_before_the_learner_listens() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = write_config(dir.path(), "ok.toml", "[run]\ntask = \"PointGoal1\"\n");
+    // A regular file where the log's directory would have to be.
+    let blocker = dir.path().join("not-a-dir");
+    std::fs::write(&blocker, "").expect("write");
+    let log = blocker.join("progress.jsonl");
+    let mut cmd = serve(&config, dir.path());
+    cmd.arg("--progress-log").arg(&log);
+    let line = one_line_failure(cmd);
+    assert!(line.contains("cannot create the training log") && line.contains("not-a-dir"), "{line}");
+}
+
+#[test]
 fn the_cluster_launcher_refuses_bad_configs_the_same_way() {
     let dir = tempfile::tempdir().expect("tmp");
     for (name, text, key) in [
