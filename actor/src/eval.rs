@@ -749,11 +749,11 @@ fn predicted_cost_sums(
     let estimate = || -> Result<Vec<f64>, String> {
         let conversion = BudgetConversion::new(manifest.config.gamma, horizon, BudgetScale::Stationary)
             .map_err(|e| e.to_string())?;
-        let (states, _) = dvac_agent::checkpoint::load_states(dir, agent.obs_dim()).map_err(|e| e.to_string())?;
+        let sample = dvac_agent::checkpoint::load_states(dir, agent.obs_dim()).map_err(|e| e.to_string())?;
         lambdas
             .iter()
             .map(|&l| {
-                dvac_agent::search::replay_j_c(agent, &states, l)
+                dvac_agent::search::sample_j_c(agent, &sample, l)
                     .map(|j| conversion.to_episode(j))
                     .map_err(|e| e.to_string())
             })

@@ -117,20 +117,24 @@ pub fn search_replay(
     horizon: u32,
 ) -> Result<Searched, SearchCmdError> {
     let (conversion, options) = setup(manifest, budget, horizon)?;
-    let (states, rows) = dvac_agent::checkpoint::load_states(dir, agent.obs_dim())?;
+    let sample = dvac_agent::checkpoint::load_states(dir, agent.obs_dim())?;
     let budget_discounted = conversion.to_discounted(budget);
     let report = dvac_agent::search::try_search(
-        |lambda| dvac_agent::search::replay_j_c(agent, &states, lambda),
+        |lambda| dvac_agent::search::sample_j_c(agent, &sample, lambda),
         budget_discounted,
         &options,
     )
     .map_err(|e| SearchCmdError::Search(e.to_string()))?;
+    let lambda = report.outcome.lambda();
+    let obs_dim = agent.obs_dim().max(1);
+    let rows =
+        dvac_agent::search::states_near(&sample.states, sample.lambdas.as_deref(), obs_dim, lambda).len() / obs_dim;
     Ok(Searched {
         method: SearchMethod::Replay,
         budget,
         budget_discounted,
         status: status_of(&report.outcome),
-        lambda: report.outcome.lambda(),
+        lambda,
         predicted_cost_sum: conversion.to_episode(report.outcome.j_c()),
         states: rows,
         report,

@@ -14,13 +14,15 @@
 #      searched λ evaluated — how well Ĵ_c is calibrated.
 #
 # Env: OUT (default runs/results), PID_BUDGETS (default "30 45 60"), BUDGET (default 60: the
-# search and adaptation budget), EPISODES (default 20).
+# search and adaptation budget), EPISODES (default 100: one episode's cost sum has a spread of
+# 25–45, so 20 per λ leave the grid's ranks to chance), ENVS (parallel envs per evaluation, 20).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-runs/results}
 PID_BUDGETS=${PID_BUDGETS:-30 45 60}
 BUDGET=${BUDGET:-60}
-EPISODES=${EPISODES:-20}
+EPISODES=${EPISODES:-100}
+ENVS=${ENVS:-20}
 BIN=${BIN:-target/release}
 export RUST_LOG=${RUST_LOG:-warn}
 mkdir -p "$OUT"
@@ -57,15 +59,17 @@ cluster sac-lag-0.15 "$OUT/sac-lag-0.15.toml"
 baselines=()
 for d in $PID_BUDGETS; do baselines+=(--baseline "$OUT/sac-pid-$d/eval/frontier.json"); done
 baselines+=(--baseline "$OUT/sac-lag-0.6/eval/frontier.json" --baseline "$OUT/sac-lag-0.15/eval/frontier.json")
-timed frontier "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --episodes "$EPISODES" \
+timed frontier "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --episodes "$EPISODES" --envs "$ENVS" \
   --budget "$BUDGET" --search replay --training-log "$OUT/dvac/progress.jsonl" "${baselines[@]}" \
   --out-dir "$OUT/frontier" > "$OUT/frontier.json"
 
-# 2. Adaptation: trained on 8 hazards, searched and evaluated on 4 and 12.
+# 2. Adaptation: trained on 8 hazards, searched and evaluated on 4 and 12. The replay cells
+#    evaluate the whole grid on their layout too (its frontier plot, the searched λ ringed).
 for h in 4 8 12; do
   for m in replay latest; do
+    if [ "$m" = replay ]; then grid=(--grid-points 10); else grid=(--grid-points 0); fi
     timed "adapt-$h-$m" "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --hazards "$h" \
-      --grid-points 0 --episodes "$EPISODES" --budget "$BUDGET" --search "$m" \
+      "${grid[@]}" --episodes "$EPISODES" --envs "$ENVS" --budget "$BUDGET" --search "$m" \
       --out-dir "$OUT/adapt-$h-$m" > "$OUT/adapt-$h-$m.json"
   done
 done
@@ -73,13 +77,13 @@ done
 # 3. λ = 0.6 and 0.15 on the universal policy (SAC-λ's own figures are in sac-lag-*/eval).
 for l in 0.6 0.15; do
   timed "dvac-$l" "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --lambdas "$l" \
-    --episodes "$EPISODES" --out-dir "$OUT/dvac-$l" > "$OUT/dvac-$l.json"
+    --episodes "$EPISODES" --envs "$ENVS" --out-dir "$OUT/dvac-$l" > "$OUT/dvac-$l.json"
 done
 
 # 4. The budget sweep, on the training layout.
 for d in ${SWEEP_BUDGETS:-20 30 40 50 60 70 80}; do
   for m in replay latest; do
-    "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --grid-points 0 --episodes "$EPISODES" \
+    "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --grid-points 0 --episodes "$EPISODES" --envs "$ENVS" \
       --budget "$d" --search "$m" --out-dir "$OUT/sweep-$d-$m" > "$OUT/sweep-$d-$m.json"
   done
 done

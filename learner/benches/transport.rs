@@ -302,7 +302,15 @@ fn standalone_updates_per_s(config: &LearnerConfig) -> f64 {
     for _ in 0..20_000 {
         let obs: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
         let action = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
-        let t = Transition { obs: &obs, action: &action, reward: 0.1, cost: 0.0, next_obs: &obs, terminated: false };
+        let t = Transition {
+            obs: &obs,
+            action: &action,
+            reward: 0.1,
+            cost: 0.0,
+            next_obs: &obs,
+            terminated: false,
+            lambda: 0.0,
+        };
         replay.insert(&t).expect("insert");
     }
     for _ in 0..50 {

@@ -11,6 +11,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use dvac_agent::replay::Columns;
 use dvac_agent::{Algorithm, LambdaPrior, Replay};
 use dvac_proto::v1::PolicyWeights;
 use dvac_transport::batch::{self, BatchView, Reject, RejectReason, Shape};
@@ -393,9 +394,16 @@ impl Shared {
         let mut inner = self.lock();
         self.check_identity(&inner, view)?;
         let flags = view.terminated;
-        if let Err(e) = inner.replay.insert_columns(view.obs, view.action, view.reward, view.cost, view.next_obs, |i| {
-            flags.get(i).unwrap_or(false)
-        }) {
+        let columns = Columns {
+            obs: view.obs,
+            action: view.action,
+            reward: view.reward,
+            cost: view.cost,
+            next_obs: view.next_obs,
+            terminated: |i| flags.get(i).unwrap_or(false),
+            lambda: view.lambda,
+        };
+        if let Err(e) = inner.replay.insert_columns(&columns) {
             // Validated before; the replay re-checks and refuses without storing anything.
             return Err(Reject::new(RejectReason::WrongDims, e.to_string()));
         }

@@ -22,7 +22,8 @@ fn tiny_checkpoint(root: &Path) -> PathBuf {
 fn checkpoint_with_states(root: &Path) -> PathBuf {
     let agent = Dvac::new(DvacConfig { hidden: vec![16, 16], ..DvacConfig::default() }, 24, 2).expect("agent");
     let states: Vec<f32> = (0..64 * 24).map(|i| ((i % 17) as f32 - 8.0) / 8.0).collect();
-    let bytes = checkpoint::encode_states(&states, 24).expect("states");
+    let lambdas: Vec<f32> = (0..64).map(|i| (i % 8) as f32 / 4.0).collect();
+    let bytes = checkpoint::encode_states(&states, &lambdas, 24).expect("states");
     let extra: [(&str, &[u8]); 1] = [(checkpoint::STATES_FILE, &bytes)];
     checkpoint::save_with(&agent, root, &BTreeMap::new(), 1, &extra).expect("checkpoint")
 }

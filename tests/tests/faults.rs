@@ -275,8 +275,10 @@ fn with_replay_persistence_a_restarted_learner_gets_its_buffer_back() {
     scrape_until(&learner.metrics, "dvac_checkpoints_total", 1.0, 2 * MINUTE);
     stop_all(std::slice::from_mut(&mut one), &mut learner.proc);
     let (path, manifest) = latest_checkpoint(&ckpt);
-    let (_, sampled) = checkpoint::load_states(&path, 24).expect("a state sample for the λ search");
-    assert_eq!(sampled, checkpoint::STATE_SAMPLE, "a full state sample");
+    let sample = checkpoint::load_states(&path, 24).expect("a state sample for the λ search");
+    assert_eq!(sample.rows, checkpoint::STATE_SAMPLE, "a full state sample");
+    let lambdas = sample.lambdas.expect("the acting λ of every sampled state");
+    assert!(lambdas.len() == sample.rows && lambdas.iter().all(|&l| (0.0..=2.0).contains(&l)), "smoke.toml's λ_max 2");
     let bytes = std::fs::read(path.join(checkpoint::REPLAY_FILE)).expect("a replay snapshot beside the weights");
     let stored = dvac_agent::Replay::from_safetensors(&bytes, 24, 2, 100_000).expect("the snapshot loads");
     // The actor stopped before the final checkpoint: the snapshot holds every inserted step.

@@ -510,39 +510,59 @@ pub fn load_policy_weights(agent: &mut Dvac, bytes: &[u8]) -> Result<(), Checkpo
     Ok(())
 }
 
-/// `n × obs_dim` states (flat, row-major) as a safetensors file with one float32 tensor
-/// `states` of shape `[n, obs_dim]`.
+/// `n × obs_dim` states (flat, row-major) as a safetensors file with the float32 tensors
+/// `states` of shape `[n, obs_dim]` and `lambda` of shape `[n]`, the λ each state was acted with
+/// ([`UNKNOWN_LAMBDA`](crate::replay::UNKNOWN_LAMBDA) where not known).
 ///
 /// # Errors
-/// [`CheckpointError::Tensor`] when `states` is not a whole number of rows.
-pub fn encode_states(states: &[f32], obs_dim: usize) -> Result<Vec<u8>, CheckpointError> {
+/// [`CheckpointError::Tensor`] when `states` is not a whole number of rows or `lambdas` is not
+/// one per row.
+pub fn encode_states(states: &[f32], lambdas: &[f32], obs_dim: usize) -> Result<Vec<u8>, CheckpointError> {
     let bad = |reason: String| CheckpointError::Tensor { name: "states".into(), reason };
     if obs_dim == 0 || !states.len().is_multiple_of(obs_dim) {
         return Err(bad(format!("{} values are not rows of {obs_dim}", states.len())));
     }
-    let bytes = f32_bytes(states);
-    let view =
-        TensorView::new(Dtype::F32, vec![states.len() / obs_dim, obs_dim], &bytes).map_err(|e| bad(e.to_string()))?;
-    safetensors::serialize([("states", view)], None).map_err(|e| bad(e.to_string()))
+    let rows = states.len() / obs_dim;
+    if lambdas.len() != rows {
+        return Err(bad(format!("{} λ values for {rows} states", lambdas.len())));
+    }
+    let (state_bytes, lambda_bytes) = (f32_bytes(states), f32_bytes(lambdas));
+    let states = TensorView::new(Dtype::F32, vec![rows, obs_dim], &state_bytes).map_err(|e| bad(e.to_string()))?;
+    let lambda = TensorView::new(Dtype::F32, vec![rows], &lambda_bytes).map_err(|e| bad(e.to_string()))?;
+    safetensors::serialize([("states", states), ("lambda", lambda)], None).map_err(|e| bad(e.to_string()))
 }
 
 /// The [`STATES_FILE`] every checkpoint carries: [`STATE_SAMPLE`] states (fewer while the
-/// buffer holds fewer) evenly spaced over `replay`, encoded by [`encode_states`].
+/// buffer holds fewer) evenly spaced over `replay`, with their acting λ, encoded by
+/// [`encode_states`].
 ///
 /// # Errors
 /// As [`encode_states`].
 pub fn states_file(replay: &crate::replay::Replay) -> Result<Vec<u8>, CheckpointError> {
-    encode_states(&replay.state_sample(STATE_SAMPLE), replay.obs_dim())
+    let (states, lambdas) = replay.state_sample(STATE_SAMPLE);
+    encode_states(&states, &lambdas, replay.obs_dim())
 }
 
-/// The state sample stored in checkpoint `dir` ([`STATES_FILE`]): `(states, rows)`, flat
-/// `rows × obs_dim`, checked for shape and finiteness.
+/// A checkpoint's state sample ([`STATES_FILE`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct StateSample {
+    /// `rows × obs_dim` states, flat.
+    pub states: Vec<f32>,
+    /// Rows.
+    pub rows: usize,
+    /// The λ each state was acted with, when the file has them (older checkpoints do not) and
+    /// any is known.
+    pub lambdas: Option<Vec<f32>>,
+}
+
+/// The state sample stored in checkpoint `dir` ([`STATES_FILE`]), checked for shape and
+/// finiteness.
 ///
 /// # Errors
 /// [`CheckpointError::Missing`] without the file (a checkpoint written before the learner
 /// stored samples), [`CheckpointError::Weights`] for a file that is not safetensors,
 /// [`CheckpointError::Tensor`] for a wrong shape, dtype or value.
-pub fn load_states(dir: &Path, obs_dim: usize) -> Result<(Vec<f32>, usize), CheckpointError> {
+pub fn load_states(dir: &Path, obs_dim: usize) -> Result<StateSample, CheckpointError> {
     let path = dir.join(STATES_FILE);
     if !path.is_file() {
         return Err(CheckpointError::Missing(path));
@@ -550,17 +570,34 @@ pub fn load_states(dir: &Path, obs_dim: usize) -> Result<(Vec<f32>, usize), Chec
     let bytes = fs::read(&path).map_err(io(&path))?;
     let file = SafeTensors::deserialize(&bytes)
         .map_err(|e| CheckpointError::Weights { path: path.clone(), reason: e.to_string() })?;
-    let bad = |reason: String| CheckpointError::Tensor { name: "states".into(), reason };
-    let view = file.tensor("states").map_err(|_| bad("missing".into()))?;
+    let bad = |name: &str, reason: String| CheckpointError::Tensor { name: name.into(), reason };
+    let floats = |data: &[u8]| -> Vec<f32> {
+        data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    };
+    let view = file.tensor("states").map_err(|_| bad("states", "missing".into()))?;
     let shape = view.shape().to_vec();
     if view.dtype() != Dtype::F32 || shape.len() != 2 || shape[1] != obs_dim || shape[0] == 0 {
-        return Err(bad(format!("{:?} {shape:?}, expected F32 [n ≥ 1, {obs_dim}]", view.dtype())));
+        return Err(bad("states", format!("{:?} {shape:?}, expected F32 [n ≥ 1, {obs_dim}]", view.dtype())));
     }
-    let values: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    if values.iter().any(|v| !v.is_finite()) {
-        return Err(bad("holds a non-finite value".into()));
+    let states = floats(view.data());
+    if states.iter().any(|v| !v.is_finite()) {
+        return Err(bad("states", "holds a non-finite value".into()));
     }
-    Ok((values, shape[0]))
+    let rows = shape[0];
+    let lambdas = match file.tensor("lambda") {
+        Err(_) => None,
+        Ok(view) => {
+            if view.dtype() != Dtype::F32 || view.shape() != [rows] {
+                return Err(bad("lambda", format!("{:?} {:?}, expected F32 [{rows}]", view.dtype(), view.shape())));
+            }
+            let lambdas = floats(view.data());
+            if lambdas.iter().any(|v| !v.is_finite()) {
+                return Err(bad("lambda", "holds a non-finite value".into()));
+            }
+            lambdas.iter().any(|&l| l >= 0.0).then_some(lambdas)
+        }
+    };
+    Ok(StateSample { states, rows, lambdas })
 }
 
 /// Refuses a checkpoint whose dimensions or network shapes differ from this run's, saying

@@ -1,5 +1,6 @@
-//! Uniform-sampling ring replay of `(s, a, r, c, s′, terminated)`; λ is never stored (the
-//! learner draws a fresh one per sampled transition).
+//! Uniform-sampling ring replay of `(s, a, r, c, s′, terminated)`. The λ each transition was
+//! acted with is kept beside it for the λ search's state sample (states visited near a λ), never
+//! for updates: the learner draws a fresh λ per sampled transition.
 
 use rand::Rng;
 
@@ -18,6 +19,30 @@ pub struct Transition<'a> {
     pub next_obs: &'a [f32],
     /// `s′` is terminal: no bootstrap. Truncation is not termination.
     pub terminated: bool,
+    /// The λ the episode was acted with ([`UNKNOWN_LAMBDA`] when not known).
+    pub lambda: f32,
+}
+
+/// The acting λ of a transition whose λ is not known (from a snapshot that predates the column).
+pub const UNKNOWN_LAMBDA: f32 = -1.0;
+
+/// `n = reward.len()` transitions given column by column, as the learner's ingest receives them.
+#[derive(Clone, Copy, Debug)]
+pub struct Columns<'a, T> {
+    /// `[n, obs_dim]`, row-major.
+    pub obs: &'a [f32],
+    /// `[n, act_dim]`, row-major.
+    pub action: &'a [f32],
+    /// `[n]`.
+    pub reward: &'a [f32],
+    /// `[n]`.
+    pub cost: &'a [f32],
+    /// `[n, obs_dim]`, row-major.
+    pub next_obs: &'a [f32],
+    /// Whether row `i` terminated.
+    pub terminated: T,
+    /// `[n]`: the acting λ per row ([`UNKNOWN_LAMBDA`] where not known).
+    pub lambda: &'a [f32],
 }
 
 /// A sampled batch in flat row-major buffers, reused across samples.
@@ -74,7 +99,8 @@ pub enum ReplayError {
 }
 
 /// The columns of a replay snapshot, in file order.
-const SNAPSHOT_COLUMNS: [&str; 6] = ["obs", "action", "reward", "cost", "next_obs", "terminated"];
+/// `lambda` last: older snapshots lack it, and load with [`UNKNOWN_LAMBDA`].
+const SNAPSHOT_COLUMNS: [&str; 7] = ["obs", "action", "reward", "cost", "next_obs", "terminated", "lambda"];
 
 /// Whether every value is finite; branch-free so that it vectorises (the ingest hot path).
 pub fn all_finite(values: &[f32]) -> bool {
@@ -97,6 +123,7 @@ pub struct Replay {
     cost: Vec<f32>,
     next_obs: Vec<f32>,
     terminated: Vec<f32>,
+    lambda: Vec<f32>,
 }
 
 impl Replay {
@@ -115,6 +142,7 @@ impl Replay {
             cost: Vec::new(),
             next_obs: Vec::new(),
             terminated: Vec::new(),
+            lambda: Vec::new(),
         }
     }
 
@@ -165,6 +193,9 @@ impl Replay {
         if !t.cost.is_finite() {
             return Err(ReplayError::NonFinite { field: "cost" });
         }
+        if !t.lambda.is_finite() {
+            return Err(ReplayError::NonFinite { field: "lambda" });
+        }
         Ok(())
     }
 
@@ -183,6 +214,7 @@ impl Replay {
             self.cost.push(t.cost);
             self.next_obs.extend_from_slice(t.next_obs);
             self.terminated.push(term);
+            self.lambda.push(t.lambda);
             self.len += 1;
         } else {
             let i = self.next;
@@ -192,35 +224,30 @@ impl Replay {
             self.cost[i] = t.cost;
             self.next_obs[i * o..(i + 1) * o].copy_from_slice(t.next_obs);
             self.terminated[i] = term;
+            self.lambda[i] = t.lambda;
         }
         self.next = (self.next + 1) % self.capacity;
         self.inserted += 1;
         Ok(())
     }
 
-    /// Inserts `n = reward.len()` transitions given column by column (row-major `obs`,
-    /// `action`, `next_obs`; `terminated(i)` for row `i`), all or none, with bulk copies: the
-    /// learner's ingest path.
+    /// Inserts `n = reward.len()` transitions given column by column ([`Columns`]), all or
+    /// none, with bulk copies: the learner's ingest path.
     ///
     /// # Errors
     /// [`ReplayError`] for a column of the wrong length or a non-finite value; the replay is
     /// then unchanged.
-    pub fn insert_columns(
-        &mut self,
-        obs: &[f32],
-        action: &[f32],
-        reward: &[f32],
-        cost: &[f32],
-        next_obs: &[f32],
-        terminated: impl Fn(usize) -> bool,
-    ) -> Result<(), ReplayError> {
+    pub fn insert_columns(&mut self, columns: &Columns<'_, impl Fn(usize) -> bool>) -> Result<(), ReplayError> {
+        let Columns { obs, action, reward, cost, next_obs, terminated, lambda } = columns;
+        let (obs, action, reward, cost, next_obs, lambda) = (*obs, *action, *reward, *cost, *next_obs, *lambda);
         let (o, a, n) = (self.obs_dim, self.act_dim, reward.len());
-        let columns: [(&'static str, &[f32], usize); 5] = [
+        let columns: [(&'static str, &[f32], usize); 6] = [
             ("obs", obs, n * o),
             ("action", action, n * a),
             ("reward", reward, n),
             ("cost", cost, n),
             ("next_obs", next_obs, n * o),
+            ("lambda", lambda, n),
         ];
         for (field, values, expected) in columns {
             if values.len() != expected {
@@ -240,6 +267,7 @@ impl Replay {
             self.cost.extend_from_slice(&cost[..k]);
             self.next_obs.extend_from_slice(&next_obs[..k * o]);
             self.terminated.extend((0..k).map(|i| if terminated(i) { 1.0 } else { 0.0 }));
+            self.lambda.extend_from_slice(&lambda[..k]);
             self.len += k;
             self.next = (self.next + k) % self.capacity;
             row = k;
@@ -254,6 +282,7 @@ impl Replay {
             for j in 0..k {
                 self.terminated[i + j] = if terminated(row + j) { 1.0 } else { 0.0 };
             }
+            self.lambda[i..i + k].copy_from_slice(&lambda[row..row + k]);
             self.next = (i + k) % self.capacity;
             row += k;
         }
@@ -286,7 +315,7 @@ impl Replay {
     }
 
     /// The held transitions oldest first, one `[len, width]` column per field.
-    fn columns_oldest_first(&self) -> [Vec<f32>; 6] {
+    fn columns_oldest_first(&self) -> [Vec<f32>; 7] {
         let (o, a) = (self.obs_dim, self.act_dim);
         // While filling, row 0 is the oldest; once full, `next` is.
         let start = if self.len < self.capacity { 0 } else { self.next };
@@ -303,18 +332,19 @@ impl Replay {
             rotate(&self.cost, 1),
             rotate(&self.next_obs, o),
             rotate(&self.terminated, 1),
+            rotate(&self.lambda, 1),
         ]
     }
 
     /// The held transitions as a safetensors file (float32 columns `obs`, `action`, `reward`,
-    /// `cost`, `next_obs`, `terminated`, oldest row first; metadata `inserted`), for the
+    /// `cost`, `next_obs`, `terminated`, `lambda`, oldest row first; metadata `inserted`), for the
     /// optional replay persistence beside a checkpoint.
     ///
     /// # Errors
     /// [`ReplayError::Snapshot`] if the encoder fails.
     pub fn to_safetensors(&self) -> Result<Vec<u8>, ReplayError> {
         let columns = self.columns_oldest_first();
-        let widths = [self.obs_dim, self.act_dim, 1, 1, self.obs_dim, 1];
+        let widths = [self.obs_dim, self.act_dim, 1, 1, self.obs_dim, 1, 1];
         let bytes: Vec<Vec<u8>> = columns.iter().map(|c| c.iter().flat_map(|v| v.to_le_bytes()).collect()).collect();
         let views = SNAPSHOT_COLUMNS
             .iter()
@@ -352,11 +382,19 @@ impl Replay {
             .and_then(|v| v.parse::<u64>().ok())
             .ok_or_else(|| bad("no `inserted` count in its metadata".into()))?;
         let file = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
-        let widths = [obs_dim, act_dim, 1, 1, obs_dim, 1];
-        let mut columns: Vec<Vec<f32>> = Vec::with_capacity(6);
+        let widths = [obs_dim, act_dim, 1, 1, obs_dim, 1, 1];
+        let mut columns: Vec<Vec<f32>> = Vec::with_capacity(7);
         let mut rows = None;
         for (name, width) in SNAPSHOT_COLUMNS.iter().zip(widths) {
-            let t = file.tensor(name).map_err(|e| bad(format!("column {name}: {e}")))?;
+            let t = match file.tensor(name) {
+                Ok(t) => t,
+                // A snapshot from before the λ column: λ unknown for every row.
+                Err(_) if *name == "lambda" => {
+                    columns.push(vec![UNKNOWN_LAMBDA; rows.unwrap_or(0)]);
+                    continue;
+                }
+                Err(e) => return Err(bad(format!("column {name}: {e}"))),
+            };
             let shape = t.shape();
             if t.dtype() != safetensors::Dtype::F32 || shape.len() != 2 || shape[1] != width {
                 return Err(bad(format!("column {name} is {:?} {shape:?}, expected F32 [n, {width}]", t.dtype())));
@@ -369,6 +407,7 @@ impl Replay {
                 t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
             columns.push(values);
         }
+        let lambda = columns.pop().unwrap_or_default();
         let terminated = columns.pop().unwrap_or_default();
         if terminated.iter().any(|&t| t != 0.0 && t != 1.0) {
             return Err(bad("column terminated holds values other than 0 and 1".into()));
@@ -379,30 +418,32 @@ impl Replay {
         let skip = n - keep;
         let tail = |c: &[f32], w: usize| c[skip * w..].to_vec();
         replay
-            .insert_columns(
-                &tail(&columns[0], obs_dim),
-                &tail(&columns[1], act_dim),
-                &tail(&columns[2], 1),
-                &tail(&columns[3], 1),
-                &tail(&columns[4], obs_dim),
-                |i| terminated.get(skip + i).is_some_and(|&t| t == 1.0),
-            )
+            .insert_columns(&Columns {
+                obs: &tail(&columns[0], obs_dim),
+                action: &tail(&columns[1], act_dim),
+                reward: &tail(&columns[2], 1),
+                cost: &tail(&columns[3], 1),
+                next_obs: &tail(&columns[4], obs_dim),
+                terminated: |i| terminated.get(skip + i).is_some_and(|&t| t == 1.0),
+                lambda: &tail(&lambda, 1),
+            })
             .map_err(|e| bad(e.to_string()))?;
         replay.inserted = inserted.max(n as u64);
         Ok(replay)
     }
 
     /// Up to `count` stored states, evenly spaced over the buffer (for the λ search's state
-    /// sample), flat `[n, obs_dim]`.
-    pub fn state_sample(&self, count: usize) -> Vec<f32> {
+    /// sample), flat `[n, obs_dim]`, with the λ each was acted with (`[n]`).
+    pub fn state_sample(&self, count: usize) -> (Vec<f32>, Vec<f32>) {
         let n = count.min(self.len);
         let o = self.obs_dim;
-        let mut out = Vec::with_capacity(n * o);
+        let (mut states, mut lambdas) = (Vec::with_capacity(n * o), Vec::with_capacity(n));
         for k in 0..n {
             let i = k * self.len / n.max(1);
-            out.extend_from_slice(&self.obs[i * o..(i + 1) * o]);
+            states.extend_from_slice(&self.obs[i * o..(i + 1) * o]);
+            lambdas.push(self.lambda[i]);
         }
-        out
+        (states, lambdas)
     }
 }
 
@@ -420,7 +461,15 @@ mod tests {
         let mut replay = Replay::new(2, 1, 3);
         for v in 0..5 {
             let (o, a, n) = t(v as f32);
-            let tr = Transition { obs: &o, action: &a, reward: v as f32, cost: 0.5, next_obs: &n, terminated: v == 4 };
+            let tr = Transition {
+                obs: &o,
+                action: &a,
+                reward: v as f32,
+                cost: 0.5,
+                next_obs: &n,
+                terminated: v == 4,
+                lambda: v as f32 / 10.0,
+            };
             replay.insert(&tr).expect("valid");
         }
         assert_eq!((replay.len(), replay.inserted()), (3, 5));
@@ -445,9 +494,25 @@ mod tests {
         let mut replay = Replay::new(2, 1, 3);
         let (o, a, n) = t(1.0);
         let wrong = [1.0f32; 3];
-        let bad = Transition { obs: &wrong, action: &a, reward: 0.0, cost: 0.0, next_obs: &n, terminated: false };
+        let bad = Transition {
+            obs: &wrong,
+            action: &a,
+            reward: 0.0,
+            cost: 0.0,
+            next_obs: &n,
+            terminated: false,
+            lambda: 0.0,
+        };
         assert_eq!(replay.insert(&bad), Err(ReplayError::Dimension { field: "obs", expected: 2, got: 3 }));
-        let nan = Transition { obs: &o, action: &a, reward: f32::NAN, cost: 0.0, next_obs: &n, terminated: false };
+        let nan = Transition {
+            obs: &o,
+            action: &a,
+            reward: f32::NAN,
+            cost: 0.0,
+            next_obs: &n,
+            terminated: false,
+            lambda: 0.0,
+        };
         assert_eq!(replay.insert(&nan), Err(ReplayError::NonFinite { field: "reward" }));
         assert!(replay.is_empty());
     }
@@ -458,7 +523,15 @@ mod tests {
         let (mut by_rows, mut by_columns) = (Replay::new(2, 1, 5), Replay::new(2, 1, 5));
         let rows: Vec<_> = (0..7).map(|v| t(v as f32)).collect();
         for (v, (o, a, n)) in rows.iter().enumerate() {
-            let tr = Transition { obs: o, action: a, reward: v as f32, cost: 0.1, next_obs: n, terminated: v % 3 == 0 };
+            let tr = Transition {
+                obs: o,
+                action: a,
+                reward: v as f32,
+                cost: 0.1,
+                next_obs: n,
+                terminated: v % 3 == 0,
+                lambda: v as f32,
+            };
             by_rows.insert(&tr).expect("valid");
         }
         for chunk in (0..7).collect::<Vec<usize>>().chunks(3) {
@@ -467,17 +540,31 @@ mod tests {
             let next: Vec<f32> = chunk.iter().flat_map(|&v| rows[v].2).collect();
             let reward: Vec<f32> = chunk.iter().map(|&v| v as f32).collect();
             let cost = vec![0.1; chunk.len()];
-            by_columns.insert_columns(&obs, &action, &reward, &cost, &next, |i| chunk[i] % 3 == 0).expect("valid");
+            let lambda: Vec<f32> = chunk.iter().map(|&v| v as f32).collect();
+            let terminated = |i: usize| chunk[i] % 3 == 0;
+            let (reward, cost, lambda) = (&reward[..], &cost[..], &lambda[..]);
+            let columns = Columns { obs: &obs, action: &action, reward, cost, next_obs: &next, terminated, lambda };
+            by_columns.insert_columns(&columns).expect("valid");
         }
         assert_eq!((by_columns.len(), by_columns.inserted(), by_columns.next), (5, 7, by_rows.next));
         assert_eq!(by_columns.obs, by_rows.obs);
         assert_eq!(by_columns.reward, by_rows.reward);
         assert_eq!(by_columns.next_obs, by_rows.next_obs);
         assert_eq!(by_columns.terminated, by_rows.terminated);
+        assert_eq!(by_columns.lambda, by_rows.lambda);
         let before = by_columns.clone();
-        let bad = by_columns.insert_columns(&[0.0, f32::INFINITY], &[0.0], &[0.0], &[0.0], &[0.0, 0.0], |_| false);
+        let row = |obs: &'static [f32]| Columns {
+            obs,
+            action: &[0.0],
+            reward: &[0.0],
+            cost: &[0.0],
+            next_obs: &[0.0, 0.0],
+            terminated: |_: usize| false,
+            lambda: &[0.0],
+        };
+        let bad = by_columns.insert_columns(&row(&[0.0, f32::INFINITY]));
         assert_eq!(bad, Err(ReplayError::NonFinite { field: "obs" }));
-        let short = by_columns.insert_columns(&[0.0], &[0.0], &[0.0], &[0.0], &[0.0, 0.0], |_| false);
+        let short = by_columns.insert_columns(&row(&[0.0]));
         assert_eq!(short, Err(ReplayError::Dimension { field: "obs", expected: 2, got: 1 }));
         assert_eq!(by_columns.obs, before.obs, "refused columns change nothing");
         assert!(all_finite(&[1.0, -3.0, 0.0]) && !all_finite(&[1.0, f32::NAN]) && !all_finite(&[f32::NEG_INFINITY]));
@@ -488,7 +575,15 @@ mod tests {
         let mut replay = Replay::new(2, 1, 5);
         for v in 0..7 {
             let (o, a, n) = t(v as f32);
-            let tr = Transition { obs: &o, action: &a, reward: v as f32, cost: 0.5, next_obs: &n, terminated: v == 4 };
+            let tr = Transition {
+                obs: &o,
+                action: &a,
+                reward: v as f32,
+                cost: 0.5,
+                next_obs: &n,
+                terminated: v == 4,
+                lambda: v as f32 / 10.0,
+            };
             replay.insert(&tr).expect("valid");
         }
         let bytes = replay.to_safetensors().expect("encode");
@@ -496,6 +591,17 @@ mod tests {
         assert_eq!((same.len(), same.inserted()), (5, 7));
         assert_eq!(same.reward, vec![2.0, 3.0, 4.0, 5.0, 6.0], "oldest first after the wrap");
         assert_eq!(same.terminated, vec![0.0, 0.0, 1.0, 0.0, 0.0]);
+        assert_eq!(same.lambda, vec![0.2, 0.3, 0.4, 0.5, 0.6], "the acting λ travels with its row");
+        let (states, lambdas) = same.state_sample(2);
+        assert_eq!((states, lambdas), (vec![2.0, 2.0, 4.0, 4.0], vec![0.2, 0.4]), "evenly spaced rows");
+        // A snapshot from before the λ column loads with λ unknown.
+        let file = safetensors::SafeTensors::deserialize(&bytes).expect("parse");
+        let old: Vec<(String, safetensors::tensor::TensorView<'_>)> =
+            SNAPSHOT_COLUMNS[..6].iter().map(|&name| (name.to_owned(), file.tensor(name).expect("column"))).collect();
+        let meta = std::collections::HashMap::from([("inserted".to_owned(), "7".to_owned())]);
+        let old = safetensors::serialize(old, Some(meta)).expect("encode");
+        let loaded = Replay::from_safetensors(&old, 2, 1, 5).expect("an old snapshot");
+        assert_eq!((loaded.reward.clone(), loaded.lambda.clone()), (same.reward.clone(), vec![UNKNOWN_LAMBDA; 5]));
         let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let (mut x, mut y) = (Batch::default(), Batch::default());
         same.sample_into(&mut a, 4, &mut x);

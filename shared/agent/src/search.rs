@@ -12,6 +12,7 @@
 //! states seen most recently while acting, re-searching every k steps and smoothing the λ it
 //! hands out with an [`Ema`] ([`LatestSearch`]).
 
+use std::borrow::Cow;
 use std::convert::Infallible;
 
 use rand::SeedableRng;
@@ -392,6 +393,48 @@ pub fn replay_j_c(agent: &Dvac, states: &[f32], lambda: f64) -> Result<f64, Agen
         rows += n;
     }
     Ok(sum / rows as f64)
+}
+
+/// Of the state sample's rows with a known acting λ, the share [`states_near`] keeps per query.
+pub const NEAR_SHARE: usize = 4;
+/// The fewest rows [`states_near`] keeps (all of them when fewer are known).
+pub const NEAR_MIN: usize = 256;
+
+/// The states of `states` (`[n, obs_dim]`) acted nearest to `lambda`, in w = λ/(1+λ): a quarter
+/// ([`NEAR_SHARE`]) of the rows whose acting λ (`lambdas`, one per row, negative where unknown)
+/// is known, at least [`NEAR_MIN`], in their stored order. Without any known λ (a checkpoint
+/// from before states carried theirs), every state.
+///
+/// Why: the states a policy visits depend on its λ (the careful ones keep away from hazards), and
+/// a replay filled under the prior mixes them all. Ĵ_c averaged over the mixture flattens the
+/// frontier, under-predicting λ = 0 and over-predicting λ_max; averaged over the states of
+/// episodes acted near λ, it estimates J_c(λ) on that policy's own state distribution.
+pub fn states_near<'s>(states: &'s [f32], lambdas: Option<&[f32]>, obs_dim: usize, lambda: f64) -> Cow<'s, [f32]> {
+    let Some(lambdas) = lambdas else { return Cow::Borrowed(states) };
+    let w = w_of_lambda(lambda);
+    let mut known: Vec<(f64, usize)> = lambdas
+        .iter()
+        .enumerate()
+        .filter(|&(i, &l)| l >= 0.0 && (i + 1) * obs_dim <= states.len())
+        .map(|(i, &l)| ((w_of_lambda(f64::from(l)) - w).abs(), i))
+        .collect();
+    if known.is_empty() {
+        return Cow::Borrowed(states);
+    }
+    let keep = (known.len() / NEAR_SHARE).max(NEAR_MIN).min(known.len());
+    known.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut rows: Vec<usize> = known[..keep].iter().map(|&(_, i)| i).collect();
+    rows.sort_unstable();
+    Cow::Owned(rows.iter().flat_map(|&i| states[i * obs_dim..(i + 1) * obs_dim].iter().copied()).collect())
+}
+
+/// Ĵ_c(λ) for the "replay" method from a checkpoint's state sample: [`replay_j_c`] over the
+/// sample's states acted nearest to λ ([`states_near`]).
+///
+/// # Errors
+/// As [`replay_j_c`].
+pub fn sample_j_c(agent: &Dvac, sample: &crate::checkpoint::StateSample, lambda: f64) -> Result<f64, AgentError> {
+    replay_j_c(agent, &states_near(&sample.states, sample.lambdas.as_deref(), agent.obs_dim(), lambda), lambda)
 }
 
 /// An exponential moving average `x ← x + β·(new − x)`; the first value is the first sample

@@ -7,6 +7,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::dvac::{ActMode, AgentError, Dvac, UpdateStats};
+use crate::prior::lambda_of_w;
 use crate::replay::{Replay, ReplayError, Transition};
 
 /// Errors of the serial trainer.
@@ -138,6 +139,7 @@ impl SerialTrainer {
                     cost: step.cost[i] as f32,
                     next_obs: &step.next_obs[i * o..(i + 1) * o],
                     terminated: step.terminated[i],
+                    lambda: lambda_of_w(f64::from(self.w[i])) as f32,
                 })?;
             }
             for summary in step.finished {

@@ -142,6 +142,7 @@ fn filled_replay(seed: u64) -> Replay {
             cost: rng.random(),
             next_obs: &next,
             terminated: rng.random_bool(0.1),
+            lambda: 0.0,
         };
         replay.insert(&t).expect("valid");
     }
@@ -385,13 +386,29 @@ mod checkpoints {
         let dir = tempfile::tempdir().expect("tmp");
         let (agent, _) = trained(6);
         let states: Vec<f32> = (0..12).map(|v| v as f32 * 0.5).collect();
-        let bytes = checkpoint::encode_states(&states, 3).expect("encode");
+        let lambdas = [0.0, 0.5, dvac_agent::replay::UNKNOWN_LAMBDA, 2.0];
+        let bytes = checkpoint::encode_states(&states, &lambdas, 3).expect("encode");
         let path = checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 2, &[(checkpoint::STATES_FILE, &bytes)])
             .expect("save");
-        assert_eq!(checkpoint::load_states(&path, 3).expect("load"), (states.clone(), 4));
+        let loaded = checkpoint::load_states(&path, 3).expect("load");
+        assert_eq!((loaded.states, loaded.rows, loaded.lambdas), (states.clone(), 4, Some(lambdas.to_vec())));
         let err = checkpoint::load_states(&path, 4).expect_err("other width");
         assert!(err.to_string().contains("[4, 3]"), "{err}");
-        assert!(checkpoint::encode_states(&states[..11], 3).is_err(), "not whole rows");
+        assert!(checkpoint::encode_states(&states[..11], &lambdas, 3).is_err(), "not whole rows");
+        assert!(checkpoint::encode_states(&states, &lambdas[..3], 3).is_err(), "a λ per row");
+        // A sample from before the λ column: states only, λ unknown.
+        let raw: Vec<u8> = states.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![4, 3], &raw).expect("view");
+        let old = safetensors::serialize([("states", view)], None).expect("encode");
+        let old_path = checkpoint::save_with(
+            &agent,
+            &dir.path().join("old"),
+            &BTreeMap::new(),
+            2,
+            &[(checkpoint::STATES_FILE, &old)],
+        )
+        .expect("save");
+        assert_eq!(checkpoint::load_states(&old_path, 3).expect("load").lambdas, None);
         let empty = checkpoint::save(&agent, &dir.path().join("other"), &BTreeMap::new(), 2).expect("save");
         assert!(matches!(checkpoint::load_states(&empty, 3), Err(CheckpointError::Missing(_))));
     }

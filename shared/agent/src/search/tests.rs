@@ -223,3 +223,26 @@ fn search_replay_j_c_is_the_mean_q_c_at_mean_actions() {
     assert!(replay_j_c(&agent, &[], 1.0).is_err());
     assert!(replay_j_c(&agent, &states[..4], 1.0).is_err());
 }
+
+#[test]
+fn states_near_keep_the_rows_acted_closest_to_lambda() {
+    // 1,200 one-wide states whose value is their row; acting λ cycles 0, 0.1, …, 1.1.
+    let states: Vec<f32> = (0..1200).map(|i| i as f32).collect();
+    let lambdas: Vec<f32> = (0..1200).map(|i| (i % 12) as f32 / 10.0).collect();
+    let near = states_near(&states, Some(&lambdas), 1, 0.0);
+    assert_eq!(near.len(), 300, "a quarter of the known rows");
+    let acted: Vec<f32> = near.iter().map(|&s| lambdas[s as usize]).collect();
+    assert!(acted.iter().all(|&l| l <= 0.2 + 1e-6), "λ = 0 keeps λ ≤ 0.2 (three of twelve values): {acted:?}");
+    assert!(near.windows(2).all(|p| p[0] < p[1]), "in stored order");
+    let high = states_near(&states, Some(&lambdas), 1, 1.1);
+    assert!(high.iter().all(|&s| lambdas[s as usize] >= 0.9 - 1e-6), "λ = 1.1 keeps its neighbours");
+    // Unknown λ rows are never picked; with none known, every state is.
+    let mut partly = lambdas.clone();
+    partly[..600].fill(crate::replay::UNKNOWN_LAMBDA);
+    let near = states_near(&states, Some(&partly), 1, 0.0);
+    assert_eq!(near.len(), 256, "a quarter of 600 is below the floor of 256");
+    assert!(near.iter().all(|&s| s >= 600.0));
+    let none = vec![crate::replay::UNKNOWN_LAMBDA; 1200];
+    assert_eq!(states_near(&states, Some(&none), 1, 0.5).len(), 1200);
+    assert_eq!(states_near(&states, None, 1, 0.5).len(), 1200);
+}
