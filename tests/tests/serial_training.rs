@@ -40,7 +40,9 @@ fn serial_training_writes_progress_and_a_checkpoint() {
     assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
     let search = json_lines(&String::from_utf8(output.stdout).expect("utf-8")).pop().expect("summary");
     assert_eq!((search["search"].as_str(), search["method"].as_str()), (Some("done"), Some("replay")), "{search}");
-    assert_eq!(search["states"], 3000, "every stored state of the 3,000-step buffer: {search}");
+    // The 3,000-step buffer stored every state with its acting λ; the estimate at the λ found
+    // averaged the quarter acted nearest it.
+    assert_eq!(search["states"], 750, "a quarter of the 3,000 stored states: {search}");
     assert!(["feasible", "infeasible", "slack"].contains(&search["status"].as_str().expect("status")), "{search}");
     let lambda = search["lambda"].as_f64().expect("λ");
     assert!((0.0..=20.0).contains(&lambda), "within serial-smoke.toml's λ_max: {search}");
