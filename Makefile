@@ -28,7 +28,7 @@ demo: build
 	  --actors 2 --transport $(TRANSPORT) --run-dir runs/demo
 
 # The experiments of docs/RESULTS.md (DVAC vs SAC-PID at 3 budgets and SAC at λ = 0.6, the
-# adaptation to 4 / 12 hazards): about 20 minutes on two cores, into runs/results.
+# adaptation to 4 / 12 hazards, the main job on two more seeds): about 30 minutes on two cores, into runs/results.
 results: build
 	@./deploy/results/run.sh
 

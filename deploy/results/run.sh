@@ -12,6 +12,7 @@
 #      paper's comparison; 0.6 is past this budget's prior, λ ≤ 0.3), and the same at λ = 0.15.
 #   4. Budget sweep: the replay and latest searches at budgets across the frontier, each
 #      searched λ evaluated — how well Ĵ_c is calibrated.
+#   5. The main job again on seeds 2 and 3 (SEEDS): its ρ and its search at d = BUDGET.
 #
 # Env: OUT (default runs/results), PID_BUDGETS (default "30 45 60"), BUDGET (default 60: the
 # search and adaptation budget), EPISODES (default 100: one episode's cost sum has a spread of
@@ -86,6 +87,14 @@ for d in ${SWEEP_BUDGETS:-20 30 40 50 60 70 80}; do
     "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --grid-points 0 --episodes "$EPISODES" --envs "$ENVS" \
       --budget "$d" --search "$m" --out-dir "$OUT/sweep-$d-$m" > "$OUT/sweep-$d-$m.json"
   done
+done
+
+# 5. The main job on more seeds (SEEDS, default "2 3"): how much of the frontier is the seed's.
+for s in ${SEEDS:-2 3}; do
+  sed "s/^seed = 1/seed = $s/" deploy/configs/dvac.toml > "$OUT/dvac-seed$s.toml"
+  cluster "dvac-seed$s" "$OUT/dvac-seed$s.toml"
+  "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac-seed$s/checkpoints" --grid-points 0 --episodes "$EPISODES" \
+    --envs "$ENVS" --budget "$BUDGET" --search latest --out-dir "$OUT/dvac-seed$s-latest" > "$OUT/dvac-seed$s-latest.json"
 done
 
 python3 deploy/results/summary.py "$OUT" | tee "$OUT/summary.md"

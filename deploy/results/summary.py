@@ -92,6 +92,24 @@ def main(out):
                   f"{fmt(s['predicted_cost_sum'])} | {fmt(s['cost_sum'])} ± {fmt(s['cost_sum_std'])} | "
                   f"{fmt(s['cost_to_budget'])} | {fmt(s['reward_sum'])} |")
 
+    seeds = [out / "dvac.json"] + sorted(f for f in out.glob("dvac-seed*.json") if "latest" not in f.name)
+    if len(seeds) > 1:
+        print("\n## 5. The main job on more seeds\n")
+        print("| run | ρ(λ, cost) | cost at λ = 0 | cost at λ_max | replay: λ | cost / d | latest: λ | cost / d "
+              "| run (s) |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for f in seeds:
+            if not f.exists():
+                continue
+            r = load(f)
+            grid, s, run = r["frontier"], r.get("search") or {}, f.stem
+            ratio = s["cost_sum"] / s["budget"] if s.get("budget") else None
+            latest = out / ("sweep-60-latest.json" if run == "dvac" else f"{run}-latest.json")
+            l = load(latest)["search"] if latest.exists() else {}
+            print(f"| {run} | {fmt(r['cost_lambda_spearman'])} | {fmt(grid[0]['cost_sum'])} | "
+                  f"{fmt(grid[-1]['cost_sum'])} | {fmt(s.get('lambda'), 3)} | {fmt(ratio)} | "
+                  f"{fmt(l.get('lambda'), 3)} | {fmt(l.get('cost_to_budget'))} | {timings.get(run, '?')} |")
+
 
 if __name__ == "__main__":
     main(sys.argv[1] if len(sys.argv) > 1 else "runs/results")
