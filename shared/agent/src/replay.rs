@@ -456,22 +456,22 @@ mod tests {
         ([v, v], [v / 10.0], [v + 1.0, v + 1.0])
     }
 
-    #[test]
-    fn ring_overwrites_oldest_and_samples_only_stored_rows() {
-        let mut replay = Replay::new(2, 1, 3);
-        for v in 0..5 {
+    /// A replay of `capacity` after rows 0 … `rows − 1` of [`t`]: reward v, cost 0.5, row 4
+    /// terminal, acted at λ = v/10.
+    fn filled(capacity: usize, rows: usize) -> Replay {
+        let mut replay = Replay::new(2, 1, capacity);
+        for v in 0..rows {
             let (o, a, n) = t(v as f32);
-            let tr = Transition {
-                obs: &o,
-                action: &a,
-                reward: v as f32,
-                cost: 0.5,
-                next_obs: &n,
-                terminated: v == 4,
-                lambda: v as f32 / 10.0,
-            };
+            let (reward, lambda) = (v as f32, v as f32 / 10.0);
+            let tr = Transition { obs: &o, action: &a, reward, cost: 0.5, next_obs: &n, terminated: v == 4, lambda };
             replay.insert(&tr).expect("valid");
         }
+        replay
+    }
+
+    #[test]
+    fn ring_overwrites_oldest_and_samples_only_stored_rows() {
+        let replay = filled(3, 5);
         assert_eq!((replay.len(), replay.inserted()), (3, 5));
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let mut batch = Batch::default();
@@ -572,20 +572,7 @@ mod tests {
 
     #[test]
     fn snapshots_round_trip_oldest_first_into_any_capacity_and_bad_ones_are_refused() {
-        let mut replay = Replay::new(2, 1, 5);
-        for v in 0..7 {
-            let (o, a, n) = t(v as f32);
-            let tr = Transition {
-                obs: &o,
-                action: &a,
-                reward: v as f32,
-                cost: 0.5,
-                next_obs: &n,
-                terminated: v == 4,
-                lambda: v as f32 / 10.0,
-            };
-            replay.insert(&tr).expect("valid");
-        }
+        let replay = filled(5, 7);
         let bytes = replay.to_safetensors().expect("encode");
         let same = Replay::from_safetensors(&bytes, 2, 1, 5).expect("decode");
         assert_eq!((same.len(), same.inserted()), (5, 7));
