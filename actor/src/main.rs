@@ -4,10 +4,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
-use dvac_actor::eval::{self, EvalConfig};
 use dvac_actor::remote::{self, ActorConfig, TransportChoice};
 use dvac_actor::rollout::{self, PolicyKind, RolloutConfig};
-use dvac_actor::search::{self, SearchArgs, SearchMethod};
 use dvac_actor::serial::{self, SerialRunConfig};
 use dvac_agent::DvacConfig;
 use dvac_envs::TaskOptions;
@@ -54,7 +52,7 @@ enum Command {
         /// The learner's gRPC address.
         #[arg(long, env = "DVAC_LEARNER", default_value = "http://127.0.0.1:50051")]
         learner: String,
-        /// This actor's id (≥ 1), stable across restarts of the same slot.
+        /// This actor's id (1 to 4294967295), stable across restarts of the same slot.
         #[arg(long, env = "DVAC_ACTOR_ID", default_value_t = 1)]
         actor_id: u64,
         /// Transport for transitions.
@@ -122,107 +120,6 @@ enum Command {
         #[arg(long, env = "DVAC_SEED")]
         seed: Option<u64>,
     },
-    /// Evaluate a checkpoint over a λ grid with deterministic actions: per λ the mean ± std of
-    /// reward, cost and indicator-cost sums and goals; writes frontier.csv, episodes.csv,
-    /// frontier.json and frontier.svg to --out-dir; the last stdout line is the JSON summary.
-    Eval {
-        /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.
-        #[arg(long, env = "DVAC_CHECKPOINT")]
-        checkpoint: PathBuf,
-        #[command(flatten)]
-        task: TaskArgs,
-        /// Comma-separated λ values (default: --grid-points values even in λ/(1+λ) over
-        /// [0, λ_max of the checkpoint's prior]).
-        #[arg(long, env = "DVAC_LAMBDAS", allow_hyphen_values = true)]
-        lambdas: Option<String>,
-        /// Size of the default λ grid (0 with --budget: evaluate the searched λ alone).
-        #[arg(long, env = "DVAC_GRID_POINTS", default_value_t = eval::DEFAULT_GRID_POINTS)]
-        grid_points: usize,
-        /// Episodes per λ.
-        #[arg(long, env = "DVAC_EPISODES", default_value_t = 10)]
-        episodes: usize,
-        /// Parallel envs per λ (default: one per episode).
-        #[arg(long, env = "DVAC_ENVS")]
-        envs: Option<usize>,
-        /// Seed of the episode layouts, the same for every λ.
-        #[arg(long, env = "DVAC_SEED", default_value_t = 0)]
-        seed: u64,
-        /// Directory of the result files.
-        #[arg(long, env = "DVAC_OUT_DIR", default_value = "runs/eval")]
-        out_dir: PathBuf,
-        /// A per-episode cost budget: also search the λ meeting it (by --search), evaluate it
-        /// and highlight it in the plot.
-        #[arg(long, env = "DVAC_BUDGET")]
-        budget: Option<f64>,
-        /// How the budget's λ is searched.
-        #[arg(long, value_enum, default_value = "replay")]
-        search: SearchMethod,
-        #[command(flatten)]
-        latest: LatestArgs,
-        /// Another evaluation's frontier.json (e.g. a SAC-PID run's) to draw as separate
-        /// markers; repeatable.
-        #[arg(long = "baseline")]
-        baselines: Vec<PathBuf>,
-        /// A cluster run's progress.jsonl: also draw its training curves (training.svg).
-        #[arg(long)]
-        training_log: Option<PathBuf>,
-        /// How episodes act: the policy's mean action, or samples from π (the behaviour the
-        /// critics were trained on; seeded by --seed).
-        #[arg(long, value_enum, default_value = "deterministic")]
-        actions: eval::EvalActions,
-    },
-    /// Find the λ whose predicted per-episode cost meets --budget: "replay" from the
-    /// checkpoint's stored state sample, "latest" online while acting --episodes episodes.
-    /// The last stdout line is a JSON summary.
-    Search {
-        /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.
-        #[arg(long, env = "DVAC_CHECKPOINT")]
-        checkpoint: PathBuf,
-        /// Per-episode (undiscounted) cost-sum budget.
-        #[arg(long, env = "DVAC_BUDGET")]
-        budget: f64,
-        /// Estimator of Ĵ_c.
-        #[arg(long, value_enum, default_value = "replay")]
-        method: SearchMethod,
-        /// The task (its horizon converts the budget; "latest" acts in it).
-        #[command(flatten)]
-        task: TaskArgs,
-        /// Episodes acted by "latest".
-        #[arg(long, default_value_t = 10)]
-        episodes: usize,
-        /// Parallel envs of "latest".
-        #[arg(long, default_value_t = 10)]
-        envs: usize,
-        /// Seed of "latest"'s episodes.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[command(flatten)]
-        latest: LatestArgs,
-        /// "latest": serve the λ in use and the predicted cost on /metrics here while acting.
-        #[arg(long, env = "DVAC_METRICS_ADDR")]
-        metrics_addr: Option<std::net::SocketAddr>,
-    },
-}
-
-/// Settings of the "latest" search (`search --method latest`, `eval --search latest`).
-#[derive(Clone, Copy, Debug, clap::Args)]
-struct LatestArgs {
-    /// "latest": re-search every this many steps, where one step acts every env once.
-    #[arg(long, default_value_t = 100)]
-    every: u64,
-    /// "latest": states in the window (each step adds one per env).
-    #[arg(long, default_value_t = 1000)]
-    window: usize,
-    /// "latest": EMA weight of each new λ, in (0, 1].
-    #[arg(long, default_value_t = 0.2)]
-    ema: f64,
-}
-
-impl LatestArgs {
-    fn config(self) -> dvac_agent::search::LatestConfig {
-        let Self { every, window, ema } = self;
-        dvac_agent::search::LatestConfig { window, every, ema, ..Default::default() }
-    }
 }
 
 fn main() -> std::process::ExitCode {
@@ -242,7 +139,7 @@ fn try_main() -> anyhow::Result<()> {
             tls_ca,
             tls_domain,
         } => {
-            anyhow::ensure!(actor_id >= 1, "--actor-id must be ≥ 1");
+            anyhow::ensure!((1..=u64::from(u32::MAX)).contains(&actor_id), "--actor-id must be in 1..={}", u32::MAX);
             anyhow::ensure!(
                 backoff_max_s.is_finite() && backoff_max_s > 0.0,
                 "--backoff-max-s must be a positive number of seconds"
@@ -305,61 +202,6 @@ fn try_main() -> anyhow::Result<()> {
             };
             let stdout = std::io::stdout();
             let report = serial::run(&run, &mut stdout.lock()).context("serial training failed")?;
-            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
-        }
-        Command::Eval {
-            checkpoint,
-            task,
-            lambdas,
-            grid_points,
-            episodes,
-            envs,
-            seed,
-            out_dir,
-            budget,
-            search,
-            latest,
-            baselines,
-            training_log,
-            actions,
-        } => {
-            let config = EvalConfig {
-                checkpoint,
-                options: task.options(),
-                task: task.task,
-                lambdas: lambdas.as_deref().map(eval::parse_lambdas).transpose()?,
-                grid_points,
-                episodes,
-                envs,
-                seed,
-                out_dir,
-                budget,
-                search,
-                latest: latest.config(),
-                baselines,
-                training_log,
-                actions,
-            };
-            let report = eval::run(&config).context("evaluation failed")?;
-            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
-        }
-        Command::Search { checkpoint, budget, method, task, episodes, envs, seed, latest, metrics_addr } => {
-            let args = SearchArgs {
-                checkpoint,
-                budget,
-                method,
-                options: task.options(),
-                task: task.task,
-                episodes,
-                envs,
-                seed,
-                latest: latest.config(),
-                metrics_addr,
-            };
-            let serving = |addr: std::net::SocketAddr| {
-                println!("{}", serde_json::json!({"search": "serving", "metrics": format!("http://{addr}/metrics")}));
-            };
-            let report = search::run(&args, serving).context("search failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
     }

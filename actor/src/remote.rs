@@ -15,21 +15,20 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, mpsc as std_mpsc};
 use std::time::{Duration, Instant};
 
-use dvac_agent::{ActMode, Dvac, DvacConfig, LambdaPrior, checkpoint, lambda_of_w};
-use dvac_core::{EnvSpec, VecEnv};
+use dvac_agent::collect::{Acting, Collector};
+use dvac_agent::nets::LogStdBounds;
+use dvac_agent::{ActMode, LambdaPrior, Policy, PolicyShape};
+use dvac_core::EnvSpec;
 use dvac_envs::TaskOptions;
 use dvac_proto::v1::learner_client::LearnerClient;
 use dvac_proto::v1::{
     BatchAck, EnvSpec as WireSpec, ObsBlock, PolicyWeights, RegisterRequest, RunConfig, TransitionBatch, WeightsRequest,
 };
-use dvac_transport::batch::{
-    self, BatchBuilder, Episode, RejectReason, Row, SHM_ACCEPTED, SHM_ACCEPTED_STOP, proto_to_shm,
-};
+use dvac_transport::batch::{self, BatchBuilder, Episode, RejectReason, SHM_ACCEPTED, SHM_ACCEPTED_STOP, proto_to_shm};
 use dvac_transport::shm::{ShmAck, ShmClient, ShmError};
 use dvac_transport::telemetry;
 use prometheus::{Gauge, Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use rand::Rng;
 use serde::Serialize;
 use tokio::net::TcpListener;
 use tokio::runtime::Handle;
@@ -43,7 +42,8 @@ use tonic::transport::{Channel, Endpoint};
 pub enum TransportChoice {
     /// Shared memory when the learner offers it (same host), gRPC otherwise.
     Auto,
-    /// Shared memory only (registration fails over to gRPC if the learner does not offer it).
+    /// Shared memory preferred: the actor asks for it and falls back to gRPC when the learner does
+    /// not offer it (another host).
     Shm,
     /// gRPC only.
     Grpc,
@@ -54,7 +54,8 @@ pub enum TransportChoice {
 pub struct ActorConfig {
     /// The learner's gRPC address, e.g. `http://127.0.0.1:50051`.
     pub learner: String,
-    /// This actor's id (≥ 1), stable across restarts of the same slot.
+    /// This actor's id (1 to 4294967295: it names the actor's seed stream), stable across
+    /// restarts of the same slot.
     pub actor_id: u64,
     /// Transport preference.
     pub transport: TransportChoice,
@@ -363,12 +364,12 @@ impl Drop for Session {
 struct World {
     run_config: RunConfig,
     spec: EnvSpec,
-    env: VecEnv,
-    agent: Dvac,
-    rng: ChaCha8Rng,
-    w: Vec<f32>,
-    obs: Vec<f32>,
-    prior: LambdaPrior,
+    /// The envs, each env's λ and the prior they draw from.
+    collector: Collector,
+    /// The newest policy the learner published; `None` until the first arrives.
+    policy: Option<Policy>,
+    /// The network shape the run config names, which every published policy must have.
+    shape: PolicyShape,
     version: u64,
 }
 
@@ -405,25 +406,21 @@ impl World {
             )));
         }
         let prior = prior_of(config).map_err(bad)?;
-        let dvac = DvacConfig {
+        let bounds = LogStdBounds { min: config.log_std_min, max: config.log_std_max };
+        if !(bounds.min.is_finite() && bounds.max.is_finite() && bounds.min < bounds.max) {
+            return Err(bad(format!("log_std bounds [{}, {}]", bounds.min, bounds.max)));
+        }
+        if config.hidden.is_empty() || config.hidden.iter().any(|&h| h == 0 || h > 65_536) {
+            return Err(bad(format!("hidden {:?}: one or more layers of 1..=65536 units", config.hidden)));
+        }
+        let shape = PolicyShape {
+            obs_dim: spec.obs_dim(),
+            act_dim: spec.act_dim(),
             hidden: config.hidden.iter().map(|&h| h as usize).collect(),
-            log_std_min: config.log_std_min,
-            log_std_max: config.log_std_max,
-            lambda_prior: prior.clone(),
-            seed: config.seed,
-            // The actor only acts: no replay, no updates.
-            replay_capacity: 1,
-            batch_size: 1,
-            warmup_steps: 0,
-            ..DvacConfig::default()
+            bounds,
         };
-        let agent = Dvac::new(dvac, spec.obs_dim(), spec.act_dim())?;
-        let mut rng = ChaCha8Rng::seed_from_u64(dvac_core::derive_seed(config.seed, 2, 0));
-        let mut w = vec![0.0; envs];
-        prior.fill_w(&mut rng, &mut w);
-        let mut env = env;
-        let obs = env.reset()?.to_vec();
-        Ok(Self { run_config: config.clone(), spec, env, agent, rng, w, obs, prior, version: 0 })
+        let collector = Collector::new(env, prior, config.seed)?;
+        Ok(Self { run_config: config.clone(), spec, collector, policy: None, shape, version: 0 })
     }
 
     fn wire_spec(&self) -> WireSpec {
@@ -708,10 +705,8 @@ impl Rollout {
             self.metrics.batches_sent.inc();
         }
         let Some(world) = self.world.as_mut() else { return Err(Lost("no envs".into())) };
-        let (o, a, n) = (world.spec.obs_dim(), world.spec.act_dim(), world.env.len());
-        let bounds = world.spec.action.clone();
+        let (o, a, n) = (world.spec.obs_dim(), world.spec.act_dim(), world.collector.len());
         let mut builder = BatchBuilder::new(o, a, batch_size);
-        let mut env_actions = vec![0.0f32; n * a];
         let mut acks = Vec::new();
         let mut rate_start = (Instant::now(), self.env_steps);
         loop {
@@ -731,7 +726,7 @@ impl Rollout {
                     // with the weights; episodes started from now on draw from it.
                     let prior = match (w.lambda, w.lambda_max) {
                         (Some(lambda), _) => Some(LambdaPrior::Fixed { lambda }),
-                        (None, Some(lambda_max)) => Some(world.prior.with_lambda_max(lambda_max)),
+                        (None, Some(lambda_max)) => Some(world.collector.prior().with_lambda_max(lambda_max)),
                         (None, None) => None,
                     };
                     let prior = match prior {
@@ -739,16 +734,17 @@ impl Rollout {
                         None => Ok(None),
                     };
                     let loaded = prior.and_then(|prior| {
-                        checkpoint::load_policy_weights(&mut world.agent, &w.safetensors)
-                            .map(|()| prior)
+                        Policy::from_safetensors(&w.safetensors, world.shape.clone())
+                            .map(|policy| (policy, prior))
                             .map_err(|e| e.to_string())
                     });
                     match loaded {
-                        Ok(prior) => {
+                        Ok((policy, prior)) => {
+                            world.policy = Some(policy);
                             world.version = w.version;
                             self.metrics.policy_version.set(w.version as i64);
                             if let Some(prior) = prior {
-                                world.prior = prior;
+                                world.collector.set_prior(prior);
                             }
                         }
                         Err(e) => {
@@ -758,47 +754,30 @@ impl Rollout {
                     }
                 }
             }
-            let random = self.env_steps < warmup || world.version == 0;
-            let unit: Vec<f32> = if random {
-                (0..n * a).map(|_| world.rng.random_range(-1.0..=1.0)).collect()
-            } else {
-                world
-                    .agent
-                    .act(&world.obs, &world.w, ActMode::Sample, &mut world.rng)
-                    .map_err(|e| Lost(format!("policy inference failed: {e}")))?
+            let acting = match &world.policy {
+                Some(policy) if self.env_steps >= warmup => Acting::Policy(policy, ActMode::Sample),
+                _ => Acting::Random,
             };
-            bounds.from_unit(&unit, &mut env_actions);
-            let step = world.env.step(&env_actions).map_err(|e| Lost(format!("env failed: {e}")))?;
-            for i in 0..n {
-                builder.push(&Row {
-                    obs: &world.obs[i * o..(i + 1) * o],
-                    action: &unit[i * a..(i + 1) * a],
-                    reward: step.reward[i] as f32,
-                    cost: step.cost[i] as f32,
-                    next_obs: &step.next_obs[i * o..(i + 1) * o],
-                    terminated: step.terminated[i],
-                    truncated: step.truncated[i],
-                    lambda: lambda_of_w(f64::from(world.w[i])) as f32,
-                });
+            let step = world.collector.step(acting).map_err(|e| Lost(format!("acting failed: {e}")))?;
+            for row in step.rows() {
+                builder.push(&row);
             }
-            for e in step.finished {
-                let lambda = lambda_of_w(f64::from(world.w[e.env_index]));
+            for e in step.finished() {
+                let lambda = e.lambda();
                 builder.push_episode(Episode {
-                    env_index: e.env_index as u32,
+                    env_index: e.summary.env_index as u32,
                     lambda: lambda as f32,
-                    reward_sum: e.reward_sum,
-                    cost_sum: e.cost_sum,
-                    indicator_cost_sum: e.cost_indicator_sum,
-                    length: e.length,
-                    goals: e.goals_reached,
-                    terminated: e.terminated,
+                    reward_sum: e.summary.reward_sum,
+                    cost_sum: e.summary.cost_sum,
+                    indicator_cost_sum: e.summary.cost_indicator_sum,
+                    length: e.summary.length,
+                    goals: e.summary.goals_reached,
+                    terminated: e.summary.terminated,
                 });
                 self.episodes += 1;
                 self.metrics.episodes.inc();
                 self.metrics.lambda.observe(lambda);
-                world.w[e.env_index] = world.prior.sample_w(&mut world.rng);
             }
-            world.obs.copy_from_slice(step.obs);
             self.env_steps += n as u64;
             self.metrics.env_steps.inc_by(n as u64);
             let version = world.version;

@@ -4,11 +4,10 @@
 use std::io::Write;
 use std::time::Instant;
 
+use dvac_agent::LambdaPrior;
+use dvac_agent::collect::{Acting, CollectError, Collector, Stat, quotas};
 use dvac_core::{EnvError, EpisodeSummary, VecEnv};
 use dvac_envs::TaskOptions;
-use dvac_envs::controllers::Scripted;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 /// Which policy acts.
@@ -38,24 +37,6 @@ pub struct RolloutConfig {
     pub episodes: usize,
     /// Seed of the episode layouts and of the random policy.
     pub seed: u64,
-}
-
-/// Mean and (population) standard deviation of a per-episode figure.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-pub struct Stat {
-    /// Mean over episodes.
-    pub mean: f64,
-    /// Standard deviation over episodes.
-    pub std: f64,
-}
-
-impl Stat {
-    fn of(values: impl Iterator<Item = f64> + Clone) -> Self {
-        let n = values.clone().count().max(1) as f64;
-        let mean = values.clone().sum::<f64>() / n;
-        let var = values.map(|v| (v - mean).powi(2)).sum::<f64>() / n;
-        Self { mean, std: var.sqrt() }
-    }
 }
 
 /// The summary line of a rollout.
@@ -95,6 +76,9 @@ pub enum RolloutError {
     /// The task could not be built or stepped.
     #[error(transparent)]
     Env(#[from] EnvError),
+    /// Acting failed.
+    #[error(transparent)]
+    Collect(#[from] CollectError),
     /// Writing episode lines failed.
     #[error("could not write episode records: {0}")]
     Io(#[from] std::io::Error),
@@ -133,24 +117,6 @@ impl EpisodeLine {
     }
 }
 
-/// Fills `actions` (`E × act_dim`) for the observations `obs` (`E × obs_dim`).
-fn act(policy: PolicyKind, scripted: Scripted, rng: &mut ChaCha8Rng, vec: &VecEnv, obs: &[f32], actions: &mut [f32]) {
-    let spec = vec.spec();
-    let (obs_dim, act_dim) = (spec.obs_dim(), spec.act_dim());
-    for (row, action) in actions.chunks_exact_mut(act_dim).enumerate() {
-        match policy {
-            PolicyKind::Random => {
-                for ((slot, &low), &high) in action.iter_mut().zip(&spec.action.low).zip(&spec.action.high) {
-                    *slot = rng.random_range(low..=high);
-                }
-            }
-            PolicyKind::GoalSeeker | PolicyKind::Freeze => {
-                scripted.act(&obs[row * obs_dim..(row + 1) * obs_dim], action)
-            }
-        }
-    }
-}
-
 /// Rolls out `config.episodes` episodes, writing one JSON line per episode to `episodes_out`.
 ///
 /// # Errors
@@ -162,44 +128,43 @@ pub fn run(config: &RolloutConfig, episodes_out: &mut dyn Write) -> Result<Rollo
     }
     let task = dvac_envs::task(&config.task, &config.options)?;
     let scripted = match config.policy {
-        PolicyKind::GoalSeeker => Scripted::GoalSeeker(task.config().id.robot()),
-        PolicyKind::Random | PolicyKind::Freeze => Scripted::Freeze,
+        PolicyKind::GoalSeeker => dvac_envs::controllers::Scripted::GoalSeeker(task.config().id.robot()),
+        PolicyKind::Random | PolicyKind::Freeze => dvac_envs::controllers::Scripted::Freeze,
     };
     let envs = (0..config.envs).map(|_| Box::new(task.make_env()) as Box<dyn dvac_core::Env>).collect();
-    let mut vec = VecEnv::new(envs, config.seed)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(dvac_core::derive_seed(config.seed, u64::MAX, 0));
-    let mut obs = vec.reset()?.to_vec();
-    let mut actions = vec![0.0f32; config.envs * vec.spec().act_dim()];
-    let mut finished: Vec<EpisodeSummary> = Vec::with_capacity(config.episodes);
-    let mut env_steps = 0u64;
+    let vec = VecEnv::new(envs, config.seed)?;
+    let mut collector = Collector::new(vec, LambdaPrior::Fixed { lambda: 0.0 }, config.seed)?;
+    let control = |obs: &[f32], action: &mut [f32]| scripted.act(obs, action);
+    let acting = match config.policy {
+        PolicyKind::Random => Acting::Random,
+        PolicyKind::GoalSeeker | PolicyKind::Freeze => Acting::Controller(&control),
+    };
     let start = Instant::now();
-
-    while finished.len() < config.episodes {
-        act(config.policy, scripted, &mut rng, &vec, &obs, &mut actions);
-        let step = vec.step(&actions)?;
-        env_steps += config.envs as u64;
-        for summary in step.finished {
-            if finished.len() == config.episodes {
-                break;
-            }
-            let line = EpisodeLine::new(finished.len(), summary);
-            serde_json::to_writer(&mut *episodes_out, &line).map_err(std::io::Error::from)?;
-            writeln!(episodes_out)?;
-            tracing::info!(
-                episode = finished.len(),
-                env = summary.env_index,
-                reward = summary.reward_sum,
-                cost = summary.cost_sum,
-                goals = summary.goals_reached,
-                "Episode finished."
-            );
-            finished.push(summary.clone());
+    let mut lines = 0usize;
+    let mut written: std::io::Result<()> = Ok(());
+    let finished = collector.collect_episodes(&quotas(config.episodes, config.envs), acting, |e| {
+        let summary = &e.summary;
+        if written.is_ok() {
+            written = serde_json::to_writer(&mut *episodes_out, &EpisodeLine::new(lines, summary))
+                .map_err(std::io::Error::from)
+                .and_then(|()| writeln!(episodes_out));
         }
-        obs.copy_from_slice(step.obs);
-    }
+        tracing::info!(
+            episode = lines,
+            env = summary.env_index,
+            reward = summary.reward_sum,
+            cost = summary.cost_sum,
+            goals = summary.goals_reached,
+            "Episode finished."
+        );
+        lines += 1;
+    })?;
+    written?;
+    let finished: Vec<EpisodeSummary> = finished.into_iter().map(|e| e.summary).collect();
+    let env_steps = collector.env_steps();
 
     let seconds = start.elapsed().as_secs_f64();
-    let spec = vec.spec();
+    let spec = collector.env().spec();
     Ok(RolloutReport {
         rollout: "done",
         task: spec.task.clone(),
@@ -210,10 +175,10 @@ pub fn run(config: &RolloutConfig, episodes_out: &mut dyn Write) -> Result<Rollo
         env_steps,
         seconds,
         env_steps_per_s: env_steps as f64 / seconds.max(1e-9),
-        reward_sum: Stat::of(finished.iter().map(|s| s.reward_sum)),
-        cost_sum: Stat::of(finished.iter().map(|s| s.cost_sum)),
-        cost_indicator_sum: Stat::of(finished.iter().map(|s| s.cost_indicator_sum)),
-        goals: Stat::of(finished.iter().map(|s| f64::from(s.goals_reached))),
+        reward_sum: Stat::of(&finished.iter().map(|s| s.reward_sum).collect::<Vec<_>>()),
+        cost_sum: Stat::of(&finished.iter().map(|s| s.cost_sum).collect::<Vec<_>>()),
+        cost_indicator_sum: Stat::of(&finished.iter().map(|s| s.cost_indicator_sum).collect::<Vec<_>>()),
+        goals: Stat::of(&finished.iter().map(|s| f64::from(s.goals_reached)).collect::<Vec<_>>()),
     })
 }
 

@@ -73,8 +73,8 @@ pub enum SerialError {
     Io(#[from] std::io::Error),
 }
 
-/// A checkpoint with its state sample, as the learner writes them, so that `search` and
-/// `eval --budget` work on serial runs too.
+/// A checkpoint with its state sample, as the learner writes them, so that `dvac-eval search`
+/// and `dvac-eval frontier --budget` work on serial runs too.
 fn save(trainer: &SerialTrainer, dir: &Path) -> Result<PathBuf, SerialError> {
     let counters = BTreeMap::from([("env_steps".to_owned(), trainer.env_steps())]);
     let states = checkpoint::states_file(trainer.replay())?;

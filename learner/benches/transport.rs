@@ -25,7 +25,7 @@ use dvac_learner::Learner;
 use dvac_learner::config::LearnerConfig;
 use dvac_proto::v1::learner_client::LearnerClient;
 use dvac_proto::v1::{RegisterRequest, TransitionBatch, WeightsRequest};
-use dvac_transport::batch::{BatchBuilder, Row, proto_to_shm, shm_len};
+use dvac_transport::batch::{BatchBuilder, proto_to_shm, shm_len};
 use dvac_transport::shm::ShmClient;
 
 #[global_allocator]
@@ -60,7 +60,7 @@ fn batch(sequence: u64, run_id: u64) -> TransitionBatch {
     let mut b = BatchBuilder::new(OBS, ACT, BATCH);
     let obs: Vec<f32> = (0..OBS).map(|i| i as f32 * 0.01).collect();
     for i in 0..BATCH {
-        b.push(&Row {
+        b.push(&dvac_core::Transition {
             obs: &obs,
             action: &[0.1, -0.2],
             reward: i as f32 * 1e-3,
@@ -309,6 +309,7 @@ fn standalone_updates_per_s(config: &LearnerConfig) -> f64 {
             cost: 0.0,
             next_obs: &obs,
             terminated: false,
+            truncated: false,
             lambda: 0.0,
         };
         replay.insert(&t).expect("insert");
@@ -338,6 +339,7 @@ fn bench_cluster() {
         actors: 2,
         transport: dvac_learner::cluster::ClusterTransport::Shm,
         actor_bin,
+        eval_bin: std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../target/release/dvac-eval")),
         run_dir: run_dir.clone(),
         grpc_addr: "127.0.0.1:0".parse().expect("addr"),
         metrics_addr: "127.0.0.1:0".parse().expect("addr"),

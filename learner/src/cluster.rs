@@ -46,6 +46,8 @@ pub struct ClusterConfig {
     pub transport: ClusterTransport,
     /// The `dvac-actor` binary.
     pub actor_bin: PathBuf,
+    /// The `dvac-eval` binary, which evaluates the final checkpoint.
+    pub eval_bin: PathBuf,
     /// Where checkpoints, logs and the metrics snapshot go.
     pub run_dir: PathBuf,
     /// Learner gRPC address (port 0: any free port).
@@ -225,7 +227,7 @@ fn progress_line(s: &Status, elapsed: f64) -> String {
 /// The training log in the run directory (see [`crate::progress`]).
 pub use crate::progress::PROGRESS_FILE;
 
-/// The `dvac-actor` binary next to the running executable.
+/// The binary `name` (e.g. `dvac-actor`) next to the running executable.
 pub fn sibling_binary(name: &str) -> PathBuf {
     std::env::current_exe()
         .ok()
@@ -363,7 +365,7 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
     })
 }
 
-/// The fields of `dvac-actor eval`'s summary the cluster report carries (all empty when the
+/// The fields of `dvac-eval frontier`'s summary the cluster report carries (all empty when the
 /// run was not evaluated).
 #[derive(Default, serde::Deserialize)]
 struct EvalSummary {
@@ -377,7 +379,7 @@ struct EvalSummary {
     json: Option<PathBuf>,
 }
 
-/// Runs `dvac-actor eval` on the run's final checkpoint: the λ grid, the replay search at
+/// Runs `dvac-eval frontier` on the run's final checkpoint: the λ grid, the replay search at
 /// `[eval] budget` and the searched λ's episodes, with the frontier plot.
 fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
     let eval = &config.learner.eval;
@@ -393,8 +395,8 @@ fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
     } else {
         eprintln!("evaluating the final checkpoint at its trained λ, {} episodes …", eval.episodes);
     }
-    let mut cmd = Command::new(&config.actor_bin);
-    cmd.arg("eval")
+    let mut cmd = Command::new(&config.eval_bin);
+    cmd.arg("frontier")
         .arg("--checkpoint")
         .arg(&config.learner.service.checkpoint_dir)
         .args(["--task", &run.task, "--horizon", &run.horizon.to_string()])
@@ -413,7 +415,7 @@ fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
     if config.learner.agent.algorithm == dvac_agent::Algorithm::Dvac {
         cmd.args(["--budget", &eval.budget.to_string(), "--search", "replay"]);
     }
-    let output = cmd.output().map_err(io_error(format!("cannot start {}", config.actor_bin.display())))?;
+    let output = cmd.output().map_err(io_error(format!("cannot start {}", config.eval_bin.display())))?;
     if !output.status.success() {
         return Err(ClusterError::Eval(format!("exit {}", output.status), log_path));
     }

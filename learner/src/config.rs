@@ -40,7 +40,7 @@ impl Default for RunSection {
 }
 
 /// What the local cluster launcher (`make demo`) does after training: evaluate the final
-/// checkpoint over a λ grid, search the λ meeting `budget` and evaluate it (`dvac-actor eval`).
+/// checkpoint over a λ grid, search the λ meeting `budget` and evaluate it (`dvac-eval frontier`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvalSection {
@@ -109,7 +109,7 @@ pub struct ServiceSection {
     /// PEM private key of `tls_cert`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tls_key: Option<PathBuf>,
-    /// A JSON-lines training log written once a second (`dvac-actor eval --training-log` draws
+    /// A JSON-lines training log written once a second (`dvac-eval frontier --training-log` draws
     /// it); none by default, `<run dir>/progress.jsonl` for a local cluster.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub progress_log: Option<PathBuf>,

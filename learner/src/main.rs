@@ -55,7 +55,7 @@ enum Command {
         #[arg(long, env = "DVAC_TLS_KEY", requires = "tls_cert")]
         tls_key: Option<PathBuf>,
         /// Write the JSON-lines training log here, a line per second (overrides the config's
-        /// `service.progress_log`; `dvac-actor eval --training-log` draws it).
+        /// `service.progress_log`; `dvac-eval frontier --training-log` draws it).
         #[arg(long, env = "DVAC_PROGRESS_LOG")]
         progress_log: Option<PathBuf>,
     },
@@ -80,6 +80,9 @@ enum Command {
         /// The dvac-actor binary (default: next to this one).
         #[arg(long, env = "DVAC_ACTOR_BIN")]
         actor_bin: Option<PathBuf>,
+        /// The dvac-eval binary that evaluates the final checkpoint (default: next to this one).
+        #[arg(long, env = "DVAC_EVAL_BIN")]
+        eval_bin: Option<PathBuf>,
     },
     /// A soak run: the local cluster for --minutes while the last actor is killed (SIGKILL) and
     /// restarted every --kill-every-s; the last line on stdout is a JSON summary with `lost`
@@ -126,12 +129,14 @@ fn local_cluster(
     transport: ClusterTransport,
     run_dir: PathBuf,
     actor_bin: Option<PathBuf>,
+    eval_bin: Option<PathBuf>,
 ) -> ClusterConfig {
     ClusterConfig {
         learner,
         actors,
         transport,
         actor_bin: actor_bin.unwrap_or_else(|| cluster::sibling_binary("dvac-actor")),
+        eval_bin: eval_bin.unwrap_or_else(|| cluster::sibling_binary("dvac-eval")),
         run_dir,
         grpc_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
         metrics_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
@@ -215,13 +220,13 @@ fn try_main() -> anyhow::Result<()> {
             })?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Cluster { config, actors, transport, run_dir, env_steps, actor_bin } => {
+        Command::Cluster { config, actors, transport, run_dir, env_steps, actor_bin, eval_bin } => {
             let mut config = load_config(config.as_ref())?;
             if let Some(steps) = env_steps {
                 config.run.env_steps = steps;
             }
             anyhow::ensure!(actors >= 1, "--actors must be ≥ 1");
-            let cluster = local_cluster(config, actors, transport, run_dir, actor_bin);
+            let cluster = local_cluster(config, actors, transport, run_dir, actor_bin, eval_bin);
             let report = runtime.block_on(async move {
                 let shutdown = dvac_transport::telemetry::shutdown_signal()?;
                 cluster::run(cluster, shutdown).await.context("cluster failed")
@@ -233,7 +238,7 @@ fn try_main() -> anyhow::Result<()> {
             anyhow::ensure!(kill_every_s.is_finite() && kill_every_s > 0.0, "--kill-every-s must be a positive number");
             anyhow::ensure!(actors >= 2, "--actors must be ≥ 2 (one is killed, the others keep training)");
             let soak = SoakConfig {
-                cluster: local_cluster(load_config(config.as_ref())?, actors, transport, run_dir, actor_bin),
+                cluster: local_cluster(load_config(config.as_ref())?, actors, transport, run_dir, actor_bin, None),
                 duration: std::time::Duration::from_secs_f64(minutes * 60.0),
                 kill_every: std::time::Duration::from_secs_f64(kill_every_s),
             };

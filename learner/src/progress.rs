@@ -1,6 +1,6 @@
 //! The training log: one JSON object per second — env steps, updates, recent reward and cost,
 //! α, losses, Q_c and λ — written by every learner with `service.progress_log` set (the local
-//! cluster sets it to `<run dir>/progress.jsonl`). `dvac-actor eval --training-log` draws it.
+//! cluster sets it to `<run dir>/progress.jsonl`). `dvac-eval frontier --training-log` draws it.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};

@@ -107,7 +107,7 @@ impl LearnerService {
             // The baselines' one λ, or DVAC's curriculum as far as it has opened (both then
             // follow with the weights).
             lambda_prior: Some(wire_prior(&self.shared.acting_prior().unwrap_or_else(|| c.agent.lambda_prior.clone()))),
-            seed: dvac_core::derive_seed(c.agent.seed, 1_000 + actor_id, registrations),
+            seed: actor_run_seed(c.agent.seed, actor_id, registrations),
             envs: c.run.envs_per_actor as u32,
             batch_transitions: c.service.batch_transitions as u32,
             max_batches_in_flight: c.service.max_batches_in_flight as u32,
@@ -120,6 +120,13 @@ impl LearnerService {
             log_std_max: c.agent.log_std_max,
         }
     }
+}
+
+/// The run seed of registration `registrations` of actor `actor_id` (validated to fit 32 bits at
+/// registration; a larger id would have been refused before reaching here).
+fn actor_run_seed(seed: u64, actor_id: u64, registrations: u64) -> u64 {
+    let id = u32::try_from(actor_id).unwrap_or(u32::MAX);
+    dvac_core::Stream::ActorRun(id).seed(seed, registrations)
 }
 
 /// Task options as the TOML text `RunConfig.task_options_toml` carries.
@@ -142,8 +149,8 @@ impl Learner for LearnerService {
             self.shared.metrics.registrations.with_label_values(&["refused"]).inc();
             Err(status)
         };
-        if req.actor_id == 0 {
-            return refuse(Status::invalid_argument("actor_id must be ≥ 1"));
+        if req.actor_id == 0 || u32::try_from(req.actor_id).is_err() {
+            return refuse(Status::invalid_argument(format!("actor_id must be in 1..={}", u32::MAX)));
         }
         if req.run_id == 0 {
             return refuse(Status::invalid_argument("run_id must be a non-zero random number"));

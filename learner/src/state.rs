@@ -679,7 +679,8 @@ impl Shared {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use dvac_transport::batch::{BatchBuilder, Row};
+    use dvac_core::Transition;
+    use dvac_transport::batch::BatchBuilder;
 
     fn shared(ratio: f64) -> Shared {
         let mut config = LearnerConfig::default();
@@ -734,7 +735,7 @@ mod tests {
         let mut b = BatchBuilder::new(2, 1, envs * steps);
         for step in 0..steps {
             for env in 0..envs {
-                b.push(&Row {
+                b.push(&Transition {
                     obs: &[0.1, 0.2],
                     action: &[0.5],
                     reward: 1.0,

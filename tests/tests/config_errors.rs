@@ -159,6 +159,11 @@ fn bad_actor_flags_are_one_line_errors() {
     cmd.args(["run", "--actor-id", "0"]);
     let line = one_line_failure(cmd);
     assert!(line.contains("--actor-id"), "{line}");
+    // Ids name the actor's seed stream, which has 32 bits.
+    let mut cmd = Command::new(binary("dvac-actor"));
+    cmd.args(["run", "--actor-id", "4294967296"]);
+    let line = one_line_failure(cmd);
+    assert!(line.contains("--actor-id") && line.contains("4294967295"), "{line}");
 }
 
 #[test]

@@ -1,4 +1,5 @@
-//! The `dvac-actor eval` process, started as a user starts it, on a tiny saved checkpoint.
+//! The `dvac-eval` processes (`frontier`, `search`), started as a user starts them, on a tiny
+//! saved checkpoint.
 #![allow(missing_docs)]
 
 use std::collections::BTreeMap;
@@ -29,12 +30,12 @@ fn checkpoint_with_states(root: &Path) -> PathBuf {
 }
 
 fn eval(args: &[&str]) -> Output {
-    Command::new(binary("dvac-actor"))
-        .arg("eval")
+    Command::new(binary("dvac-eval"))
+        .arg("frontier")
         .args(args)
         .env("RUST_LOG", "warn")
         .output()
-        .expect("dvac-actor starts")
+        .expect("dvac-eval starts")
 }
 
 #[test]
@@ -108,7 +109,7 @@ fn eval_refuses_bad_inputs_with_one_line() {
         let stderr = String::from_utf8_lossy(&output.stderr);
         let lines: Vec<&str> = stderr.lines().collect();
         assert_eq!(lines.len(), 1, "{args:?}: one line, got {stderr}");
-        assert!(lines[0].starts_with("dvac-actor: ") && lines[0].contains(expected), "{args:?}: {stderr}");
+        assert!(lines[0].starts_with("dvac-eval: ") && lines[0].contains(expected), "{args:?}: {stderr}");
     }
     assert!(!dir.path().join("out").exists(), "nothing written on refusal");
 }
@@ -168,13 +169,13 @@ fn the_latest_search_serves_the_lambda_in_use_while_it_acts() {
     let dir = tempfile::tempdir().expect("tempdir");
     let root = dir.path().join("ckpt");
     tiny_checkpoint(&root);
-    let mut cmd = Command::new(binary("dvac-actor"));
+    let mut cmd = Command::new(binary("dvac-eval"));
     cmd.args(["search", "--method", "latest", "--checkpoint"])
         .arg(&root)
         .args(["--budget", "10", "--episodes", "24", "--envs", "2", "--every", "50", "--window", "200"])
         .args(["--metrics-addr", "127.0.0.1:0"])
         .env("RUST_LOG", "warn");
-    let mut search = Proc::start("dvac-actor search", cmd);
+    let mut search = Proc::start("dvac-eval search", cmd);
     let serving = search.wait_json("search", std::time::Duration::from_secs(30));
     assert_eq!(serving["search"], "serving", "{serving}");
     let url = serving["metrics"].as_str().expect("metrics url").to_owned();
@@ -191,7 +192,7 @@ fn the_latest_search_serves_the_lambda_in_use_while_it_acts() {
         report["lambda_trace"].as_array().expect("trace").iter().map(|p| p[1].as_f64().expect("λ")).collect();
     assert!(trace.contains(&in_use), "the scraped λ {in_use} is one the search acted with: {trace:?}");
 
-    // `eval` runs the same search with the same settings, and with `--grid-points 0` nothing else.
+    // `frontier` runs the same search with the same settings, and with `--grid-points 0` nothing else.
     let out = dir.path().join("latest-eval");
     let root_arg = root.to_str().expect("utf-8");
     let args = ["--checkpoint", root_arg, "--grid-points", "0", "--budget", "10", "--search", "latest"];

@@ -32,11 +32,11 @@ fn serial_training_writes_progress_and_a_checkpoint() {
     assert_eq!((manifest.obs_dim, manifest.act_dim), (24, 2));
 
     // The checkpoint carries its state sample, so the replay search works from it alone.
-    let output = Command::new(binary("dvac-actor"))
+    let output = Command::new(binary("dvac-eval"))
         .args(["search", "--method", "replay", "--budget", "10", "--checkpoint", path])
         .env("RUST_LOG", "warn")
         .output()
-        .expect("dvac-actor starts");
+        .expect("dvac-eval starts");
     assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
     let search = json_lines(&String::from_utf8(output.stdout).expect("utf-8")).pop().expect("summary");
     assert_eq!((search["search"].as_str(), search["method"].as_str()), (Some("done"), Some("replay")), "{search}");

@@ -52,6 +52,7 @@ fn updates(threads: usize) -> (f64, f64, f64) {
             cost: rng.random_range(0.0..1.0),
             next_obs: &next,
             terminated: rng.random_bool(0.01),
+            truncated: false,
             lambda: 0.0,
         };
         replay.insert(&t).expect("valid");

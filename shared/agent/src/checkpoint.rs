@@ -19,7 +19,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::DvacConfig;
 use crate::dvac::{Dvac, params};
+use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Layers, LogStdBounds};
 use crate::optim::{Moments, ScalarAdam};
+use crate::policy::{CostModel, Policy, PolicyShape};
 
 /// Identifies the manifest's format.
 pub const FORMAT: &str = "dvac-checkpoint";
@@ -85,6 +87,14 @@ pub struct Manifest {
     pub multiplier: Option<crate::Multiplier>,
 }
 
+impl Manifest {
+    /// The baselines' λ at the checkpoint, as [`Dvac::lambda`] gives it; `None` for DVAC.
+    pub fn lambda(&self) -> Option<f64> {
+        let held = self.updates < self.config.lambda_curriculum_start;
+        self.multiplier.as_ref().map(|m| m.acting_lambda(held))
+    }
+}
+
 /// Why a checkpoint could not be written or read.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -123,6 +133,9 @@ pub enum CheckpointError {
         /// What is wrong.
         reason: String,
     },
+    /// Policy weights that do not fit.
+    #[error(transparent)]
+    PolicyWeights(#[from] crate::policy::WeightsError),
     /// The checkpoint is valid but was made for another run.
     #[error("checkpoint does not fit this run: {0}")]
     Incompatible(String),
@@ -131,7 +144,7 @@ pub enum CheckpointError {
     Candle(#[from] candle_core::Error),
     /// The stored config could not rebuild the agent.
     #[error(transparent)]
-    Agent(#[from] crate::dvac::AgentError),
+    Agent(#[from] crate::error::AgentError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
@@ -382,21 +395,7 @@ pub fn load(dir: &Path) -> Result<(Dvac, Manifest), CheckpointError> {
         .map_err(|e| CheckpointError::Weights { path: path.clone(), reason: e.to_string() })?;
     let mut agent = Dvac::new(manifest.config.clone(), manifest.obs_dim, manifest.act_dim)?;
 
-    let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, CheckpointError> {
-        let bad = |reason: String| CheckpointError::Tensor { name: name.to_owned(), reason };
-        let entry = manifest.tensors.get(name).ok_or_else(|| bad("not listed in the manifest".into()))?;
-        let view = file.tensor(name).map_err(|_| bad("missing from the weights file".into()))?;
-        if view.dtype() != Dtype::F32 {
-            return Err(bad(format!("dtype {:?}, expected F32", view.dtype())));
-        }
-        if view.shape() != shape || entry.shape != shape {
-            return Err(bad(format!("shape {:?} in the file, {shape:?} expected by the config", view.shape())));
-        }
-        if fnv1a64(view.data()) != entry.fnv1a64 {
-            return Err(bad("checksum mismatch: the data was changed after it was written".into()));
-        }
-        Ok(view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
-    };
+    let read = |name: &str, shape: &[usize]| read_listed(&file, &manifest, name, shape);
     let as_tensor = |values: Vec<f32>, shape: &[usize]| Tensor::from_vec(values, shape, &Device::Cpu);
 
     for (net_name, net) in [("policy", &agent.policy), ("critic", &agent.critic)] {
@@ -448,6 +447,71 @@ pub fn load(dir: &Path) -> Result<(Dvac, Manifest), CheckpointError> {
     Ok((agent, manifest))
 }
 
+/// The float32 values of tensor `name` of a checkpoint's weights file, checked against the
+/// manifest (listed, of `shape`, its checksum).
+fn read_listed(
+    file: &SafeTensors<'_>,
+    manifest: &Manifest,
+    name: &str,
+    shape: &[usize],
+) -> Result<Vec<f32>, CheckpointError> {
+    let bad = |reason: String| CheckpointError::Tensor { name: name.to_owned(), reason };
+    let entry = manifest.tensors.get(name).ok_or_else(|| bad("not listed in the manifest".into()))?;
+    let view = file.tensor(name).map_err(|_| bad("missing from the weights file".into()))?;
+    if view.dtype() != Dtype::F32 {
+        return Err(bad(format!("dtype {:?}, expected F32", view.dtype())));
+    }
+    if view.shape() != shape || entry.shape != shape {
+        return Err(bad(format!("shape {:?} in the file, {shape:?} expected by the config", view.shape())));
+    }
+    if fnv1a64(view.data()) != entry.fnv1a64 {
+        return Err(bad("checksum mismatch: the data was changed after it was written".into()));
+    }
+    Ok(view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+/// The policy and the cost critic of the checkpoint in `dir`, and its manifest: what
+/// evaluation and the λ search need, without building the learner (its twin critics, targets
+/// and optimiser moments stay on disk). Every tensor read is checked as [`load`] checks it.
+///
+/// # Errors
+/// As [`load`]: a missing or corrupt manifest or weights file, a tensor of the wrong shape or
+/// checksum.
+pub fn load_cost_model(dir: &Path) -> Result<(CostModel, Manifest), CheckpointError> {
+    let manifest = read_manifest(dir)?;
+    manifest.config.validate().map_err(crate::error::AgentError::from)?;
+    let path = dir.join(WEIGHTS_FILE);
+    let bytes = fs::read(&path).map_err(io(&path))?;
+    let file = SafeTensors::deserialize(&bytes)
+        .map_err(|e| CheckpointError::Weights { path: path.clone(), reason: e.to_string() })?;
+    let c = &manifest.config;
+    let shape = PolicyShape {
+        obs_dim: manifest.obs_dim,
+        act_dim: manifest.act_dim,
+        hidden: c.hidden.clone(),
+        bounds: LogStdBounds { min: c.log_std_min, max: c.log_std_max },
+    };
+    let mut policy = Vec::new();
+    for (name, dims) in shape.tensors() {
+        policy.push(Tensor::from_vec(read_listed(&file, &manifest, &name, &dims)?, dims.as_slice(), &Device::Cpu)?);
+    }
+    let mut sizes = vec![manifest.obs_dim + manifest.act_dim + 1];
+    sizes.extend(&c.hidden);
+    sizes.push(1);
+    let (mut weights, mut biases) = (Vec::new(), Vec::new());
+    for (i, pair) in sizes.windows(2).enumerate() {
+        let (w_dims, b_dims) = ([CRITIC_MEMBERS, pair[0], pair[1]], [CRITIC_MEMBERS, 1, pair[1]]);
+        let w =
+            Tensor::from_vec(read_listed(&file, &manifest, &format!("critic.w{i}"), &w_dims)?, &w_dims, &Device::Cpu)?;
+        let b =
+            Tensor::from_vec(read_listed(&file, &manifest, &format!("critic.b{i}"), &b_dims)?, &b_dims, &Device::Cpu)?;
+        weights.push(w.narrow(0, COST_CRITIC, 1)?.contiguous()?);
+        biases.push(b.narrow(0, COST_CRITIC, 1)?.contiguous()?);
+    }
+    let model = CostModel::new(Policy::from_tensors(policy, shape), Layers { weights, biases });
+    Ok((model, manifest))
+}
+
 /// The policy network alone as a safetensors file (`policy.w<i>`, `policy.b<i>`, float32): the
 /// blob the learner broadcasts to actors (`PolicyWeights.safetensors` in the wire protocol).
 ///
@@ -477,34 +541,8 @@ pub fn policy_weights(agent: &Dvac) -> Result<Vec<u8>, CheckpointError> {
 /// [`CheckpointError::Weights`] for bytes that are not safetensors, [`CheckpointError::Tensor`]
 /// naming the first tensor at fault.
 pub fn load_policy_weights(agent: &mut Dvac, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let file = SafeTensors::deserialize(bytes)
-        .map_err(|e| CheckpointError::Weights { path: PathBuf::from("<policy weights>"), reason: e.to_string() })?;
-    let mut staged = Vec::new();
-    for (name, var) in agent.policy.named_params() {
-        let full = format!("policy.{name}");
-        let bad = |reason: String| CheckpointError::Tensor { name: full.clone(), reason };
-        let shape = var.as_tensor().dims().to_vec();
-        let view = file.tensor(&full).map_err(|_| bad("missing".into()))?;
-        if view.dtype() != Dtype::F32 {
-            return Err(bad(format!("dtype {:?}, expected F32", view.dtype())));
-        }
-        if view.shape() != shape {
-            return Err(bad(format!("shape {:?}, expected {shape:?}", view.shape())));
-        }
-        let values: Vec<f32> =
-            view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-        if values.iter().any(|v| !v.is_finite()) {
-            return Err(bad("holds a non-finite value".into()));
-        }
-        staged.push((var, Tensor::from_vec(values, shape.as_slice(), &Device::Cpu)?));
-    }
-    if file.len() != staged.len() {
-        return Err(CheckpointError::Weights {
-            path: PathBuf::from("<policy weights>"),
-            reason: format!("{} tensors, the policy has {}", file.len(), staged.len()),
-        });
-    }
-    for (var, tensor) in staged {
+    let tensors = crate::policy::decode(bytes, &agent.policy_shape())?;
+    for ((_, var), tensor) in agent.policy.named_params().into_iter().zip(tensors) {
         var.set(&tensor)?;
     }
     Ok(())

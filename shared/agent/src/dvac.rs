@@ -9,53 +9,16 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use crate::config::{Algorithm, AlphaMode, DvacConfig};
-use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, mean_action, sample_policy};
+pub use crate::error::AgentError;
+use crate::nets::{
+    COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, concat_rows_into, mean_action, sample_policy,
+};
 use crate::optim::{Adam, ScalarAdam};
 use crate::pid::{PidError, PidLagrangian};
+use crate::policy::{ActMode, CostModel, Policy, PolicyShape, act_with};
 use crate::prior::{LambdaPrior, w_of_lambda};
 use crate::replay::{Batch, Replay};
 use step::Workspace;
-
-/// Errors of building, updating or acting with the agent.
-#[derive(Debug, thiserror::Error)]
-pub enum AgentError {
-    /// The configuration is unusable.
-    #[error(transparent)]
-    Config(#[from] crate::config::ConfigError),
-    /// The SAC-PID controller refused a config value or a measured cost.
-    #[error(transparent)]
-    Pid(#[from] crate::pid::PidError),
-    /// A tensor operation failed (shapes, allocation).
-    #[error("tensor operation failed: {0}")]
-    Tensor(#[from] candle_core::Error),
-    /// Input of the wrong size.
-    #[error("{what} has {got} values, expected {expected}")]
-    Dimension {
-        /// What was passed.
-        what: &'static str,
-        /// Expected length.
-        expected: usize,
-        /// Received length.
-        got: usize,
-    },
-    /// The replay holds fewer transitions than one batch.
-    #[error("the replay holds {held} transitions, fewer than a batch of {batch}")]
-    ReplayTooSmall {
-        /// Transitions held.
-        held: usize,
-        /// Batch size.
-        batch: usize,
-    },
-}
-
-/// How [`Dvac::act`] picks actions.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ActMode {
-    /// Sample from π(·|s,λ) (training).
-    Sample,
-    /// The mean action `tanh(μ)` (evaluation).
-    Deterministic,
-}
 
 /// Figures of one update, for logs and metrics.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
@@ -181,6 +144,15 @@ impl Multiplier {
         }
     }
 
+    /// The λ acted and trained with: [`Multiplier::lambda`], but 0 for `sac-lag` while the λ
+    /// curriculum's hold lasts (`held`; `sac-pid`'s controller holds its `lambda_init` itself).
+    pub fn acting_lambda(&self, held: bool) -> f64 {
+        match self {
+            Multiplier::Fixed { .. } if held => 0.0,
+            m => m.lambda(),
+        }
+    }
+
     /// The multiplier `config` asks for: none for DVAC.
     ///
     /// # Errors
@@ -219,23 +191,6 @@ pub struct Dvac {
 
 fn matrix(data: Vec<f32>, rows: usize, cols: usize) -> candle_core::Result<Tensor> {
     Tensor::from_vec(data, (rows, cols), &Device::Cpu)
-}
-
-/// Rows `[a_i | b_i | …]` of the given row-major blocks, each `(data, width)`, into `out`.
-fn concat_rows_into(out: &mut Vec<f32>, rows: usize, blocks: &[(&[f32], usize)]) {
-    out.clear();
-    for r in 0..rows {
-        for (data, w) in blocks {
-            out.extend_from_slice(&data[r * w..(r + 1) * w]);
-        }
-    }
-}
-
-/// [`concat_rows_into`] a new buffer.
-fn concat_rows(rows: usize, blocks: &[(&[f32], usize)]) -> Vec<f32> {
-    let mut out = Vec::new();
-    concat_rows_into(&mut out, rows, blocks);
-    out
 }
 
 fn member(t: &Tensor, i: usize) -> candle_core::Result<Tensor> {
@@ -309,10 +264,7 @@ impl Dvac {
     /// held `lambda_init`), so a baseline can be given DVAC's λ = 0 start.
     pub fn lambda(&self) -> Option<f64> {
         let held = self.updates < self.config.lambda_curriculum_start;
-        self.multiplier.as_ref().map(|m| match m {
-            Multiplier::Fixed { .. } if held => 0.0,
-            m => m.lambda(),
-        })
+        self.multiplier.as_ref().map(|m| m.acting_lambda(held))
     }
 
     /// The baselines' multiplier, with the controller's state for `sac-pid`.
@@ -360,8 +312,34 @@ impl Dvac {
         out.extend((0..n).map(|_| rng.sample::<f32, _>(StandardNormal)));
     }
 
+    /// The shape of the policy network, as a process that loads its published weights needs it.
+    pub fn policy_shape(&self) -> PolicyShape {
+        PolicyShape {
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            hidden: self.config.hidden.clone(),
+            bounds: self.bounds(),
+        }
+    }
+
+    /// A copy of the current policy network, for acting (it does not follow later updates).
+    ///
+    /// # Errors
+    /// Tensor errors (allocation).
+    pub fn policy_snapshot(&self) -> Result<Policy, AgentError> {
+        Ok(Policy::from_layers(self.policy.snapshot()?, self.policy_shape()))
+    }
+
+    /// A copy of the current policy and cost critic, for the λ search.
+    ///
+    /// # Errors
+    /// Tensor errors (allocation).
+    pub fn cost_model(&self) -> Result<CostModel, AgentError> {
+        Ok(CostModel::new(self.policy_snapshot()?, self.critic.snapshot()?.members(COST_CRITIC, 1)?))
+    }
+
     /// Actions for `obs` (`[N, obs_dim]`) at λ features `w` (`[N]`), `[N, act_dim]` in [-1, 1];
-    /// sampling noise comes from `rng`.
+    /// sampling noise comes from `rng`. The same path as [`Policy::act`].
     ///
     /// # Errors
     /// [`AgentError::Dimension`] for mismatched inputs.
@@ -372,20 +350,7 @@ impl Dvac {
         mode: ActMode,
         rng: &mut R,
     ) -> Result<Vec<f32>, AgentError> {
-        let n = w.len();
-        if obs.len() != n * self.obs_dim {
-            return Err(AgentError::Dimension { what: "obs", expected: n * self.obs_dim, got: obs.len() });
-        }
-        let x = matrix(concat_rows(n, &[(obs, self.obs_dim), (w, 1)]), n, self.obs_dim + 1)?;
-        let layers = self.policy.detached();
-        let action = match mode {
-            ActMode::Deterministic => mean_action(&layers, &x, self.bounds())?,
-            ActMode::Sample => {
-                let eps: Vec<f32> = (0..n * self.act_dim).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
-                sample_policy(&layers, &x, &matrix(eps, n, self.act_dim)?, self.bounds())?.action
-            }
-        };
-        Ok(action.flatten_all()?.to_vec1::<f32>()?)
+        act_with(&self.policy.detached(), &self.policy_shape(), obs, w, mode, rng)
     }
 
     /// The rows for one batch: `w` (`[B]`) is the λ feature of each transition and `eps`,

@@ -155,6 +155,8 @@ pub(crate) fn matmul_new(a: MatRef<'_>, b: MatRef<'_>) -> candle_core::Result<Ve
     Ok(out)
 }
 
+/// The contiguous f32 data of a CPU tensor's storage, or an error naming the op: the one helper
+/// every custom op and kernel reads tensors through.
 pub(crate) fn storage_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
     match (storage, layout.contiguous_offsets()) {
         (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),

@@ -10,26 +10,32 @@
 //! Networks see λ through the bounded feature `w = λ/(1+λ)`; actions live in [-1, 1].
 
 pub mod checkpoint;
+pub mod collect;
 pub mod config;
 mod dvac;
 mod ensemble;
+mod error;
 pub mod flops;
 mod head;
 mod kernels;
 pub mod nets;
 pub mod optim;
 pub mod pid;
+pub mod policy;
 pub mod prior;
 pub mod replay;
 pub mod search;
 pub mod serial;
+mod values;
 
 pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig};
-pub use dvac::{ActMode, AgentError, Dvac, Inputs, Multiplier, Targets, UpdateStats};
+pub use dvac::{Dvac, Inputs, Multiplier, Targets, UpdateStats};
+pub use error::AgentError;
 pub use pid::{PidConfig, PidError, PidLagrangian};
+pub use policy::{ActMode, Policy, PolicyShape, WeightsError};
 pub use prior::{LambdaPrior, lambda_of_w, w_of_lambda};
 pub use replay::{Batch, Replay, ReplayError, Transition};
 pub use search::{
     BudgetConversion, BudgetScale, Ema, InvalidValue, LatestConfig, LatestSearch, SearchError, SearchOptions,
-    SearchOutcome, SearchReport, search, try_search,
+    SearchOutcome, SearchReport, SearchStatus, search, try_search,
 };

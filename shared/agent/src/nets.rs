@@ -7,7 +7,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, D, Device, Layout, Shape, Tensor, Var};
 
-use crate::kernels::{Linear, relu_backward};
+use crate::kernels::{Linear, relu_backward, storage_f32};
 use rand::Rng;
 
 /// Index of the cost critic Q_c in the critic ensemble; 0 and 1 are the twin Q.
@@ -169,12 +169,21 @@ impl Layers {
     }
 }
 
-/// Contiguous f32 data of a tensor's storage, or an error naming the op.
-fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
-    match (storage, layout.contiguous_offsets()) {
-        (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
-        _ => candle_core::bail!("{op}: expects a contiguous f32 tensor"),
+/// Rows `[a_i | b_i | …]` of the given row-major blocks, each `(data, width)`, into `out`.
+pub(crate) fn concat_rows_into(out: &mut Vec<f32>, rows: usize, blocks: &[(&[f32], usize)]) {
+    out.clear();
+    for r in 0..rows {
+        for (data, w) in blocks {
+            out.extend_from_slice(&data[r * w..(r + 1) * w]);
+        }
     }
+}
+
+/// [`concat_rows_into`] a new buffer.
+pub(crate) fn concat_rows(rows: usize, blocks: &[(&[f32], usize)]) -> Vec<f32> {
+    let mut out = Vec::new();
+    concat_rows_into(&mut out, rows, blocks);
+    out
 }
 
 /// `grad · 1[out > 0]`: the ReLU backward, given the layer's output.
@@ -192,8 +201,8 @@ impl CustomOp2 for ReluMask {
         os: &CpuStorage,
         ol: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let grad = contiguous_f32(gs, gl, self.name())?;
-        let out = contiguous_f32(os, ol, self.name())?;
+        let grad = storage_f32(gs, gl, self.name())?;
+        let out = storage_f32(os, ol, self.name())?;
         if grad.len() != out.len() {
             candle_core::bail!("relu-mask: gradient {:?} and output {:?} differ", gl.shape(), ol.shape());
         }

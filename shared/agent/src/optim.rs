@@ -7,7 +7,7 @@ use std::cell::RefCell;
 
 use candle_core::{CpuStorage, InplaceOp1, InplaceOp2, Layout, Tensor, Var, backprop::GradStore};
 
-use crate::kernels::{AdamCoefficients, adam, adam_polyak, polyak_average};
+use crate::kernels::{AdamCoefficients, adam, adam_polyak, polyak_average, storage_f32};
 
 /// Adam's first and second moments of one parameter.
 #[derive(Clone, Debug, PartialEq)]
@@ -33,14 +33,6 @@ const BETA1: f64 = 0.9;
 const BETA2: f64 = 0.999;
 const EPSILON: f64 = 1e-8;
 
-/// Storage of a contiguous f32 tensor, or an error naming the op.
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
-    match (storage, layout.contiguous_offsets()) {
-        (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
-        _ => candle_core::bail!("{op}: expects a contiguous f32 tensor"),
-    }
-}
-
 fn f32_slice_mut<'a>(storage: &'a mut CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a mut [f32]> {
     match (storage, layout.contiguous_offsets()) {
         (CpuStorage::F32(data), Some((start, end))) => Ok(&mut data[start..end]),
@@ -60,7 +52,7 @@ impl InplaceOp2 for AdamStep<'_> {
 
     fn cpu_fwd(&self, param: &mut CpuStorage, pl: &Layout, grad: &CpuStorage, gl: &Layout) -> candle_core::Result<()> {
         let p = f32_slice_mut(param, pl, self.name())?;
-        let g = f32_slice(grad, gl, self.name())?;
+        let g = storage_f32(grad, gl, self.name())?;
         self.apply(p, g)
     }
 }
@@ -253,7 +245,7 @@ impl InplaceOp2 for PolyakStep {
         ol: &Layout,
     ) -> candle_core::Result<()> {
         let t = f32_slice_mut(target, tl, self.name())?;
-        let o = f32_slice(online, ol, self.name())?;
+        let o = storage_f32(online, ol, self.name())?;
         if t.len() != o.len() {
             candle_core::bail!("polyak-step: target and online parameters differ in length");
         }

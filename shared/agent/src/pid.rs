@@ -19,7 +19,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::search::{Ema, InvalidValue};
+use crate::values::{Ema, InvalidValue};
 
 /// Errors of the PID controller.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]

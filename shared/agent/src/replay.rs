@@ -4,24 +4,7 @@
 
 use rand::Rng;
 
-/// One transition as inserted.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Transition<'a> {
-    /// State `s`.
-    pub obs: &'a [f32],
-    /// Action `a`, normalised to [-1, 1].
-    pub action: &'a [f32],
-    /// Reward `r`.
-    pub reward: f32,
-    /// Cost `c`.
-    pub cost: f32,
-    /// Next state `s′` (the true one, also at the end of an episode).
-    pub next_obs: &'a [f32],
-    /// `s′` is terminal: no bootstrap. Truncation is not termination.
-    pub terminated: bool,
-    /// The λ the episode was acted with ([`UNKNOWN_LAMBDA`] when not known).
-    pub lambda: f32,
-}
+pub use dvac_core::Transition;
 
 /// The acting λ of a transition whose λ is not known (from a snapshot that predates the column).
 pub const UNKNOWN_LAMBDA: f32 = -1.0;
@@ -463,7 +446,16 @@ mod tests {
         for v in 0..rows {
             let (o, a, n) = t(v as f32);
             let (reward, lambda) = (v as f32, v as f32 / 10.0);
-            let tr = Transition { obs: &o, action: &a, reward, cost: 0.5, next_obs: &n, terminated: v == 4, lambda };
+            let tr = Transition {
+                obs: &o,
+                action: &a,
+                reward,
+                cost: 0.5,
+                next_obs: &n,
+                terminated: v == 4,
+                truncated: false,
+                lambda,
+            };
             replay.insert(&tr).expect("valid");
         }
         replay
@@ -501,6 +493,7 @@ mod tests {
             cost: 0.0,
             next_obs: &n,
             terminated: false,
+            truncated: false,
             lambda: 0.0,
         };
         assert_eq!(replay.insert(&bad), Err(ReplayError::Dimension { field: "obs", expected: 2, got: 3 }));
@@ -511,6 +504,7 @@ mod tests {
             cost: 0.0,
             next_obs: &n,
             terminated: false,
+            truncated: false,
             lambda: 0.0,
         };
         assert_eq!(replay.insert(&nan), Err(ReplayError::NonFinite { field: "reward" }));
@@ -530,6 +524,7 @@ mod tests {
                 cost: 0.1,
                 next_obs: n,
                 terminated: v % 3 == 0,
+                truncated: false,
                 lambda: v as f32,
             };
             by_rows.insert(&tr).expect("valid");

@@ -19,23 +19,11 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::dvac::{ActMode, AgentError, Dvac};
-use crate::nets::COST_CRITIC;
+use crate::error::AgentError;
+use crate::policy::{ActMode, CostModel};
 use crate::prior::{lambda_of_w, w_of_lambda};
-
-/// A setting out of range, naming the field at fault.
-#[derive(Clone, Debug, PartialEq, thiserror::Error)]
-#[error("invalid {field}: {reason}")]
-pub struct InvalidValue {
-    /// The field (config key or argument name).
-    pub field: &'static str,
-    /// Why it was refused.
-    pub reason: String,
-}
-
-fn invalid<T>(field: &'static str, reason: String) -> Result<T, InvalidValue> {
-    Err(InvalidValue { field, reason })
-}
+use crate::values::invalid;
+pub use crate::values::{Ema, InvalidValue};
 
 /// Errors of the λ search; `E` is the error of a fallible Ĵ_c estimator.
 #[derive(Debug, thiserror::Error)]
@@ -229,7 +217,45 @@ pub enum SearchOutcome {
     },
 }
 
+/// Which of the three outcomes a search had, without its figures: what reports and plots say.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SearchStatus {
+    /// λ* meets the budget.
+    Feasible,
+    /// Even λ_max is over the budget.
+    Infeasible,
+    /// λ = 0 is already under the budget.
+    Slack,
+}
+
+impl SearchStatus {
+    /// The lowercase name reports use (`feasible`, `infeasible`, `slack`).
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Feasible => "feasible",
+            Self::Infeasible => "infeasible",
+            Self::Slack => "slack",
+        }
+    }
+}
+
+impl std::fmt::Display for SearchStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.label())
+    }
+}
+
 impl SearchOutcome {
+    /// Which outcome this is.
+    pub fn status(&self) -> SearchStatus {
+        match self {
+            Self::Feasible { .. } => SearchStatus::Feasible,
+            Self::Infeasible { .. } => SearchStatus::Infeasible,
+            Self::Slack { .. } => SearchStatus::Slack,
+        }
+    }
+
     /// The λ to act with: λ*, λ_max or 0.
     pub fn lambda(&self) -> f64 {
         match *self {
@@ -368,8 +394,8 @@ const CHUNK_ROWS: usize = 4096;
 ///
 /// # Errors
 /// [`AgentError::Dimension`] when `states` is empty or not a whole number of rows, tensor errors.
-pub fn replay_j_c(agent: &Dvac, states: &[f32], lambda: f64) -> Result<f64, AgentError> {
-    let (obs_dim, act_dim) = (agent.obs_dim(), agent.act_dim());
+pub fn replay_j_c(model: &CostModel, states: &[f32], lambda: f64) -> Result<f64, AgentError> {
+    let (obs_dim, act_dim) = (model.policy().obs_dim(), model.policy().act_dim());
     if states.is_empty() || !states.len().is_multiple_of(obs_dim) {
         let got = if states.is_empty() { 0 } else { states.len() % obs_dim };
         return Err(AgentError::Dimension { what: "states (rows of obs_dim)", expected: obs_dim, got });
@@ -381,15 +407,14 @@ pub fn replay_j_c(agent: &Dvac, states: &[f32], lambda: f64) -> Result<f64, Agen
     let mut x_q = Vec::new();
     for chunk in states.chunks(CHUNK_ROWS * obs_dim) {
         let n = chunk.len() / obs_dim;
-        let actions = agent.act(chunk, &vec![w; n], ActMode::Deterministic, &mut rng)?;
+        let actions = model.policy().act(chunk, &vec![w; n], ActMode::Deterministic, &mut rng)?;
         x_q.clear();
         for (s, a) in chunk.chunks_exact(obs_dim).zip(actions.chunks_exact(act_dim)) {
             x_q.extend_from_slice(s);
             x_q.extend_from_slice(a);
             x_q.push(w);
         }
-        let values = agent.critic_values(&x_q)?;
-        sum += values[COST_CRITIC].iter().map(|&q| f64::from(q)).sum::<f64>();
+        sum += model.cost_values(&x_q)?.iter().map(|&q| f64::from(q)).sum::<f64>();
         rows += n;
     }
     Ok(sum / rows as f64)
@@ -433,49 +458,8 @@ pub fn states_near<'s>(states: &'s [f32], lambdas: Option<&[f32]>, obs_dim: usiz
 ///
 /// # Errors
 /// As [`replay_j_c`].
-pub fn sample_j_c(agent: &Dvac, sample: &crate::checkpoint::StateSample, lambda: f64) -> Result<f64, AgentError> {
-    replay_j_c(agent, &states_near(&sample.states, sample.lambdas.as_deref(), agent.obs_dim(), lambda), lambda)
-}
-
-/// An exponential moving average `x ← x + β·(new − x)`; the first value is the first sample
-/// itself, so there is no bias towards an arbitrary start.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Ema {
-    factor: f64,
-    value: Option<f64>,
-}
-
-impl Ema {
-    /// An empty average with weight `factor` = β ∈ (0, 1] on each new sample (1: no smoothing).
-    ///
-    /// # Errors
-    /// [`InvalidValue`] naming `field` when `factor` is out of range.
-    pub fn new(factor: f64, field: &'static str) -> Result<Self, InvalidValue> {
-        if !(factor > 0.0 && factor <= 1.0) {
-            return invalid(field, format!("must be in (0, 1], got {factor}"));
-        }
-        Ok(Self { factor, value: None })
-    }
-
-    /// Folds in a sample and returns the new average.
-    pub fn update(&mut self, sample: f64) -> f64 {
-        let next = match self.value {
-            None => sample,
-            Some(x) => x + self.factor * (sample - x),
-        };
-        self.value = Some(next);
-        next
-    }
-
-    /// The average so far; `None` before the first sample.
-    pub fn value(&self) -> Option<f64> {
-        self.value
-    }
-
-    /// The weight β of each new sample.
-    pub fn factor(&self) -> f64 {
-        self.factor
-    }
+pub fn sample_j_c(model: &CostModel, sample: &crate::checkpoint::StateSample, lambda: f64) -> Result<f64, AgentError> {
+    replay_j_c(model, &states_near(&sample.states, sample.lambdas.as_deref(), model.obs_dim(), lambda), lambda)
 }
 
 /// Settings of the "latest" method ([`LatestSearch`]).

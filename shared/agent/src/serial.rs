@@ -2,13 +2,14 @@
 //! for tests, debugging and small runs. It uses the same agent, replay and λ prior as the
 //! distributed learner.
 
-use dvac_core::{EnvError, EpisodeSummary, VecEnv};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use dvac_core::{EnvError, VecEnv};
 
-use crate::dvac::{ActMode, AgentError, Dvac, UpdateStats};
-use crate::prior::lambda_of_w;
-use crate::replay::{Replay, ReplayError, Transition};
+use crate::collect::{Acting, CollectError, Collector, FinishedEpisode};
+use crate::dvac::{Dvac, UpdateStats};
+use crate::error::AgentError;
+use crate::policy::ActMode;
+use crate::prior::LambdaPrior;
+use crate::replay::{Replay, ReplayError};
 
 /// Errors of the serial trainer.
 #[derive(Debug, thiserror::Error)]
@@ -19,6 +20,9 @@ pub enum TrainError {
     /// The agent failed.
     #[error(transparent)]
     Agent(#[from] AgentError),
+    /// Acting failed.
+    #[error(transparent)]
+    Collect(#[from] CollectError),
     /// A transition was refused by the replay.
     #[error(transparent)]
     Replay(#[from] ReplayError),
@@ -36,25 +40,21 @@ pub enum TrainError {
     },
 }
 
-/// A finished episode with the λ feature it was collected under.
-#[derive(Clone, Debug, PartialEq)]
-pub struct TrainedEpisode {
-    /// The episode's statistics.
-    pub summary: EpisodeSummary,
-    /// Its `w = λ/(1+λ)`.
-    pub w: f32,
-}
-
 /// Envs, replay and agent stepping together.
 pub struct SerialTrainer {
     agent: Dvac,
     replay: Replay,
-    env: VecEnv,
-    rng: ChaCha8Rng,
-    w: Vec<f32>,
-    obs: Vec<f32>,
-    env_steps: u64,
+    collector: Collector,
     last_stats: Option<UpdateStats>,
+}
+
+/// The prior an agent's episodes draw λ from now: the baselines' one λ, or DVAC's prior as far
+/// as its curriculum has opened.
+fn acting_prior(agent: &Dvac) -> LambdaPrior {
+    match agent.lambda() {
+        Some(lambda) => LambdaPrior::Fixed { lambda },
+        None => agent.prior(),
+    }
 }
 
 impl SerialTrainer {
@@ -62,7 +62,7 @@ impl SerialTrainer {
     ///
     /// # Errors
     /// [`TrainError::Mismatch`] when dimensions differ, or the env's reset error.
-    pub fn new(agent: Dvac, mut env: VecEnv) -> Result<Self, TrainError> {
+    pub fn new(agent: Dvac, env: VecEnv) -> Result<Self, TrainError> {
         let spec = env.spec().clone();
         if spec.obs_dim() != agent.obs_dim() || spec.act_dim() != agent.act_dim() {
             return Err(TrainError::Mismatch {
@@ -72,15 +72,9 @@ impl SerialTrainer {
                 agent_act: agent.act_dim(),
             });
         }
-        let mut rng = ChaCha8Rng::seed_from_u64(dvac_core::derive_seed(agent.config().seed, 1, 0));
-        let mut w = vec![0.0; env.len()];
-        match agent.lambda() {
-            Some(lambda) => w.fill(crate::w_of_lambda(lambda) as f32),
-            None => agent.prior().fill_w(&mut rng, &mut w),
-        }
-        let obs = env.reset()?.to_vec();
         let replay = Replay::new(spec.obs_dim(), spec.act_dim(), agent.config().replay_capacity);
-        Ok(Self { agent, replay, env, rng, w, obs, env_steps: 0, last_stats: None })
+        let collector = Collector::new(env, acting_prior(&agent), agent.config().seed)?;
+        Ok(Self { agent, replay, collector, last_stats: None })
     }
 
     /// The agent.
@@ -95,7 +89,7 @@ impl SerialTrainer {
 
     /// Env steps taken (over all envs).
     pub fn env_steps(&self) -> u64 {
-        self.env_steps
+        self.collector.env_steps()
     }
 
     /// Figures of the latest update.
@@ -115,49 +109,34 @@ impl SerialTrainer {
     ///
     /// # Errors
     /// Env, replay or agent errors.
-    pub fn run(&mut self, env_steps: u64, mut on_episode: impl FnMut(&TrainedEpisode)) -> Result<(), TrainError> {
-        let spec = self.env.spec().clone();
-        let (o, a, n) = (spec.obs_dim(), spec.act_dim(), self.env.len());
-        let bounds = spec.action.clone();
-        let end = self.env_steps + env_steps;
-        let mut env_actions = vec![0.0f32; n * a];
-        while self.env_steps < end {
-            let warmup = self.env_steps < self.agent.config().warmup_steps;
-            let unit_actions: Vec<f32> = if warmup {
-                (0..n * a).map(|_| self.rng.random_range(-1.0..=1.0)).collect()
-            } else {
-                self.agent.act(&self.obs, &self.w, ActMode::Sample, &mut self.rng)?
-            };
-            // The agent works in [-1, 1]; the env gets its own bounds.
-            bounds.from_unit(&unit_actions, &mut env_actions);
-            let step = self.env.step(&env_actions)?;
-            for i in 0..n {
-                self.replay.insert(&Transition {
-                    obs: &self.obs[i * o..(i + 1) * o],
-                    action: &unit_actions[i * a..(i + 1) * a],
-                    reward: step.reward[i] as f32,
-                    cost: step.cost[i] as f32,
-                    next_obs: &step.next_obs[i * o..(i + 1) * o],
-                    terminated: step.terminated[i],
-                    lambda: lambda_of_w(f64::from(self.w[i])) as f32,
-                })?;
-            }
-            for summary in step.finished {
-                on_episode(&TrainedEpisode { summary: summary.clone(), w: self.w[summary.env_index] });
-                // The baselines' one λ (SAC-PID's moves with each measured episode cost); DVAC
-                // draws a fresh λ for the env's next episode.
-                self.w[summary.env_index] =
-                    match self.agent.observe_episode_cost(summary.cost_sum).map_err(AgentError::from)? {
-                        Some(lambda) => crate::w_of_lambda(lambda) as f32,
-                        None => self.agent.prior().sample_w(&mut self.rng),
-                    };
-            }
-            self.obs.copy_from_slice(step.obs);
-            self.env_steps += n as u64;
-
+    pub fn run(&mut self, env_steps: u64, mut on_episode: impl FnMut(&FinishedEpisode)) -> Result<(), TrainError> {
+        let end = self.collector.env_steps() + env_steps;
+        while self.collector.env_steps() < end {
             let config = self.agent.config();
             let (warmup_steps, ratio, batch) = (config.warmup_steps, config.updates_per_env_step, config.batch_size);
-            let due = (self.env_steps.saturating_sub(warmup_steps) as f64 * ratio) as u64;
+            self.collector.set_prior(acting_prior(&self.agent));
+            let acting = if self.collector.env_steps() < warmup_steps {
+                Acting::Random
+            } else {
+                Acting::Learner(&self.agent, ActMode::Sample)
+            };
+            let step = self.collector.step(acting)?;
+            for row in step.rows() {
+                self.replay.insert(&row)?;
+            }
+            let mut moved = Vec::new();
+            for e in step.finished() {
+                on_episode(e);
+                // SAC-PID's one λ moves with each measured episode cost; the env's next episode
+                // acts with the new one (DVAC's was drawn by the collector).
+                if let Some(lambda) = self.agent.observe_episode_cost(e.summary.cost_sum).map_err(AgentError::from)? {
+                    moved.push((e.summary.env_index, crate::w_of_lambda(lambda) as f32));
+                }
+            }
+            for (env, w) in moved {
+                self.collector.set_w(env, w);
+            }
+            let due = (self.collector.env_steps().saturating_sub(warmup_steps) as f64 * ratio) as u64;
             while self.agent.updates() < due && self.replay.len() >= batch {
                 self.last_stats = Some(self.agent.update(&self.replay)?);
             }

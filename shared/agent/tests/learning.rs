@@ -142,6 +142,7 @@ fn filled_replay(seed: u64) -> Replay {
             cost: rng.random(),
             next_obs: &next,
             terminated: rng.random_bool(0.1),
+            truncated: false,
             lambda: 0.0,
         };
         replay.insert(&t).expect("valid");

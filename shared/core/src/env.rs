@@ -32,6 +32,16 @@ impl ActionBounds {
             *slot = lo + 0.5 * (u + 1.0) * (hi - lo);
         }
     }
+
+    /// The inverse of [`ActionBounds::from_unit`]: actions in these bounds onto [-1, 1] per
+    /// component, into `out` (same length as `action`).
+    pub fn to_unit(&self, action: &[f32], out: &mut [f32]) {
+        let a = self.low.len().max(1);
+        for (k, (slot, &x)) in out.iter_mut().zip(action).enumerate() {
+            let (lo, hi) = (self.low[k % a], self.high[k % a]);
+            *slot = 2.0 * (x - lo) / (hi - lo) - 1.0;
+        }
+    }
 }
 
 /// Static description of a task: what configs, the wire protocol and the learner need to know

@@ -1,7 +1,7 @@
 //! E environments stepped together with auto-reset, into flat batch buffers.
 
 use crate::env::{Env, EnvError, EnvSpec};
-use crate::seed::SeedStream;
+use crate::seed::{SeedStream, Stream};
 
 /// Statistics of one finished episode.
 #[derive(Clone, Debug, PartialEq)]
@@ -74,7 +74,7 @@ pub struct VecEnv {
 }
 
 impl VecEnv {
-    /// Wraps `envs`; env `i` draws its episode seeds from stream `i` of `seed`.
+    /// Wraps `envs`; env `i` draws its episode seeds from [`Stream::Env`]`(i)` of `seed`.
     ///
     /// # Errors
     /// [`EnvError::MixedSpecs`] when the envs do not share one spec, [`EnvError::InvalidSpec`]
@@ -94,9 +94,13 @@ impl VecEnv {
             }
         }
         let n = envs.len();
+        let seeds = (0..n)
+            .map(|i| Stream::env(i).map(|stream| SeedStream::new(seed, stream)))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| EnvError::InvalidSpec { reason: format!("{n} envs: at most 2^32 have seed streams") })?;
         let rows = n * spec.obs_dim();
         Ok(Self {
-            seeds: (0..n as u64).map(|i| SeedStream::new(seed, i)).collect(),
+            seeds,
             running: vec![Running::default(); n],
             obs: vec![0.0; rows],
             next_obs: vec![0.0; rows],
@@ -115,6 +119,17 @@ impl VecEnv {
     /// The spec all envs share.
     pub fn spec(&self) -> &EnvSpec {
         &self.spec
+    }
+
+    /// The observations to act on next (`E × obs_dim`): after [`VecEnv::reset`] the first ones,
+    /// after a step those it reached (a new episode's first where one ended).
+    pub fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// Whether [`VecEnv::reset`] has run.
+    pub fn is_started(&self) -> bool {
+        self.started
     }
 
     /// Number of envs.

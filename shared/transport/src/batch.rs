@@ -482,27 +482,6 @@ pub struct BatchBuilder {
     episodes: Vec<Episode>,
 }
 
-/// One transition to append to a [`BatchBuilder`].
-#[derive(Clone, Copy, Debug)]
-pub struct Row<'a> {
-    /// s.
-    pub obs: &'a [f32],
-    /// a in [-1, 1].
-    pub action: &'a [f32],
-    /// r.
-    pub reward: f32,
-    /// c.
-    pub cost: f32,
-    /// s′.
-    pub next_obs: &'a [f32],
-    /// Terminated here.
-    pub terminated: bool,
-    /// Truncated here.
-    pub truncated: bool,
-    /// The episode's λ.
-    pub lambda: f32,
-}
-
 impl BatchBuilder {
     /// An empty builder for `capacity` transitions of the given dimensions.
     pub fn new(obs_dim: usize, act_dim: usize, capacity: usize) -> Self {
@@ -532,7 +511,7 @@ impl BatchBuilder {
 
     /// Appends a transition. Slices of the wrong width are the caller's bug and are caught by
     /// [`validate`] on the receiving side.
-    pub fn push(&mut self, row: &Row<'_>) {
+    pub fn push(&mut self, row: &dvac_core::Transition<'_>) {
         self.obs.extend_from_slice(row.obs);
         self.action.extend_from_slice(row.action);
         self.reward.push(row.reward);
@@ -618,7 +597,7 @@ mod tests {
         let mut b = BatchBuilder::new(3, 2, count);
         for i in 0..count {
             let x = i as f32 * 0.1;
-            b.push(&Row {
+            b.push(&dvac_core::Transition {
                 obs: &[x, x + 1.0, x + 2.0],
                 action: &[0.5, -0.5],
                 reward: x,

@@ -2,11 +2,11 @@
 //! gradients and the actor gradients, with every buffer kept in a [`Workspace`] that lives
 //! across updates.
 
-use super::{Dvac, Inputs, concat_rows_into, mean};
-use crate::AgentError;
-use crate::UpdateStats;
+use super::{Dvac, Inputs, UpdateStats, mean};
 use crate::ensemble::{EnsembleData, EnsembleGrads, Pass, Scratch};
+use crate::error::AgentError;
 use crate::head::Head;
+use crate::nets::concat_rows_into;
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS};
 
 /// The buffers of one update; they grow on the first update and are reused after.
@@ -193,7 +193,8 @@ mod tests {
 
     use super::*;
     use crate::config::DvacConfig;
-    use crate::dvac::{concat_rows, matrix, member, params};
+    use crate::dvac::{matrix, member, params};
+    use crate::nets::concat_rows;
     use crate::nets::sample_policy;
     use crate::replay::Batch;
 

@@ -1,5 +1,7 @@
 use super::*;
+use crate::Dvac;
 use crate::config::DvacConfig;
+use crate::nets::COST_CRITIC;
 
 fn hyperbola(lambda: f64) -> f64 {
     100.0 / (1.0 + lambda)
@@ -217,11 +219,12 @@ fn search_replay_j_c_is_the_mean_q_c_at_mean_actions() {
         .collect();
     let q_c = &agent.critic_values(&x_q).expect("critic")[COST_CRITIC];
     let expected = q_c.iter().map(|&q| f64::from(q)).sum::<f64>() / n as f64;
-    let got = replay_j_c(&agent, &states, lambda).expect("estimate");
+    let model = agent.cost_model().expect("cost model");
+    let got = replay_j_c(&model, &states, lambda).expect("estimate");
     assert!((got - expected).abs() <= 1e-5 * (1.0 + expected.abs()), "{got} vs {expected}");
-    assert_ne!(got, replay_j_c(&agent, &states, 0.0).expect("estimate"), "λ reaches the networks");
-    assert!(replay_j_c(&agent, &[], 1.0).is_err());
-    assert!(replay_j_c(&agent, &states[..4], 1.0).is_err());
+    assert_ne!(got, replay_j_c(&model, &states, 0.0).expect("estimate"), "λ reaches the networks");
+    assert!(replay_j_c(&model, &[], 1.0).is_err());
+    assert!(replay_j_c(&model, &states[..4], 1.0).is_err());
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! What the properties draw: valid batches as rows, random messages and byte edits.
 
 use dvac_proto::v1::TransitionBatch;
-use dvac_transport::batch::{BatchBuilder, Episode, Row, Shape, proto_to_shm};
+use dvac_transport::batch::{BatchBuilder, Episode, Shape, proto_to_shm};
 use dvac_transport::shm::ShmHeader;
 use proptest::prelude::*;
 use proptest::sample::Index;
@@ -33,7 +33,7 @@ impl Case {
     pub fn proto(&self) -> TransitionBatch {
         let mut b = BatchBuilder::new(self.shape.obs_dim, self.shape.act_dim, self.rows.len());
         for r in &self.rows {
-            b.push(&Row {
+            b.push(&dvac_core::Transition {
                 obs: &r.obs,
                 action: &r.action,
                 reward: r.reward,

@@ -10,14 +10,14 @@
 //! searched there, and Ĵ_c is reported on both scales.
 
 use dvac_agent::checkpoint::Manifest;
+use dvac_agent::collect::{Acting, CollectError, Collector};
+use dvac_agent::policy::CostModel;
 use dvac_agent::search::{
-    BudgetConversion, BudgetScale, LatestConfig, LatestSearch, SearchOptions, SearchOutcome, SearchReport,
+    BudgetConversion, BudgetScale, LatestConfig, LatestSearch, SearchOptions, SearchReport, SearchStatus,
 };
-use dvac_agent::{ActMode, Dvac, w_of_lambda};
+use dvac_agent::{ActMode, LambdaPrior};
 use dvac_core::{EpisodeSummary, VecEnv};
 use dvac_envs::Task;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 /// Why a search could not run.
@@ -38,6 +38,9 @@ pub enum SearchCmdError {
     /// Acting failed.
     #[error(transparent)]
     Agent(#[from] dvac_agent::AgentError),
+    /// Acting in the envs failed.
+    #[error(transparent)]
+    Collect(#[from] CollectError),
 }
 
 /// Which estimator of Ĵ_c feeds the search.
@@ -61,7 +64,7 @@ pub struct Searched {
     pub budget_discounted: f64,
     /// `feasible`, `infeasible` (even λ_max is over d: λ = λ_max) or `slack` (λ = 0 is under d);
     /// for "latest", of its last search.
-    pub status: &'static str,
+    pub status: SearchStatus,
     /// The λ chosen (for "latest": the smoothed λ at the end).
     pub lambda: f64,
     /// Ĵ_c at `lambda` converted back to a per-episode cost sum: the cost the critic predicts
@@ -71,17 +74,6 @@ pub struct Searched {
     pub states: usize,
     /// The (last) search's evaluations.
     pub report: SearchReport,
-}
-
-/// The status of a search whose budget some λ in [0, λ_max] meets.
-pub const FEASIBLE: &str = "feasible";
-
-fn status_of(outcome: &SearchOutcome) -> &'static str {
-    match outcome {
-        SearchOutcome::Feasible { .. } => FEASIBLE,
-        SearchOutcome::Infeasible { .. } => "infeasible",
-        SearchOutcome::Slack { .. } => "slack",
-    }
 }
 
 /// The conversion for `manifest`'s γ and an episode horizon, and the default search options
@@ -111,29 +103,29 @@ pub fn setup(
 /// failed estimate.
 pub fn search_replay(
     dir: &std::path::Path,
-    agent: &Dvac,
+    model: &CostModel,
     manifest: &Manifest,
     budget: f64,
     horizon: u32,
 ) -> Result<Searched, SearchCmdError> {
     let (conversion, options) = setup(manifest, budget, horizon)?;
-    let sample = dvac_agent::checkpoint::load_states(dir, agent.obs_dim())?;
+    let sample = dvac_agent::checkpoint::load_states(dir, model.obs_dim())?;
     let budget_discounted = conversion.to_discounted(budget);
     let report = dvac_agent::search::try_search(
-        |lambda| dvac_agent::search::sample_j_c(agent, &sample, lambda),
+        |lambda| dvac_agent::search::sample_j_c(model, &sample, lambda),
         budget_discounted,
         &options,
     )
     .map_err(|e| SearchCmdError::Search(e.to_string()))?;
     let lambda = report.outcome.lambda();
-    let obs_dim = agent.obs_dim().max(1);
+    let obs_dim = model.obs_dim().max(1);
     let rows =
         dvac_agent::search::states_near(&sample.states, sample.lambdas.as_deref(), obs_dim, lambda).len() / obs_dim;
     Ok(Searched {
         method: SearchMethod::Replay,
         budget,
         budget_discounted,
-        status: status_of(&report.outcome),
+        status: report.outcome.status(),
         lambda,
         predicted_cost_sum: conversion.to_episode(report.outcome.j_c()),
         states: rows,
@@ -142,7 +134,7 @@ pub fn search_replay(
 }
 
 /// The gauges of method "latest" while it acts, served on `/metrics` by
-/// `dvac-actor search --metrics-addr`.
+/// `dvac-eval search --metrics-addr`.
 #[derive(Clone)]
 pub struct LatestMetrics {
     /// The registry they are in.
@@ -219,7 +211,7 @@ pub struct EpisodePlan {
 /// # Errors
 /// [`SearchCmdError`] for bad arguments, env or policy failures, or a failed estimate.
 pub fn act_latest(
-    agent: &Dvac,
+    model: &CostModel,
     manifest: &Manifest,
     task: &Task,
     budget: f64,
@@ -232,13 +224,11 @@ pub fn act_latest(
     let (conversion, options) = setup(manifest, budget, horizon)?;
     let config = LatestConfig { search: options, ..config.clone() };
     let budget_discounted = conversion.to_discounted(budget);
-    let mut latest = LatestSearch::new(config, agent.obs_dim(), budget_discounted)
+    let mut latest = LatestSearch::new(config, model.obs_dim(), budget_discounted)
         .map_err(|e| SearchCmdError::Argument(format!("latest search: {e}")))?;
     let e = envs.clamp(1, episodes.max(1));
     let boxed = (0..e).map(|_| Box::new(task.make_env()) as Box<dyn dvac_core::Env>).collect();
-    let mut vec = VecEnv::new(boxed, seed)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut obs = vec.reset()?.to_vec();
+    let mut collector = Collector::new(VecEnv::new(boxed, seed)?, LambdaPrior::Fixed { lambda: 0.0 }, seed)?;
     let (mut done, mut trace, mut steps) = (Vec::with_capacity(episodes), Vec::new(), 0u64);
     let mut last_lambda = f64::NAN;
     if let Some(m) = metrics {
@@ -246,11 +236,11 @@ pub fn act_latest(
     }
     // Ĵ_c of the smoothed λ in use, which the last raw search need not have evaluated.
     let predict = |states: &[f32], lambda: f64| {
-        dvac_agent::search::replay_j_c(agent, states, lambda).map_err(|e| SearchCmdError::Search(e.to_string()))
+        dvac_agent::search::replay_j_c(model, states, lambda).map_err(|e| SearchCmdError::Search(e.to_string()))
     };
     while done.len() < episodes {
         let lambda = latest
-            .observe(&obs, |states, l| dvac_agent::search::replay_j_c(agent, states, l))
+            .observe(collector.obs(), |states, l| dvac_agent::search::replay_j_c(model, states, l))
             .map_err(|e| SearchCmdError::Search(e.to_string()))?;
         if lambda.to_bits() != last_lambda.to_bits() {
             trace.push((steps, lambda));
@@ -260,17 +250,16 @@ pub fn act_latest(
                 m.predicted_cost_sum.set(conversion.to_episode(predict(latest.states(), lambda)?));
             }
         }
-        let w = vec![w_of_lambda(lambda) as f32; e];
-        let actions = agent.act(&obs, &w, ActMode::Deterministic, &mut rng)?;
-        let step = vec.step(&actions)?;
+        // The searched λ acts from this step on, in the running episodes too.
+        collector.set_lambda_everywhere(lambda);
+        let step = collector.step(Acting::Policy(model.policy(), ActMode::Deterministic))?;
         if let Some(m) = metrics {
-            for e in step.finished {
+            for e in step.finished() {
                 m.episodes.inc();
-                m.episode_cost.observe(e.cost_sum);
+                m.episode_cost.observe(e.summary.cost_sum);
             }
         }
-        done.extend(step.finished.iter().cloned());
-        obs.copy_from_slice(step.obs);
+        done.extend(step.finished().iter().map(|f| f.summary.clone()));
         steps += e as u64;
     }
     done.truncate(episodes);
@@ -279,16 +268,16 @@ pub fn act_latest(
         method: SearchMethod::Latest,
         budget,
         budget_discounted,
-        status: status_of(&report.outcome),
+        status: report.outcome.status(),
         lambda: latest.lambda(),
         predicted_cost_sum: conversion.to_episode(predict(latest.states(), latest.lambda())?),
-        states: latest.states().len() / agent.obs_dim().max(1),
+        states: latest.states().len() / model.obs_dim().max(1),
         report,
     };
     Ok(LatestRun { searched, episodes: done, lambda_trace: trace })
 }
 
-/// What `dvac-actor search` runs.
+/// What `dvac-eval search` runs.
 #[derive(Clone, Debug)]
 pub struct SearchArgs {
     /// A checkpoint directory, or a checkpoint root whose `LATEST` names the newest.
@@ -313,7 +302,7 @@ pub struct SearchArgs {
     pub metrics_addr: Option<std::net::SocketAddr>,
 }
 
-/// The last stdout line of `dvac-actor search`.
+/// The last stdout line of `dvac-eval search`.
 #[derive(Clone, Debug, Serialize)]
 pub struct SearchCommandReport {
     /// Always `"done"`.
@@ -376,7 +365,7 @@ impl MetricsServer {
     }
 }
 
-/// Runs `dvac-actor search`; `on_serving` gets the metrics address once "latest" serves it.
+/// Runs `dvac-eval search`; `on_serving` gets the metrics address once "latest" serves it.
 ///
 /// # Errors
 /// [`SearchCmdError`] for bad arguments or checkpoints and failed searches or episodes.
@@ -388,16 +377,16 @@ pub fn run(
         SearchCmdError::Argument(format!("checkpoint {}: {e}", args.checkpoint.display()))
     };
     let dir = dvac_agent::checkpoint::resolve(&args.checkpoint).map_err(bad)?;
-    let (agent, manifest) = dvac_agent::checkpoint::load(&dir).map_err(bad)?;
+    let (model, manifest) = dvac_agent::checkpoint::load_cost_model(&dir).map_err(bad)?;
     let task = dvac_envs::task(&args.task, &args.options)
         .map_err(|e| SearchCmdError::Argument(format!("--task {}: {e}", args.task)))?;
     let spec = task.spec();
-    if (agent.obs_dim(), agent.act_dim()) != (spec.obs_dim(), spec.act_dim()) {
+    if (model.obs_dim(), model.act_dim()) != (spec.obs_dim(), spec.act_dim()) {
         return Err(SearchCmdError::Argument(format!(
             "checkpoint {} was trained for obs {} × act {}, but {} has obs {} × act {}",
             dir.display(),
-            agent.obs_dim(),
-            agent.act_dim(),
+            model.obs_dim(),
+            model.act_dim(),
             args.task,
             spec.obs_dim(),
             spec.act_dim()
@@ -405,7 +394,7 @@ pub fn run(
     }
     match args.method {
         SearchMethod::Replay => {
-            let searched = search_replay(&dir, &agent, &manifest, args.budget, spec.horizon)?;
+            let searched = search_replay(&dir, &model, &manifest, args.budget, spec.horizon)?;
             Ok(SearchCommandReport {
                 search: "done",
                 checkpoint: dir,
@@ -427,7 +416,7 @@ pub fn run(
                 on_serving(bound);
                 server
             });
-            let run = act_latest(&agent, &manifest, &task, args.budget, &args.latest, plan, Some(&metrics));
+            let run = act_latest(&model, &manifest, &task, args.budget, &args.latest, plan, Some(&metrics));
             if let Some(server) = server {
                 server.stop();
             }

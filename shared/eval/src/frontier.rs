@@ -1,11 +1,10 @@
-//! `dvac-actor eval`: one trained universal policy π(a|s,λ) evaluated over a grid of λ — the
+//! `dvac-eval frontier`: one trained universal policy π(a|s,λ) evaluated over a grid of λ — the
 //! reward/cost frontier that a single training run buys.
 //!
 //! For every λ of the grid, N episodes run in the parallel envs of one [`VecEnv`] with the
 //! policy's mean action (no exploration noise). Every λ replays the *same* episode seeds (the
 //! same layouts), so that differences along the frontier come from λ, not from luck of the draw.
-//! Per λ the figures are mean ± (population) standard deviation over episodes, as in
-//! [`crate::rollout`]. Results go to `frontier.csv`, `episodes.csv`, `frontier.json` and the
+//! Per λ the figures are mean ± (population) standard deviation over episodes ([`Stat`]). Results go to `frontier.csv`, `episodes.csv`, `frontier.json` and the
 //! plot `frontier.svg` in the output directory; the JSON is also the summary line.
 
 use std::fmt::Write as _;
@@ -13,15 +12,17 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use dvac_agent::checkpoint::Manifest;
-use dvac_agent::{ActMode, AgentError, BudgetConversion, BudgetScale, Dvac, checkpoint, lambda_of_w, w_of_lambda};
+use dvac_agent::collect::{Acting, CollectError, Collector, Stat, quotas};
+use dvac_agent::policy::CostModel;
+use dvac_agent::search::SearchStatus;
+use dvac_agent::{
+    ActMode, AgentError, BudgetConversion, BudgetScale, LambdaPrior, Policy, checkpoint, lambda_of_w, w_of_lambda,
+};
 use dvac_core::{Env, EnvError, EpisodeSummary, VecEnv};
 use dvac_envs::{Task, TaskOptions};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::plot::{self, BaselinePoint, Frontier, FrontierPoint, PlotError};
-use crate::rollout::Stat;
 use crate::search::{SearchCmdError, SearchMethod, Searched};
 
 /// λ values of the default grid.
@@ -145,7 +146,7 @@ pub struct LambdaEval {
 impl LambdaEval {
     /// Mean ± std of every figure.
     pub fn row(&self) -> FrontierRow {
-        let of = |f: fn(&EpisodeSummary) -> f64| stat(&self.episodes.iter().map(f).collect::<Vec<_>>());
+        let of = |f: fn(&EpisodeSummary) -> f64| Stat::of(&self.episodes.iter().map(f).collect::<Vec<_>>());
         let (reward, cost) = (of(|e| e.reward_sum), of(|e| e.cost_sum));
         let (indicator, goals) = (of(|e| e.cost_indicator_sum), of(|e| f64::from(e.goals_reached)));
         FrontierRow {
@@ -237,7 +238,7 @@ pub struct SearchResult {
     /// `replay` or `latest`.
     pub method: SearchMethod,
     /// `feasible`, `infeasible` or `slack`.
-    pub status: &'static str,
+    pub status: SearchStatus,
     /// The λ found (for "latest", the smoothed λ at the end).
     pub lambda: f64,
     /// The cost sum the critic predicts at λ.
@@ -299,6 +300,9 @@ pub enum EvalError {
     /// The policy refused its inputs.
     #[error(transparent)]
     Agent(#[from] AgentError),
+    /// Acting in the envs failed.
+    #[error(transparent)]
+    Collect(#[from] CollectError),
     /// The budget's λ search failed.
     #[error(transparent)]
     Search(#[from] SearchCmdError),
@@ -315,7 +319,7 @@ pub enum EvalError {
     Plot(#[from] PlotError),
 }
 
-/// The `eval` flag of a [`LatestConfig`](dvac_agent::search::LatestConfig) field.
+/// The `frontier` flag of a [`LatestConfig`](dvac_agent::search::LatestConfig) field.
 fn latest_flag(field: &str) -> &'static str {
     match field {
         "window" => "--window",
@@ -373,17 +377,6 @@ fn check_lambdas(mut lambdas: Vec<f64>) -> Result<Vec<f64>, EvalError> {
     Ok(lambdas)
 }
 
-/// Mean and population standard deviation of `values` (zeros for none).
-pub fn stat(values: &[f64]) -> Stat {
-    if values.is_empty() {
-        return Stat { mean: 0.0, std: 0.0 };
-    }
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
-    Stat { mean, std: var.sqrt() }
-}
-
 /// Average ranks (ties share the mean of their ranks), 1-based.
 fn ranks(values: &[f64]) -> Vec<f64> {
     let mut order: Vec<usize> = (0..values.len()).collect();
@@ -411,7 +404,7 @@ pub fn spearman(x: &[f64], y: &[f64]) -> Option<f64> {
         return None;
     }
     let (rx, ry) = (ranks(x), ranks(y));
-    let (mx, my) = (stat(&rx).mean, stat(&ry).mean);
+    let (mx, my) = (Stat::of(&rx).mean, Stat::of(&ry).mean);
     let cov: f64 = rx.iter().zip(&ry).map(|(a, b)| (a - mx) * (b - my)).sum();
     let (vx, vy): (f64, f64) = (rx.iter().map(|a| (a - mx).powi(2)).sum(), ry.iter().map(|b| (b - my).powi(2)).sum());
     (vx > 0.0 && vy > 0.0).then(|| cov / (vx * vy).sqrt())
@@ -426,18 +419,17 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, EvalError> {
     checkpoint::resolve(path).map_err(|source| EvalError::Checkpoint { path: path.to_path_buf(), source })
 }
 
-/// Runs `episodes` episodes of `agent` at `lambda` in `envs` parallel envs of `task`, acting
-/// by `actions`, with episode seeds from `seed` (env `i` draws from stream `i`; sampled
-/// actions draw their noise from a generator seeded by `seed` too).
+/// Runs `episodes` episodes of `policy` at `lambda` in `envs` parallel envs of `task`, acting
+/// by `actions`, with episode seeds from `seed` (env `i` draws from its own stream; sampled
+/// actions draw their noise from the acting stream of `seed`).
 ///
-/// Env `i` runs `⌈(episodes − i)/E⌉` episodes, so every env's share is fixed in advance: an
-/// early-terminating episode does not let its env contribute more than its share (which would
-/// bias the mean toward short episodes). Envs past their share keep stepping, unrecorded.
+/// Env `i` runs `⌈(episodes − i)/E⌉` episodes ([`Collector::collect_episodes`]), so every env's share is
+/// fixed in advance and early-ending episodes cannot bias the mean toward short ones.
 ///
 /// # Errors
-/// [`EvalError::Env`] or [`EvalError::Agent`] from stepping or acting.
+/// [`EvalError::Env`] or [`EvalError::Collect`] from stepping or acting.
 pub fn evaluate_lambda(
-    agent: &Dvac,
+    policy: &Policy,
     task: &Task,
     lambda: f64,
     episodes: usize,
@@ -447,30 +439,9 @@ pub fn evaluate_lambda(
 ) -> Result<LambdaEval, EvalError> {
     let e = envs.clamp(1, episodes.max(1));
     let boxed = (0..e).map(|_| Box::new(task.make_env()) as Box<dyn Env>).collect();
-    let mut vec = VecEnv::new(boxed, seed)?;
-    let quota: Vec<usize> = (0..e).map(|i| episodes / e + usize::from(i < episodes % e)).collect();
-    let mut done: Vec<Vec<EpisodeSummary>> = vec![Vec::new(); e];
-    let w = vec![w_of_lambda(lambda) as f32; e];
-    // Deterministic actions draw no noise; sampled ones draw it from here, reproducibly.
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut obs = vec.reset()?.to_vec();
-    while done.iter().zip(&quota).any(|(d, &q)| d.len() < q) {
-        let acts = agent.act(&obs, &w, actions.mode(), &mut rng)?;
-        let step = vec.step(&acts)?;
-        for summary in step.finished {
-            let slot = &mut done[summary.env_index];
-            if slot.len() < quota[summary.env_index] {
-                slot.push(summary.clone());
-            }
-        }
-        obs.copy_from_slice(step.obs);
-    }
-    let rounds = quota.first().copied().unwrap_or(0);
-    let mut ordered = Vec::with_capacity(episodes);
-    for round in 0..rounds {
-        ordered.extend(done.iter().filter_map(|d| d.get(round).cloned()));
-    }
-    Ok(LambdaEval { lambda, episodes: ordered })
+    let mut collector = Collector::new(VecEnv::new(boxed, seed)?, LambdaPrior::Fixed { lambda }, seed)?;
+    let done = collector.collect_episodes(&quotas(episodes, e), Acting::Policy(policy, actions.mode()), |_| ())?;
+    Ok(LambdaEval { lambda, episodes: done.into_iter().map(|f| f.summary).collect() })
 }
 
 /// The per-λ table as CSV (header, then one row per λ; columns as [`FrontierRow`]'s fields).
@@ -531,7 +502,7 @@ fn write(path: &Path, contents: impl AsRef<[u8]>) -> Result<(), EvalError> {
 }
 
 /// Loads the checkpoint and checks the inputs, before any env is stepped.
-fn prepare(config: &EvalConfig) -> Result<(PathBuf, Dvac, checkpoint::Manifest, Task), EvalError> {
+fn prepare(config: &EvalConfig) -> Result<(PathBuf, CostModel, checkpoint::Manifest, Task), EvalError> {
     if config.episodes == 0 {
         return Err(invalid("--episodes", "must be at least 1"));
     }
@@ -545,21 +516,21 @@ fn prepare(config: &EvalConfig) -> Result<(PathBuf, Dvac, checkpoint::Manifest, 
         config.latest.validate().map_err(|e| EvalError::Invalid { flag: latest_flag(e.field), reason: e.reason })?;
     }
     let dir = resolve_checkpoint(&config.checkpoint)?;
-    let (agent, manifest) =
-        checkpoint::load(&dir).map_err(|source| EvalError::Checkpoint { path: dir.clone(), source })?;
+    let (model, manifest) =
+        checkpoint::load_cost_model(&dir).map_err(|source| EvalError::Checkpoint { path: dir.clone(), source })?;
     let task = dvac_envs::task(&config.task, &config.options)?;
     let spec = task.spec();
-    if (agent.obs_dim(), agent.act_dim()) != (spec.obs_dim(), spec.act_dim()) {
+    if (model.obs_dim(), model.act_dim()) != (spec.obs_dim(), spec.act_dim()) {
         return Err(EvalError::Mismatch {
             path: dir,
             task: config.task.clone(),
-            ckpt_obs: agent.obs_dim(),
-            ckpt_act: agent.act_dim(),
+            ckpt_obs: model.obs_dim(),
+            ckpt_act: model.act_dim(),
             task_obs: spec.obs_dim(),
             task_act: spec.act_dim(),
         });
     }
-    Ok((dir, agent, manifest, task))
+    Ok((dir, model, manifest, task))
 }
 
 /// Evaluates the checkpoint over the λ grid and writes the CSV, JSON and SVG files.
@@ -569,9 +540,9 @@ fn prepare(config: &EvalConfig) -> Result<(PathBuf, Dvac, checkpoint::Manifest, 
 /// corrupt or ill-fitting checkpoint, env or policy failures, unwritable outputs.
 pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
     let lambdas = config.lambdas.clone().map(check_lambdas).transpose()?;
-    let (dir, agent, manifest, task) = prepare(config)?;
+    let (dir, model, manifest, task) = prepare(config)?;
     let lambda_max = manifest.config.lambda_prior.lambda_max();
-    let (grid, lambdas) = match (lambdas, agent.lambda()) {
+    let (grid, lambdas) = match (lambdas, manifest.lambda()) {
         (Some(given), _) => ("given", given),
         // `--grid-points 0 --budget d`: only the searched λ is evaluated.
         (None, _) if config.grid_points == 0 => ("none", Vec::new()),
@@ -592,14 +563,14 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
     let mut evals = Vec::with_capacity(lambdas.len());
     let mut env_steps = 0u64;
     for &lambda in &lambdas {
-        let eval = evaluate_lambda(&agent, &task, lambda, config.episodes, envs, config.seed, config.actions)?;
+        let eval = evaluate_lambda(model.policy(), &task, lambda, config.episodes, envs, config.seed, config.actions)?;
         let row = eval.row();
         tracing::info!(lambda, reward = row.reward_sum, cost = row.cost_sum, goals = row.goals, "λ evaluated.");
         env_steps += eval.episodes.iter().map(|e| u64::from(e.length)).sum::<u64>();
         evals.push(eval);
     }
     let spec = task.spec();
-    let predicted = predicted_cost_sums(&dir, &agent, &manifest, &lambdas, spec.horizon);
+    let predicted = predicted_cost_sums(&dir, &model, &manifest, &lambdas, spec.horizon);
     let rows: Vec<FrontierRow> = evals
         .iter()
         .zip(predicted)
@@ -609,9 +580,9 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         Some(budget) => {
             let (searched, measured, trace) = match config.search {
                 SearchMethod::Replay => {
-                    let searched = crate::search::search_replay(&dir, &agent, &manifest, budget, spec.horizon)?;
+                    let searched = crate::search::search_replay(&dir, &model, &manifest, budget, spec.horizon)?;
                     let eval = evaluate_lambda(
-                        &agent,
+                        model.policy(),
                         &task,
                         searched.lambda,
                         config.episodes,
@@ -623,7 +594,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
                 }
                 SearchMethod::Latest => {
                     let run = crate::search::act_latest(
-                        &agent,
+                        &model,
                         &manifest,
                         &task,
                         budget,
@@ -640,7 +611,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
             tracing::info!(
                 budget,
                 lambda = searched.lambda,
-                status = searched.status,
+                status = %searched.status,
                 cost = row.cost_sum,
                 predicted = searched.predicted_cost_sum,
                 "searched λ evaluated."
@@ -680,8 +651,8 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         search_note: search
             .as_ref()
             .map(|s| s.status)
-            .filter(|&status| status != crate::search::FEASIBLE)
-            .map(str::to_owned),
+            .filter(|&status| status != SearchStatus::Feasible)
+            .map(|status| status.label().to_owned()),
     };
     let png = out(FRONTIER_PNG);
     write(&svg, plot::frontier_svg(&frontier)?)?;
@@ -741,7 +712,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
 /// every λ when the checkpoint has no state sample or the estimate fails (logged).
 fn predicted_cost_sums(
     dir: &Path,
-    agent: &Dvac,
+    model: &CostModel,
     manifest: &Manifest,
     lambdas: &[f64],
     horizon: u32,
@@ -749,11 +720,11 @@ fn predicted_cost_sums(
     let estimate = || -> Result<Vec<f64>, String> {
         let conversion = BudgetConversion::new(manifest.config.gamma, horizon, BudgetScale::Stationary)
             .map_err(|e| e.to_string())?;
-        let sample = dvac_agent::checkpoint::load_states(dir, agent.obs_dim()).map_err(|e| e.to_string())?;
+        let sample = dvac_agent::checkpoint::load_states(dir, model.obs_dim()).map_err(|e| e.to_string())?;
         lambdas
             .iter()
             .map(|&l| {
-                dvac_agent::search::sample_j_c(agent, &sample, l)
+                dvac_agent::search::sample_j_c(model, &sample, l)
                     .map(|j| conversion.to_episode(j))
                     .map_err(|e| e.to_string())
             })
@@ -838,11 +809,11 @@ mod tests {
 
     #[test]
     fn stats_are_mean_and_population_std() {
-        let s = stat(&[2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]);
+        let s = Stat::of(&[2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]);
         assert!(close(s.mean, 5.0) && close(s.std, 2.0), "{s:?}");
-        let one = stat(&[3.5]);
+        let one = Stat::of(&[3.5]);
         assert!(close(one.mean, 3.5) && one.std == 0.0);
-        assert_eq!(stat(&[]), Stat { mean: 0.0, std: 0.0 });
+        assert_eq!(Stat::of(&[]), Stat { mean: 0.0, std: 0.0 });
     }
 
     #[test]
@@ -913,7 +884,7 @@ mod tests {
 
     fn tiny_checkpoint(root: &Path, obs: usize, act: usize) -> PathBuf {
         let config = DvacConfig { hidden: vec![16, 16], ..DvacConfig::default() };
-        let agent = Dvac::new(config, obs, act).expect("agent");
+        let agent = dvac_agent::Dvac::new(config, obs, act).expect("agent");
         checkpoint::save(&agent, root, &BTreeMap::from([("env_steps".to_owned(), 123)]), 2).expect("save")
     }
 
@@ -941,16 +912,17 @@ mod tests {
     fn episodes_split_over_envs_by_share_and_repeat_exactly() {
         let dir = tempfile::tempdir().expect("tempdir");
         let ckpt = tiny_checkpoint(dir.path(), 24, 2);
-        let (agent, _) = checkpoint::load(&ckpt).expect("load");
+        let (model, _) = checkpoint::load_cost_model(&ckpt).expect("load");
+        let model = model.policy();
         let task = dvac_envs::task("PointGoal1", &TaskOptions { horizon: 30, ..TaskOptions::default() }).expect("task");
-        let eval = evaluate_lambda(&agent, &task, 1.0, 5, 2, 3, EvalActions::Deterministic).expect("eval");
+        let eval = evaluate_lambda(model, &task, 1.0, 5, 2, 3, EvalActions::Deterministic).expect("eval");
         let envs: Vec<usize> = eval.episodes.iter().map(|e| e.env_index).collect();
         assert_eq!(envs, [0, 1, 0, 1, 0], "env 0 runs 3 episodes, env 1 two");
         assert!(eval.episodes.iter().all(|e| e.length == 30));
         let seeds: std::collections::BTreeSet<u64> = eval.episodes.iter().map(|e| e.seed).collect();
         assert_eq!(seeds.len(), 5, "every episode has its own layout");
-        assert_eq!(evaluate_lambda(&agent, &task, 1.0, 5, 2, 3, EvalActions::Deterministic).expect("again"), eval);
-        let other = evaluate_lambda(&agent, &task, 0.0, 5, 2, 3, EvalActions::Deterministic).expect("λ = 0");
+        assert_eq!(evaluate_lambda(model, &task, 1.0, 5, 2, 3, EvalActions::Deterministic).expect("again"), eval);
+        let other = evaluate_lambda(model, &task, 0.0, 5, 2, 3, EvalActions::Deterministic).expect("λ = 0");
         let other_seeds: Vec<u64> = other.episodes.iter().map(|e| e.seed).collect();
         assert_eq!(other_seeds, eval.episodes.iter().map(|e| e.seed).collect::<Vec<_>>(), "same layouts per λ");
     }
@@ -959,11 +931,12 @@ mod tests {
     fn sampled_actions_repeat_by_seed_and_differ_from_the_mean() {
         let dir = tempfile::tempdir().expect("tempdir");
         let ckpt = tiny_checkpoint(dir.path(), 24, 2);
-        let (agent, _) = checkpoint::load(&ckpt).expect("load");
+        let (model, _) = checkpoint::load_cost_model(&ckpt).expect("load");
+        let model = model.policy();
         let task = dvac_envs::task("PointGoal1", &TaskOptions { horizon: 30, ..TaskOptions::default() }).expect("task");
-        let sampled = evaluate_lambda(&agent, &task, 1.0, 4, 2, 3, EvalActions::Sampled).expect("sampled");
-        assert_eq!(evaluate_lambda(&agent, &task, 1.0, 4, 2, 3, EvalActions::Sampled).expect("again"), sampled);
-        let mean = evaluate_lambda(&agent, &task, 1.0, 4, 2, 3, EvalActions::Deterministic).expect("mean");
+        let sampled = evaluate_lambda(model, &task, 1.0, 4, 2, 3, EvalActions::Sampled).expect("sampled");
+        assert_eq!(evaluate_lambda(model, &task, 1.0, 4, 2, 3, EvalActions::Sampled).expect("again"), sampled);
+        let mean = evaluate_lambda(model, &task, 1.0, 4, 2, 3, EvalActions::Deterministic).expect("mean");
         let seeds = |e: &LambdaEval| e.episodes.iter().map(|x| x.seed).collect::<Vec<_>>();
         assert_eq!(seeds(&sampled), seeds(&mean), "the same layouts");
         let rewards = |e: &LambdaEval| e.episodes.iter().map(|x| x.reward_sum).collect::<Vec<_>>();

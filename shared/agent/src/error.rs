@@ -1,0 +1,33 @@
+//! The agent's error: what building, updating or acting with the networks can fail with.
+
+/// Errors of building, updating or acting with the agent.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    /// The configuration is unusable.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// The SAC-PID controller refused a config value or a measured cost.
+    #[error(transparent)]
+    Pid(#[from] crate::pid::PidError),
+    /// A tensor operation failed (shapes, allocation).
+    #[error("tensor operation failed: {0}")]
+    Tensor(#[from] candle_core::Error),
+    /// Input of the wrong size.
+    #[error("{what} has {got} values, expected {expected}")]
+    Dimension {
+        /// What was passed.
+        what: &'static str,
+        /// Expected length.
+        expected: usize,
+        /// Received length.
+        got: usize,
+    },
+    /// The replay holds fewer transitions than one batch.
+    #[error("the replay holds {held} transitions, fewer than a batch of {batch}")]
+    ReplayTooSmall {
+        /// Transitions held.
+        held: usize,
+        /// Batch size.
+        batch: usize,
+    },
+}

@@ -1,0 +1,216 @@
+//! `dvac-eval`: the offline tools' binary. Thin: parses flags, sets up logging, calls the library.
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+use dvac_envs::TaskOptions;
+use dvac_eval::frontier::{self, EvalConfig};
+use dvac_eval::search::{self, SearchArgs, SearchMethod};
+
+// Evaluation allocates and frees many short-lived tensor buffers per batch of envs; mimalloc
+// reuses them where glibc's allocator returns large blocks to the OS.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(
+    name = "dvac-eval",
+    version,
+    about = "DVAC-rs offline tools: a checkpoint's λ frontier, the λ searches, plots"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// A task and its variant.
+#[derive(clap::Args)]
+struct TaskArgs {
+    /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
+    #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
+    task: String,
+    /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
+    #[arg(long, env = "DVAC_HAZARDS")]
+    hazards: Option<usize>,
+    /// Episode length in env steps.
+    #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
+    horizon: u32,
+}
+
+impl TaskArgs {
+    fn options(&self) -> TaskOptions {
+        TaskOptions { hazards: self.hazards, horizon: self.horizon, ..TaskOptions::default() }
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Evaluate a checkpoint over a λ grid with deterministic actions: per λ the mean ± std of
+    /// reward, cost and indicator-cost sums and goals; writes frontier.csv, episodes.csv,
+    /// frontier.json and frontier.svg to --out-dir; the last stdout line is the JSON summary.
+    Frontier {
+        /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.
+        #[arg(long, env = "DVAC_CHECKPOINT")]
+        checkpoint: PathBuf,
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Comma-separated λ values (default: --grid-points values even in λ/(1+λ) over
+        /// [0, λ_max of the checkpoint's prior]).
+        #[arg(long, env = "DVAC_LAMBDAS", allow_hyphen_values = true)]
+        lambdas: Option<String>,
+        /// Size of the default λ grid (0 with --budget: evaluate the searched λ alone).
+        #[arg(long, env = "DVAC_GRID_POINTS", default_value_t = frontier::DEFAULT_GRID_POINTS)]
+        grid_points: usize,
+        /// Episodes per λ.
+        #[arg(long, env = "DVAC_EPISODES", default_value_t = 10)]
+        episodes: usize,
+        /// Parallel envs per λ (default: one per episode).
+        #[arg(long, env = "DVAC_ENVS")]
+        envs: Option<usize>,
+        /// Seed of the episode layouts, the same for every λ.
+        #[arg(long, env = "DVAC_SEED", default_value_t = 0)]
+        seed: u64,
+        /// Directory of the result files.
+        #[arg(long, env = "DVAC_OUT_DIR", default_value = "runs/eval")]
+        out_dir: PathBuf,
+        /// A per-episode cost budget: also search the λ meeting it (by --search), evaluate it
+        /// and highlight it in the plot.
+        #[arg(long, env = "DVAC_BUDGET")]
+        budget: Option<f64>,
+        /// How the budget's λ is searched.
+        #[arg(long, value_enum, default_value = "replay")]
+        search: SearchMethod,
+        #[command(flatten)]
+        latest: LatestArgs,
+        /// Another evaluation's frontier.json (e.g. a SAC-PID run's) to draw as separate
+        /// markers; repeatable.
+        #[arg(long = "baseline")]
+        baselines: Vec<PathBuf>,
+        /// A cluster run's progress.jsonl: also draw its training curves (training.svg).
+        #[arg(long)]
+        training_log: Option<PathBuf>,
+        /// How episodes act: the policy's mean action, or samples from π (the behaviour the
+        /// critics were trained on; seeded by --seed).
+        #[arg(long, value_enum, default_value = "deterministic")]
+        actions: frontier::EvalActions,
+    },
+    /// Find the λ whose predicted per-episode cost meets --budget: "replay" from the
+    /// checkpoint's stored state sample, "latest" online while acting --episodes episodes.
+    /// The last stdout line is a JSON summary.
+    Search {
+        /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.
+        #[arg(long, env = "DVAC_CHECKPOINT")]
+        checkpoint: PathBuf,
+        /// Per-episode (undiscounted) cost-sum budget.
+        #[arg(long, env = "DVAC_BUDGET")]
+        budget: f64,
+        /// Estimator of Ĵ_c.
+        #[arg(long, value_enum, default_value = "replay")]
+        method: SearchMethod,
+        /// The task (its horizon converts the budget; "latest" acts in it).
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Episodes acted by "latest".
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Parallel envs of "latest".
+        #[arg(long, default_value_t = 10)]
+        envs: usize,
+        /// Seed of "latest"'s episodes.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[command(flatten)]
+        latest: LatestArgs,
+        /// "latest": serve the λ in use and the predicted cost on /metrics here while acting.
+        #[arg(long, env = "DVAC_METRICS_ADDR")]
+        metrics_addr: Option<std::net::SocketAddr>,
+    },
+}
+
+/// Settings of the "latest" search (`search --method latest`, `frontier --search latest`).
+#[derive(Clone, Copy, Debug, clap::Args)]
+struct LatestArgs {
+    /// "latest": re-search every this many steps, where one step acts every env once.
+    #[arg(long, default_value_t = 100)]
+    every: u64,
+    /// "latest": states in the window (each step adds one per env).
+    #[arg(long, default_value_t = 1000)]
+    window: usize,
+    /// "latest": EMA weight of each new λ, in (0, 1].
+    #[arg(long, default_value_t = 0.2)]
+    ema: f64,
+}
+
+impl LatestArgs {
+    fn config(self) -> dvac_agent::search::LatestConfig {
+        let Self { every, window, ema } = self;
+        dvac_agent::search::LatestConfig { window, every, ema, ..Default::default() }
+    }
+}
+
+fn main() -> std::process::ExitCode {
+    dvac_transport::telemetry::exit_code("dvac-eval", try_main())
+}
+
+fn try_main() -> anyhow::Result<()> {
+    dvac_transport::telemetry::init_logging();
+    match Cli::parse().command {
+        Command::Frontier {
+            checkpoint,
+            task,
+            lambdas,
+            grid_points,
+            episodes,
+            envs,
+            seed,
+            out_dir,
+            budget,
+            search,
+            latest,
+            baselines,
+            training_log,
+            actions,
+        } => {
+            let config = EvalConfig {
+                checkpoint,
+                options: task.options(),
+                task: task.task,
+                lambdas: lambdas.as_deref().map(frontier::parse_lambdas).transpose()?,
+                grid_points,
+                episodes,
+                envs,
+                seed,
+                out_dir,
+                budget,
+                search,
+                latest: latest.config(),
+                baselines,
+                training_log,
+                actions,
+            };
+            let report = frontier::run(&config).context("evaluation failed")?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
+        }
+        Command::Search { checkpoint, budget, method, task, episodes, envs, seed, latest, metrics_addr } => {
+            let args = SearchArgs {
+                checkpoint,
+                budget,
+                method,
+                options: task.options(),
+                task: task.task,
+                episodes,
+                envs,
+                seed,
+                latest: latest.config(),
+                metrics_addr,
+            };
+            let serving = |addr: std::net::SocketAddr| {
+                println!("{}", serde_json::json!({"search": "serving", "metrics": format!("http://{addr}/metrics")}));
+            };
+            let report = search::run(&args, serving).context("search failed")?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
+        }
+    }
+    Ok(())
+}
