@@ -60,7 +60,7 @@ cluster sac-lag-0.15 "$OUT/sac-lag-0.15.toml"
 baselines=()
 for d in $PID_BUDGETS; do baselines+=(--baseline "$OUT/sac-pid-$d/eval/frontier.json"); done
 baselines+=(--baseline "$OUT/sac-lag-0.6/eval/frontier.json" --baseline "$OUT/sac-lag-0.15/eval/frontier.json")
-timed frontier "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --episodes "$EPISODES" --envs "$ENVS" \
+timed frontier "$BIN/dvac-eval" frontier --checkpoint "$OUT/dvac/checkpoints" --episodes "$EPISODES" --envs "$ENVS" \
   --budget "$BUDGET" --search replay --training-log "$OUT/dvac/progress.jsonl" "${baselines[@]}" \
   --out-dir "$OUT/frontier" > "$OUT/frontier.json"
 
@@ -69,7 +69,7 @@ timed frontier "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --epi
 for h in 4 8 12; do
   for m in replay latest; do
     if [ "$m" = replay ]; then grid=(--grid-points 10); else grid=(--grid-points 0); fi
-    timed "adapt-$h-$m" "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --hazards "$h" \
+    timed "adapt-$h-$m" "$BIN/dvac-eval" frontier --checkpoint "$OUT/dvac/checkpoints" --hazards "$h" \
       "${grid[@]}" --episodes "$EPISODES" --envs "$ENVS" --budget "$BUDGET" --search "$m" \
       --out-dir "$OUT/adapt-$h-$m" > "$OUT/adapt-$h-$m.json"
   done
@@ -77,14 +77,14 @@ done
 
 # 3. λ = 0.6 and 0.15 on the universal policy (SAC-λ's own figures are in sac-lag-*/eval).
 for l in 0.6 0.15; do
-  timed "dvac-$l" "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --lambdas "$l" \
+  timed "dvac-$l" "$BIN/dvac-eval" frontier --checkpoint "$OUT/dvac/checkpoints" --lambdas "$l" \
     --episodes "$EPISODES" --envs "$ENVS" --out-dir "$OUT/dvac-$l" > "$OUT/dvac-$l.json"
 done
 
 # 4. The budget sweep, on the training layout.
 for d in ${SWEEP_BUDGETS:-20 30 40 50 60 70 80}; do
   for m in replay latest; do
-    "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac/checkpoints" --grid-points 0 --episodes "$EPISODES" --envs "$ENVS" \
+    "$BIN/dvac-eval" frontier --checkpoint "$OUT/dvac/checkpoints" --grid-points 0 --episodes "$EPISODES" --envs "$ENVS" \
       --budget "$d" --search "$m" --out-dir "$OUT/sweep-$d-$m" > "$OUT/sweep-$d-$m.json"
   done
 done
@@ -93,7 +93,7 @@ done
 for s in ${SEEDS:-2 3}; do
   sed "s/^seed = 1/seed = $s/" deploy/configs/dvac.toml > "$OUT/dvac-seed$s.toml"
   cluster "dvac-seed$s" "$OUT/dvac-seed$s.toml"
-  "$BIN/dvac-actor" eval --checkpoint "$OUT/dvac-seed$s/checkpoints" --grid-points 0 --episodes "$EPISODES" \
+  "$BIN/dvac-eval" frontier --checkpoint "$OUT/dvac-seed$s/checkpoints" --grid-points 0 --episodes "$EPISODES" \
     --envs "$ENVS" --budget "$BUDGET" --search latest --out-dir "$OUT/dvac-seed$s-latest" > "$OUT/dvac-seed$s-latest.json"
 done
 

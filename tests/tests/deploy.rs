@@ -1,5 +1,7 @@
-//! The deploy files (Prometheus alert rules, the Grafana dashboard) only name metrics that a
-//! live learner and actor really export, and the dashboard is valid JSON with a query per panel.
+//! The deploy files (Prometheus alert rules, the Grafana dashboard) and the metrics reference
+//! (`docs/METRICS.md`) only name metrics that a live learner and actor really export, the
+//! reference documents every metric they export, and the dashboard is valid JSON with a query
+//! per panel.
 #![allow(missing_docs)]
 
 use std::collections::BTreeSet;
@@ -8,6 +10,17 @@ use std::time::Duration;
 use dvac_tests::{actor, scrape, scrape_until, serve_learner};
 
 const DEPLOY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy");
+const DOCS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs");
+
+/// Metrics `docs/METRICS.md` documents that neither the learner nor the actor exports, each with
+/// the process that does (this test does not start it; `tests/tests/eval.rs` scrapes it).
+const EXPORTED_ELSEWHERE: [(&str, &str); 5] = [
+    ("dvac_actor_search_lambda", "dvac-eval search --method latest"),
+    ("dvac_actor_search_predicted_cost_sum", "dvac-eval search --method latest"),
+    ("dvac_actor_search_budget", "dvac-eval search --method latest"),
+    ("dvac_actor_search_episodes_total", "dvac-eval search --method latest"),
+    ("dvac_actor_search_episode_cost", "dvac-eval search --method latest"),
+];
 
 /// Every `dvac_…` identifier in `text`.
 fn metric_names(text: &str) -> BTreeSet<String> {
@@ -36,7 +49,7 @@ fn exported(samples: &std::collections::BTreeMap<String, f64>) -> BTreeSet<Strin
 }
 
 #[test]
-fn alert_rules_and_dashboard_name_only_exported_metrics() {
+fn deploy_files_and_metrics_docs_name_only_exported_metrics() {
     let alerts = std::fs::read_to_string(format!("{DEPLOY}/prometheus/alerts.yml")).expect("alerts.yml");
     let dashboard_text = std::fs::read_to_string(format!("{DEPLOY}/grafana/dvac-dashboard.json")).expect("dashboard");
     let dashboard: serde_json::Value = serde_json::from_str(&dashboard_text).expect("the dashboard is JSON");
@@ -71,6 +84,30 @@ fn alert_rules_and_dashboard_name_only_exported_metrics() {
         let missing: Vec<_> = used.iter().filter(|m| !names.contains(*m)).collect();
         assert!(missing.is_empty(), "{file} names metrics nobody exports: {missing:?}");
     }
+
+    // docs/METRICS.md: every name it gives is exported, by these processes or by one listed in
+    // EXPORTED_ELSEWHERE, and every metric these processes export is in it.
+    let docs = std::fs::read_to_string(format!("{DOCS}/METRICS.md")).expect("docs/METRICS.md");
+    let documented = metric_names(&docs);
+    for (name, process) in EXPORTED_ELSEWHERE {
+        assert!(documented.contains(name), "docs/METRICS.md should document {name} ({process})");
+        assert!(!names.contains(name), "{name} is exported by the learner or actor: drop it from EXPORTED_ELSEWHERE");
+    }
+    let elsewhere: BTreeSet<&str> = EXPORTED_ELSEWHERE.iter().map(|&(name, _)| name).collect();
+    let missing: Vec<_> =
+        documented.iter().filter(|m| !names.contains(*m) && !elsewhere.contains(m.as_str())).collect();
+    assert!(missing.is_empty(), "docs/METRICS.md names metrics nobody exports: {missing:?}");
+    // A histogram's `_bucket`, `_sum` and `_count` series are documented by its family's name.
+    let histogram_series = |series: &str| {
+        ["_bucket", "_sum", "_count"].iter().any(|&suffix| {
+            series.strip_suffix(suffix).is_some_and(|family| names.contains(&format!("{family}_bucket")))
+        })
+    };
+    let undocumented: Vec<_> = names
+        .iter()
+        .filter(|n| n.starts_with("dvac_") && !histogram_series(n.as_str()) && !documented.contains(*n))
+        .collect();
+    assert!(undocumented.is_empty(), "docs/METRICS.md does not document {undocumented:?}");
     one.terminate();
     let (status, _) = one.wait(Duration::from_secs(60));
     assert!(status.success(), "actor: {status}");
