@@ -387,7 +387,8 @@ fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
     let out_dir = config.run_dir.join("eval");
     let log_path = config.run_dir.join("eval.log");
     let log = std::fs::File::create(&log_path).map_err(io_error(format!("cannot create {}", log_path.display())))?;
-    if config.learner.agent.algorithm == dvac_agent::Algorithm::Dvac {
+    let searchable = config.learner.agent.algorithm.traits().searchable;
+    if searchable {
         eprintln!(
             "evaluating the final checkpoint over {} λ values, {} episodes each …",
             eval.grid_points, eval.episodes
@@ -412,7 +413,7 @@ fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
         cmd.args(["--hazards", &h.to_string()]);
     }
     // The λ search is DVAC's: a baseline's policy knows only the λ it trained at.
-    if config.learner.agent.algorithm == dvac_agent::Algorithm::Dvac {
+    if searchable {
         cmd.args(["--budget", &eval.budget.to_string(), "--search", "replay"]);
     }
     let output = cmd.output().map_err(io_error(format!("cannot start {}", config.eval_bin.display())))?;

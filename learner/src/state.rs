@@ -12,7 +12,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use dvac_agent::replay::Columns;
-use dvac_agent::{Algorithm, LambdaPrior, Replay};
+use dvac_agent::{LambdaPrior, Replay};
 use dvac_proto::v1::PolicyWeights;
 use dvac_transport::batch::{self, BatchView, Reject, RejectReason, Shape};
 use tokio::sync::{Notify, watch};
@@ -412,7 +412,7 @@ impl Shared {
         inner.counters.env_steps += n;
         inner.counters.episodes += view.episodes.len() as u64;
         for e in &view.episodes {
-            if self.config.agent.algorithm == Algorithm::SacPid {
+            if self.config.agent.algorithm.traits().controls_lambda {
                 inner.episode_costs.push(e.cost_sum);
             }
             inner.recent.push_back((e.reward_sum, e.cost_sum));

@@ -19,7 +19,59 @@ pub enum Algorithm {
     SacLag,
 }
 
+/// Where an algorithm's updates learn from. Every method today is off-policy; the on-policy
+/// trust-region baseline (CPO) will learn from rollouts of one policy version instead.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Learning {
+    /// Uniform batches from the replay, paced by the samples-per-insert limiter.
+    OffPolicy,
+}
+
+/// What distinguishes one algorithm from the others, decided in one place
+/// ([`Algorithm::traits`]): the seam later algorithms extend. Code that behaves differently per
+/// algorithm asks these, never the algorithm's name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Traits {
+    /// λ is a network input drawn per transition from the prior (DVAC), rather than one
+    /// multiplier that the twin critics never see (the baselines).
+    pub universal: bool,
+    /// The cost critic carries the conservative term of eq. 32 (DVAC's alone).
+    pub conservative: bool,
+    /// The actor loss reads the cost critic, `(α log π − min Q + λ Q_c)/(1+λ)` (the baselines);
+    /// DVAC's λ acts through its Lagrangian critic instead.
+    pub actor_reads_cost_critic: bool,
+    /// Measured episode cost sums feed a controller that moves λ (SAC-PID).
+    pub controls_lambda: bool,
+    /// A λ search after training applies: the policy covers a range of λ.
+    pub searchable: bool,
+    /// Where updates learn from.
+    pub learning: Learning,
+}
+
 impl Algorithm {
+    /// The algorithm's [`Traits`]: the one `match` on the algorithm.
+    pub fn traits(self) -> Traits {
+        let baseline = Traits {
+            universal: false,
+            conservative: false,
+            actor_reads_cost_critic: true,
+            controls_lambda: false,
+            searchable: false,
+            learning: Learning::OffPolicy,
+        };
+        match self {
+            Algorithm::Dvac => Traits {
+                universal: true,
+                conservative: true,
+                actor_reads_cost_critic: false,
+                searchable: true,
+                ..baseline
+            },
+            Algorithm::SacPid => Traits { controls_lambda: true, ..baseline },
+            Algorithm::SacLag => baseline,
+        }
+    }
+
     /// The name configs use.
     pub fn name(self) -> &'static str {
         match self {
@@ -236,6 +288,21 @@ impl DvacConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_algorithm_s_traits_hang_together() {
+        for algorithm in [Algorithm::Dvac, Algorithm::SacPid, Algorithm::SacLag] {
+            let t = algorithm.traits();
+            // A universal policy is what makes a λ search after training meaningful, and its λ
+            // acts through the Lagrangian critic, not through the cost critic in the actor loss.
+            assert_eq!(t.universal, t.searchable, "{algorithm:?}");
+            assert_eq!(t.universal, !t.actor_reads_cost_critic, "{algorithm:?}");
+            assert!(!(t.universal && t.controls_lambda), "{algorithm:?}: a universal policy has no one λ");
+            assert_eq!(t.learning, Learning::OffPolicy);
+        }
+        assert!(Algorithm::Dvac.traits().conservative);
+        assert!(Algorithm::SacPid.traits().controls_lambda && !Algorithm::SacLag.traits().controls_lambda);
+    }
 
     #[test]
     fn toml_round_trips_and_defaults_fill_gaps() {

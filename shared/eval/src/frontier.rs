@@ -682,8 +682,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         actions: config.actions,
         lambda_max,
         algorithm: manifest.config.algorithm.name(),
-        trained_budget: (manifest.config.algorithm == dvac_agent::Algorithm::SacPid)
-            .then_some(manifest.config.cost_budget),
+        trained_budget: manifest.config.algorithm.traits().controls_lambda.then_some(manifest.config.cost_budget),
         grid,
         baselines,
         cost_lambda_spearman: spearman(

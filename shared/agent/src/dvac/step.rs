@@ -71,7 +71,7 @@ impl Dvac {
         let (alpha, gamma) = (self.alpha() as f32, self.config.gamma as f32);
         work.q_hat.clear();
         work.qc_hat.clear();
-        let universal = self.multiplier.is_none();
+        let universal = self.config.algorithm.traits().universal;
         let scale = self.config.reward_scale as f32;
         for r in 0..b {
             let soft_v = q_next[r].min(q_next[b + r]) - alpha * work.head_next.log_prob[r];
@@ -100,7 +100,8 @@ impl Dvac {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
         // The conservative term is DVAC's (eq. 32); the baselines fit Q_c by Bellman alone.
-        let beta = if self.multiplier.is_none() { self.config.conservative_weight as f32 } else { 0.0 };
+        let conservative = self.config.algorithm.traits().conservative;
+        let beta = if conservative { self.config.conservative_weight as f32 } else { 0.0 };
         let layers = self.critic.detached();
         let data = EnsembleData::new(&layers.weights, &layers.biases)?;
         data.forward(0, CRITIC_MEMBERS, &x.x_q, &mut work.critic_replay)?;
@@ -152,7 +153,7 @@ impl Dvac {
         let inv_b = 1.0 / rows as f32;
         // The baselines' weights on the reward and cost terms; DVAC's λ lives inside its critic.
         let w = self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32);
-        let members = if self.multiplier.is_some() { CRITIC_MEMBERS } else { 2 };
+        let members = if self.config.algorithm.traits().actor_reads_cost_critic { CRITIC_MEMBERS } else { 2 };
         let layers = self.critic.detached();
         let data = EnsembleData::new(&layers.weights, &layers.biases)?;
         data.forward(0, members, &work.x_q_pi, &mut work.twin)?;
