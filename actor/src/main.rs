@@ -4,11 +4,12 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
-use dvac_actor::remote::{self, ActorConfig, TransportChoice};
+use dvac_actor::remote::{self, ActorConfig};
 use dvac_actor::rollout::{self, PolicyKind, RolloutConfig};
 use dvac_actor::serial::{self, SerialRunConfig};
 use dvac_agent::DvacConfig;
 use dvac_envs::TaskOptions;
+use dvac_transport::TransportKind;
 
 // The learner allocates and frees many short-lived tensor buffers per update; mimalloc reuses
 // them where glibc's allocator returns large blocks to the OS and faults them back in (measured:
@@ -55,9 +56,10 @@ enum Command {
         /// This actor's id (1 to 4294967295), stable across restarts of the same slot.
         #[arg(long, env = "DVAC_ACTOR_ID", default_value_t = 1)]
         actor_id: u64,
-        /// Transport for transitions.
-        #[arg(long, env = "DVAC_TRANSPORT", value_enum, default_value = "auto")]
-        transport: TransportChoice,
+        /// Transport for transitions: shm (shared memory where the learner offers it, gRPC
+        /// otherwise; `auto` names the same) or grpc.
+        #[arg(long, env = "DVAC_TRANSPORT", value_enum, default_value = "shm")]
+        transport: TransportKind,
         /// Address of this actor's `/metrics` endpoint (port 0: any free port, logged).
         #[arg(long, env = "DVAC_METRICS_ADDR", default_value = "127.0.0.1:0")]
         metrics_addr: std::net::SocketAddr,

@@ -22,11 +22,12 @@ use dvac_core::EnvSpec;
 use dvac_envs::TaskOptions;
 use dvac_proto::v1::learner_client::LearnerClient;
 use dvac_proto::v1::{
-    BatchAck, EnvSpec as WireSpec, ObsBlock, PolicyWeights, RegisterRequest, RunConfig, TransitionBatch, WeightsRequest,
+    BatchAck, EnvSpec as WireSpec, ObsBlock, PolicyWeights, PriorKind, RegisterRequest, RunConfig, TransitionBatch,
+    WeightsRequest,
 };
 use dvac_transport::batch::{self, BatchBuilder, Episode, RejectReason, SHM_ACCEPTED, SHM_ACCEPTED_STOP, proto_to_shm};
 use dvac_transport::shm::{ShmAck, ShmClient, ShmError};
-use dvac_transport::telemetry;
+use dvac_transport::{TransportKind, telemetry};
 use prometheus::{Gauge, Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
 use rand::Rng;
 use serde::Serialize;
@@ -35,19 +36,6 @@ use tokio::runtime::Handle;
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::{Channel, Endpoint};
-
-/// Which transport the actor asks for.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum TransportChoice {
-    /// Shared memory when the learner offers it (same host), gRPC otherwise.
-    Auto,
-    /// Shared memory preferred: the actor asks for it and falls back to gRPC when the learner does
-    /// not offer it (another host).
-    Shm,
-    /// gRPC only.
-    Grpc,
-}
 
 /// How to reach the learner and behave.
 #[derive(Clone, Debug)]
@@ -58,7 +46,7 @@ pub struct ActorConfig {
     /// restarts of the same slot.
     pub actor_id: u64,
     /// Transport preference.
-    pub transport: TransportChoice,
+    pub transport: TransportKind,
     /// First reconnect delay.
     pub backoff_initial: Duration,
     /// Largest reconnect delay.
@@ -77,7 +65,7 @@ impl ActorConfig {
         Self {
             learner: learner.into(),
             actor_id,
-            transport: TransportChoice::Auto,
+            transport: TransportKind::Shm,
             backoff_initial: Duration::from_millis(100),
             backoff_max: Duration::from_secs(5),
             ack_timeout: Duration::from_secs(30),
@@ -374,12 +362,12 @@ struct World {
 }
 
 fn prior_of(config: &RunConfig) -> Result<LambdaPrior, String> {
-    let p = config.lambda_prior.clone().unwrap_or_default();
-    let prior = match p.kind.as_str() {
-        "uniform-w" => LambdaPrior::UniformW { lambda_max: p.lambda_max },
-        "log-uniform" => LambdaPrior::LogUniform { lambda_min: p.lambda_min, lambda_max: p.lambda_max },
-        "fixed" => LambdaPrior::Fixed { lambda: p.lambda },
-        other => return Err(format!("unknown lambda prior kind `{other}`")),
+    let p = config.lambda_prior.unwrap_or_default();
+    let prior = match PriorKind::try_from(p.kind) {
+        Ok(PriorKind::UniformW) => LambdaPrior::UniformW { lambda_max: p.lambda_max },
+        Ok(PriorKind::LogUniform) => LambdaPrior::LogUniform { lambda_min: p.lambda_min, lambda_max: p.lambda_max },
+        Ok(PriorKind::Fixed) => LambdaPrior::Fixed { lambda: p.lambda },
+        Ok(PriorKind::Unspecified) | Err(_) => return Err(format!("lambda prior kind {} names no prior", p.kind)),
     };
     prior.validate()?;
     Ok(prior)
@@ -562,8 +550,8 @@ impl Rollout {
         };
         let mut client = LearnerClient::with_interceptor(channel, attach).max_decoding_message_size(256 << 20);
         let transports = match self.config.transport {
-            TransportChoice::Auto | TransportChoice::Shm => vec!["shm".to_owned(), "grpc".to_owned()],
-            TransportChoice::Grpc => vec!["grpc".to_owned()],
+            TransportKind::Shm => TransportKind::ALL.iter().map(|k| k.wire()).collect(),
+            TransportKind::Grpc => vec![TransportKind::Grpc.wire()],
         };
         let request = RegisterRequest {
             actor_id: self.config.actor_id,
@@ -601,7 +589,8 @@ impl Rollout {
         });
         let mut tasks = vec![weights_task];
 
-        let sink = if response.transport == "shm" && self.config.transport != TransportChoice::Grpc {
+        let offered = TransportKind::try_from(response.transport).map_err(|e| lost("register", &e))?;
+        let sink = if offered == TransportKind::Shm && self.config.transport == TransportKind::Shm {
             let floats = batch::shm_len(
                 config.batch_transitions as usize,
                 config.obs_dim as usize,

@@ -100,7 +100,7 @@ fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().expect("runtime")
 }
 
-async fn register(url: &str, transports: Vec<String>) -> (LearnerClient<tonic::transport::Channel>, String, u64) {
+async fn register(url: &str, transports: Vec<i32>) -> (LearnerClient<tonic::transport::Channel>, String, u64) {
     let channel = dvac_transport::grpc::endpoint(url).expect("url").connect().await.expect("connect");
     let mut client = LearnerClient::new(channel);
     let run_id = rand::random::<u64>().max(1);
@@ -122,7 +122,7 @@ async fn register(url: &str, transports: Vec<String>) -> (LearnerClient<tonic::t
 fn client(url: &str, transport: &str) {
     let rt = runtime();
     let seconds = if transport == "shm" {
-        let (_client, service, run_id) = rt.block_on(register(url, vec!["shm".into()]));
+        let (_client, service, run_id) = rt.block_on(register(url, vec![dvac_transport::TransportKind::Shm.wire()]));
         assert!(!service.is_empty(), "shared memory offered");
         let mut shm = ShmClient::connect(&service, WINDOW, shm_len(BATCH, OBS, ACT, BATCH)).expect("shm client");
         let batches = TRANSITIONS / BATCH;
@@ -143,7 +143,7 @@ fn client(url: &str, transport: &str) {
         start.elapsed().as_secs_f64()
     } else {
         rt.block_on(async {
-            let (mut client, _, run_id) = register(url, vec!["grpc".into()]).await;
+            let (mut client, _, run_id) = register(url, vec![dvac_transport::TransportKind::Grpc.wire()]).await;
             let batches = TRANSITIONS / BATCH;
             let prepared: Vec<_> = (0..batches as u64).map(|s| batch(s, run_id)).collect();
             let (tx, rx) = tokio::sync::mpsc::channel(WINDOW);
@@ -176,7 +176,7 @@ fn client(url: &str, transport: &str) {
 fn weights_client(url: &str, count: usize) {
     let rt = runtime();
     rt.block_on(async {
-        let (mut client, _, run_id) = register(url, vec!["grpc".into()]).await;
+        let (mut client, _, run_id) = register(url, vec![dvac_transport::TransportKind::Grpc.wire()]).await;
         let mut stream = client
             .weights(WeightsRequest { actor_id: 1, run_id, have_version: 0 })
             .await
@@ -337,7 +337,7 @@ fn bench_cluster() {
     let cluster = dvac_learner::cluster::ClusterConfig {
         learner: config.clone(),
         actors: 2,
-        transport: dvac_learner::cluster::ClusterTransport::Shm,
+        transport: dvac_transport::TransportKind::Shm,
         actor_bin,
         eval_bin: std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../target/release/dvac-eval")),
         run_dir: run_dir.clone(),

@@ -9,31 +9,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use dvac_transport::TransportKind;
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
 use serde::Serialize;
 
 use crate::config::LearnerConfig;
 use crate::{Learner, LearnerError, Status};
-
-/// Transport the cluster's actors use.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ClusterTransport {
-    /// iceoryx2 shared memory.
-    Shm,
-    /// gRPC over loopback.
-    Grpc,
-}
-
-impl ClusterTransport {
-    pub(crate) fn label(self) -> &'static str {
-        match self {
-            ClusterTransport::Shm => "shm",
-            ClusterTransport::Grpc => "grpc",
-        }
-    }
-}
 
 /// What to launch.
 #[derive(Clone, Debug)]
@@ -43,7 +25,7 @@ pub struct ClusterConfig {
     /// Actor processes.
     pub actors: usize,
     /// Their transport.
-    pub transport: ClusterTransport,
+    pub transport: TransportKind,
     /// The `dvac-actor` binary.
     pub actor_bin: PathBuf,
     /// The `dvac-eval` binary, which evaluates the final checkpoint.
@@ -432,7 +414,7 @@ pub(crate) async fn start_learner(config: &mut ClusterConfig) -> Result<(Learner
         .map_err(io_error(format!("cannot create {}", config.run_dir.display())))?;
     config.learner.service.checkpoint_dir = config.run_dir.join("checkpoints");
     config.learner.service.progress_log = Some(config.run_dir.join(PROGRESS_FILE));
-    config.learner.service.shared_memory = config.transport == ClusterTransport::Shm;
+    config.learner.service.shared_memory = config.transport == TransportKind::Shm;
     // A namespace of its own, so that clusters (and test runs) on one host never meet.
     config.learner.service.shm_namespace = format!("cluster-{}", std::process::id());
     std::fs::write(config.run_dir.join("config.toml"), config.learner.to_toml())

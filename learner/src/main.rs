@@ -5,9 +5,10 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use dvac_learner::cluster::{self, ClusterConfig, ClusterTransport};
+use dvac_learner::cluster::{self, ClusterConfig};
 use dvac_learner::config::LearnerConfig;
 use dvac_learner::soak::{self, SoakConfig};
+use dvac_transport::TransportKind;
 
 // Many short-lived tensor buffers per update: mimalloc reuses them (see `make bench-learner`).
 #[global_allocator]
@@ -70,7 +71,7 @@ enum Command {
         actors: usize,
         /// Transport between actors and learner.
         #[arg(long, env = "DVAC_TRANSPORT", value_enum, default_value = "shm")]
-        transport: ClusterTransport,
+        transport: TransportKind,
         /// Where checkpoints, logs and the metrics snapshot go.
         #[arg(long, env = "DVAC_RUN_DIR", default_value = "runs/cluster")]
         run_dir: PathBuf,
@@ -102,7 +103,7 @@ enum Command {
         actors: usize,
         /// Transport between actors and learner.
         #[arg(long, value_enum, default_value = "shm")]
-        transport: ClusterTransport,
+        transport: TransportKind,
         /// Where checkpoints and logs go.
         #[arg(long, default_value = "runs/soak")]
         run_dir: PathBuf,
@@ -126,7 +127,7 @@ fn load_config(path: Option<&PathBuf>) -> anyhow::Result<LearnerConfig> {
 fn local_cluster(
     learner: LearnerConfig,
     actors: usize,
-    transport: ClusterTransport,
+    transport: TransportKind,
     run_dir: PathBuf,
     actor_bin: Option<PathBuf>,
     eval_bin: Option<PathBuf>,

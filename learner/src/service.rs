@@ -6,8 +6,8 @@ use std::sync::Arc;
 
 use dvac_proto::v1::learner_server::Learner;
 use dvac_proto::v1::{
-    BatchAck, LambdaPrior as WirePrior, PolicyWeights, RegisterRequest, RegisterResponse, RunConfig, TransitionBatch,
-    WeightsRequest,
+    BatchAck, LambdaPrior as WirePrior, PolicyWeights, PriorKind, RegisterRequest, RegisterResponse, RunConfig,
+    TransitionBatch, WeightsRequest,
 };
 use dvac_transport::batch::{BatchView, Reject, RejectReason};
 use prost::Message;
@@ -16,7 +16,8 @@ use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::state::{Shared, StreamKind, StreamSlot, Transport};
+use crate::state::{Shared, StreamKind, StreamSlot};
+use dvac_transport::TransportKind;
 
 /// The gRPC status a reject is answered with.
 pub fn status_of(reject: &Reject) -> Status {
@@ -62,12 +63,14 @@ pub fn hostname() -> String {
 pub fn wire_prior(prior: &dvac_agent::LambdaPrior) -> WirePrior {
     match *prior {
         dvac_agent::LambdaPrior::UniformW { lambda_max } => {
-            WirePrior { kind: "uniform-w".into(), lambda_max, ..WirePrior::default() }
+            WirePrior { kind: PriorKind::UniformW as i32, lambda_max, ..WirePrior::default() }
         }
         dvac_agent::LambdaPrior::LogUniform { lambda_min, lambda_max } => {
-            WirePrior { kind: "log-uniform".into(), lambda_max, lambda_min, ..WirePrior::default() }
+            WirePrior { kind: PriorKind::LogUniform as i32, lambda_max, lambda_min, ..WirePrior::default() }
         }
-        dvac_agent::LambdaPrior::Fixed { lambda } => WirePrior { kind: "fixed".into(), lambda, ..WirePrior::default() },
+        dvac_agent::LambdaPrior::Fixed { lambda } => {
+            WirePrior { kind: PriorKind::Fixed as i32, lambda, ..WirePrior::default() }
+        }
     }
 }
 
@@ -155,6 +158,13 @@ impl Learner for LearnerService {
         if req.run_id == 0 {
             return refuse(Status::invalid_argument("run_id must be a non-zero random number"));
         }
+        let mut wants_shm = false;
+        for (i, &value) in req.transports.iter().enumerate() {
+            match TransportKind::try_from(value) {
+                Ok(kind) => wants_shm |= kind == TransportKind::Shm,
+                Err(e) => return refuse(Status::invalid_argument(format!("transports[{i}]: {e}"))),
+            }
+        }
         if let Some(env) = &req.env
             && !env.task.is_empty()
         {
@@ -178,12 +188,11 @@ impl Learner for LearnerService {
         };
         self.shared.metrics.registrations.with_label_values(&[outcome]).inc();
         let registrations = self.shared.metrics.registrations.with_label_values(&[outcome]).get();
-        let wants_shm = req.transports.iter().any(|t| t == "shm");
         let shm = self.shm_offered && wants_shm && !req.hostname.is_empty() && req.hostname == self.hostname;
         tracing::info!(actor = req.actor_id, run = req.run_id, outcome, shm, "actor registered");
         Ok(Response::new(RegisterResponse {
             config: Some(self.run_config(req.actor_id, registrations)),
-            transport: if shm { "shm" } else { "grpc" }.into(),
+            transport: if shm { TransportKind::Shm } else { TransportKind::Grpc }.wire(),
             shm_service: if shm { self.shared.config.shm_service() } else { String::new() },
             learner_run_id: self.shared.learner_run_id,
         }))
@@ -237,7 +246,7 @@ impl Learner for LearnerService {
                             shared.stream_opened(view.actor_id, true);
                         }
                         shared.admit(view.count).await;
-                        shared.commit(&view, Transport::Grpc, bytes)
+                        shared.commit(&view, TransportKind::Grpc, bytes)
                     }
                     Err(reject) => Err(reject),
                 };

@@ -12,7 +12,8 @@ use std::time::{Duration, Instant};
 use dvac_transport::batch::{self, BatchView, RejectReason, SHM_ACCEPTED, SHM_ACCEPTED_STOP};
 use dvac_transport::shm::{ShmAck, ShmError, ShmRequest, ShmServer};
 
-use crate::state::{Shared, Transport};
+use crate::state::Shared;
+use dvac_transport::TransportKind;
 
 /// Idle poll interval when no request is pending.
 const IDLE: Duration = Duration::from_micros(200);
@@ -126,7 +127,7 @@ fn serve(shared: &Shared, server: &ShmServer, stop: &AtomicBool) {
                 break;
             }
             let bytes = std::mem::size_of_val(front.request.payload()) + std::mem::size_of_val(&header);
-            let result = shared.commit(&view, Transport::Shm, bytes);
+            let result = shared.commit(&view, TransportKind::Shm, bytes);
             let Some(p) = pending.pop_front() else { break };
             if let Some(since) = p.waiting_since {
                 shared.metrics.limiter_insert_wait_seconds.inc_by(since.elapsed().as_secs_f64());

@@ -14,30 +14,12 @@ use std::time::{Duration, Instant};
 use dvac_agent::replay::Columns;
 use dvac_agent::{LambdaPrior, Replay};
 use dvac_proto::v1::PolicyWeights;
+use dvac_transport::TransportKind;
 use dvac_transport::batch::{self, BatchView, Reject, RejectReason, Shape};
 use tokio::sync::{Notify, watch};
 
 use crate::config::LearnerConfig;
 use crate::metrics::{Metrics, lambda_bucket};
-
-/// How batches reached the learner (a metric label).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Transport {
-    /// iceoryx2 shared memory.
-    Shm,
-    /// gRPC.
-    Grpc,
-}
-
-impl Transport {
-    /// The metric label.
-    pub fn label(self) -> &'static str {
-        match self {
-            Transport::Shm => "shm",
-            Transport::Grpc => "grpc",
-        }
-    }
-}
 
 /// The kinds of gRPC streams `service.max_streams` limits.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -390,7 +372,7 @@ impl Shared {
     ///
     /// # Errors
     /// A [`Reject`] when the actor re-registered between check and commit.
-    pub fn commit(&self, view: &BatchView<'_>, transport: Transport, bytes: usize) -> Result<Ack, Reject> {
+    pub fn commit(&self, view: &BatchView<'_>, transport: TransportKind, bytes: usize) -> Result<Ack, Reject> {
         let mut inner = self.lock();
         self.check_identity(&inner, view)?;
         let flags = view.terminated;
@@ -707,7 +689,7 @@ mod tests {
             let m = batch(1, 7, seq, 50);
             let view = BatchView::from_proto(&m);
             s.check(&view).expect("valid");
-            s.commit(&view, Transport::Grpc, 0).expect("commit");
+            s.commit(&view, TransportKind::Grpc, 0).expect("commit");
             seq += 1;
         }
         assert_eq!(s.counters().env_steps, 200, "warm-up + slack");
@@ -761,10 +743,10 @@ mod tests {
         s.register(2, 9).expect("register");
         // Actor 1: env 0's episode ends at its last step, env 1's stays open.
         let m = steps(1, 7, 0, 2, 3, Some((0, 2)));
-        s.commit(&BatchView::from_proto(&m), Transport::Shm, 0).expect("commit");
+        s.commit(&BatchView::from_proto(&m), TransportKind::Shm, 0).expect("commit");
         // Actor 2: both envs open; then it restarts under a new run id.
         let m = steps(2, 9, 0, 2, 2, None);
-        s.commit(&BatchView::from_proto(&m), Transport::Shm, 0).expect("commit");
+        s.commit(&BatchView::from_proto(&m), TransportKind::Shm, 0).expect("commit");
         assert_eq!(s.register(2, 10), Ok("restart"));
         assert_eq!(s.metrics.partial_episodes_dropped.get(), 2, "both of actor 2's episodes were open");
         assert_eq!(s.metrics.actors_gone.get(), 1);
@@ -816,7 +798,7 @@ mod tests {
         let m = batch(1, 7, 0, 5);
         assert_eq!(s.check(&BatchView::from_proto(&m)).map_err(|r| r.reason), Err(RejectReason::UnknownActor));
         assert_eq!(s.register(1, 7), Ok("new"));
-        s.commit(&BatchView::from_proto(&m), Transport::Shm, 10).expect("first");
+        s.commit(&BatchView::from_proto(&m), TransportKind::Shm, 10).expect("first");
         assert_eq!(s.check(&BatchView::from_proto(&m)).map_err(|r| r.reason), Err(RejectReason::OutOfOrder));
         assert_eq!(s.register(1, 8), Ok("restart"));
         let stale = batch(1, 7, 0, 5);

@@ -8,7 +8,7 @@
 use std::time::Duration;
 
 use dvac_tests::wire::learner_client::LearnerClient;
-use dvac_tests::wire::{BatchAck, RegisterRequest, TransitionBatch, WeightsRequest};
+use dvac_tests::wire::{BatchAck, PriorKind, RegisterRequest, TransitionBatch, Transport, WeightsRequest};
 use dvac_tests::{http_get, parse_prometheus, serve_learner};
 use tonic::Code;
 
@@ -112,20 +112,27 @@ fn a_client_from_the_proto_alone_is_served_and_refused_correctly() {
             .await
             .expect_err("actor 0 is refused");
         assert_eq!(bad.code(), Code::InvalidArgument);
+        // Ids name a 32-bit seed stream; transports must be ones the enum names.
+        let big = RegisterRequest { actor_id: 1 << 32, run_id: 9, ..RegisterRequest::default() };
+        assert_eq!(client.register(big).await.expect_err("too large").code(), Code::InvalidArgument);
+        let unknown = RegisterRequest { actor_id: 1, run_id: 9, transports: vec![7], ..RegisterRequest::default() };
+        let refused = client.register(unknown).await.expect_err("transport 7 is refused");
+        assert_eq!(refused.code(), Code::InvalidArgument);
+        assert!(refused.message().contains("transports[0]"), "{}", refused.message());
         let registered = client
             .register(RegisterRequest {
                 actor_id: 1,
                 run_id: 42,
-                transports: vec!["grpc".into()],
+                transports: vec![Transport::Grpc as i32],
                 ..RegisterRequest::default()
             })
             .await
             .expect("register")
             .into_inner();
-        assert_eq!(registered.transport, "grpc");
+        assert_eq!(registered.transport, Transport::Grpc as i32);
         let config = registered.config.expect("run config");
         assert_eq!((config.task.as_str(), config.obs_dim as usize, config.act_dim as usize), ("PointGoal1", OBS, ACT));
-        assert_eq!(config.lambda_prior.expect("prior").kind, "uniform-w");
+        assert_eq!(config.lambda_prior.expect("prior").kind, PriorKind::UniformW as i32);
 
         // The weight stream starts with the initial policy.
         let mut weights = client

@@ -1,7 +1,8 @@
 //! What the actor and the learner share on the wire and in telemetry.
 //!
 //! This crate owns the transport-level contract both roles use: the batch layout and the one
-//! validation every batch passes ([`batch`]), the bearer token ([`auth`]), the iceoryx2 shared-memory channel for batches on
+//! validation every batch passes ([`batch`]), the one transport-kind type ([`TransportKind`]), the
+//! bearer token ([`auth`]), the iceoryx2 shared-memory channel for batches on
 //! one host ([`shm`]), the gRPC HTTP/2 settings ([`grpc`]), and the `/metrics` endpoint and
 //! signal handling every process shares ([`telemetry`]). It knows nothing of MuJoCo or of the
 //! networks.
@@ -9,5 +10,8 @@
 pub mod auth;
 pub mod batch;
 pub mod grpc;
+mod kind;
 pub mod shm;
 pub mod telemetry;
+
+pub use kind::{TransportKind, UnknownTransport};
