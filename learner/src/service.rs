@@ -183,8 +183,8 @@ impl Learner for LearnerService {
             }
         }
         let outcome = match self.shared.register(req.actor_id, req.run_id) {
-            Ok(outcome) => outcome,
-            Err(message) => return refuse(Status::resource_exhausted(message)),
+            Ok(registration) => registration.label(),
+            Err(refused) => return refuse(Status::resource_exhausted(refused.to_string())),
         };
         self.shared.metrics.registrations.with_label_values(&[outcome]).inc();
         let registrations = self.shared.metrics.registrations.with_label_values(&[outcome]).get();

@@ -12,7 +12,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use dvac_agent::replay::Columns;
-use dvac_agent::{LambdaPrior, Replay};
+use dvac_agent::{LambdaPrior, Pace, Replay};
 use dvac_proto::v1::PolicyWeights;
 use dvac_transport::TransportKind;
 use dvac_transport::batch::{self, BatchView, Reject, RejectReason, Shape};
@@ -20,6 +20,39 @@ use tokio::sync::{Notify, watch};
 
 use crate::config::LearnerConfig;
 use crate::metrics::{Metrics, lambda_bucket};
+
+/// What a registration was.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Registration {
+    /// An actor id not seen before (or whose slot was reused).
+    New,
+    /// A known id under a new run id: the actor restarted; its open episodes were dropped.
+    Restart,
+    /// A known id under its current run id: the actor reconnected.
+    Reconnect,
+}
+
+impl Registration {
+    /// The `outcome` label of `dvac_registrations_total`.
+    pub fn label(self) -> &'static str {
+        match self {
+            Registration::New => "new",
+            Registration::Restart => "restart",
+            Registration::Reconnect => "reconnect",
+        }
+    }
+}
+
+/// Why a registration was refused.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum RegisterError {
+    /// `service.max_actors` live actors are connected.
+    #[error("{max} actors are connected, the configured maximum (service.max_actors)")]
+    TooManyActors {
+        /// The limit.
+        max: usize,
+    },
+}
 
 /// The kinds of gRPC streams `service.max_streams` limits.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -299,18 +332,21 @@ impl Shared {
         self.updated.notify_waiters();
     }
 
-    /// Env steps after which this process's updates may start: the warm-up, and never before
-    /// one batch is stored.
-    fn warmup(&self) -> u64 {
-        self.config.agent.warmup_steps.max(self.config.agent.batch_size as u64)
+    /// The pace of this process's updates: the warm-up (and never before one batch is stored),
+    /// then `updates_per_env_step`.
+    fn pace(&self) -> Pace {
+        let agent = &self.config.agent;
+        Pace {
+            warmup: agent.warmup_steps.max(agent.batch_size as u64),
+            updates_per_env_step: agent.updates_per_env_step,
+        }
     }
 
     /// Whether the training loop may apply another update: `updates < ratio × (steps − warm-up)`
     /// (both counted in this process, so a resumed run with an empty replay warms up again).
     pub fn may_update(&self) -> bool {
         let steps = self.steps_here.load(Ordering::Acquire);
-        let due = (steps.saturating_sub(self.warmup()) as f64 * self.config.agent.updates_per_env_step) as u64;
-        self.updates_here() < due
+        self.updates_here() < self.pace().updates_due(steps)
     }
 
     /// Whether `n` more transitions may be inserted now: inserts may run ahead of what the
@@ -318,8 +354,8 @@ impl Shared {
     /// with an error buffer). Never blocks during warm-up.
     pub fn may_insert(&self, n: usize) -> bool {
         let steps = self.steps_here.load(Ordering::Acquire) + n as u64;
-        let consumed = self.updates_here() as f64 / self.config.agent.updates_per_env_step;
-        let allowed = self.warmup() as f64 + consumed + self.config.service.insert_slack_env_steps as f64;
+        let allowed =
+            self.pace().env_steps_consumed(self.updates_here()) + self.config.service.insert_slack_env_steps as f64;
         steps as f64 <= allowed
     }
 
@@ -460,12 +496,11 @@ impl Shared {
         self.metrics.limiter_insert_wait_seconds.inc_by(start.elapsed().as_secs_f64());
     }
 
-    /// Registers `actor_id` under `run_id`; returns the outcome label (`new`, `restart` or
-    /// `reconnect`).
+    /// Registers `actor_id` under `run_id`.
     ///
     /// # Errors
-    /// A message when the actor limit is reached.
-    pub fn register(&self, actor_id: u64, run_id: u64) -> Result<&'static str, String> {
+    /// [`RegisterError::TooManyActors`] when the actor limit is reached.
+    pub fn register(&self, actor_id: u64, run_id: u64) -> Result<Registration, RegisterError> {
         let timeout = self.actor_timeout();
         let mut inner = self.lock();
         let max = self.config.service.max_actors;
@@ -476,7 +511,7 @@ impl Shared {
                 entry.next_sequence = 0;
                 entry.last_seen = Instant::now();
                 entry.gone = false;
-                "reconnect"
+                Registration::Reconnect
             }
             Some(entry) => {
                 // A new run of a known id: the previous run is over, its open episodes with it.
@@ -490,12 +525,12 @@ impl Shared {
                 entry.run_transitions = 0;
                 entry.last_seen = Instant::now();
                 entry.gone = false;
-                "restart"
+                Registration::Restart
             }
             None => {
                 let live = inner.actors.values().filter(|a| a.is_live(timeout)).count();
                 if live >= max {
-                    return Err(format!("{max} actors are connected, the configured maximum (service.max_actors)"));
+                    return Err(RegisterError::TooManyActors { max });
                 }
                 if inner.actors.len() >= max {
                     // Reuse the slot of the actor gone longest.
@@ -510,12 +545,12 @@ impl Shared {
                     }
                 }
                 inner.actors.insert(actor_id, ActorEntry::new(run_id, envs));
-                "new"
+                Registration::New
             }
         };
         drop(inner);
         self.metrics.partial_episodes_dropped.inc_by(dropped);
-        if dropped > 0 || outcome == "restart" {
+        if dropped > 0 || outcome == Registration::Restart {
             tracing::warn!(
                 actor = actor_id,
                 run = run_id,
@@ -747,7 +782,7 @@ mod tests {
         // Actor 2: both envs open; then it restarts under a new run id.
         let m = steps(2, 9, 0, 2, 2, None);
         s.commit(&BatchView::from_proto(&m), TransportKind::Shm, 0).expect("commit");
-        assert_eq!(s.register(2, 10), Ok("restart"));
+        assert_eq!(s.register(2, 10), Ok(Registration::Restart));
         assert_eq!(s.metrics.partial_episodes_dropped.get(), 2, "both of actor 2's episodes were open");
         assert_eq!(s.metrics.actors_gone.get(), 1);
         assert_eq!(s.reap(), 0, "within the timeout nobody is gone");
@@ -757,7 +792,7 @@ mod tests {
         assert_eq!(s.reap(), 0, "gone once");
         assert_eq!(s.connected_actors(), 0);
         assert_eq!(s.replay_len(), 10, "their transitions stay in the replay");
-        assert_eq!(s.register(1, 7), Ok("reconnect"));
+        assert_eq!(s.register(1, 7), Ok(Registration::Reconnect));
         assert_eq!(s.connected_actors(), 1);
     }
 
@@ -770,10 +805,11 @@ mod tests {
         s.register(1, 1).expect("first");
         s.register(2, 2).expect("second");
         let refused = s.register(3, 3).expect_err("a third live actor");
-        assert!(refused.contains("service.max_actors"), "{refused}");
+        assert_eq!(refused, RegisterError::TooManyActors { max: 2 });
+        assert!(refused.to_string().contains("service.max_actors"), "{refused}");
         std::thread::sleep(Duration::from_millis(80));
         s.reap();
-        assert_eq!(s.register(3, 3), Ok("new"), "a gone actor's slot is reused");
+        assert_eq!(s.register(3, 3), Ok(Registration::New), "a gone actor's slot is reused");
         assert_eq!(s.lock().actors.len(), 2);
     }
 
@@ -797,14 +833,14 @@ mod tests {
         let s = shared(1.0);
         let m = batch(1, 7, 0, 5);
         assert_eq!(s.check(&BatchView::from_proto(&m)).map_err(|r| r.reason), Err(RejectReason::UnknownActor));
-        assert_eq!(s.register(1, 7), Ok("new"));
+        assert_eq!(s.register(1, 7), Ok(Registration::New));
         s.commit(&BatchView::from_proto(&m), TransportKind::Shm, 10).expect("first");
         assert_eq!(s.check(&BatchView::from_proto(&m)).map_err(|r| r.reason), Err(RejectReason::OutOfOrder));
-        assert_eq!(s.register(1, 8), Ok("restart"));
+        assert_eq!(s.register(1, 8), Ok(Registration::Restart));
         let stale = batch(1, 7, 0, 5);
         assert_eq!(s.check(&BatchView::from_proto(&stale)).map_err(|r| r.reason), Err(RejectReason::StaleRun));
         assert_eq!(s.replay_len(), 5);
-        assert_eq!(s.register(1, 8), Ok("reconnect"));
+        assert_eq!(s.register(1, 8), Ok(Registration::Reconnect));
     }
 
     #[test]

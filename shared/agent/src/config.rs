@@ -82,6 +82,29 @@ impl Algorithm {
     }
 }
 
+/// Reverb's samples-per-insert rule: how many updates the env steps taken so far allow. The
+/// learner's limiter and the serial trainer both pace training by it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pace {
+    /// Env steps before the first update.
+    pub warmup: u64,
+    /// Updates per env step after the warm-up.
+    pub updates_per_env_step: f64,
+}
+
+impl Pace {
+    /// Updates due after `env_steps` env steps: `ratio × (env_steps − warm-up)`, 0 during warm-up.
+    pub fn updates_due(&self, env_steps: u64) -> u64 {
+        (env_steps.saturating_sub(self.warmup) as f64 * self.updates_per_env_step) as u64
+    }
+
+    /// The env steps that `updates` updates have consumed, warm-up included: the inverse of
+    /// [`Pace::updates_due`], which the limiter lets inserts run ahead of by its slack.
+    pub fn env_steps_consumed(&self, updates: u64) -> f64 {
+        self.warmup as f64 + updates as f64 / self.updates_per_env_step
+    }
+}
+
 /// How the entropy temperature α is set.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]

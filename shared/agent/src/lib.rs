@@ -28,7 +28,7 @@ pub mod search;
 pub mod serial;
 mod values;
 
-pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig, Learning, Traits};
+pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig, Learning, Pace, Traits};
 pub use dvac::{Dvac, Inputs, Multiplier, Targets, UpdateStats};
 pub use error::AgentError;
 pub use pid::{PidConfig, PidError, PidLagrangian};

@@ -5,6 +5,7 @@
 use dvac_core::{EnvError, VecEnv};
 
 use crate::collect::{Acting, CollectError, Collector, FinishedEpisode};
+use crate::config::Pace;
 use crate::dvac::{Dvac, UpdateStats};
 use crate::error::AgentError;
 use crate::policy::ActMode;
@@ -136,7 +137,8 @@ impl SerialTrainer {
             for (env, w) in moved {
                 self.collector.set_w(env, w);
             }
-            let due = (self.collector.env_steps().saturating_sub(warmup_steps) as f64 * ratio) as u64;
+            let due =
+                Pace { warmup: warmup_steps, updates_per_env_step: ratio }.updates_due(self.collector.env_steps());
             while self.agent.updates() < due && self.replay.len() >= batch {
                 self.last_stats = Some(self.agent.update(&self.replay)?);
             }
