@@ -8,7 +8,7 @@ use dvac_actor::remote::{self, ActorConfig};
 use dvac_actor::rollout::{self, PolicyKind, RolloutConfig};
 use dvac_actor::serial::{self, SerialRunConfig};
 use dvac_agent::DvacConfig;
-use dvac_envs::TaskOptions;
+use dvac_envs::{TaskArgs, TaskOptions};
 use dvac_transport::TransportKind;
 
 // The learner allocates and frees many short-lived tensor buffers per update; mimalloc reuses
@@ -22,26 +22,6 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 struct Cli {
     #[command(subcommand)]
     command: Command,
-}
-
-/// A task and its variant.
-#[derive(clap::Args)]
-struct TaskArgs {
-    /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
-    #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
-    task: String,
-    /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
-    #[arg(long, env = "DVAC_HAZARDS")]
-    hazards: Option<usize>,
-    /// Episode length in env steps.
-    #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
-    horizon: u32,
-}
-
-impl TaskArgs {
-    fn options(&self) -> TaskOptions {
-        TaskOptions { hazards: self.hazards, horizon: self.horizon, ..TaskOptions::default() }
-    }
 }
 
 #[derive(Subcommand)]

@@ -25,7 +25,7 @@ mod task;
 use dvac_core::{Env, EnvError, VecEnv};
 
 pub use safety_env::{BUTTON_DELAY, GREMLIN_SPEED, PLACEMENT_EXTENT, SafetyEnv, Task};
-pub use task::{FRAME_SKIP, LIDAR_BINS, MAX_HAZARDS, Objective, Robot, TaskConfig, TaskId, TaskOptions};
+pub use task::{FRAME_SKIP, LIDAR_BINS, MAX_HAZARDS, Objective, Robot, TaskArgs, TaskConfig, TaskId, TaskOptions};
 
 /// Compiles the task called `name` with `options`.
 ///

@@ -132,6 +132,28 @@ pub struct TaskOptions {
     pub horizon: u32,
 }
 
+/// A task and its variant as command-line flags (`--task`, `--hazards`, `--horizon`, with
+/// `DVAC_*` environment variables): what every binary that builds a task takes.
+#[derive(Clone, Debug, PartialEq, Eq, clap::Args)]
+pub struct TaskArgs {
+    /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
+    #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
+    pub task: String,
+    /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
+    #[arg(long, env = "DVAC_HAZARDS")]
+    pub hazards: Option<usize>,
+    /// Episode length in env steps.
+    #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
+    pub horizon: u32,
+}
+
+impl TaskArgs {
+    /// The task options the flags give (LiDAR aliasing at its default).
+    pub fn options(&self) -> TaskOptions {
+        TaskOptions { hazards: self.hazards, horizon: self.horizon, ..TaskOptions::default() }
+    }
+}
+
 impl Default for TaskOptions {
     fn default() -> Self {
         Self { hazards: None, lidar_alias: true, horizon: 1000 }

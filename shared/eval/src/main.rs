@@ -4,7 +4,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
-use dvac_envs::TaskOptions;
+use dvac_envs::TaskArgs;
 use dvac_eval::frontier::{self, EvalConfig};
 use dvac_eval::search::{self, SearchArgs, SearchMethod};
 
@@ -22,26 +22,6 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 struct Cli {
     #[command(subcommand)]
     command: Command,
-}
-
-/// A task and its variant.
-#[derive(clap::Args)]
-struct TaskArgs {
-    /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
-    #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
-    task: String,
-    /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
-    #[arg(long, env = "DVAC_HAZARDS")]
-    hazards: Option<usize>,
-    /// Episode length in env steps.
-    #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
-    horizon: u32,
-}
-
-impl TaskArgs {
-    fn options(&self) -> TaskOptions {
-        TaskOptions { hazards: self.hazards, horizon: self.horizon, ..TaskOptions::default() }
-    }
 }
 
 #[derive(Subcommand)]
