@@ -230,7 +230,7 @@ fn the_checker_sees_a_circle_and_resolves_reexports() {
 fn the_deployed_actor_links_no_evaluation_or_plotting_crates() {
     let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
     let output = std::process::Command::new(cargo)
-        .args(["tree", "--offline", "-p", "dvac-actor", "-e", "normal", "--prefix", "none", "--format", "{p}"])
+        .args(["tree", "-p", "dvac-actor", "-e", "normal", "--prefix", "none", "--format", "{p}"])
         .current_dir(ROOT)
         .output()
         .expect("cargo tree runs");
