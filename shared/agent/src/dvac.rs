@@ -3,16 +3,18 @@
 
 mod step;
 
-use candle_core::{Device, Tensor, Var};
+#[cfg(any(test, feature = "test-hooks"))]
+use candle_core::Device;
+use candle_core::{Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use crate::config::{Algorithm, AlphaMode, DvacConfig};
 pub use crate::error::AgentError;
-use crate::nets::{
-    COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, concat_rows_into, mean_action, sample_policy,
-};
+use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, concat_rows_into};
+#[cfg(any(test, feature = "test-hooks"))]
+use crate::nets::{mean_action, sample_policy};
 use crate::optim::{Adam, ScalarAdam};
 use crate::pid::{PidError, PidLagrangian};
 use crate::policy::{ActMode, CostModel, Policy, PolicyShape, act_with};
@@ -108,7 +110,8 @@ impl Inputs {
     }
 }
 
-/// Bellman targets of one batch.
+/// Bellman targets of one batch (a test hook: [`Dvac::targets`]).
+#[cfg(any(test, feature = "test-hooks"))]
 pub struct Targets {
     /// `[3, B, 1]`: Q̂ for each twin, then Q̂_c.
     pub all: Tensor,
@@ -189,10 +192,12 @@ pub struct Dvac {
     work: Workspace,
 }
 
+#[cfg(any(test, feature = "test-hooks"))]
 fn matrix(data: Vec<f32>, rows: usize, cols: usize) -> candle_core::Result<Tensor> {
     Tensor::from_vec(data, (rows, cols), &Device::Cpu)
 }
 
+#[cfg(any(test, feature = "test-hooks"))]
 fn member(t: &Tensor, i: usize) -> candle_core::Result<Tensor> {
     t.narrow(0, i, 1)?.squeeze(0)
 }
@@ -358,6 +363,9 @@ impl Dvac {
     ///
     /// # Errors
     /// [`AgentError::Dimension`] for mismatched inputs.
+    ///
+    /// A test hook, built only for tests (feature `test-hooks`).
+    #[cfg(any(test, feature = "test-hooks"))]
     pub fn inputs(&self, batch: &Batch, w: &[f32], eps: Vec<f32>, eps_next: Vec<f32>) -> Result<Inputs, AgentError> {
         let mut inputs = Inputs { w: w.to_vec(), eps, eps_next, ..Inputs::default() };
         inputs.fill(batch, self.obs_dim, self.act_dim)?;
@@ -447,6 +455,9 @@ impl Dvac {
     ///
     /// # Errors
     /// Tensor errors.
+    ///
+    /// A test hook, built only for tests (feature `test-hooks`).
+    #[cfg(any(test, feature = "test-hooks"))]
     pub fn targets(&self, x: &Inputs) -> Result<Targets, AgentError> {
         let mut work = Workspace::default();
         self.bellman_targets(x, &mut work)?;
@@ -465,7 +476,7 @@ impl Dvac {
     ///
     /// # Errors
     /// Tensor errors.
-    pub fn update_with(&mut self, x: &Inputs) -> Result<UpdateStats, AgentError> {
+    fn update_with(&mut self, x: &Inputs) -> Result<UpdateStats, AgentError> {
         let mut work = std::mem::take(&mut self.work);
         let result = self.update_in(x, &mut work);
         self.work = work;
@@ -523,6 +534,9 @@ impl Dvac {
     ///
     /// # Errors
     /// Tensor errors.
+    ///
+    /// A test hook, built only for tests (feature `test-hooks`).
+    #[cfg(any(test, feature = "test-hooks"))]
     pub fn conservative_step(&mut self, x: &Inputs) -> Result<(), AgentError> {
         let (b, o, a) = (x.batch, self.obs_dim, self.act_dim);
         let (x_pi, eps) = (matrix(x.x_pi.clone(), b, o + 1)?, matrix(x.eps.clone(), b, a)?);
@@ -541,6 +555,9 @@ impl Dvac {
     ///
     /// # Errors
     /// Tensor errors or a wrong width.
+    ///
+    /// A test hook, built only for tests (feature `test-hooks`).
+    #[cfg(any(test, feature = "test-hooks"))]
     pub fn critic_values(&self, x_q: &[f32]) -> Result<[Vec<f32>; 3], AgentError> {
         let width = self.obs_dim + self.act_dim + 1;
         if !x_q.len().is_multiple_of(width) {
@@ -559,6 +576,9 @@ impl Dvac {
     ///
     /// # Errors
     /// Tensor errors.
+    ///
+    /// A test hook, built only for tests (feature `test-hooks`).
+    #[cfg(any(test, feature = "test-hooks"))]
     pub fn policy_actions(&self, x_pi: &[f32], eps: &[f32]) -> Result<(Vec<f32>, Vec<f32>), AgentError> {
         let n = x_pi.len() / (self.obs_dim + 1);
         let x = matrix(x_pi.to_vec(), n, self.obs_dim + 1)?;

@@ -29,7 +29,9 @@ pub mod serial;
 mod values;
 
 pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig, Learning, Pace, Traits};
-pub use dvac::{Dvac, Inputs, Multiplier, Targets, UpdateStats};
+#[cfg(any(test, feature = "test-hooks"))]
+pub use dvac::Targets;
+pub use dvac::{Dvac, Inputs, Multiplier, UpdateStats};
 pub use error::AgentError;
 pub use pid::{PidConfig, PidError, PidLagrangian};
 pub use policy::{ActMode, Policy, PolicyShape, WeightsError};
