@@ -533,16 +533,115 @@ fn prepare(config: &EvalConfig) -> Result<(PathBuf, CostModel, checkpoint::Manif
     Ok((dir, model, manifest, task))
 }
 
-/// Evaluates the checkpoint over the λ grid and writes the CSV, JSON and SVG files.
+/// What one evaluation works on: the checkpoint, its policy and cost critic, the task, and the
+/// λ values to evaluate, all checked before any env is stepped.
+struct Plan {
+    dir: PathBuf,
+    model: CostModel,
+    manifest: Manifest,
+    task: Task,
+    /// Where the λ values come from (the report's `grid`).
+    grid: &'static str,
+    lambdas: Vec<f64>,
+    lambda_max: f64,
+    /// Parallel envs per λ.
+    envs: usize,
+}
+
+impl Plan {
+    /// `episodes` episodes of the policy at `lambda` (the layouts of `config.seed`).
+    fn evaluate(&self, config: &EvalConfig, lambda: f64) -> Result<LambdaEval, EvalError> {
+        let policy = self.model.policy();
+        evaluate_lambda(policy, &self.task, lambda, config.episodes, self.envs, config.seed, config.actions)
+    }
+}
+
+/// The files an evaluation wrote besides `frontier.json`.
+struct Written {
+    csv: PathBuf,
+    episodes_csv: PathBuf,
+    plot: PathBuf,
+    plot_png: PathBuf,
+    training_plot: Option<PathBuf>,
+    training_plot_png: Option<PathBuf>,
+}
+
+/// Env steps the episodes of `eval` took.
+fn steps_of(eval: &LambdaEval) -> u64 {
+    eval.episodes.iter().map(|e| u64::from(e.length)).sum()
+}
+
+/// Evaluates the checkpoint over the λ grid and writes the CSV, JSON and SVG files: the plan,
+/// then evaluate ([`evaluate_grid`]), search ([`search_budget`]) and write ([`write_outputs`]).
 ///
 /// # Errors
 /// [`EvalError::Invalid`] for bad inputs (checked before any episode runs), a missing,
 /// corrupt or ill-fitting checkpoint, env or policy failures, unwritable outputs.
 pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
-    let lambdas = config.lambdas.clone().map(check_lambdas).transpose()?;
+    let plan = plan(config)?;
+    let baselines: Vec<BaselinePoint> =
+        config.baselines.iter().map(|p| read_baseline(p)).collect::<Result<Vec<_>, _>>()?.concat();
+    std::fs::create_dir_all(&config.out_dir)
+        .map_err(|source| EvalError::Io { path: config.out_dir.clone(), source })?;
+    let start = Instant::now();
+    let (evals, rows) = evaluate_grid(&plan, config)?;
+    let mut env_steps: u64 = evals.iter().map(steps_of).sum();
+    let search = match config.budget {
+        Some(budget) => {
+            let (result, steps) = search_budget(&plan, config, budget)?;
+            env_steps += steps;
+            Some(result)
+        }
+        None => None,
+    };
+    let written = write_outputs(&plan, config, &rows, &evals, &baselines, search.as_ref())?;
+    let (manifest, spec) = (&plan.manifest, plan.task.spec());
+    let json = config.out_dir.join(FRONTIER_JSON);
+    let report = EvalReport {
+        eval: "done",
+        checkpoint: plan.dir.clone(),
+        updates: manifest.updates,
+        trained_env_steps: manifest.counters.get("env_steps").copied(),
+        task: spec.task.clone(),
+        variant: spec.variant.clone(),
+        horizon: spec.horizon,
+        episodes: config.episodes,
+        envs: plan.envs,
+        seed: config.seed,
+        actions: config.actions,
+        lambda_max: plan.lambda_max,
+        algorithm: manifest.config.algorithm.name(),
+        trained_budget: manifest.config.algorithm.traits().controls_lambda.then_some(manifest.config.cost_budget),
+        grid: plan.grid,
+        baselines,
+        cost_lambda_spearman: spearman(
+            &rows.iter().map(|r| r.lambda).collect::<Vec<_>>(),
+            &rows.iter().map(|r| r.cost_sum).collect::<Vec<_>>(),
+        ),
+        frontier: rows,
+        env_steps,
+        seconds: start.elapsed().as_secs_f64(),
+        csv: written.csv,
+        episodes_csv: written.episodes_csv,
+        json: json.clone(),
+        plot: written.plot,
+        plot_png: written.plot_png,
+        training_plot: written.training_plot,
+        training_plot_png: written.training_plot_png,
+        search,
+    };
+    let text =
+        serde_json::to_string_pretty(&report).map_err(|e| EvalError::Io { path: json.clone(), source: e.into() })?;
+    write(&json, text + "\n")?;
+    Ok(report)
+}
+
+/// The checkpoint loaded and every input checked, with the λ values to evaluate.
+fn plan(config: &EvalConfig) -> Result<Plan, EvalError> {
+    let given = config.lambdas.clone().map(check_lambdas).transpose()?;
     let (dir, model, manifest, task) = prepare(config)?;
     let lambda_max = manifest.config.lambda_prior.lambda_max();
-    let (grid, lambdas) = match (lambdas, manifest.lambda()) {
+    let (grid, lambdas) = match (given, manifest.lambda()) {
         (Some(given), _) => ("given", given),
         // `--grid-points 0 --budget d`: only the searched λ is evaluated.
         (None, _) if config.grid_points == 0 => ("none", Vec::new()),
@@ -550,98 +649,102 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         (None, Some(trained)) => ("trained", vec![trained]),
         (None, None) => ("uniform-w", lambda_grid(lambda_max, config.grid_points)),
     };
-    let baselines: Vec<BaselinePoint> =
-        config.baselines.iter().map(|p| read_baseline(p)).collect::<Result<Vec<_>, _>>()?.concat();
     if let Some(&above) = lambdas.iter().find(|&&l| l > lambda_max) {
         tracing::warn!(lambda = above, lambda_max, "λ above the training prior's range: the policy extrapolates.");
     }
-    std::fs::create_dir_all(&config.out_dir)
-        .map_err(|source| EvalError::Io { path: config.out_dir.clone(), source })?;
-
     let envs = config.envs.unwrap_or(config.episodes).min(config.episodes);
-    let start = Instant::now();
-    let mut evals = Vec::with_capacity(lambdas.len());
-    let mut env_steps = 0u64;
-    for &lambda in &lambdas {
-        let eval = evaluate_lambda(model.policy(), &task, lambda, config.episodes, envs, config.seed, config.actions)?;
+    Ok(Plan { dir, model, manifest, task, grid, lambdas, lambda_max, envs })
+}
+
+/// Evaluate: every λ of the plan, and the per-λ rows with the cost the critic predicts.
+fn evaluate_grid(plan: &Plan, config: &EvalConfig) -> Result<(Vec<LambdaEval>, Vec<FrontierRow>), EvalError> {
+    let mut evals = Vec::with_capacity(plan.lambdas.len());
+    for &lambda in &plan.lambdas {
+        let eval = plan.evaluate(config, lambda)?;
         let row = eval.row();
         tracing::info!(lambda, reward = row.reward_sum, cost = row.cost_sum, goals = row.goals, "λ evaluated.");
-        env_steps += eval.episodes.iter().map(|e| u64::from(e.length)).sum::<u64>();
         evals.push(eval);
     }
-    let spec = task.spec();
-    let predicted = predicted_cost_sums(&dir, &model, &manifest, &lambdas, spec.horizon);
-    let rows: Vec<FrontierRow> = evals
+    let horizon = plan.task.spec().horizon;
+    let predicted = predicted_cost_sums(&plan.dir, &plan.model, &plan.manifest, &plan.lambdas, horizon);
+    let rows = evals
         .iter()
         .zip(predicted)
         .map(|(e, predicted)| FrontierRow { predicted_cost_sum: predicted, ..e.row() })
         .collect();
-    let search = match config.budget {
-        Some(budget) => {
-            let (searched, measured, trace) = match config.search {
-                SearchMethod::Replay => {
-                    let searched = crate::search::search_replay(&dir, &model, &manifest, budget, spec.horizon)?;
-                    let eval = evaluate_lambda(
-                        model.policy(),
-                        &task,
-                        searched.lambda,
-                        config.episodes,
-                        envs,
-                        config.seed,
-                        config.actions,
-                    )?;
-                    (searched, eval, Vec::new())
-                }
-                SearchMethod::Latest => {
-                    let run = crate::search::act_latest(
-                        &model,
-                        &manifest,
-                        &task,
-                        budget,
-                        &config.latest,
-                        crate::search::EpisodePlan { episodes: config.episodes, envs, seed: config.seed },
-                        None,
-                    )?;
-                    let lambda = run.searched.lambda;
-                    (run.searched, LambdaEval { lambda, episodes: run.episodes }, run.lambda_trace)
-                }
-            };
-            env_steps += measured.episodes.iter().map(|e| u64::from(e.length)).sum::<u64>();
-            let row = measured.row();
-            tracing::info!(
-                budget,
-                lambda = searched.lambda,
-                status = %searched.status,
-                cost = row.cost_sum,
-                predicted = searched.predicted_cost_sum,
-                "searched λ evaluated."
-            );
-            Some(SearchResult {
-                budget,
-                method: config.search,
-                status: searched.status,
-                lambda: searched.lambda,
-                predicted_cost_sum: searched.predicted_cost_sum,
-                cost_sum: row.cost_sum,
-                cost_sum_std: row.cost_sum_std,
-                reward_sum: row.reward_sum,
-                cost_to_budget: if budget > 0.0 { row.cost_sum / budget } else { f64::INFINITY },
-                lambda_trace: trace,
-                details: searched,
-            })
-        }
-        None => None,
-    };
+    Ok((evals, rows))
+}
 
+/// Search: the λ meeting `budget` by `config.search`, and the episodes that measure it; with
+/// the env steps they took.
+fn search_budget(plan: &Plan, config: &EvalConfig, budget: f64) -> Result<(SearchResult, u64), EvalError> {
+    let horizon = plan.task.spec().horizon;
+    let (searched, measured, trace) = match config.search {
+        SearchMethod::Replay => {
+            let searched = crate::search::search_replay(&plan.dir, &plan.model, &plan.manifest, budget, horizon)?;
+            let eval = plan.evaluate(config, searched.lambda)?;
+            (searched, eval, Vec::new())
+        }
+        SearchMethod::Latest => {
+            let episodes = crate::search::EpisodePlan { episodes: config.episodes, envs: plan.envs, seed: config.seed };
+            let run = crate::search::act_latest(
+                &plan.model,
+                &plan.manifest,
+                &plan.task,
+                budget,
+                &config.latest,
+                episodes,
+                None,
+            )?;
+            let lambda = run.searched.lambda;
+            (run.searched, LambdaEval { lambda, episodes: run.episodes }, run.lambda_trace)
+        }
+    };
+    let row = measured.row();
+    tracing::info!(
+        budget,
+        lambda = searched.lambda,
+        status = %searched.status,
+        cost = row.cost_sum,
+        predicted = searched.predicted_cost_sum,
+        "searched λ evaluated."
+    );
+    let result = SearchResult {
+        budget,
+        method: config.search,
+        status: searched.status,
+        lambda: searched.lambda,
+        predicted_cost_sum: searched.predicted_cost_sum,
+        cost_sum: row.cost_sum,
+        cost_sum_std: row.cost_sum_std,
+        reward_sum: row.reward_sum,
+        cost_to_budget: if budget > 0.0 { row.cost_sum / budget } else { f64::INFINITY },
+        lambda_trace: trace,
+        details: searched,
+    };
+    Ok((result, steps_of(&measured)))
+}
+
+/// Write: the CSV tables, the frontier plot (with `baselines` and the search) and, given a
+/// training log, the training curves.
+fn write_outputs(
+    plan: &Plan,
+    config: &EvalConfig,
+    rows: &[FrontierRow],
+    evals: &[LambdaEval],
+    baselines: &[BaselinePoint],
+    search: Option<&SearchResult>,
+) -> Result<Written, EvalError> {
     let out = |name: &str| config.out_dir.join(name);
-    let (csv, episodes_file, json, svg) = (out(FRONTIER_CSV), out(EPISODES_CSV), out(FRONTIER_JSON), out(FRONTIER_SVG));
-    write(&csv, frontier_csv(&rows))?;
-    write(&episodes_file, episodes_csv(&evals))?;
+    let spec = plan.task.spec();
+    let (csv, episodes_csv_path) = (out(FRONTIER_CSV), out(EPISODES_CSV));
+    write(&csv, frontier_csv(rows))?;
+    write(&episodes_csv_path, episodes_csv(evals))?;
     let frontier = Frontier {
         title: format!("{} ({}), {} episodes per λ", spec.task, spec.variant, config.episodes),
         points: rows.iter().map(FrontierPoint::from).collect(),
-        baselines: baselines.clone(),
-        searched: search.as_ref().map(|s| FrontierPoint {
+        baselines: baselines.to_vec(),
+        searched: search.map(|s| FrontierPoint {
             lambda: s.lambda,
             reward: s.reward_sum,
             cost: s.cost_sum,
@@ -649,14 +752,13 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
             cost_std: s.cost_sum_std,
         }),
         search_note: search
-            .as_ref()
             .map(|s| s.status)
             .filter(|&status| status != SearchStatus::Feasible)
             .map(|status| status.label().to_owned()),
     };
-    let png = out(FRONTIER_PNG);
-    write(&svg, plot::frontier_svg(&frontier)?)?;
-    write(&png, plot::frontier_png(&frontier)?)?;
+    let (plot, plot_png) = (out(FRONTIER_SVG), out(FRONTIER_PNG));
+    write(&plot, plot::frontier_svg(&frontier)?)?;
+    write(&plot_png, plot::frontier_png(&frontier)?)?;
     let (training_plot, training_plot_png) = match &config.training_log {
         Some(log) => {
             let text = std::fs::read_to_string(log).map_err(|source| EvalError::Io { path: log.clone(), source })?;
@@ -667,44 +769,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         }
         None => (None, None),
     };
-
-    let report = EvalReport {
-        eval: "done",
-        checkpoint: dir,
-        updates: manifest.updates,
-        trained_env_steps: manifest.counters.get("env_steps").copied(),
-        task: spec.task.clone(),
-        variant: spec.variant.clone(),
-        horizon: spec.horizon,
-        episodes: config.episodes,
-        envs,
-        seed: config.seed,
-        actions: config.actions,
-        lambda_max,
-        algorithm: manifest.config.algorithm.name(),
-        trained_budget: manifest.config.algorithm.traits().controls_lambda.then_some(manifest.config.cost_budget),
-        grid,
-        baselines,
-        cost_lambda_spearman: spearman(
-            &rows.iter().map(|r| r.lambda).collect::<Vec<_>>(),
-            &rows.iter().map(|r| r.cost_sum).collect::<Vec<_>>(),
-        ),
-        frontier: rows,
-        env_steps,
-        seconds: start.elapsed().as_secs_f64(),
-        csv,
-        episodes_csv: episodes_file,
-        json: json.clone(),
-        plot: svg,
-        plot_png: png,
-        training_plot,
-        training_plot_png,
-        search,
-    };
-    let text =
-        serde_json::to_string_pretty(&report).map_err(|e| EvalError::Io { path: json.clone(), source: e.into() })?;
-    write(&json, text + "\n")?;
-    Ok(report)
+    Ok(Written { csv, episodes_csv: episodes_csv_path, plot, plot_png, training_plot, training_plot_png })
 }
 
 /// Ĵ_c(λ) over the checkpoint's state sample for every λ, on the episode scale; `None` for
