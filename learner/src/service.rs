@@ -225,9 +225,7 @@ impl Learner for LearnerService {
                         // a cancelled or reset stream is not.
                         let reason = match status.code() {
                             tonic::Code::OutOfRange | tonic::Code::ResourceExhausted => Some(RejectReason::TooLarge),
-                            tonic::Code::Internal if status.message().contains("decode") => {
-                                Some(RejectReason::Malformed)
-                            }
+                            _ if dvac_proto::codec::is_decode_error(&status) => Some(RejectReason::Malformed),
                             _ => None,
                         };
                         if let Some(reason) = reason {

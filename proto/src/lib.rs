@@ -4,6 +4,8 @@
 //! (every field documented there) and the prost messages and tonic client and server generated
 //! from it at build time, without a system `protoc`.
 
+pub mod codec;
+
 /// Package `dvac.v1`: registration, the transition stream and the weight stream.
 #[allow(missing_docs, clippy::all, clippy::pedantic, clippy::unwrap_used)]
 pub mod v1 {
