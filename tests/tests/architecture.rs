@@ -214,7 +214,7 @@ fn the_checker_sees_a_circle_and_resolves_reexports() {
     std::fs::write(src.join("lib.rs"), "mod a;\nmod b;\nmod c;\npub use c::{Thing, other::Deep as D};\n").expect("lib");
     std::fs::write(src.join("a.rs"), "mod inner;\nuse crate::{b::X, c};\n").expect("a");
     std::fs::write(src.join("a/inner.rs"), "use super::*; // crate::c::nothing\n").expect("inner");
-    std::fs::write(src.join("b.rs"), "fn f() -> crate::Thing { todo!() }\n").expect("b");
+    std::fs::write(src.join("b.rs"), "type T = crate::Thing;\n").expect("b");
     std::fs::write(src.join("c.rs"), "use crate::a::inner;\n").expect("c");
     let graph = graph_of(&src);
     assert_eq!(graph["a"], BTreeSet::from(["b".to_owned(), "c".to_owned()]));

@@ -355,7 +355,8 @@ impl Dvac {
         mode: ActMode,
         rng: &mut R,
     ) -> Result<Vec<f32>, AgentError> {
-        act_with(&self.policy.detached(), &self.policy_shape(), obs, w, mode, rng)
+        // Dims and bounds only: no copy of the hidden widths on every acting step.
+        act_with(&self.policy.detached(), (self.obs_dim, self.act_dim, self.bounds()), obs, w, mode, rng)
     }
 
     /// The rows for one batch: `w` (`[B]`) is the λ feature of each transition and `eps`,

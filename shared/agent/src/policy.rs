@@ -177,30 +177,32 @@ impl Policy {
         mode: ActMode,
         rng: &mut R,
     ) -> Result<Vec<f32>, AgentError> {
-        act_with(&self.layers, &self.shape, obs, w, mode, rng)
+        let PolicyShape { obs_dim, act_dim, bounds, .. } = self.shape;
+        act_with(&self.layers, (obs_dim, act_dim, bounds), obs, w, mode, rng)
     }
 }
 
-/// [`Policy::act`] on the policy layers `layers` of `shape`: the one acting path, which the
-/// learner's own [`Dvac::act`](crate::Dvac::act) takes too.
+/// [`Policy::act`] on the policy layers `layers` for observations of `obs_dim`, actions of
+/// `act_dim` and log σ in `bounds`: the one acting path, which the learner's own
+/// [`Dvac::act`](crate::Dvac::act) takes too.
 pub(crate) fn act_with<R: Rng + ?Sized>(
     layers: &Layers,
-    shape: &PolicyShape,
+    (o, a, bounds): (usize, usize, LogStdBounds),
     obs: &[f32],
     w: &[f32],
     mode: ActMode,
     rng: &mut R,
 ) -> Result<Vec<f32>, AgentError> {
-    let (n, o, a) = (w.len(), shape.obs_dim, shape.act_dim);
+    let n = w.len();
     if obs.len() != n * o {
         return Err(AgentError::Dimension { what: "obs", expected: n * o, got: obs.len() });
     }
     let x = Tensor::from_vec(concat_rows(n, &[(obs, o), (w, 1)]), (n, o + 1), &Device::Cpu)?;
     let action = match mode {
-        ActMode::Deterministic => mean_action(layers, &x, shape.bounds)?,
+        ActMode::Deterministic => mean_action(layers, &x, bounds)?,
         ActMode::Sample => {
             let eps: Vec<f32> = (0..n * a).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
-            sample_policy(layers, &x, &Tensor::from_vec(eps, (n, a), &Device::Cpu)?, shape.bounds)?.action
+            sample_policy(layers, &x, &Tensor::from_vec(eps, (n, a), &Device::Cpu)?, bounds)?.action
         }
     };
     Ok(action.flatten_all()?.to_vec1::<f32>()?)
