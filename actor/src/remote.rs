@@ -22,10 +22,9 @@ use dvac_core::EnvSpec;
 use dvac_envs::TaskOptions;
 use dvac_proto::v1::learner_client::LearnerClient;
 use dvac_proto::v1::{
-    BatchAck, EnvSpec as WireSpec, ObsBlock, PolicyWeights, PriorKind, RegisterRequest, RunConfig, TransitionBatch,
-    WeightsRequest,
+    BatchAck, EnvSpec as WireSpec, ObsBlock, PolicyWeights, PriorKind, RegisterRequest, RunConfig, WeightsRequest,
 };
-use dvac_transport::batch::{self, BatchBuilder, Episode, RejectReason, SHM_ACCEPTED, SHM_ACCEPTED_STOP, proto_to_shm};
+use dvac_transport::batch::{self, BatchBuilder, Episode, PackedBatch, RejectReason, SHM_ACCEPTED, SHM_ACCEPTED_STOP};
 use dvac_transport::shm::{ShmAck, ShmClient, ShmError};
 use dvac_transport::{TransportKind, telemetry};
 use prometheus::{Gauge, Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
@@ -35,6 +34,7 @@ use tokio::net::TcpListener;
 use tokio::runtime::Handle;
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
 
 /// How to reach the learner and behave.
@@ -234,9 +234,11 @@ enum End {
 #[derive(Debug)]
 struct Lost(String);
 
+/// Where batches go. Both send the batch the unacknowledged queue holds: shared memory copies its
+/// payload into the loaned sample, gRPC encodes it from the queue's reference.
 enum Sink {
-    Grpc { tx: mpsc::Sender<TransitionBatch>, acks: std_mpsc::Receiver<Result<BatchAck, tonic::Status>> },
-    Shm { client: ShmClient, obs_dim: usize, act_dim: usize, acks: Vec<ShmAck> },
+    Grpc { tx: mpsc::Sender<Arc<PackedBatch>>, acks: std_mpsc::Receiver<Result<BatchAck, tonic::Status>> },
+    Shm { client: ShmClient, acks: Vec<ShmAck> },
 }
 
 /// A normalised acknowledgement.
@@ -246,14 +248,13 @@ struct Acked {
 }
 
 impl Sink {
-    fn send(&mut self, batch: &TransitionBatch) -> Result<(), Lost> {
+    fn send(&mut self, batch: &Arc<PackedBatch>) -> Result<(), Lost> {
         match self {
             Sink::Grpc { tx, .. } => {
-                tx.blocking_send(batch.clone()).map_err(|_| Lost("the gRPC transition stream closed".into()))
+                tx.blocking_send(Arc::clone(batch)).map_err(|_| Lost("the gRPC transition stream closed".into()))
             }
-            Sink::Shm { client, obs_dim, act_dim, .. } => {
-                let (header, payload) = proto_to_shm(batch, *obs_dim, *act_dim);
-                client.send(&header, &payload).map_err(|e| Lost(format!("shared memory: {e}")))
+            Sink::Shm { client, .. } => {
+                client.send(&batch.header, &batch.payload).map_err(|e| Lost(format!("shared memory: {e}")))
             }
         }
     }
@@ -434,7 +435,7 @@ struct Rollout {
     metrics: ActorMetrics,
     run_id: u64,
     world: Option<World>,
-    unacked: VecDeque<TransitionBatch>,
+    unacked: VecDeque<Arc<PackedBatch>>,
     env_steps: u64,
     episodes: u64,
     acked: u64,
@@ -548,6 +549,8 @@ impl Rollout {
             }
             Ok(request)
         };
+        // The transition stream's own client encodes packed batches in place (same wire).
+        let mut transitions = tonic::client::Grpc::new(InterceptedService::new(channel.clone(), attach.clone()));
         let mut client = LearnerClient::with_interceptor(channel, attach).max_decoding_message_size(256 << 20);
         let transports = match self.config.transport {
             TransportKind::Shm => TransportKind::ALL.iter().map(|k| k.wire()).collect(),
@@ -599,12 +602,12 @@ impl Rollout {
             );
             let client = ShmClient::connect(&response.shm_service, max_in_flight, floats)
                 .map_err(|e: ShmError| lost("shared memory", &e))?;
-            Sink::Shm { client, obs_dim: config.obs_dim as usize, act_dim: config.act_dim as usize, acks: Vec::new() }
+            Sink::Shm { client, acks: Vec::new() }
         } else {
-            let (tx, rx) = mpsc::channel::<TransitionBatch>(max_in_flight);
+            let (tx, rx) = mpsc::channel::<Arc<PackedBatch>>(max_in_flight);
             let mut acks_stream = self
                 .handle
-                .block_on(client.stream_transitions(ReceiverStream::new(rx)))
+                .block_on(dvac_transport::grpc::stream_transitions(&mut transitions, ReceiverStream::new(rx)))
                 .map_err(|s| lost("transition stream", &s.message()))?
                 .into_inner();
             let (ack_tx, acks) = std_mpsc::channel();
@@ -636,11 +639,11 @@ impl Rollout {
         for ack in acks {
             // Matched by sequence: over shared memory an ack can be collected one poll after
             // the ack of a later batch.
-            match self.unacked.iter().position(|b| b.sequence == ack.sequence) {
+            match self.unacked.iter().position(|b| b.sequence() == ack.sequence) {
                 Some(i) => {
                     if let Some(batch) = self.unacked.remove(i) {
-                        self.transitions_acked += u64::from(batch.count);
-                        self.metrics.transitions_acked.inc_by(u64::from(batch.count));
+                        self.transitions_acked += batch.count() as u64;
+                        self.metrics.transitions_acked.inc_by(batch.count() as u64);
                     }
                 }
                 None => return Err(Lost(format!("ack for sequence {}, which is not in flight", ack.sequence))),
@@ -685,17 +688,16 @@ impl Rollout {
         // Re-send what the previous session left unacknowledged, renumbered from 0.
         let mut next_sequence = 0u64;
         for b in &mut self.unacked {
-            b.sequence = next_sequence;
+            // In place once the previous session's stream has let go of it (a copy before).
+            Arc::make_mut(b).set_sequence(next_sequence);
             next_sequence += 1;
-        }
-        let resend: Vec<TransitionBatch> = self.unacked.iter().cloned().collect();
-        for b in &resend {
             session.sink.send(b)?;
             self.metrics.batches_sent.inc();
         }
         let Some(world) = self.world.as_mut() else { return Err(Lost("no envs".into())) };
         let (o, a, n) = (world.spec.obs_dim(), world.spec.act_dim(), world.collector.len());
-        let mut builder = BatchBuilder::new(o, a, batch_size);
+        // Whole lockstep steps per batch, so that every batch fills its layout exactly.
+        let mut builder = BatchBuilder::new(o, a, (batch_size / n.max(1)).max(1) * n);
         let mut acks = Vec::new();
         let mut rate_start = (Instant::now(), self.env_steps);
         loop {
@@ -749,7 +751,7 @@ impl Rollout {
             };
             let step = world.collector.step(acting).map_err(|e| Lost(format!("acting failed: {e}")))?;
             for row in step.rows() {
-                builder.push(&row);
+                builder.push(&row).map_err(|e| Lost(format!("acting produced a bad transition: {e}")))?;
             }
             for e in step.finished() {
                 let lambda = e.lambda();
@@ -776,8 +778,8 @@ impl Rollout {
                 rate_start = (Instant::now(), self.env_steps);
             }
 
-            if builder.len() + n > batch_size {
-                let batch = builder.take_proto(actor_id, run_id, next_sequence, version);
+            if builder.is_full() {
+                let batch = Arc::new(builder.take(actor_id, run_id, next_sequence, version));
                 next_sequence += 1;
                 if self.make_room(session, max_in_flight)? {
                     return Ok(End::Budget);

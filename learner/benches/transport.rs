@@ -24,9 +24,10 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use dvac_learner::Learner;
 use dvac_learner::config::LearnerConfig;
 use dvac_proto::v1::learner_client::LearnerClient;
-use dvac_proto::v1::{RegisterRequest, TransitionBatch, WeightsRequest};
-use dvac_transport::batch::{BatchBuilder, proto_to_shm, shm_len};
+use dvac_proto::v1::{RegisterRequest, WeightsRequest};
+use dvac_transport::batch::{BatchBuilder, PackedBatch, shm_len};
 use dvac_transport::shm::ShmClient;
+use tonic::transport::Channel;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -56,7 +57,7 @@ fn now_us() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
 }
 
-fn batch(sequence: u64, run_id: u64) -> TransitionBatch {
+fn batch(sequence: u64, run_id: u64) -> PackedBatch {
     let mut b = BatchBuilder::new(OBS, ACT, BATCH);
     let obs: Vec<f32> = (0..OBS).map(|i| i as f32 * 0.01).collect();
     for i in 0..BATCH {
@@ -69,9 +70,10 @@ fn batch(sequence: u64, run_id: u64) -> TransitionBatch {
             terminated: false,
             truncated: false,
             lambda: 1.0,
-        });
+        })
+        .expect("widths");
     }
-    b.take_proto(1, run_id, sequence, 0)
+    b.take(1, run_id, sequence, 0)
 }
 
 /// Bytes of one transition on the wire (floats of the shared-memory layout).
@@ -100,9 +102,9 @@ fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().expect("runtime")
 }
 
-async fn register(url: &str, transports: Vec<i32>) -> (LearnerClient<tonic::transport::Channel>, String, u64) {
+async fn register(url: &str, transports: Vec<i32>) -> (LearnerClient<Channel>, Channel, String, u64) {
     let channel = dvac_transport::grpc::endpoint(url).expect("url").connect().await.expect("connect");
-    let mut client = LearnerClient::new(channel);
+    let mut client = LearnerClient::new(channel.clone());
     let run_id = rand::random::<u64>().max(1);
     let r = client
         .register(RegisterRequest {
@@ -115,25 +117,25 @@ async fn register(url: &str, transports: Vec<i32>) -> (LearnerClient<tonic::tran
         .await
         .expect("register")
         .into_inner();
-    (client, r.shm_service, run_id)
+    (client, channel, r.shm_service, run_id)
 }
 
 /// Client role: streams `TRANSITIONS` and prints the seconds it took.
 fn client(url: &str, transport: &str) {
     let rt = runtime();
     let seconds = if transport == "shm" {
-        let (_client, service, run_id) = rt.block_on(register(url, vec![dvac_transport::TransportKind::Shm.wire()]));
+        let (_client, _, service, run_id) = rt.block_on(register(url, vec![dvac_transport::TransportKind::Shm.wire()]));
         assert!(!service.is_empty(), "shared memory offered");
         let mut shm = ShmClient::connect(&service, WINDOW, shm_len(BATCH, OBS, ACT, BATCH)).expect("shm client");
         let batches = TRANSITIONS / BATCH;
-        let prepared: Vec<_> = (0..batches as u64).map(|s| proto_to_shm(&batch(s, run_id), OBS, ACT)).collect();
+        let prepared: Vec<_> = (0..batches as u64).map(|s| batch(s, run_id)).collect();
         let mut acks = Vec::new();
         let (mut sent, mut acked) = (0, 0);
         let start = Instant::now();
         while acked < batches {
             while sent < batches && shm.in_flight() < WINDOW {
-                let (header, payload) = &prepared[sent];
-                shm.send(header, payload).expect("send");
+                let b = &prepared[sent];
+                shm.send(&b.header, &b.payload).expect("send");
                 sent += 1;
             }
             acks.clear();
@@ -143,16 +145,18 @@ fn client(url: &str, transport: &str) {
         start.elapsed().as_secs_f64()
     } else {
         rt.block_on(async {
-            let (mut client, _, run_id) = register(url, vec![dvac_transport::TransportKind::Grpc.wire()]).await;
+            let (_client, channel, _, run_id) = register(url, vec![dvac_transport::TransportKind::Grpc.wire()]).await;
             let batches = TRANSITIONS / BATCH;
-            let prepared: Vec<_> = (0..batches as u64).map(|s| batch(s, run_id)).collect();
+            let prepared: Vec<_> = (0..batches as u64).map(|s| std::sync::Arc::new(batch(s, run_id))).collect();
             let (tx, rx) = tokio::sync::mpsc::channel(WINDOW);
             let start = Instant::now();
-            let mut acks = client
-                .stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx))
-                .await
-                .expect("stream")
-                .into_inner();
+            // The actor's stream: packed batches encoded in place.
+            let mut grpc = tonic::client::Grpc::new(channel);
+            let mut acks =
+                dvac_transport::grpc::stream_transitions(&mut grpc, tokio_stream::wrappers::ReceiverStream::new(rx))
+                    .await
+                    .expect("stream")
+                    .into_inner();
             let sender = tokio::spawn(async move {
                 for b in prepared {
                     if tx.send(b).await.is_err() {
@@ -176,7 +180,7 @@ fn client(url: &str, transport: &str) {
 fn weights_client(url: &str, count: usize) {
     let rt = runtime();
     rt.block_on(async {
-        let (mut client, _, run_id) = register(url, vec![dvac_transport::TransportKind::Grpc.wire()]).await;
+        let (mut client, _, _, run_id) = register(url, vec![dvac_transport::TransportKind::Grpc.wire()]).await;
         let mut stream = client
             .weights(WeightsRequest { actor_id: 1, run_id, have_version: 0 })
             .await

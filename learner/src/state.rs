@@ -761,10 +761,11 @@ mod tests {
                     terminated: false,
                     truncated: end == Some((env, step)),
                     lambda: 1.0,
-                });
+                })
+                .expect("widths");
             }
         }
-        b.take_proto(actor, run, seq, 0)
+        dvac_proto::v1::TransitionBatch::from(&b.take(actor, run, seq, 0))
     }
 
     #[test]

@@ -37,7 +37,7 @@ where
     }
 
     fn decoder(&mut self) -> Self::Decoder {
-        TypedDecoder { _pd: PhantomData }
+        TypedDecoder::default()
     }
 }
 
@@ -46,6 +46,12 @@ where
 #[derive(Debug, Clone)]
 pub struct TypedDecoder<U> {
     _pd: PhantomData<U>,
+}
+
+impl<U> Default for TypedDecoder<U> {
+    fn default() -> Self {
+        Self { _pd: PhantomData }
+    }
 }
 
 impl<U: Message + Default> Decoder for TypedDecoder<U> {

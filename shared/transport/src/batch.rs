@@ -1,14 +1,21 @@
 //! Transition batches as both transports carry them, and the one validation every batch passes
 //! before it may reach a replay buffer.
 //!
-//! A batch arrives either as a protobuf [`TransitionBatch`] (gRPC) or as an [`ShmHeader`] plus
-//! one flat `f32` payload (shared memory, layout in [`shm_layout`]). Both are read into the same
-//! borrowed [`BatchView`], and [`validate`] checks it against the run's dimensions: the learner
-//! has exactly one validation path whatever the transport.
+//! An actor's [`BatchBuilder`] writes rows straight into the shared-memory layout
+//! ([`shm_layout`]); the [`PackedBatch`] it yields goes over shared memory as it lies, or over
+//! gRPC encoded as a protobuf [`TransitionBatch`] from the same columns. A batch arrives either
+//! as a protobuf message or as an [`ShmHeader`] plus one flat `f32` payload. Both are read into
+//! the same borrowed [`BatchView`], and [`validate`] checks it against the run's dimensions: the
+//! learner has exactly one validation path whatever the transport.
 
 use dvac_proto::v1::{EpisodeSummary as WireEpisode, TransitionBatch};
 
 use crate::shm::ShmHeader;
+
+mod packed;
+
+use packed::Columns;
+pub use packed::{BatchBuilder, PackedBatch, RowWidthError};
 
 /// Floats per episode summary in the shared-memory payload.
 pub const SHM_EPISODE_FLOATS: usize = 8;
@@ -303,61 +310,31 @@ impl<'a> BatchView<'a> {
                 ),
             ));
         }
-        let mut rest = payload;
-        let mut take = |n: usize| {
-            let (head, tail) = rest.split_at(n);
-            rest = tail;
-            head
-        };
-        let obs = take(count * o);
-        let action = take(count * a);
-        let reward = take(count);
-        let cost = take(count);
-        let next_obs = take(count * o);
-        let terminated = Flags::Floats(take(count));
-        let truncated = Flags::Floats(take(count));
-        let lambda = take(count);
+        let c = Columns::split(payload, count, o, a);
+        let rest = c.episodes;
         // `Episode::terminated` is a bool: a garbage flag float must be refused here, before
         // it is read as `true`.
         if let Some(k) = rest.chunks_exact(SHM_EPISODE_FLOATS).position(|e| e[7] != 0.0 && e[7] != 1.0) {
             return Err(Reject::new(RejectReason::BadEpisode, format!("episodes[{k}]: terminated is neither 0 nor 1")));
         }
-        let episodes = rest
-            .chunks_exact(SHM_EPISODE_FLOATS)
-            .map(|e| Episode {
-                env_index: float_to_u32(e[0]),
-                lambda: e[1],
-                reward_sum: f64::from(e[2]),
-                cost_sum: f64::from(e[3]),
-                indicator_cost_sum: f64::from(e[4]),
-                length: float_to_u32(e[5]),
-                goals: float_to_u32(e[6]),
-                terminated: e[7] != 0.0,
-            })
-            .collect();
+        let episodes = rest.chunks_exact(SHM_EPISODE_FLOATS).map(packed::episode_of_floats).collect();
         Ok(Self {
             actor_id: header.actor_id,
             run_id: header.run_id,
             sequence: header.sequence,
             policy_version: header.policy_version,
             count,
-            obs,
-            action,
-            reward,
-            cost,
-            next_obs,
-            terminated,
-            truncated,
-            lambda,
+            obs: c.obs,
+            action: c.action,
+            reward: c.reward,
+            cost: c.cost,
+            next_obs: c.next_obs,
+            terminated: Flags::Floats(c.terminated),
+            truncated: Flags::Floats(c.truncated),
+            lambda: c.lambda,
             episodes,
         })
     }
-}
-
-/// A count stored as a float: exact for whole numbers below 2²⁴; anything else maps to
-/// `u32::MAX`, which every range check refuses.
-fn float_to_u32(v: f32) -> u32 {
-    if v.is_finite() && v >= 0.0 && v.fract() == 0.0 && v < 16_777_216.0 { v as u32 } else { u32::MAX }
 }
 
 /// Floats of a shared-memory payload with `count` transitions and `episodes` summaries.
@@ -466,127 +443,6 @@ pub fn validate(b: &BatchView<'_>, shape: &Shape) -> Result<(), Reject> {
     Ok(())
 }
 
-/// An actor's batch under construction, column by column, with room for `capacity`
-/// transitions.
-#[derive(Clone, Debug, Default)]
-pub struct BatchBuilder {
-    capacity: usize,
-    obs: Vec<f32>,
-    action: Vec<f32>,
-    reward: Vec<f32>,
-    cost: Vec<f32>,
-    next_obs: Vec<f32>,
-    terminated: Vec<u8>,
-    truncated: Vec<u8>,
-    lambda: Vec<f32>,
-    episodes: Vec<Episode>,
-}
-
-impl BatchBuilder {
-    /// An empty builder for `capacity` transitions of the given dimensions.
-    pub fn new(obs_dim: usize, act_dim: usize, capacity: usize) -> Self {
-        Self {
-            capacity,
-            obs: Vec::with_capacity(capacity * obs_dim),
-            action: Vec::with_capacity(capacity * act_dim),
-            next_obs: Vec::with_capacity(capacity * obs_dim),
-            ..Self::default()
-        }
-    }
-
-    /// Transitions held.
-    pub fn len(&self) -> usize {
-        self.reward.len()
-    }
-
-    /// Whether none are held.
-    pub fn is_empty(&self) -> bool {
-        self.reward.is_empty()
-    }
-
-    /// Whether `capacity` transitions are held.
-    pub fn is_full(&self) -> bool {
-        self.len() >= self.capacity
-    }
-
-    /// Appends a transition. Slices of the wrong width are the caller's bug and are caught by
-    /// [`validate`] on the receiving side.
-    pub fn push(&mut self, row: &dvac_core::Transition<'_>) {
-        self.obs.extend_from_slice(row.obs);
-        self.action.extend_from_slice(row.action);
-        self.reward.push(row.reward);
-        self.cost.push(row.cost);
-        self.next_obs.extend_from_slice(row.next_obs);
-        self.terminated.push(u8::from(row.terminated));
-        self.truncated.push(u8::from(row.truncated));
-        self.lambda.push(row.lambda);
-    }
-
-    /// Records an episode that finished with the latest transition.
-    pub fn push_episode(&mut self, episode: Episode) {
-        self.episodes.push(episode);
-    }
-
-    /// The batch as a protobuf message, emptying the builder.
-    pub fn take_proto(&mut self, actor_id: u64, run_id: u64, sequence: u64, policy_version: u64) -> TransitionBatch {
-        let count = self.len() as u32;
-        TransitionBatch {
-            actor_id,
-            run_id,
-            sequence,
-            policy_version,
-            count,
-            obs: std::mem::take(&mut self.obs),
-            action: std::mem::take(&mut self.action),
-            reward: std::mem::take(&mut self.reward),
-            cost: std::mem::take(&mut self.cost),
-            next_obs: std::mem::take(&mut self.next_obs),
-            terminated: std::mem::take(&mut self.terminated),
-            truncated: std::mem::take(&mut self.truncated),
-            lambda: std::mem::take(&mut self.lambda),
-            episodes: self.episodes.drain(..).map(|e| WireEpisode::from(&e)).collect(),
-        }
-    }
-}
-
-/// A protobuf batch in the shared-memory layout: the header (with `sequence` as given) and the
-/// flat payload.
-pub fn proto_to_shm(m: &TransitionBatch, obs_dim: usize, act_dim: usize) -> (ShmHeader, Vec<f32>) {
-    let count = m.count as usize;
-    let mut payload = Vec::with_capacity(shm_len(count, obs_dim, act_dim, m.episodes.len()));
-    payload.extend_from_slice(&m.obs);
-    payload.extend_from_slice(&m.action);
-    payload.extend_from_slice(&m.reward);
-    payload.extend_from_slice(&m.cost);
-    payload.extend_from_slice(&m.next_obs);
-    payload.extend(m.terminated.iter().map(|&f| f32::from(f)));
-    payload.extend(m.truncated.iter().map(|&f| f32::from(f)));
-    payload.extend_from_slice(&m.lambda);
-    for e in &m.episodes {
-        payload.extend_from_slice(&[
-            e.env_index as f32,
-            e.lambda,
-            e.reward_sum as f32,
-            e.cost_sum as f32,
-            e.indicator_cost_sum as f32,
-            e.length as f32,
-            e.goals as f32,
-            f32::from(u8::from(e.terminated)),
-        ]);
-    }
-    let header = ShmHeader {
-        actor_id: m.actor_id,
-        run_id: m.run_id,
-        sequence: m.sequence,
-        policy_version: m.policy_version,
-        count: m.count,
-        obs_dim: obs_dim as u32,
-        act_dim: act_dim as u32,
-        episodes: m.episodes.len() as u32,
-    };
-    (header, payload)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -606,7 +462,8 @@ mod tests {
                 terminated: i == 2,
                 truncated: false,
                 lambda: 3.0,
-            });
+            })
+            .expect("widths");
         }
         b.push_episode(Episode {
             env_index: 1,
@@ -618,7 +475,7 @@ mod tests {
             goals: 1,
             terminated: true,
         });
-        b.take_proto(7, 9, 0, 2)
+        TransitionBatch::from(&b.take(7, 9, 0, 2))
     }
 
     fn reason(m: &TransitionBatch) -> Option<RejectReason> {
@@ -629,7 +486,7 @@ mod tests {
     fn a_valid_batch_passes_both_ways_and_reads_back_the_same() {
         let m = valid(4);
         assert_eq!(reason(&m), None);
-        let (header, payload) = proto_to_shm(&m, 3, 2);
+        let PackedBatch { header, payload, .. } = PackedBatch::from_proto(&m, 3, 2);
         assert_eq!(payload.len(), shm_len(4, 3, 2, 1));
         let view = BatchView::from_shm(&header, &payload, &SHAPE).expect("layout");
         validate(&view, &SHAPE).expect("valid over shm too");
@@ -680,7 +537,7 @@ mod tests {
 
     #[test]
     fn shm_payloads_of_the_wrong_length_or_dims_are_refused() {
-        let (mut header, mut payload) = proto_to_shm(&valid(4), 3, 2);
+        let PackedBatch { mut header, mut payload, .. } = PackedBatch::from_proto(&valid(4), 3, 2);
         payload.pop();
         assert_eq!(
             BatchView::from_shm(&header, &payload, &SHAPE).err().map(|r| r.reason),
@@ -702,7 +559,7 @@ mod tests {
 
     #[test]
     fn an_shm_episode_terminated_float_other_than_0_or_1_is_refused() {
-        let (header, mut payload) = proto_to_shm(&valid(4), 3, 2);
+        let PackedBatch { header, mut payload, .. } = PackedBatch::from_proto(&valid(4), 3, 2);
         let last = payload.len() - 1;
         for bad in [0.5, f32::MIN_POSITIVE, -1.0, f32::NAN] {
             payload[last] = bad;

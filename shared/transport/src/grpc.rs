@@ -1,5 +1,6 @@
-//! The HTTP/2 settings of the gRPC transport, the same on both ends, and its optional TLS
-//! (rustls through tonic).
+//! The HTTP/2 settings of the gRPC transport, the same on both ends, its optional TLS (rustls
+//! through tonic), and the actor's transition stream, which encodes [`PackedBatch`]es in place
+//! ([`stream_transitions`]).
 //!
 //! HTTP/2's default flow-control window (64 KiB per stream) is smaller than one transition
 //! batch of 256 transitions (56 KiB for obs 24) plus its successor, so with the defaults a
@@ -7,9 +8,19 @@
 //! `max_batches_in_flight` batches travel back to back (measured in `make bench-transport`).
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Duration;
 
+use dvac_proto::codec::TypedDecoder;
+use dvac_proto::v1::BatchAck;
+use tonic::Status;
+use tonic::client::GrpcService;
+use tonic::codec::{Codec, EncodeBuf, Encoder};
+use tonic::codegen::http::uri::PathAndQuery;
+use tonic::codegen::{Body, Bytes, GrpcMethod, StdError, tokio_stream};
 use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig};
+
+use crate::batch::PackedBatch;
 
 /// TLS set-up failures, each naming the file or setting at fault.
 #[derive(Debug, thiserror::Error)]
@@ -186,4 +197,63 @@ mod tests {
         assert!(e.to_string().contains("http://"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
+}
+
+/// Encodes a [`PackedBatch`] shared with the sender's unacknowledged queue as the
+/// `dvac.v1.TransitionBatch` it is ([`PackedBatch::encode_proto`]): the stream carries a
+/// reference count, not a copy of the batch.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PackedEncoder;
+
+impl Encoder for PackedEncoder {
+    type Item = Arc<PackedBatch>;
+    type Error = Status;
+
+    fn encode(&mut self, item: Arc<PackedBatch>, dst: &mut EncodeBuf<'_>) -> Result<(), Status> {
+        dst.reserve(item.encoded_len());
+        item.encode_proto(dst);
+        Ok(())
+    }
+}
+
+/// The client codec of `StreamTransitions`: [`PackedEncoder`] out, acknowledgements in (decoded
+/// as the generated client decodes them, decode errors typed).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct TransitionsCodec;
+
+impl Codec for TransitionsCodec {
+    type Encode = Arc<PackedBatch>;
+    type Decode = BatchAck;
+    type Encoder = PackedEncoder;
+    type Decoder = TypedDecoder<BatchAck>;
+
+    fn encoder(&mut self) -> PackedEncoder {
+        PackedEncoder
+    }
+
+    fn decoder(&mut self) -> TypedDecoder<BatchAck> {
+        TypedDecoder::default()
+    }
+}
+
+/// Opens `dvac.v1.Learner/StreamTransitions` on `grpc` (a channel, with any interceptor), sending
+/// `batches` as they come; the learner sees the same messages the generated client would send.
+///
+/// # Errors
+/// The status the call ended with, or UNKNOWN when the channel was not ready.
+pub async fn stream_transitions<T, S>(
+    grpc: &mut tonic::client::Grpc<T>,
+    batches: S,
+) -> Result<tonic::Response<tonic::Streaming<BatchAck>>, Status>
+where
+    T: GrpcService<tonic::body::Body>,
+    T::Error: Into<StdError>,
+    T::ResponseBody: Body<Data = Bytes> + Send + 'static,
+    <T::ResponseBody as Body>::Error: Into<StdError> + Send,
+    S: tokio_stream::Stream<Item = Arc<PackedBatch>> + Send + 'static,
+{
+    grpc.ready().await.map_err(|e| Status::unknown(format!("the channel is not ready: {}", e.into())))?;
+    let mut request = tonic::Request::new(batches);
+    request.extensions_mut().insert(GrpcMethod::new("dvac.v1.Learner", "StreamTransitions"));
+    grpc.streaming(request, PathAndQuery::from_static("/dvac.v1.Learner/StreamTransitions"), TransitionsCodec).await
 }

@@ -5,7 +5,7 @@
 //! `batch_props/strategies.rs`, the catalogue of corruptions in `batch_props/corrupt.rs`.
 
 use dvac_proto::v1::TransitionBatch;
-use dvac_transport::batch::{BatchView, RejectReason, Shape, proto_to_shm, shm_len, validate};
+use dvac_transport::batch::{BatchView, PackedBatch, RejectReason, Shape, shm_len, validate};
 use dvac_transport::shm::ShmHeader;
 use proptest::prelude::*;
 use prost::Message;
@@ -125,14 +125,19 @@ proptest! {
         prop_assert_eq!(validate(&view, &case.shape), Ok(()));
         reads_back(&view, &case)?;
 
-        let (header, payload) = proto_to_shm(&m, case.shape.obs_dim, case.shape.act_dim);
+        let (header, payload) = case.shm();
         prop_assert_eq!(payload.len(), shm_len(case.rows.len(), case.shape.obs_dim, case.shape.act_dim, case.episodes.len()));
         let view = BatchView::from_shm(&header, &payload, &case.shape).map_err(|r| TestCaseError::fail(r.detail))?;
         prop_assert_eq!(validate(&view, &case.shape), Ok(()));
         reads_back(&view, &case)?;
 
         // And as bytes on the wire: the encoded message decoded again reads back the same.
-        let decoded = TransitionBatch::decode(m.encode_to_vec().as_slice()).map_err(|e| TestCaseError::fail(e.to_string()))?;
+        // The actor's in-place encoding writes those same bytes.
+        let bytes = m.encode_to_vec();
+        let mut in_place = Vec::new();
+        case.packed().encode_proto(&mut in_place);
+        prop_assert_eq!(&in_place, &bytes);
+        let decoded = TransitionBatch::decode(bytes.as_slice()).map_err(|e| TestCaseError::fail(e.to_string()))?;
         let view = BatchView::from_proto(&decoded);
         prop_assert_eq!(validate(&view, &case.shape), Ok(()));
         reads_back(&view, &case)?;
@@ -144,7 +149,7 @@ proptest! {
     fn each_corruption_gets_its_reason_over_both_transports(case in case(), c in corruption()) {
         let (m, shape, expected) = corrupt(&case, &c);
         prop_assert_eq!(proto_reason(&m, &shape), Some(expected), "protobuf: {:?}", c);
-        let (header, payload) = proto_to_shm(&m, case.shape.obs_dim, case.shape.act_dim);
+        let PackedBatch { header, payload, .. } = PackedBatch::from_proto(&m, case.shape.obs_dim, case.shape.act_dim);
         prop_assert_eq!(shm_reason(&header, &payload, &shape), Some(expected), "shared memory: {:?}", c);
     }
 

@@ -49,7 +49,7 @@ pub enum EpisodeFault {
     MaxCount { goals: bool },
 }
 
-/// One thing wrong with an otherwise valid protobuf batch (and, through `proto_to_shm`, with
+/// One thing wrong with an otherwise valid protobuf batch (and, through `PackedBatch::from_proto`, with
 /// its shared-memory form).
 #[derive(Clone, Debug)]
 pub enum Corruption {

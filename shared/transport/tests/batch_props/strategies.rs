@@ -1,7 +1,7 @@
 //! What the properties draw: valid batches as rows, random messages and byte edits.
 
 use dvac_proto::v1::TransitionBatch;
-use dvac_transport::batch::{BatchBuilder, Episode, Shape, proto_to_shm};
+use dvac_transport::batch::{BatchBuilder, Episode, PackedBatch, Shape};
 use dvac_transport::shm::ShmHeader;
 use proptest::prelude::*;
 use proptest::sample::Index;
@@ -30,7 +30,8 @@ pub struct Case {
 }
 
 impl Case {
-    pub fn proto(&self) -> TransitionBatch {
+    /// The batch as the actor's builder writes it.
+    pub fn packed(&self) -> PackedBatch {
         let mut b = BatchBuilder::new(self.shape.obs_dim, self.shape.act_dim, self.rows.len());
         for r in &self.rows {
             b.push(&dvac_core::Transition {
@@ -42,17 +43,23 @@ impl Case {
                 terminated: r.terminated,
                 truncated: r.truncated,
                 lambda: r.lambda,
-            });
+            })
+            .expect("rows are drawn at the shape's widths");
         }
         for e in &self.episodes {
             b.push_episode(*e);
         }
         let [actor, run, sequence, version] = self.ids;
-        b.take_proto(actor, run, sequence, version)
+        b.take(actor, run, sequence, version)
+    }
+
+    pub fn proto(&self) -> TransitionBatch {
+        TransitionBatch::from(&self.packed())
     }
 
     pub fn shm(&self) -> (ShmHeader, Vec<f32>) {
-        proto_to_shm(&self.proto(), self.shape.obs_dim, self.shape.act_dim)
+        let PackedBatch { header, payload, .. } = self.packed();
+        (header, payload)
     }
 }
 
