@@ -378,8 +378,7 @@ impl Learner {
     /// # Errors
     /// A panicked thread or a training error.
     pub async fn shutdown(mut self) -> Result<LearnerReport, LearnerError> {
-        self.shared.stopping.store(true, Ordering::Release);
-        self.shared.updated.notify_waiters();
+        self.shared.stop();
         let outcome = match self.trainer.take() {
             Some(handle) => tokio::task::spawn_blocking(move || handle.join())
                 .await

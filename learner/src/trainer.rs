@@ -6,7 +6,6 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use dvac_agent::{Batch, Dvac, checkpoint};
@@ -116,14 +115,14 @@ fn feed_controller(shared: &Shared, agent: &mut Dvac) {
     }
 }
 
-/// Runs the loop until `shared.stopping` is set, then writes the final checkpoint.
+/// Runs the loop until the learner stops ([`Shared::stop`]), then writes the final checkpoint.
 pub fn run(shared: &Arc<Shared>, mut agent: Dvac) -> TrainerOutcome {
     let service = shared.config.service.clone();
     let mut batch = Batch::default();
     let mut last_checkpoint = None;
     let mut error = None;
     publish(shared, &agent);
-    while !shared.stopping.load(Ordering::Acquire) {
+    while !shared.stopping() {
         feed_controller(shared, &mut agent);
         if !shared.may_update() {
             shared.metrics.limiter_update_waits.inc();
