@@ -17,16 +17,14 @@ use std::time::{Duration, Instant};
 
 use dvac_agent::collect::{Acting, Collector};
 use dvac_agent::nets::LogStdBounds;
-use dvac_agent::{ActMode, LambdaPrior, Policy, PolicyShape};
+use dvac_agent::{ActMode, Policy, PolicyShape};
 use dvac_core::EnvSpec;
 use dvac_envs::TaskOptions;
 use dvac_proto::v1::learner_client::LearnerClient;
-use dvac_proto::v1::{
-    BatchAck, EnvSpec as WireSpec, ObsBlock, PolicyWeights, PriorKind, RegisterRequest, RunConfig, WeightsRequest,
-};
+use dvac_proto::v1::{BatchAck, EnvSpec as WireSpec, PolicyWeights, RegisterRequest, RunConfig, WeightsRequest};
 use dvac_transport::batch::{self, BatchBuilder, Episode, PackedBatch, RejectReason, SHM_ACCEPTED, SHM_ACCEPTED_STOP};
 use dvac_transport::shm::{ShmAck, ShmClient, ShmError};
-use dvac_transport::{TransportKind, telemetry};
+use dvac_transport::{TransportKind, telemetry, wire};
 use prometheus::{Gauge, Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
 use rand::Rng;
 use serde::Serialize;
@@ -362,18 +360,6 @@ struct World {
     version: u64,
 }
 
-fn prior_of(config: &RunConfig) -> Result<LambdaPrior, String> {
-    let p = config.lambda_prior.unwrap_or_default();
-    let prior = match PriorKind::try_from(p.kind) {
-        Ok(PriorKind::UniformW) => LambdaPrior::UniformW { lambda_max: p.lambda_max },
-        Ok(PriorKind::LogUniform) => LambdaPrior::LogUniform { lambda_min: p.lambda_min, lambda_max: p.lambda_max },
-        Ok(PriorKind::Fixed) => LambdaPrior::Fixed { lambda: p.lambda },
-        Ok(PriorKind::Unspecified) | Err(_) => return Err(format!("lambda prior kind {} names no prior", p.kind)),
-    };
-    prior.validate()?;
-    Ok(prior)
-}
-
 impl World {
     fn build(config: &RunConfig) -> Result<Self, ActorError> {
         let bad = |s: String| ActorError::RunConfig(s);
@@ -394,7 +380,7 @@ impl World {
                 spec.act_dim()
             )));
         }
-        let prior = prior_of(config).map_err(bad)?;
+        let prior = wire::prior_from_wire(&config.lambda_prior.unwrap_or_default()).map_err(|e| bad(e.to_string()))?;
         let bounds = LogStdBounds { min: config.log_std_min, max: config.log_std_max };
         if !(bounds.min.is_finite() && bounds.max.is_finite() && bounds.min < bounds.max) {
             return Err(bad(format!("log_std bounds [{}, {}]", bounds.min, bounds.max)));
@@ -413,18 +399,7 @@ impl World {
     }
 
     fn wire_spec(&self) -> WireSpec {
-        WireSpec {
-            task: self.spec.task.clone(),
-            obs_dim: self.spec.obs_dim() as u32,
-            act_dim: self.spec.act_dim() as u32,
-            horizon: self.spec.horizon,
-            observation: self
-                .spec
-                .observation
-                .iter()
-                .map(|b| ObsBlock { name: b.name.clone(), width: b.len as u32 })
-                .collect(),
-        }
+        wire::spec_to_wire(&self.spec)
     }
 }
 
@@ -715,15 +690,8 @@ impl Rollout {
                 {
                     // The baselines' one λ, or DVAC's curriculum as far as it has opened, comes
                     // with the weights; episodes started from now on draw from it.
-                    let prior = match (w.lambda, w.lambda_max) {
-                        (Some(lambda), _) => Some(LambdaPrior::Fixed { lambda }),
-                        (None, Some(lambda_max)) => Some(world.collector.prior().with_lambda_max(lambda_max)),
-                        (None, None) => None,
-                    };
-                    let prior = match prior {
-                        Some(p) => p.validate().map(|()| Some(p)).map_err(|e| format!("weights' prior: {e}")),
-                        None => Ok(None),
-                    };
+                    let prior = wire::prior_from_weights(w.lambda, w.lambda_max, world.collector.prior())
+                        .map_err(|e| format!("weights' prior: {e}"));
                     let loaded = prior.and_then(|prior| {
                         Policy::from_safetensors(&w.safetensors, world.shape.clone())
                             .map(|policy| (policy, prior))

@@ -42,7 +42,7 @@ fn record(shared: &Shared, updates: u64, seconds: f64) -> String {
     let recent = shared.recent();
     let m = &shared.metrics;
     let gauge = |v: &prometheus::GaugeVec, label: &str| v.with_label_values(&[label]).get();
-    let universal = shared.config.agent.algorithm.traits().universal;
+    let universal = shared.config.agent.algorithm.traits().universal();
     serde_json::json!({
         "seconds": seconds,
         "env_steps": counters.env_steps,

@@ -6,10 +6,10 @@ use std::sync::Arc;
 
 use dvac_proto::v1::learner_server::Learner;
 use dvac_proto::v1::{
-    BatchAck, LambdaPrior as WirePrior, PolicyWeights, PriorKind, RegisterRequest, RegisterResponse, RunConfig,
-    TransitionBatch, WeightsRequest,
+    BatchAck, PolicyWeights, RegisterRequest, RegisterResponse, RunConfig, TransitionBatch, WeightsRequest,
 };
 use dvac_transport::batch::{BatchView, Reject, RejectReason};
+use dvac_transport::wire::prior_to_wire;
 use prost::Message;
 use tokio::sync::{mpsc, watch};
 use tokio_stream::Stream;
@@ -59,21 +59,6 @@ pub fn hostname() -> String {
     nix::unistd::gethostname().ok().and_then(|h| h.into_string().ok()).unwrap_or_default()
 }
 
-/// The wire form of a λ prior.
-pub fn wire_prior(prior: &dvac_agent::LambdaPrior) -> WirePrior {
-    match *prior {
-        dvac_agent::LambdaPrior::UniformW { lambda_max } => {
-            WirePrior { kind: PriorKind::UniformW as i32, lambda_max, ..WirePrior::default() }
-        }
-        dvac_agent::LambdaPrior::LogUniform { lambda_min, lambda_max } => {
-            WirePrior { kind: PriorKind::LogUniform as i32, lambda_max, lambda_min, ..WirePrior::default() }
-        }
-        dvac_agent::LambdaPrior::Fixed { lambda } => {
-            WirePrior { kind: PriorKind::Fixed as i32, lambda, ..WirePrior::default() }
-        }
-    }
-}
-
 /// The service.
 #[derive(Clone)]
 pub struct LearnerService {
@@ -109,7 +94,9 @@ impl LearnerService {
             task_options_toml: options,
             // The baselines' one λ, or DVAC's curriculum as far as it has opened (both then
             // follow with the weights).
-            lambda_prior: Some(wire_prior(&self.shared.acting_prior().unwrap_or_else(|| c.agent.lambda_prior.clone()))),
+            lambda_prior: Some(prior_to_wire(
+                &self.shared.acting_prior().unwrap_or_else(|| c.agent.lambda_prior.clone()),
+            )),
             seed: actor_run_seed(c.agent.seed, actor_id, registrations),
             envs: c.run.envs_per_actor as u32,
             batch_transitions: c.service.batch_transitions as u32,

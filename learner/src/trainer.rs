@@ -102,7 +102,7 @@ fn publish(shared: &Shared, agent: &Dvac) {
 /// order they arrived, and shows the new λ; actors get it with the next publication.
 fn feed_controller(shared: &Shared, agent: &mut Dvac) {
     // Only SAC-PID queues costs: the others skip the lock on every update.
-    if !agent.config().algorithm.traits().controls_lambda {
+    if !agent.config().algorithm.traits().controls_lambda() {
         return;
     }
     for cost in shared.take_episode_costs() {

@@ -113,7 +113,7 @@ impl Shared {
             publisher: Publisher::new(counters.policy_version),
             streams: Arc::new(StreamSlots::new(service.max_streams)),
             episodes: EpisodeStats::default(),
-            costs: CostQueue::new(agent.algorithm.traits().controls_lambda),
+            costs: CostQueue::new(agent.algorithm.traits().controls_lambda()),
             env_steps: AtomicU64::new(counters.env_steps),
             episode_count: AtomicU64::new(counters.episodes),
             config,

@@ -33,11 +33,7 @@ impl Publisher {
     /// actors act with from their next episode (`None`: the configured one); returns the
     /// version.
     pub fn publish(&self, updates: u64, safetensors: Vec<u8>, acting: Option<LambdaPrior>) -> u64 {
-        let (lambda, lambda_max) = match &acting {
-            Some(LambdaPrior::Fixed { lambda }) => (Some(*lambda), None),
-            Some(other) => (None, Some(other.lambda_max())),
-            None => (None, None),
-        };
+        let (lambda, lambda_max) = dvac_transport::wire::prior_to_weights(acting.as_ref());
         let mut held = self.acting();
         let version = self.version.fetch_add(1, Ordering::AcqRel) + 1;
         *held = acting;

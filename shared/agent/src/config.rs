@@ -27,47 +27,68 @@ pub enum Learning {
     OffPolicy,
 }
 
+/// What λ is to an algorithm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LambdaRole {
+    /// A network input, drawn per transition from the prior: one universal policy covers every
+    /// λ (DVAC).
+    Input,
+    /// One multiplier the config fixes (`sac-lag`).
+    Fixed,
+    /// One multiplier a PID controller moves from measured episode cost sums (`sac-pid`).
+    Controlled,
+}
+
 /// What distinguishes one algorithm from the others, decided in one place
 /// ([`Algorithm::traits`]): the seam later algorithms extend. Code that behaves differently per
 /// algorithm asks these, never the algorithm's name.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Traits {
-    /// λ is a network input drawn per transition from the prior (DVAC), rather than one
-    /// multiplier that the twin critics never see (the baselines).
-    pub universal: bool,
+    /// What λ is: a network input (DVAC) or one multiplier that the twin critics never see
+    /// (the baselines), fixed or controlled.
+    pub lambda: LambdaRole,
     /// The cost critic carries the conservative term of eq. 32 (DVAC's alone).
     pub conservative: bool,
     /// The actor loss reads the cost critic, `(α log π − min Q + λ Q_c)/(1+λ)` (the baselines);
     /// DVAC's λ acts through its Lagrangian critic instead.
     pub actor_reads_cost_critic: bool,
-    /// Measured episode cost sums feed a controller that moves λ (SAC-PID).
-    pub controls_lambda: bool,
     /// A λ search after training applies: the policy covers a range of λ.
     pub searchable: bool,
     /// Where updates learn from.
     pub learning: Learning,
 }
 
+impl Traits {
+    /// λ is a network input: the policy is universal.
+    pub fn universal(&self) -> bool {
+        self.lambda == LambdaRole::Input
+    }
+
+    /// Measured episode cost sums feed a controller that moves λ.
+    pub fn controls_lambda(&self) -> bool {
+        self.lambda == LambdaRole::Controlled
+    }
+}
+
 impl Algorithm {
     /// The algorithm's [`Traits`]: the one `match` on the algorithm.
     pub fn traits(self) -> Traits {
         let baseline = Traits {
-            universal: false,
+            lambda: LambdaRole::Fixed,
             conservative: false,
             actor_reads_cost_critic: true,
-            controls_lambda: false,
             searchable: false,
             learning: Learning::OffPolicy,
         };
         match self {
             Algorithm::Dvac => Traits {
-                universal: true,
+                lambda: LambdaRole::Input,
                 conservative: true,
                 actor_reads_cost_critic: false,
                 searchable: true,
                 ..baseline
             },
-            Algorithm::SacPid => Traits { controls_lambda: true, ..baseline },
+            Algorithm::SacPid => Traits { lambda: LambdaRole::Controlled, ..baseline },
             Algorithm::SacLag => baseline,
         }
     }
@@ -297,8 +318,13 @@ impl DvacConfig {
             return bad("log_std_min", "log_std_min must be below log_std_max".into());
         }
         self.lambda_prior.validate().map_err(|reason| ConfigError::Value { key: "lambda_prior".into(), reason })?;
-        if self.algorithm == Algorithm::SacLag && !matches!(self.lambda_prior, LambdaPrior::Fixed { .. }) {
-            let reason = "sac-lag trains one λ: set lambda_prior.kind = \"fixed\" and lambda_prior.lambda".into();
+        if self.algorithm.traits().lambda == LambdaRole::Fixed
+            && !matches!(self.lambda_prior, LambdaPrior::Fixed { .. })
+        {
+            let reason = format!(
+                "{} trains one λ: set lambda_prior.kind = \"fixed\" and lambda_prior.lambda",
+                self.algorithm.name()
+            );
             return bad("lambda_prior", reason);
         }
         if !(self.cost_budget.is_finite() && self.cost_budget >= 0.0) {
@@ -318,13 +344,12 @@ mod tests {
             let t = algorithm.traits();
             // A universal policy is what makes a λ search after training meaningful, and its λ
             // acts through the Lagrangian critic, not through the cost critic in the actor loss.
-            assert_eq!(t.universal, t.searchable, "{algorithm:?}");
-            assert_eq!(t.universal, !t.actor_reads_cost_critic, "{algorithm:?}");
-            assert!(!(t.universal && t.controls_lambda), "{algorithm:?}: a universal policy has no one λ");
+            assert_eq!(t.universal(), t.searchable, "{algorithm:?}");
+            assert_eq!(t.universal(), !t.actor_reads_cost_critic, "{algorithm:?}");
+            assert_eq!(t.universal(), t.conservative, "{algorithm:?}");
             assert_eq!(t.learning, Learning::OffPolicy);
         }
-        assert!(Algorithm::Dvac.traits().conservative);
-        assert!(Algorithm::SacPid.traits().controls_lambda && !Algorithm::SacLag.traits().controls_lambda);
+        assert!(Algorithm::SacPid.traits().controls_lambda() && !Algorithm::SacLag.traits().controls_lambda());
     }
 
     #[test]

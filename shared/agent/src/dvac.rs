@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use crate::config::{Algorithm, AlphaMode, DvacConfig};
+use crate::config::{AlphaMode, DvacConfig, LambdaRole};
 pub use crate::error::AgentError;
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, concat_rows_into};
 #[cfg(any(test, feature = "test-hooks"))]
@@ -161,10 +161,12 @@ impl Multiplier {
     /// # Errors
     /// [`PidError`] for a bad controller config or budget.
     pub fn of_config(config: &DvacConfig) -> Result<Option<Self>, PidError> {
-        Ok(match config.algorithm {
-            Algorithm::Dvac => None,
-            Algorithm::SacLag => Some(Multiplier::Fixed { lambda: config.lambda_prior.lambda_max() }),
-            Algorithm::SacPid => Some(Multiplier::Pid(PidLagrangian::new(config.pid.clone(), config.cost_budget)?)),
+        Ok(match config.algorithm.traits().lambda {
+            LambdaRole::Input => None,
+            LambdaRole::Fixed => Some(Multiplier::Fixed { lambda: config.lambda_prior.lambda_max() }),
+            LambdaRole::Controlled => {
+                Some(Multiplier::Pid(PidLagrangian::new(config.pid.clone(), config.cost_budget)?))
+            }
         })
     }
 }
@@ -620,6 +622,7 @@ pub(crate) fn params(net: &Ensemble) -> Vec<&Var> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Algorithm;
 
     fn agent_with(config: DvacConfig) -> Dvac {
         Dvac::new(DvacConfig { hidden: vec![4], batch_size: 2, replay_capacity: 4, ..config }, 2, 1).expect("agent")

@@ -28,7 +28,7 @@ pub mod search;
 pub mod serial;
 mod values;
 
-pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig, Learning, Pace, Traits};
+pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig, LambdaRole, Learning, Pace, Traits};
 #[cfg(any(test, feature = "test-hooks"))]
 pub use dvac::Targets;
 pub use dvac::{Dvac, Inputs, Multiplier, UpdateStats};

@@ -611,7 +611,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         actions: config.actions,
         lambda_max: plan.lambda_max,
         algorithm: manifest.config.algorithm.name(),
-        trained_budget: manifest.config.algorithm.traits().controls_lambda.then_some(manifest.config.cost_budget),
+        trained_budget: manifest.config.algorithm.traits().controls_lambda().then_some(manifest.config.cost_budget),
         grid: plan.grid,
         baselines,
         cost_lambda_spearman: spearman(

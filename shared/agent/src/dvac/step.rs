@@ -71,7 +71,7 @@ impl Dvac {
         let (alpha, gamma) = (self.alpha() as f32, self.config.gamma as f32);
         work.q_hat.clear();
         work.qc_hat.clear();
-        let universal = self.config.algorithm.traits().universal;
+        let universal = self.config.algorithm.traits().universal();
         let scale = self.config.reward_scale as f32;
         for r in 0..b {
             let soft_v = q_next[r].min(q_next[b + r]) - alpha * work.head_next.log_prob[r];
