@@ -9,10 +9,12 @@
 //!   (`ratio_to_memcpy = mb_per_s / memcpy_mb_per_s`).
 //! - `{"bench":"weights",…}`: the learner publishes a 1 MiB weight blob every 25 ms; the client
 //!   records publish-to-receipt latency (`CLOCK_REALTIME` on one host).
-//! - `{"bench":"cluster",…}`: the smoke cluster (learner + 2 `dvac-actor` processes over shared
-//!   memory, `deploy/configs/smoke.toml`) against the learner's stand-alone update rate for the
-//!   same networks, measured first in this process: `learner_vs_standalone` is the cluster's
-//!   updates/s over it, `learner_cpu_share` the learner process's share of all CPU time used.
+//! - `{"bench":"cluster",…}`: a local cluster (learner + 2 `dvac-actor` processes over shared
+//!   memory) on `deploy/configs/smoke.toml` and on the main job's `deploy/configs/dvac.toml`,
+//!   each at `learner_threads` 1 and 2, against the learner's one-thread stand-alone update rate
+//!   for the same networks, measured first in this process: `learner_vs_standalone` is the
+//!   cluster's updates/s over it, `learner_cpu_share` the learner process's share of all CPU
+//!   time used, and the limiter's wait counters say who waited for whom.
 //!
 //! Medians of `DVAC_BENCH_RUNS` runs (default 3). Build the release binaries first
 //! (`make bench-transport` does).
@@ -329,12 +331,32 @@ fn standalone_updates_per_s(config: &LearnerConfig) -> f64 {
     f64::from(n) / start.elapsed().as_secs_f64()
 }
 
-fn bench_cluster() {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/smoke.toml"))
-        .expect("smoke config");
-    let mut config = LearnerConfig::from_toml(&text).expect("smoke config parses");
-    config.run.env_steps = 60_000;
-    let standalone = standalone_updates_per_s(&config);
+/// A counter's value in a Prometheus text snapshot (0 when absent).
+fn counter(snapshot: &str, name: &str) -> f64 {
+    snapshot
+        .lines()
+        .find_map(|l| l.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')).and_then(|v| v.trim().parse().ok()))
+        .unwrap_or(0.0)
+}
+
+/// One local cluster (learner + 2 actors over shared memory) on `config_file` at
+/// `learner_threads`, against the stand-alone rate of one thread for the same networks.
+fn bench_cluster(config_file: &str, env_steps: u64, learner_threads: usize, standalone: &mut Option<(String, f64)>) {
+    let path = format!("{}/../deploy/configs/{config_file}", env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(&path).expect("config");
+    let mut config = LearnerConfig::from_toml(&text).expect("config parses");
+    config.run.env_steps = env_steps;
+    config.service.learner_threads = learner_threads;
+    // Training only: the λ grid after it is not the learner's rate.
+    config.eval.enabled = false;
+    let standalone = match standalone {
+        Some((file, rate)) if file == config_file => *rate,
+        _ => {
+            let rate = standalone_updates_per_s(&config);
+            *standalone = Some((config_file.to_owned(), rate));
+            rate
+        }
+    };
     let actor_bin = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../target/release/dvac-actor"));
     assert!(actor_bin.is_file(), "build the release binaries first (make bench-transport does)");
     let run_dir = tempfile_dir();
@@ -351,6 +373,7 @@ fn bench_cluster() {
     let (self0, children0) = cpu_seconds();
     let report = runtime().block_on(dvac_learner::cluster::run(cluster, std::future::pending())).expect("cluster");
     let (self1, children1) = cpu_seconds();
+    let snapshot = std::fs::read_to_string(&report.metrics).unwrap_or_default();
     let _ = std::fs::remove_dir_all(&run_dir);
     let learner_cpu = self1 - self0;
     let actors_cpu = children1 - children0;
@@ -358,12 +381,16 @@ fn bench_cluster() {
     // learner's rate.
     let updates_per_s = report.training_updates_per_s;
     let line = serde_json::json!({
-        "bench": "cluster", "actors": 2, "transport": "shm", "env_steps": report.env_steps,
+        "bench": "cluster", "config": config_file, "actors": 2, "transport": "shm",
+        "learner_threads": learner_threads, "env_steps": report.env_steps,
         "env_steps_per_s": (report.env_steps as f64 / report.seconds).round(),
         "updates_per_s": updates_per_s.round(), "standalone_updates_per_s": standalone.round(),
         "learner_vs_standalone": (updates_per_s / standalone * 1e3).round() / 1e3,
         "learner_cpu_share": (learner_cpu / (learner_cpu + actors_cpu) * 1e3).round() / 1e3,
         "cpu_cores_used": ((learner_cpu + actors_cpu) / report.seconds * 100.0).round() / 100.0,
+        "limiter_insert_waits": counter(&snapshot, "dvac_limiter_insert_waits_total"),
+        "limiter_insert_wait_seconds": (counter(&snapshot, "dvac_limiter_insert_wait_seconds_total") * 1e3).round() / 1e3,
+        "limiter_update_waits": counter(&snapshot, "dvac_limiter_update_waits_total"),
         "hidden": config.agent.hidden, "batch": config.agent.batch_size,
         "updates_per_env_step": config.agent.updates_per_env_step,
     });
@@ -399,6 +426,14 @@ fn main() {
         bench_weights();
     }
     if wanted("cluster") {
-        bench_cluster();
+        // The smoke run (actor-bound at 0.25 updates per env step) and the main job (one update
+        // per env step: learner-bound) at one and two learner threads.
+        let mut standalone = None;
+        for threads in [1, 2] {
+            bench_cluster("smoke.toml", 60_000, threads, &mut standalone);
+        }
+        for threads in [1, 2] {
+            bench_cluster("dvac.toml", 60_000, threads, &mut standalone);
+        }
     }
 }

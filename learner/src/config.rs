@@ -62,6 +62,10 @@ impl Default for EvalSection {
     }
 }
 
+/// `service.learner_threads` by default: both cores of the 2-core machine the project targets,
+/// with two actors beside the learner (measured in docs/BENCHMARKS.md).
+pub const DEFAULT_LEARNER_THREADS: usize = 2;
+
 /// How the service behaves.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -81,6 +85,9 @@ pub struct ServiceSection {
     /// Env steps the inserts may run ahead of what the configured updates per env step have
     /// consumed before actors are slowed (Reverb's error buffer); at least two batches.
     pub insert_slack_env_steps: u64,
+    /// Threads each update runs on (the batch's rows split between long-lived workers; 1: the
+    /// training thread alone). Not stored in checkpoints: a resumed run may pick another.
+    pub learner_threads: usize,
     /// Updates between weight publications.
     pub publish_every_updates: u64,
     /// Updates between checkpoints (0: only at the end).
@@ -134,6 +141,7 @@ impl Default for ServiceSection {
             max_actors: 64,
             max_streams: 128,
             insert_slack_env_steps: 2_000,
+            learner_threads: DEFAULT_LEARNER_THREADS,
             publish_every_updates: 100,
             checkpoint_every_updates: 10_000,
             checkpoint_keep: 3,
@@ -293,6 +301,9 @@ impl LearnerConfig {
                 "service.insert_slack_env_steps",
                 format!("must be at least two batches ({})", 2 * service.batch_transitions),
             ));
+        }
+        if service.learner_threads == 0 || service.learner_threads > 256 {
+            return Err(value_error("service.learner_threads", "must be in 1..=256"));
         }
         if service.publish_every_updates == 0 {
             return Err(value_error("service.publish_every_updates", "must be ≥ 1"));

@@ -172,6 +172,16 @@ fn build_agent(
     obs: usize,
     act: usize,
 ) -> Result<(Dvac, Counters, Option<Replay>), LearnerError> {
+    let (mut agent, counters, replay) = restore_or_new(config, obs, act)?;
+    agent.set_threads(config.service.learner_threads)?;
+    Ok((agent, counters, replay))
+}
+
+fn restore_or_new(
+    config: &LearnerConfig,
+    obs: usize,
+    act: usize,
+) -> Result<(Dvac, Counters, Option<Replay>), LearnerError> {
     let dir = &config.service.checkpoint_dir;
     let resume_error = |source| LearnerError::Resume { dir: dir.clone(), source: Box::new(source) };
     match checkpoint::latest(dir).map_err(resume_error)? {

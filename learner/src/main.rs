@@ -42,6 +42,9 @@ enum Command {
         /// Env-step budget (overrides the config's; 0: until stopped).
         #[arg(long, env = "DVAC_ENV_STEPS")]
         env_steps: Option<u64>,
+        /// Threads each update runs on (overrides the config's `service.learner_threads`).
+        #[arg(long, env = "DVAC_LEARNER_THREADS")]
+        learner_threads: Option<usize>,
         /// Namespace of the shared-memory service (overrides the config's).
         #[arg(long, env = "DVAC_SHM_NAMESPACE")]
         shm_namespace: Option<String>,
@@ -78,6 +81,9 @@ enum Command {
         /// Env-step budget (overrides the config's).
         #[arg(long, env = "DVAC_ENV_STEPS")]
         env_steps: Option<u64>,
+        /// Threads each update runs on (overrides the config's `service.learner_threads`).
+        #[arg(long, env = "DVAC_LEARNER_THREADS")]
+        learner_threads: Option<usize>,
         /// The dvac-actor binary (default: next to this one).
         #[arg(long, env = "DVAC_ACTOR_BIN")]
         actor_bin: Option<PathBuf>,
@@ -164,6 +170,7 @@ fn try_main() -> anyhow::Result<()> {
             metrics_addr,
             checkpoint_dir,
             env_steps,
+            learner_threads,
             shm_namespace,
             auth_token_file,
             tls_cert,
@@ -180,6 +187,10 @@ fn try_main() -> anyhow::Result<()> {
             }
             if let Some(steps) = env_steps {
                 config.run.env_steps = steps;
+            }
+            if let Some(threads) = learner_threads {
+                config.service.learner_threads = threads;
+                config.validate()?;
             }
             if progress_log.is_some() {
                 config.service.progress_log = progress_log;
@@ -221,10 +232,14 @@ fn try_main() -> anyhow::Result<()> {
             })?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Cluster { config, actors, transport, run_dir, env_steps, actor_bin, eval_bin } => {
+        Command::Cluster { config, actors, transport, run_dir, env_steps, learner_threads, actor_bin, eval_bin } => {
             let mut config = load_config(config.as_ref())?;
             if let Some(steps) = env_steps {
                 config.run.env_steps = steps;
+            }
+            if let Some(threads) = learner_threads {
+                config.service.learner_threads = threads;
+                config.validate()?;
             }
             anyhow::ensure!(actors >= 1, "--actors must be ≥ 1");
             let cluster = local_cluster(config, actors, transport, run_dir, actor_bin, eval_bin);

@@ -1,13 +1,16 @@
-//! DVAC learner throughput against the machine's matmul rate, one JSON line per thread count.
+//! DVAC learner throughput against the machine's matmul rate, one JSON line per network shape
+//! and thread count: `hidden [256, 256] / batch 256` and the main job's `[64, 64] / batch 128`,
+//! each at 1 and 2 threads ([`Dvac::set_threads`]: the batch split across long-lived workers).
 //!
-//! Candle reads its thread count from `RAYON_NUM_THREADS` per call, so the parent runs one
-//! child process per thread count. Each child times full DVAC updates (batch 256, [256, 256]
-//! MLPs, obs 24, act 2) from a filled replay, `DVAC_BENCH_RUNS` times (default 5), and around
-//! every timed run measures the single-core f32 matmul rate of the very gemm kernel the learner
-//! uses, at the update's dominant shape (256×256 by 256×256). This machine's speed drifts by
-//! ±25 % within minutes, so each run's ratio uses the matmul rate measured next to it:
+//! Each (shape, threads) runs in its own child process (candle reads `RAYON_NUM_THREADS`, which
+//! the child gets too). A child times full DVAC updates (obs 24, act 2) from a filled replay,
+//! `DVAC_BENCH_RUNS` times (default 5), and around every timed run measures the single-core
+//! f32 matmul rate of the very gemm kernel the learner uses, at 256×256 by 256×256. This
+//! machine's speed drifts by ±25 % within minutes, so each run's ratio uses the matmul rate
+//! measured next to it:
 //! `ratio_to_flop_limit = updates_per_s × flops_per_update / (threads × sgemm_gflops × 1e9)`;
-//! the line reports the medians.
+//! the line reports the medians, and `speedup_vs_1_thread` the ratio of the medians of the same
+//! shape.
 #![allow(missing_docs)]
 
 use std::process::Command;
@@ -22,8 +25,8 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 const OBS: usize = 24;
 const ACT: usize = 2;
-const BATCH: usize = 256;
-const HIDDEN: [usize; 2] = [256, 256];
+/// `(hidden, batch)`: the paper-scale shape and the main job's.
+const SHAPES: [([usize; 2], usize); 2] = [([256, 256], 256), ([64, 64], 128)];
 
 fn runs() -> usize {
     std::env::var("DVAC_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(5).max(1)
@@ -36,9 +39,10 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Child: `(updates/s, sgemm GFLOP/s, ratio)` medians over the timed runs.
-fn updates(threads: usize) -> (f64, f64, f64) {
-    let config = DvacConfig { batch_size: BATCH, hidden: HIDDEN.to_vec(), ..DvacConfig::default() };
+fn updates(threads: usize, hidden: [usize; 2], batch: usize) -> (f64, f64, f64) {
+    let config = DvacConfig { batch_size: batch, hidden: hidden.to_vec(), ..DvacConfig::default() };
     let mut agent = Dvac::new(config, OBS, ACT).expect("agent");
+    agent.set_threads(threads).expect("worker threads");
     let mut replay = Replay::new(OBS, ACT, 20_000);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
     for _ in 0..20_000 {
@@ -60,11 +64,12 @@ fn updates(threads: usize) -> (f64, f64, f64) {
     for _ in 0..10 {
         agent.update(&replay).expect("update");
     }
-    let flops = dvac_update_flops(OBS, ACT, &HIDDEN, BATCH) as f64;
+    let flops = dvac_update_flops(OBS, ACT, &hidden, batch) as f64;
+    // About half a second per timed run at one thread.
+    let iters = (4e10 / flops).clamp(20.0, 5_000.0) as usize;
     let (mut rates, mut sgemms, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..runs() {
         let before = sgemm_gflops(256, 200, 1);
-        let iters = 100;
         let start = Instant::now();
         for _ in 0..iters {
             std::hint::black_box(agent.update(&replay).expect("update"));
@@ -78,10 +83,10 @@ fn updates(threads: usize) -> (f64, f64, f64) {
     (median(rates), median(sgemms), median(ratios))
 }
 
-fn child(threads: usize) -> (f64, f64, f64) {
+fn child(threads: usize, hidden: [usize; 2], batch: usize) -> (f64, f64, f64) {
     let exe = std::env::current_exe().expect("own path");
     let out = Command::new(exe)
-        .args(["--child", &threads.to_string()])
+        .args(["--child", &threads.to_string(), &hidden[0].to_string(), &hidden[1].to_string(), &batch.to_string()])
         .env("RAYON_NUM_THREADS", threads.to_string())
         .output()
         .expect("child runs");
@@ -94,27 +99,32 @@ fn child(threads: usize) -> (f64, f64, f64) {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     if let Some(pos) = args.iter().position(|a| a == "--child") {
-        let threads: usize = args.get(pos + 1).and_then(|t| t.parse().ok()).expect("thread count");
-        let (rate, sgemm, ratio) = updates(threads);
+        let number = |k: usize| -> usize { args.get(pos + k).and_then(|t| t.parse().ok()).expect("child arguments") };
+        let (rate, sgemm, ratio) = updates(number(1), [number(2), number(3)], number(4));
         println!("{rate} {sgemm} {ratio}");
         return;
     }
-    let flops_per_update = dvac_update_flops(OBS, ACT, &HIDDEN, BATCH);
-    for threads in [1, 2] {
-        let (updates_per_s, sgemm_gflops, ratio) = child(threads);
-        let line = serde_json::json!({
-            "bench": "learner",
-            "threads": threads,
-            "batch": BATCH,
-            "hidden": HIDDEN,
-            "obs": OBS,
-            "act": ACT,
-            "updates_per_s": (updates_per_s * 10.0).round() / 10.0,
-            "flops_per_update": flops_per_update,
-            "sgemm_gflops": (sgemm_gflops * 10.0).round() / 10.0,
-            "ratio_to_flop_limit": (ratio * 1000.0).round() / 1000.0,
-            "runs": runs(),
-        });
-        println!("{line}");
+    for (hidden, batch) in SHAPES {
+        let flops_per_update = dvac_update_flops(OBS, ACT, &hidden, batch);
+        let mut one_thread = None;
+        for threads in [1, 2] {
+            let (updates_per_s, sgemm_gflops, ratio) = child(threads, hidden, batch);
+            let base = *one_thread.get_or_insert(updates_per_s);
+            let line = serde_json::json!({
+                "bench": "learner",
+                "threads": threads,
+                "batch": batch,
+                "hidden": hidden,
+                "obs": OBS,
+                "act": ACT,
+                "updates_per_s": (updates_per_s * 10.0).round() / 10.0,
+                "speedup_vs_1_thread": (updates_per_s / base * 1000.0).round() / 1000.0,
+                "flops_per_update": flops_per_update,
+                "sgemm_gflops": (sgemm_gflops * 10.0).round() / 10.0,
+                "ratio_to_flop_limit": (ratio * 1000.0).round() / 1000.0,
+                "runs": runs(),
+            });
+            println!("{line}");
+        }
     }
 }

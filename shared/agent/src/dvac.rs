@@ -1,6 +1,7 @@
 //! The DVAC learner: universal policy π(a|s,λ), twin Q(s,a,λ) and cost Q_c(s,a,λ), and the
 //! update of Algorithm 1 (lines 10–16).
 
+mod split;
 mod step;
 
 #[cfg(any(test, feature = "test-hooks"))]
@@ -11,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use crate::config::{AlphaMode, DvacConfig, LambdaRole};
+use crate::ensemble::EnsembleGrads;
 pub use crate::error::AgentError;
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, concat_rows_into};
 #[cfg(any(test, feature = "test-hooks"))]
@@ -192,6 +194,9 @@ pub struct Dvac {
     inputs: Inputs,
     /// Activation and gradient buffers of the update, reused across updates.
     work: Workspace,
+    /// The worker pool of an update split across threads ([`Dvac::set_threads`]); `None`: the
+    /// update runs on the calling thread.
+    split: Option<Box<split::Split>>,
 }
 
 #[cfg(any(test, feature = "test-hooks"))]
@@ -242,8 +247,31 @@ impl Dvac {
             batch: Batch::default(),
             inputs: Inputs::default(),
             work: Workspace::default(),
+            split: None,
             config,
         })
+    }
+
+    /// Runs each update on `threads` long-lived worker threads, the batch's rows split between
+    /// them (1: on the calling thread, the default). Not part of the config or a checkpoint: a
+    /// resumed run may pick another count. The same seed and thread count give bit-identical
+    /// runs; counts differ by the order floating-point sums are taken in.
+    ///
+    /// # Errors
+    /// [`AgentError::Threads`] when the workers cannot be started, or for 0 threads.
+    pub fn set_threads(&mut self, threads: usize) -> Result<(), AgentError> {
+        self.split = match threads {
+            0 => return Err(AgentError::Threads("the thread count must be at least 1".into())),
+            1 => None,
+            n if self.split.as_ref().is_some_and(|s| s.threads() == n) => self.split.take(),
+            n => Some(Box::new(split::Split::new(n)?)),
+        };
+        Ok(())
+    }
+
+    /// Threads an update runs on.
+    pub fn threads(&self) -> usize {
+        self.split.as_ref().map_or(1, |s| s.threads())
     }
 
     /// The hyperparameters.
@@ -463,7 +491,7 @@ impl Dvac {
     #[cfg(any(test, feature = "test-hooks"))]
     pub fn targets(&self, x: &Inputs) -> Result<Targets, AgentError> {
         let mut work = Workspace::default();
-        self.bellman_targets(x, &mut work)?;
+        self.nets().bellman_targets(x, &mut work)?;
         let stacked = [work.q_hat.as_slice(), &work.q_hat, &work.qc_hat].concat();
         Ok(Targets {
             // Plain data, so the targets are constants for any loss built on them.
@@ -490,46 +518,48 @@ impl Dvac {
     /// forward or backward on gemm (see `step.rs`), with no autograd graph.
     fn update_in(&mut self, x: &Inputs, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
         let alpha = self.alpha();
-        // Eq. 30–31: targets from π at s′ and the target critics, constants for the losses.
-        self.bellman_targets(x, work)?;
-
-        // One policy sample at s serves the conservative term (as a constant) and the actor loss.
-        self.sample_policy_into(&x.x_pi, &x.eps, &mut work.pi, &mut work.head)?;
-        let blocks = [(&x.obs[..], self.obs_dim), (&work.head.action[..], self.act_dim), (&x.w[..], 1)];
-        concat_rows_into(&mut work.x_q_pi, x.batch, &blocks);
-
-        // Lines 11–12: twin-Q and cost-Q Bellman residuals (eq. 28–29) plus the conservative
-        // term of eq. 32. Lines 14–15, Polyak averaging of the targets, ride on the same pass
-        // over the critic's memory as its Adam step: the actor step below leaves the critic
-        // alone, so averaging now equals averaging last.
-        let critic_stats = self.critic_gradients(x, work)?;
-        let targets = self.critic_target.weights.iter().zip(&self.critic_target.biases).flat_map(|(w, b)| [w, b]);
-        let targets: Vec<&Tensor> = targets.collect();
-        self.critic_opt.step_slices_polyak(
-            &params(&self.critic),
-            &work.critic_grads.slices(),
-            &targets,
-            self.config.tau,
-        )?;
-
-        // Line 13: actor loss E[α log π − min_i Q_i(s, a, λ)] (eq. 33) through the updated
-        // critic, which enters only through ∂Q/∂a with its weights held constant.
-        let actor_loss = self.actor_gradients(x, alpha, work)?;
-        self.policy_opt.step_slices(&params(&self.policy), &work.policy_grads.slices())?;
+        let (stats, mean_log_prob) = match self.split.take() {
+            Some(mut split) => {
+                let result = self.update_split(x, alpha, &mut split);
+                self.split = Some(split);
+                result?
+            }
+            None => {
+                let nets = self.nets();
+                let critic_stats = nets.critic_pass(x, work)?;
+                self.critic_step(&work.critic_grads)?;
+                // Line 13: actor loss E[α log π − min_i Q_i(s, a, λ)] (eq. 33) through the
+                // updated critic (stepped in place: `nets` holds its storage), which enters
+                // only through ∂Q/∂a with its weights held constant.
+                let actor_loss = nets.actor_gradients(x, alpha, work)?;
+                self.policy_step(&work.policy_grads)?;
+                (UpdateStats { actor_loss: actor_loss as f32, ..critic_stats }, mean(&work.head.log_prob))
+            }
+        };
 
         // Temperature: descend −log α·(log π + H̄), i.e. raise α while entropy is below target.
-        let mean_log_prob = mean(&work.head.log_prob);
         if self.config.alpha_mode == AlphaMode::Auto {
             let grad = -(mean_log_prob + self.target_entropy());
             self.alpha_opt.step(&mut self.log_alpha, grad, self.config.alpha_lr);
         }
         self.updates += 1;
-        Ok(UpdateStats {
-            actor_loss: actor_loss as f32,
-            alpha: alpha as f32,
-            entropy: -mean_log_prob as f32,
-            ..critic_stats
-        })
+        Ok(UpdateStats { alpha: alpha as f32, entropy: -mean_log_prob as f32, ..stats })
+    }
+
+    /// The critic's Adam step on `grads`. Lines 14–15, Polyak averaging of the targets, ride on
+    /// the same pass over the critic's memory: the actor step after it leaves the critic alone,
+    /// so averaging now equals averaging last.
+    fn critic_step(&mut self, grads: &EnsembleGrads) -> Result<(), AgentError> {
+        let targets = self.critic_target.weights.iter().zip(&self.critic_target.biases).flat_map(|(w, b)| [w, b]);
+        let targets: Vec<&Tensor> = targets.collect();
+        self.critic_opt.step_slices_polyak(&params(&self.critic), &grads.slices(), &targets, self.config.tau)?;
+        Ok(())
+    }
+
+    /// The policy's Adam step on `grads`.
+    fn policy_step(&mut self, grads: &EnsembleGrads) -> Result<(), AgentError> {
+        self.policy_opt.step_slices(&params(&self.policy), &grads.slices())?;
+        Ok(())
     }
 
     /// Applies only the conservative term of eq. 32 (weight from the config) to the cost

@@ -47,7 +47,7 @@ impl Pass {
 }
 
 /// Parameter gradients of a whole ensemble: `dw[l]` is `[E, in_l, out_l]`, `db[l]` `[E, out_l]`.
-#[derive(Default)]
+#[derive(Clone, Default)]
 pub(crate) struct EnsembleGrads {
     pub(crate) dw: Vec<Vec<f32>>,
     pub(crate) db: Vec<Vec<f32>>,

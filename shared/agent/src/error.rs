@@ -22,6 +22,9 @@ pub enum AgentError {
         /// Received length.
         got: usize,
     },
+    /// The update's worker threads could not be started.
+    #[error("cannot start the update's worker threads: {0}")]
+    Threads(String),
     /// The replay holds fewer transitions than one batch.
     #[error("the replay holds {held} transitions, fewer than a batch of {batch}")]
     ReplayTooSmall {

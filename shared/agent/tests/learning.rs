@@ -154,10 +154,11 @@ fn filled_replay(seed: u64) -> Replay {
 fn one_seed_gives_identical_weights_after_updates() {
     let config =
         |seed| DvacConfig { hidden: vec![32, 32], batch_size: 64, replay_capacity: 512, seed, ..DvacConfig::default() };
-    let run = |seed: u64| {
+    let run = |seed: u64, threads: usize, updates: usize| {
         let mut agent = Dvac::new(config(seed), 3, 2).expect("agent");
+        agent.set_threads(threads).expect("threads");
         let replay = filled_replay(1);
-        for _ in 0..25 {
+        for _ in 0..updates {
             agent.update(&replay).expect("update");
         }
         agent
@@ -166,9 +167,21 @@ fn one_seed_gives_identical_weights_after_updates() {
             .map(|(n, t)| (n, t.flatten_all().expect("f").to_vec1::<f32>().expect("v")))
             .collect::<Vec<_>>()
     };
-    let a = run(3);
-    assert_eq!(a, run(3), "same seed, bit-identical weights");
-    assert_ne!(a, run(4), "another seed, other weights");
+    for threads in [1, 2, 3] {
+        let a = run(3, threads, 25);
+        assert_eq!(a, run(3, threads, 25), "same seed, {threads} threads: bit-identical weights");
+        assert_ne!(a, run(4, threads, 25), "another seed, other weights");
+    }
+    // Thread counts differ only by the order sums are taken in: after one update the weights
+    // agree to float rounding (Adam's first step moves each by about the learning rate, so a
+    // wrong reduction would show at that scale).
+    let one = run(3, 1, 1);
+    for threads in [2, 3] {
+        for ((name, a), (_, b)) in one.iter().zip(&run(3, threads, 1)) {
+            let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-6, "{name} at {threads} threads differs by {worst}");
+        }
+    }
 }
 
 #[test]
@@ -270,14 +283,23 @@ mod checkpoints {
 
     #[test]
     fn round_trip_is_bit_exact_and_resumes_the_same_run() {
+        for threads in [1, 2] {
+            round_trip_at(threads);
+        }
+    }
+
+    fn round_trip_at(threads: usize) {
         let dir = tempfile::tempdir().expect("tmp");
         let (mut agent, replay) = trained(1);
+        agent.set_threads(threads).expect("threads");
         let counters = BTreeMap::from([("env_steps".to_string(), 1234u64)]);
         let path = checkpoint::save(&agent, dir.path(), &counters, 3).expect("save");
         assert_eq!(checkpoint::latest(dir.path()).expect("latest"), Some(path.clone()));
         assert!(path.join(checkpoint::CONFIG_FILE).is_file(), "the config is saved beside the weights");
 
         let (mut loaded, manifest) = checkpoint::load(&path).expect("load");
+        assert_eq!(loaded.threads(), 1, "the thread count is the process's, not the checkpoint's");
+        loaded.set_threads(threads).expect("threads");
         assert_eq!(bits(&loaded), bits(&agent));
         assert_eq!(manifest.counters, counters);
         assert_eq!((loaded.updates(), loaded.alpha()), (agent.updates(), agent.alpha()));

@@ -6,8 +6,54 @@ use super::{Dvac, Inputs, UpdateStats, mean};
 use crate::ensemble::{EnsembleData, EnsembleGrads, Pass, Scratch};
 use crate::error::AgentError;
 use crate::head::Head;
-use crate::nets::concat_rows_into;
-use crate::nets::{COST_CRITIC, CRITIC_MEMBERS};
+use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Layers, LogStdBounds};
+
+/// What the passes read: the networks, as tensor handles that share the agent's storage (an
+/// optimiser step in place is seen by every holder), and the figures of the losses. Cheap to
+/// build and to send to a worker thread.
+#[derive(Clone)]
+pub(crate) struct Nets {
+    obs_dim: usize,
+    act_dim: usize,
+    policy: Layers,
+    critic: Layers,
+    critic_target: Layers,
+    bounds: LogStdBounds,
+    /// α of the targets' soft value.
+    alpha: f32,
+    gamma: f32,
+    reward_scale: f32,
+    /// λ is a network input: DVAC's Lagrangian reward in the twin targets.
+    universal: bool,
+    /// Eq. 32's weight (DVAC's alone; 0 for the baselines).
+    beta: f32,
+    /// Critic members the actor loss reads: the twins, and Q_c for the baselines.
+    actor_members: usize,
+    /// The baselines' one λ feature w = λ/(1+λ) (0 for DVAC).
+    w: f32,
+}
+
+impl Dvac {
+    /// The passes' view of the agent as it is now.
+    pub(crate) fn nets(&self) -> Nets {
+        let traits = self.config.algorithm.traits();
+        Nets {
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            policy: self.policy.detached(),
+            critic: self.critic.detached(),
+            critic_target: self.critic_target.clone(),
+            bounds: self.bounds(),
+            alpha: self.alpha() as f32,
+            gamma: self.config.gamma as f32,
+            reward_scale: self.config.reward_scale as f32,
+            universal: traits.universal(),
+            beta: if traits.conservative { self.config.conservative_weight as f32 } else { 0.0 },
+            actor_members: if traits.actor_reads_cost_critic { CRITIC_MEMBERS } else { 2 },
+            w: self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32),
+        }
+    }
+}
 
 /// The buffers of one update; they grow on the first update and are reused after.
 #[derive(Default)]
@@ -42,7 +88,7 @@ pub(crate) struct Workspace {
     scratch: Scratch,
 }
 
-impl Dvac {
+impl Nets {
     /// `a ~ π(·|s, λ)` for the rows `x_pi = [s, w]` and noise `eps`, into `pass` and `head`.
     pub(crate) fn sample_policy_into(
         &self,
@@ -51,10 +97,21 @@ impl Dvac {
         pass: &mut Pass,
         head: &mut Head,
     ) -> Result<(), AgentError> {
-        let layers = self.policy.detached();
-        EnsembleData::new(&layers.weights, &layers.biases)?.forward(0, 1, x_pi, pass)?;
-        head.forward(pass.output(), eps, self.act_dim, self.bounds());
+        EnsembleData::new(&self.policy.weights, &self.policy.biases)?.forward(0, 1, x_pi, pass)?;
+        head.forward(pass.output(), eps, self.act_dim, self.bounds);
         Ok(())
+    }
+
+    /// The critic half of an update on the rows of `x`: Bellman targets, one policy sample at
+    /// s (for the conservative term, as a constant, and later the actor loss), and the critic
+    /// gradients (lines 11–12: twin-Q and cost-Q Bellman residuals, eq. 28–29, plus eq. 32's
+    /// term).
+    pub(crate) fn critic_pass(&self, x: &Inputs, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
+        self.bellman_targets(x, work)?;
+        self.sample_policy_into(&x.x_pi, &x.eps, &mut work.pi, &mut work.head)?;
+        let blocks = [(&x.obs[..], self.obs_dim), (&work.head.action[..], self.act_dim), (&x.w[..], 1)];
+        crate::nets::concat_rows_into(&mut work.x_q_pi, x.batch, &blocks);
+        self.critic_gradients(x, work)
     }
 
     /// Bellman targets (eq. 11–12, 30–31) into `work.q_hat` and `work.qc_hat`, from the
@@ -64,15 +121,14 @@ impl Dvac {
         let b = x.batch;
         self.sample_policy_into(&x.x_pi_next, &x.eps_next, &mut work.pi_next, &mut work.head_next)?;
         let blocks = [(&x.next_obs[..], self.obs_dim), (&work.head_next.action[..], self.act_dim), (&x.w[..], 1)];
-        concat_rows_into(&mut work.x_q_next, b, &blocks);
+        crate::nets::concat_rows_into(&mut work.x_q_next, b, &blocks);
         let target = EnsembleData::new(&self.critic_target.weights, &self.critic_target.biases)?;
         target.forward(0, CRITIC_MEMBERS, &work.x_q_next, &mut work.target)?;
         let q_next = work.target.output();
-        let (alpha, gamma) = (self.alpha() as f32, self.config.gamma as f32);
+        let (alpha, gamma) = (self.alpha, self.gamma);
         work.q_hat.clear();
         work.qc_hat.clear();
-        let universal = self.config.algorithm.traits().universal();
-        let scale = self.config.reward_scale as f32;
+        let (universal, scale) = (self.universal, self.reward_scale);
         for r in 0..b {
             let soft_v = q_next[r].min(q_next[b + r]) - alpha * work.head_next.log_prob[r];
             // DVAC: the Lagrangian reward R̂_λ = (1 − w)·r − w·c (eq. 5 with w = λ/(1+λ)). The
@@ -100,10 +156,8 @@ impl Dvac {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
         // The conservative term is DVAC's (eq. 32); the baselines fit Q_c by Bellman alone.
-        let conservative = self.config.algorithm.traits().conservative;
-        let beta = if conservative { self.config.conservative_weight as f32 } else { 0.0 };
-        let layers = self.critic.detached();
-        let data = EnsembleData::new(&layers.weights, &layers.biases)?;
+        let beta = self.beta;
+        let data = EnsembleData::new(&self.critic.weights, &self.critic.biases)?;
         data.forward(0, CRITIC_MEMBERS, &x.x_q, &mut work.critic_replay)?;
         data.forward(COST_CRITIC, 1, &work.x_q_pi, &mut work.critic_policy)?;
 
@@ -152,10 +206,8 @@ impl Dvac {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
         // The baselines' weights on the reward and cost terms; DVAC's λ lives inside its critic.
-        let w = self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32);
-        let members = if self.config.algorithm.traits().actor_reads_cost_critic { CRITIC_MEMBERS } else { 2 };
-        let layers = self.critic.detached();
-        let data = EnsembleData::new(&layers.weights, &layers.biases)?;
+        let (w, members) = (self.w, self.actor_members);
+        let data = EnsembleData::new(&self.critic.weights, &self.critic.biases)?;
         data.forward(0, members, &work.x_q_pi, &mut work.twin)?;
         let q = work.twin.output();
         // ∂ min(Q₁, Q₂)/∂Q_i picks the smaller twin (the first on ties), over B for the mean;
@@ -178,9 +230,8 @@ impl Dvac {
         drop(data);
 
         let log_prob_weight = f64::from(1.0 - w) * alpha / rows as f64;
-        work.head.backward(&work.dq_da, log_prob_weight as f32, self.bounds(), &mut work.grad_head);
-        let policy = self.policy.detached();
-        let data = EnsembleData::new(&policy.weights, &policy.biases)?;
+        work.head.backward(&work.dq_da, log_prob_weight as f32, self.bounds, &mut work.grad_head);
+        let data = EnsembleData::new(&self.policy.weights, &self.policy.biases)?;
         data.backward(&work.pi, &x.x_pi, &work.grad_head, &mut work.scratch, &mut work.policy_grads, false)?;
         let n = rows.max(1) as f64;
         let w = f64::from(w);
@@ -256,10 +307,10 @@ mod tests {
         let inputs = agent.inputs(&batch, &w, vec![0.1, 0.2, -0.3], vec![0.3, 0.4, 0.5]).expect("inputs");
         let targets = agent.targets(&inputs).expect("targets");
         let mut work = Workspace::default();
-        agent.bellman_targets(&inputs, &mut work).expect("targets");
-        agent.sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
+        agent.nets().bellman_targets(&inputs, &mut work).expect("targets");
+        agent.nets().sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
         work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
-        let stats = agent.critic_gradients(&inputs, &mut work).expect("manual");
+        let stats = agent.nets().critic_gradients(&inputs, &mut work).expect("manual");
 
         let critic = agent.critic.tracked();
         let q = critic.forward(&matrix(inputs.x_q.clone(), 3, 4).expect("x")).expect("q");
@@ -272,6 +323,13 @@ mod tests {
         let grads = loss.backward().expect("backward");
         for (var, manual) in params(&agent.critic).into_iter().zip(work.critic_grads.slices()) {
             assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+        }
+        // The same batch split across 2 and 3 workers (uneven parts of 3 rows), reduced.
+        for threads in [2, 3] {
+            let (split, _) = agent.split_gradients(&inputs, agent.alpha(), threads).expect("split");
+            for (var, manual) in params(&agent.critic).into_iter().zip(split.slices()) {
+                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+            }
         }
         let bellman_value = f64::from(stats.critic_loss + stats.cost_critic_loss);
         let total = f64::from(bellman.to_scalar::<f32>().expect("v"));
@@ -288,9 +346,9 @@ mod tests {
         let eps = vec![1.3f32, -0.7, 2.1];
         let inputs = agent.inputs(&batch, &w, eps.clone(), vec![0.0; 3]).expect("inputs");
         let mut work = Workspace::default();
-        agent.sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
+        agent.nets().sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
         work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
-        let loss_manual = agent.actor_gradients(&inputs, 0.4, &mut work).expect("manual");
+        let loss_manual = agent.nets().actor_gradients(&inputs, 0.4, &mut work).expect("manual");
 
         // The actor loss of eq. 33 on candle's autograd, through the whole graph: policy,
         // tanh-Gaussian head, and the twin critics with their weights detached.
@@ -310,6 +368,12 @@ mod tests {
         let grads = loss.backward().expect("backward");
         for (var, manual) in params(&agent.policy).into_iter().zip(work.policy_grads.slices()) {
             assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+        }
+        for threads in [2, 3] {
+            let (_, split) = agent.split_gradients(&inputs, 0.4, threads).expect("split");
+            for (var, manual) in params(&agent.policy).into_iter().zip(split.slices()) {
+                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+            }
         }
         // No gradient reaches the critic through the actor loss.
         for var in params(&agent.critic) {
@@ -355,10 +419,10 @@ mod tests {
         let eps = vec![0.4f32, -1.2, 0.8];
         let inputs = agent.inputs(&batch, &w, eps.clone(), vec![0.0; 3]).expect("inputs");
         let mut work = Workspace::default();
-        agent.sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
+        agent.nets().sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
         work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
         let alpha = 0.3;
-        let loss_manual = agent.actor_gradients(&inputs, alpha, &mut work).expect("manual");
+        let loss_manual = agent.nets().actor_gradients(&inputs, alpha, &mut work).expect("manual");
 
         let x_pi = matrix(inputs.x_pi.clone(), 3, 3).expect("x");
         let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, 3, 1).expect("e"), agent.bounds())
@@ -377,6 +441,10 @@ mod tests {
         assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
         let grads = loss.backward().expect("backward");
         for (var, manual) in params(&agent.policy).into_iter().zip(work.policy_grads.slices()) {
+            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+        }
+        let (_, split) = agent.split_gradients(&inputs, alpha, 2).expect("split");
+        for (var, manual) in params(&agent.policy).into_iter().zip(split.slices()) {
             assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
         }
     }
