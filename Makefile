@@ -60,12 +60,14 @@ bench: bench-envs bench-learner bench-transport
 bench-envs: mujoco
 	$(CARGO) bench -p dvac-envs --bench envs
 
-# DVAC updates/s (batch 256, [256, 256]) on 1 and 2 threads against the measured matmul rate.
+# DVAC updates/s at [256, 256] / batch 256 and [64, 64] / batch 128, on 1 and 2 update threads,
+# against the measured matmul rate (JSON lines, with speedup_vs_1_thread).
 bench-learner:
 	$(CARGO) bench -p dvac-agent --bench learner
 
 # Transitions/s over shared memory and gRPC between two processes, weight-broadcast latency,
-# and the smoke cluster's rates against the learner's stand-alone rate (JSON lines).
+# and local clusters (smoke run, main job; 1 and 2 learner threads) against the learner's
+# one-thread stand-alone rate, with the limiter's wait counters (JSON lines).
 bench-transport: mujoco
 	$(CARGO) build --release --workspace --bins
 	$(CARGO) bench -p dvac-learner --bench transport

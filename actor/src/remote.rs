@@ -289,6 +289,10 @@ impl Sink {
             }
             Sink::Shm { client, acks, .. } => {
                 let deadline = Instant::now() + wait;
+                // While the learner's limiter holds the window shut, an ack is milliseconds away:
+                // back off from 50 µs to 1 ms between looks rather than wake 20,000 times a second
+                // on the cores the learner trains on.
+                let mut nap = Duration::from_micros(50);
                 loop {
                     acks.clear();
                     client.poll_acks(acks).map_err(|e| Lost(format!("shared memory: {e}")))?;
@@ -309,7 +313,8 @@ impl Sink {
                         }
                         return Ok(());
                     }
-                    std::thread::sleep(Duration::from_micros(50));
+                    std::thread::sleep(nap.min(deadline.saturating_duration_since(Instant::now())));
+                    nap = (nap * 2).min(Duration::from_millis(1));
                 }
             }
         }

@@ -62,9 +62,10 @@ impl Default for EvalSection {
     }
 }
 
-/// `service.learner_threads` by default: both cores of the 2-core machine the project targets,
-/// with two actors beside the learner (measured in docs/BENCHMARKS.md).
-pub const DEFAULT_LEARNER_THREADS: usize = 2;
+/// `service.learner_threads` by default: one. On the 2-core machine the project targets, with
+/// two actors beside the learner, a second update thread made the cluster slower, not faster
+/// (docs/BENCHMARKS.md); on a machine with cores to spare, raise it.
+pub const DEFAULT_LEARNER_THREADS: usize = 1;
 
 /// How the service behaves.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -5,7 +5,7 @@
 //! row-weighted sum, taken in part order: the same seed and thread count give bit-identical runs,
 //! and thread counts differ only by the order floating-point sums are taken in.
 //!
-//! Helpers wait for work spinning for a short while before they sleep: the two phases of an
+//! Helpers wait for work yielding for a short while before they sleep: the two phases of an
 //! update follow each other within tens of microseconds, and waking a sleeping thread costs
 //! more than that on this machine (measured in docs/BENCHMARKS.md). Between updates they sleep
 //! once the spin is over, leaving the core to the actors.
@@ -20,10 +20,14 @@ use super::{Dvac, Inputs, UpdateStats};
 use crate::ensemble::EnsembleGrads;
 use crate::error::AgentError;
 
-/// How long a helper spins for its next job before it sleeps.
-const HELPER_SPIN: Duration = Duration::from_micros(200);
-/// How long the calling thread spins for a helper's result before it sleeps.
-const CALLER_SPIN: Duration = Duration::from_millis(2);
+/// How long a waiting thread spins on the core before it starts yielding it: the gaps inside
+/// one update are mostly shorter.
+const SPIN: Duration = Duration::from_micros(20);
+/// How long a helper waits for its next job, spinning then yielding, before it sleeps.
+const HELPER_SPIN: Duration = Duration::from_micros(100);
+/// How long the calling thread waits for a helper's result, spinning then yielding, before it
+/// sleeps.
+const CALLER_SPIN: Duration = Duration::from_micros(100);
 
 /// A one-item mailbox: a sender puts, a receiver spins, then sleeps, until something is there.
 struct Mailbox<T> {
@@ -48,11 +52,20 @@ impl<T> Mailbox<T> {
         self.ready.notify_one();
     }
 
-    /// Waits for an item, spinning for `spin` first.
+    /// Waits for an item: spinning for [`SPIN`], then until `spin` yielding the core between
+    /// looks (to an actor, when one is waiting for it; straight back otherwise), then asleep.
     fn take(&self, spin: Duration) -> T {
         let start = Instant::now();
-        while !self.full.load(Ordering::Acquire) && start.elapsed() < spin {
-            std::hint::spin_loop();
+        while !self.full.load(Ordering::Acquire) {
+            let waited = start.elapsed();
+            if waited >= spin {
+                break;
+            }
+            if waited < SPIN {
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
         }
         let mut slot = self.lock();
         loop {
