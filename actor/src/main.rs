@@ -101,6 +101,9 @@ enum Command {
         /// Seed (overrides the config's).
         #[arg(long, env = "DVAC_SEED")]
         seed: Option<u64>,
+        /// Threads each update runs on (the envs step on the calling thread between updates).
+        #[arg(long, env = "DVAC_LEARNER_THREADS", default_value_t = 1)]
+        learner_threads: usize,
     },
 }
 
@@ -161,7 +164,17 @@ fn try_main() -> anyhow::Result<()> {
             let report = rollout::run(&config, &mut stdout.lock()).context("rollout failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Serial { task, config, hazards, envs, env_steps, report_every, checkpoint_dir, seed } => {
+        Command::Serial {
+            task,
+            config,
+            hazards,
+            envs,
+            env_steps,
+            report_every,
+            checkpoint_dir,
+            seed,
+            learner_threads,
+        } => {
             let mut dvac = match &config {
                 Some(path) => {
                     let text =
@@ -181,6 +194,7 @@ fn try_main() -> anyhow::Result<()> {
                 env_steps,
                 report_every,
                 checkpoint_dir,
+                threads: learner_threads,
             };
             let stdout = std::io::stdout();
             let report = serial::run(&run, &mut stdout.lock()).context("serial training failed")?;

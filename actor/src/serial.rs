@@ -28,6 +28,8 @@ pub struct SerialRunConfig {
     pub report_every: u64,
     /// Where checkpoints go (`<dir>/ckpt-…`, `<dir>/LATEST`).
     pub checkpoint_dir: PathBuf,
+    /// Threads each update runs on ([`Dvac::set_threads`]).
+    pub threads: usize,
 }
 
 /// The summary line of a serial run.
@@ -90,7 +92,8 @@ pub fn run(config: &SerialRunConfig, progress: &mut dyn Write) -> Result<SerialR
     let spec = task.spec().clone();
     let envs = (0..config.envs.max(1)).map(|_| Box::new(task.make_env()) as Box<dyn dvac_core::Env>).collect();
     let vec = dvac_core::VecEnv::new(envs, config.dvac.seed)?;
-    let agent = Dvac::new(config.dvac.clone(), spec.obs_dim(), spec.act_dim())?;
+    let mut agent = Dvac::new(config.dvac.clone(), spec.obs_dim(), spec.act_dim())?;
+    agent.set_threads(config.threads)?;
     tracing::info!(task = %config.task, config = %serde_json::to_string(&config.dvac).unwrap_or_default(), "Starting serial training.");
     let mut trainer = SerialTrainer::new(agent, vec)?;
     let start = Instant::now();

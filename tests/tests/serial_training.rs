@@ -11,6 +11,8 @@ fn serial_training_writes_progress_and_a_checkpoint() {
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/serial-smoke.toml");
     let output = Command::new(binary("dvac-actor"))
         .args(["serial", "--task", "PointGoal1", "--config", config, "--envs", "2"])
+        // The update split across two threads, end to end in a real process.
+        .args(["--learner-threads", "2"])
         .args(["--env-steps", "3000", "--report-every", "1500", "--checkpoint-dir"])
         .arg(dir.path())
         .env("RUST_LOG", "warn")
@@ -62,4 +64,17 @@ fn a_bad_config_key_is_a_one_line_error() {
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("batch_sise"), "{stderr}");
+}
+
+#[test]
+fn zero_update_threads_are_refused_with_the_reason() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let output = Command::new(binary("dvac-actor"))
+        .args(["serial", "--learner-threads", "0", "--env-steps", "100", "--checkpoint-dir"])
+        .arg(dir.path())
+        .output()
+        .expect("dvac-actor starts");
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("thread count must be at least 1"), "{stderr}");
 }
