@@ -21,7 +21,7 @@ use dvac_agent::{ActMode, Policy, PolicyShape};
 use dvac_core::EnvSpec;
 use dvac_envs::TaskOptions;
 use dvac_proto::v1::learner_client::LearnerClient;
-use dvac_proto::v1::{BatchAck, EnvSpec as WireSpec, PolicyWeights, RegisterRequest, RunConfig, WeightsRequest};
+use dvac_proto::v1::{BatchAck, PolicyWeights, RegisterRequest, RunConfig, WeightsRequest};
 use dvac_transport::batch::{self, BatchBuilder, Episode, PackedBatch, RejectReason, SHM_ACCEPTED, SHM_ACCEPTED_STOP};
 use dvac_transport::shm::{ShmAck, ShmClient, ShmError};
 use dvac_transport::{TransportKind, telemetry, wire};
@@ -402,10 +402,6 @@ impl World {
         let collector = Collector::new(env, prior, config.seed)?;
         Ok(Self { run_config: config.clone(), spec, collector, policy: None, shape, version: 0 })
     }
-
-    fn wire_spec(&self) -> WireSpec {
-        wire::spec_to_wire(&self.spec)
-    }
 }
 
 struct Rollout {
@@ -539,7 +535,7 @@ impl Rollout {
         let request = RegisterRequest {
             actor_id: self.config.actor_id,
             run_id: self.run_id,
-            env: self.world.as_ref().map(World::wire_spec),
+            env: self.world.as_ref().map(|w| wire::spec_to_wire(&w.spec)),
             transports,
             hostname: nix::unistd::gethostname().ok().and_then(|h| h.into_string().ok()).unwrap_or_default(),
         };

@@ -221,8 +221,13 @@ impl Shared {
 
     /// Whether the env-step budget is reached.
     pub fn budget_reached(&self) -> bool {
+        self.over_budget(self.env_steps.load(Ordering::Acquire))
+    }
+
+    /// Whether `env_steps` reach the budget (`run.env_steps`; 0: none).
+    fn over_budget(&self, env_steps: u64) -> bool {
         let budget = self.config.run.env_steps;
-        budget > 0 && self.env_steps.load(Ordering::Acquire) >= budget
+        budget > 0 && env_steps >= budget
     }
 
     /// Whether the run is complete: budget reached and training caught up with it.
@@ -277,8 +282,7 @@ impl Shared {
         drop(actors);
 
         let version = self.publisher.version();
-        let budget = self.config.run.env_steps;
-        let stop = budget > 0 && env_steps >= budget;
+        let stop = self.over_budget(env_steps);
         self.costs.push(&view.episodes);
         self.episodes.record(&view.episodes, &self.metrics);
         self.limiter.add_steps(n);
@@ -406,7 +410,8 @@ impl Shared {
     }
 
     /// Actors known to the registry, live or gone.
-    pub fn known_actors(&self) -> usize {
+    #[cfg(test)]
+    fn known_actors(&self) -> usize {
         self.registry.len()
     }
 }

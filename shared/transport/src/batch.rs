@@ -318,12 +318,17 @@ impl<'a> BatchView<'a> {
             return Err(Reject::new(RejectReason::BadEpisode, format!("episodes[{k}]: terminated is neither 0 nor 1")));
         }
         let episodes = rest.chunks_exact(SHM_EPISODE_FLOATS).map(packed::episode_of_floats).collect();
-        Ok(Self {
+        Ok(Self::of_columns(header, c, episodes))
+    }
+
+    /// A view of the columns `c` of a batch with `header`'s identity and count.
+    fn of_columns(header: &ShmHeader, c: Columns<'a>, episodes: Vec<Episode>) -> Self {
+        Self {
             actor_id: header.actor_id,
             run_id: header.run_id,
             sequence: header.sequence,
             policy_version: header.policy_version,
-            count,
+            count: header.count as usize,
             obs: c.obs,
             action: c.action,
             reward: c.reward,
@@ -333,7 +338,7 @@ impl<'a> BatchView<'a> {
             truncated: Flags::Floats(c.truncated),
             lambda: c.lambda,
             episodes,
-        })
+        }
     }
 }
 

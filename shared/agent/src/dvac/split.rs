@@ -79,6 +79,7 @@ impl<T> Mailbox<T> {
 }
 
 /// What a helper is asked to do with its part.
+#[derive(Clone, Copy)]
 enum Phase {
     /// [`Nets::critic_pass`].
     Critic,
@@ -186,15 +187,15 @@ impl Split {
 
     /// Runs `phase` on the first `n` parts: parts 1.. on the helpers, part 0 here; returns the
     /// parts' results in part order.
-    fn phase(&mut self, nets: &Arc<Nets>, phase: impl Fn() -> Phase, n: usize) -> Vec<Result<PhaseResult, AgentError>> {
+    fn phase(&mut self, nets: &Arc<Nets>, phase: Phase, n: usize) -> Vec<Result<PhaseResult, AgentError>> {
         for (k, helper) in self.helpers.iter().enumerate().take(n.saturating_sub(1)) {
             let part = std::mem::take(&mut self.parts[k + 1]);
             let work = std::mem::take(&mut self.works[k + 1]);
-            helper.jobs.put(Some(Job { nets: Arc::clone(nets), phase: phase(), part, work }));
+            helper.jobs.put(Some(Job { nets: Arc::clone(nets), phase, part, work }));
         }
         let mut own = Job {
             nets: Arc::clone(nets),
-            phase: phase(),
+            phase,
             part: std::mem::take(&mut self.parts[0]),
             work: std::mem::take(&mut self.works[0]),
         };
@@ -293,12 +294,12 @@ impl Dvac {
         // The handles share the agent's storage: the actor phase sees the stepped critic.
         let nets = Arc::new(self.nets());
 
-        let stats = critic_results(split.phase(&nets, || Phase::Critic, n))?;
+        let stats = critic_results(split.phase(&nets, Phase::Critic, n))?;
         let mut grads: Vec<&mut EnsembleGrads> = split.works[..n].iter_mut().map(|w| &mut w.critic_grads).collect();
         reduce(&mut grads, &weights);
         self.critic_step(&split.works[0].critic_grads)?;
 
-        let losses = actor_results(split.phase(&nets, || Phase::Actor(alpha), n))?;
+        let losses = actor_results(split.phase(&nets, Phase::Actor(alpha), n))?;
         let actor_loss: f64 = losses.iter().zip(&weights).map(|(l, &w)| f64::from(w) * l).sum();
         let mut grads: Vec<&mut EnsembleGrads> = split.works[..n].iter_mut().map(|w| &mut w.policy_grads).collect();
         reduce(&mut grads, &weights);
@@ -326,8 +327,8 @@ impl Dvac {
         let weights = split.scatter(x, self.obs_dim, self.act_dim);
         let n = weights.len();
         let nets = Arc::new(self.nets());
-        critic_results(split.phase(&nets, || Phase::Critic, n))?;
-        actor_results(split.phase(&nets, || Phase::Actor(alpha), n))?;
+        critic_results(split.phase(&nets, Phase::Critic, n))?;
+        actor_results(split.phase(&nets, Phase::Actor(alpha), n))?;
         let mut grads: Vec<&mut EnsembleGrads> = split.works[..n].iter_mut().map(|w| &mut w.critic_grads).collect();
         reduce(&mut grads, &weights);
         let mut grads: Vec<&mut EnsembleGrads> = split.works[..n].iter_mut().map(|w| &mut w.policy_grads).collect();

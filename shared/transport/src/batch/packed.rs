@@ -10,7 +10,7 @@ use dvac_proto::v1::{EpisodeSummary as WireEpisode, TransitionBatch};
 use prost::bytes::BufMut;
 use prost::encoding::{self, WireType};
 
-use super::{BatchView, Episode, Flags, SHM_EPISODE_FLOATS, shm_len};
+use super::{BatchView, Episode, SHM_EPISODE_FLOATS, shm_len};
 use crate::shm::ShmHeader;
 
 /// The transition columns of a shared-memory payload of `count` rows, in layout order.
@@ -160,24 +160,7 @@ impl PackedBatch {
 
     /// The batch read as the learner reads it (episodes at full precision).
     pub fn view(&self) -> BatchView<'_> {
-        let h = &self.header;
-        let c = self.columns();
-        BatchView {
-            actor_id: h.actor_id,
-            run_id: h.run_id,
-            sequence: h.sequence,
-            policy_version: h.policy_version,
-            count: self.count(),
-            obs: c.obs,
-            action: c.action,
-            reward: c.reward,
-            cost: c.cost,
-            next_obs: c.next_obs,
-            terminated: Flags::Floats(c.terminated),
-            truncated: Flags::Floats(c.truncated),
-            lambda: c.lambda,
-            episodes: self.episodes.clone(),
-        }
+        BatchView::of_columns(&self.header, self.columns(), self.episodes.clone())
     }
 
     pub(crate) fn columns(&self) -> Columns<'_> {
@@ -319,12 +302,17 @@ fn empty_payload(capacity: usize, obs_dim: usize, act_dim: usize) -> Vec<f32> {
     payload
 }
 
+/// Floats per row of each column, in layout order: obs, action, reward, cost, next_obs,
+/// terminated, truncated, lambda.
+fn column_widths(obs_dim: usize, act_dim: usize) -> [usize; 8] {
+    [obs_dim, act_dim, 1, 1, obs_dim, 1, 1, 1]
+}
+
 /// Where each column of a layout for `capacity` rows starts, in layout order.
 fn column_starts(capacity: usize, obs_dim: usize, act_dim: usize) -> [usize; 8] {
-    let widths = [obs_dim, act_dim, 1, 1, obs_dim, 1, 1, 1];
     let mut starts = [0; 8];
     let mut at = 0;
-    for (start, width) in starts.iter_mut().zip(widths) {
+    for (start, width) in starts.iter_mut().zip(column_widths(obs_dim, act_dim)) {
         *start = at;
         at += capacity * width;
     }
@@ -396,10 +384,9 @@ impl BatchBuilder {
         let (o, a) = (self.obs_dim, self.act_dim);
         let bigger = self.capacity * 2;
         let mut payload = empty_payload(bigger, o, a);
-        let widths = [o, a, 1, 1, o, 1, 1, 1];
         let from = column_starts(self.capacity, o, a);
         let to = column_starts(bigger, o, a);
-        for ((f, t), w) in from.into_iter().zip(to).zip(widths) {
+        for ((f, t), w) in from.into_iter().zip(to).zip(column_widths(o, a)) {
             payload[t..t + self.len * w].copy_from_slice(&self.payload[f..f + self.len * w]);
         }
         self.payload = payload;
@@ -417,12 +404,11 @@ impl BatchBuilder {
         let (o, a, n) = (self.obs_dim, self.act_dim, self.len);
         let mut payload = std::mem::replace(&mut self.payload, empty_payload(self.capacity, o, a));
         if n < self.capacity {
-            let widths = [o, a, 1, 1, o, 1, 1, 1];
             let from = column_starts(self.capacity, o, a);
             let to = column_starts(n, o, a);
             // Every column moves towards the front, so front to back never overwrites a
             // column before it is moved.
-            for ((f, t), w) in from.into_iter().zip(to).zip(widths) {
+            for ((f, t), w) in from.into_iter().zip(to).zip(column_widths(o, a)) {
                 payload.copy_within(f..f + n * w, t);
             }
             payload.truncate(shm_len(n, o, a, 0));
