@@ -4,6 +4,8 @@
 mod split;
 mod step;
 
+use std::sync::Arc;
+
 #[cfg(any(test, feature = "test-hooks"))]
 use candle_core::Device;
 use candle_core::{Tensor, Var};
@@ -47,7 +49,7 @@ pub struct UpdateStats {
 
 /// One batch as the rows the networks read, with the λ feature and the policy noise drawn
 /// for it.
-#[derive(Default)]
+#[derive(Clone, Default)]
 pub struct Inputs {
     batch: usize,
     /// `[B, obs]`.
@@ -191,7 +193,7 @@ pub struct Dvac {
     pub(crate) multiplier: Option<Multiplier>,
     batch: Batch,
     /// The rows of the batch being learned from, reused across updates.
-    inputs: Inputs,
+    inputs: Arc<Inputs>,
     /// Activation and gradient buffers of the update, reused across updates.
     work: Workspace,
     /// The worker pool of an update split across threads ([`Dvac::set_threads`]); `None`: the
@@ -245,7 +247,7 @@ impl Dvac {
             updates: 0,
             multiplier: Multiplier::of_config(&config)?,
             batch: Batch::default(),
-            inputs: Inputs::default(),
+            inputs: Arc::default(),
             work: Workspace::default(),
             split: None,
             config,
@@ -466,7 +468,9 @@ impl Dvac {
     /// # Errors
     /// [`AgentError::Dimension`] for a batch of the wrong shape, or tensor errors.
     pub fn update_on(&mut self, batch: &Batch) -> Result<UpdateStats, AgentError> {
-        let mut inputs = std::mem::take(&mut self.inputs);
+        let mut shared = std::mem::take(&mut self.inputs);
+        // The helpers of a split update have let go of the last batch's rows: no copy here.
+        let inputs = Arc::make_mut(&mut shared);
         let (b, a) = (batch.len(), self.act_dim);
         inputs.w.resize(b, 0.0);
         match self.lambda() {
@@ -476,8 +480,8 @@ impl Dvac {
         }
         Self::fill_normal(&mut self.rng, &mut inputs.eps, b * a);
         Self::fill_normal(&mut self.rng, &mut inputs.eps_next, b * a);
-        let result = inputs.fill(batch, self.obs_dim, a).and_then(|()| self.update_with(&inputs));
-        self.inputs = inputs;
+        let result = inputs.fill(batch, self.obs_dim, a).and_then(|()| self.update_with(&shared));
+        self.inputs = shared;
         result
     }
 
@@ -490,16 +494,20 @@ impl Dvac {
     /// A test hook, built only for tests (feature `test-hooks`).
     #[cfg(any(test, feature = "test-hooks"))]
     pub fn targets(&self, x: &Inputs) -> Result<Targets, AgentError> {
+        let (nets, rows) = (self.nets(), x.rows(0..x.batch, self.obs_dim, self.act_dim));
         let mut work = Workspace::default();
-        self.nets().bellman_targets(x, &mut work)?;
-        let stacked = [work.q_hat.as_slice(), &work.q_hat, &work.qc_hat].concat();
+        nets.draw(&rows, &mut work.samples)?;
+        let q = work.samples.q_hat.clone();
+        nets.cost_targets(&rows, work.samples.drawn(), &mut work.critic)?;
+        let qc = std::mem::take(&mut work.critic.y);
+        let stacked = [q.as_slice(), &q, &qc].concat();
         Ok(Targets {
             // Plain data, so the targets are constants for any loss built on them.
             all: Tensor::from_vec(stacked, (3, x.batch, 1), &Device::Cpu)?,
-            q: work.q_hat,
-            qc: work.qc_hat,
-            next_action: work.head_next.action,
-            next_log_prob: work.head_next.log_prob,
+            q,
+            qc,
+            next_action: std::mem::take(&mut work.samples.head_next.action),
+            next_log_prob: std::mem::take(&mut work.samples.head_next.log_prob),
         })
     }
 
@@ -507,7 +515,7 @@ impl Dvac {
     ///
     /// # Errors
     /// Tensor errors.
-    fn update_with(&mut self, x: &Inputs) -> Result<UpdateStats, AgentError> {
+    fn update_with(&mut self, x: &Arc<Inputs>) -> Result<UpdateStats, AgentError> {
         let mut work = std::mem::take(&mut self.work);
         let result = self.update_in(x, &mut work);
         self.work = work;
@@ -516,7 +524,7 @@ impl Dvac {
 
     /// [`Dvac::update_with`] with the buffers of `work`. Every pass is a hand-derived
     /// forward or backward on gemm (see `step.rs`), with no autograd graph.
-    fn update_in(&mut self, x: &Inputs, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
+    fn update_in(&mut self, x: &Arc<Inputs>, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
         let alpha = self.alpha();
         let (stats, mean_log_prob) = match self.split.take() {
             Some(mut split) => {
@@ -525,15 +533,15 @@ impl Dvac {
                 result?
             }
             None => {
-                let nets = self.nets();
-                let critic_stats = nets.critic_pass(x, work)?;
-                self.critic_step(&work.critic_grads)?;
+                let (nets, rows) = (self.nets(), x.rows(0..x.batch, self.obs_dim, self.act_dim));
+                let critic_stats = nets.critic_pass(&rows, work)?;
+                self.critic_step(&work.critic.grads)?;
                 // Line 13: actor loss E[α log π − min_i Q_i(s, a, λ)] (eq. 33) through the
                 // updated critic (stepped in place: `nets` holds its storage), which enters
                 // only through ∂Q/∂a with its weights held constant.
-                let actor_loss = nets.actor_gradients(x, alpha, work)?;
-                self.policy_step(&work.policy_grads)?;
-                (UpdateStats { actor_loss: actor_loss as f32, ..critic_stats }, mean(&work.head.log_prob))
+                let actor_loss = nets.actor_gradients(&rows, alpha, &work.samples, &mut work.actor)?;
+                self.policy_step(&work.actor.grads)?;
+                (UpdateStats { actor_loss: actor_loss as f32, ..critic_stats }, mean(&work.samples.head.log_prob))
             }
         };
 

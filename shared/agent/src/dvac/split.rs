@@ -1,24 +1,36 @@
-//! One update on several cores: the batch's rows split into as many contiguous parts as there
-//! are threads; the calling thread runs part 0 and long-lived helper threads the others, each
-//! pass of [`step`](super::step) unchanged; one weighted gradient reduction per network before
-//! its Adam step. A part's gradients are means over its own rows, so the batch's mean is their
-//! row-weighted sum, taken in part order: the same seed and thread count give bit-identical runs,
-//! and thread counts differ only by the order floating-point sums are taken in.
+//! One update on several cores. The update's three passes (see [`super::step`]) split two
+//! ways:
 //!
-//! Helpers wait for work yielding for a short while before they sleep: the two phases of an
+//! - the row-wise passes, the policy's samples and the actor's gradients, run on contiguous
+//!   parts of the batch, one per thread: the calling thread takes part 0 and long-lived helper
+//!   threads the others; the actor's gradients are means over each part's rows, so the batch's
+//!   are their row-weighted sum, taken in part order (one reduction);
+//! - the critic's pass runs as its two halves side by side over the whole batch, the twins on
+//!   the calling thread and Q_c on the first helper: they share no parameter, so there is
+//!   nothing to reduce (Q_c's slots are copied across), every product keeps the whole batch's
+//!   rows (gemm runs them faster than half as many), and no thread reads weights the other
+//!   has just written.
+//!
+//! The same seed and thread count give bit-identical runs. Thread counts differ only in the
+//! order floating-point sums are taken in: the actor's reduction over parts, and gemm's
+//! blocking of a part's fewer rows in the row-wise passes.
+//!
+//! Helpers wait for work yielding for a short while before they sleep: the passes of an
 //! update follow each other within tens of microseconds, and waking a sleeping thread costs
 //! more than that on this machine (measured in docs/BENCHMARKS.md). Between updates they sleep
 //! once the spin is over, leaving the core to the actors.
 
+use std::ops::Range;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use super::step::{Nets, Workspace};
+use super::step::{Drawn, Nets, Workspace, merged};
 use super::{Dvac, Inputs, UpdateStats};
 use crate::ensemble::EnsembleGrads;
 use crate::error::AgentError;
+use crate::nets::{COST_CRITIC, CRITIC_MEMBERS};
 
 /// How long a waiting thread spins on the core before it starts yielding it: the gaps inside
 /// one update are mostly shorter.
@@ -78,40 +90,68 @@ impl<T> Mailbox<T> {
     }
 }
 
-/// What a helper is asked to do with its part.
+/// A pass of one job.
 #[derive(Clone, Copy)]
 enum Phase {
-    /// [`Nets::critic_pass`].
-    Critic,
-    /// [`Nets::actor_gradients`] at this α.
+    /// [`Nets::draw`] on the job's rows.
+    Draw,
+    /// [`Nets::twin_pass`] on the job's rows (the whole batch).
+    Twins,
+    /// [`Nets::cost_pass`] on the job's rows (the whole batch).
+    Cost,
+    /// [`Nets::actor_gradients`] at this α on the job's rows.
     Actor(f64),
 }
 
-/// A phase of one part, moved to a helper and back with its buffers.
+/// The policy's samples over the whole batch, gathered from the parts of [`Phase::Draw`].
+#[derive(Clone, Default)]
+struct Gathered {
+    next_action: Vec<f32>,
+    q_hat: Vec<f32>,
+    action: Vec<f32>,
+    log_prob: Vec<f32>,
+}
+
+impl Gathered {
+    fn drawn(&self) -> Drawn<'_> {
+        Drawn { next_action: &self.next_action, q_hat: &self.q_hat, action: &self.action }
+    }
+}
+
+/// A pass over some rows of a batch, moved to a helper and back with its buffers.
 struct Job {
     nets: Arc<Nets>,
     phase: Phase,
-    part: Inputs,
+    inputs: Arc<Inputs>,
+    rows: Range<usize>,
+    gathered: Arc<Gathered>,
     work: Workspace,
 }
 
-/// A finished phase: the buffers back, and the part's loss figures.
-struct Done {
-    part: Inputs,
-    work: Workspace,
-    result: Result<PhaseResult, AgentError>,
-}
-
-enum PhaseResult {
+/// What a pass yields besides its buffers.
+enum Output {
+    Drawn,
     Critic(UpdateStats),
     Actor(f64),
 }
 
-fn run(job: &mut Job) -> Result<PhaseResult, AgentError> {
+fn run(job: &mut Job) -> Result<Output, AgentError> {
+    let nets = &job.nets;
+    let x = job.inputs.rows(job.rows.clone(), nets.obs_dim(), nets.act_dim());
     match job.phase {
-        Phase::Critic => job.nets.critic_pass(&job.part, &mut job.work).map(PhaseResult::Critic),
-        Phase::Actor(alpha) => job.nets.actor_gradients(&job.part, alpha, &mut job.work).map(PhaseResult::Actor),
+        Phase::Draw => nets.draw(&x, &mut job.work.samples).map(|()| Output::Drawn),
+        Phase::Twins => nets.twin_pass(&x, job.gathered.drawn(), &mut job.work.critic).map(Output::Critic),
+        Phase::Cost => nets.cost_pass(&x, job.gathered.drawn(), &mut job.work.critic).map(Output::Critic),
+        Phase::Actor(alpha) => {
+            nets.actor_gradients(&x, alpha, &job.work.samples, &mut job.work.actor).map(Output::Actor)
+        }
     }
+}
+
+/// A finished job: its buffers back, and the pass's result.
+struct Done {
+    work: Workspace,
+    result: Result<Output, AgentError>,
 }
 
 /// One long-lived helper thread and its two mailboxes.
@@ -133,7 +173,10 @@ impl Helper {
                     // A panic in a pass must not leave the caller waiting for this part forever.
                     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(&mut job)))
                         .unwrap_or_else(|_| Err(AgentError::Threads(format!("update helper {index} panicked"))));
-                    outbox.put(Done { part: job.part, work: job.work, result });
+                    // The shared inputs go before the answer: the caller reuses them in place.
+                    let Job { nets, inputs, gathered, work, .. } = job;
+                    drop((nets, inputs, gathered));
+                    outbox.put(Done { work, result });
                 }
             })
             .map_err(|e| AgentError::Threads(e.to_string()))?;
@@ -151,87 +194,150 @@ impl Drop for Helper {
     }
 }
 
-/// The helpers and the per-part buffers of a split update; they live as long as the agent.
+/// The helpers and the per-thread buffers of a split update; they live as long as the agent.
 pub(crate) struct Split {
     helpers: Vec<Helper>,
-    /// The batch's rows, part by part (a helper's part is away while it works on it).
-    parts: Vec<Inputs>,
-    /// Each part's activations and gradients.
+    /// Each thread's buffers (a helper's are away while it works).
     works: Vec<Workspace>,
+    gathered: Arc<Gathered>,
 }
 
 impl Split {
     /// The calling thread plus `threads − 1` helpers (`threads ≥ 2`).
     pub(crate) fn new(threads: usize) -> Result<Self, AgentError> {
-        let helpers = (1..threads).map(Helper::start).collect::<Result<Vec<_>, _>>()?;
-        let parts = (0..threads).map(|_| Inputs::default()).collect();
-        let works = (0..threads).map(|_| Workspace::default()).collect();
-        Ok(Self { helpers, parts, works })
+        let helpers = (1..threads.max(2)).map(Helper::start).collect::<Result<Vec<_>, _>>()?;
+        let works = (0..threads.max(2)).map(|_| Workspace::default()).collect();
+        Ok(Self { helpers, works, gathered: Arc::default() })
     }
 
     /// Threads an update runs on.
     pub(crate) fn threads(&self) -> usize {
-        self.parts.len()
+        self.works.len()
     }
 
-    /// Copies `x`'s rows into contiguous parts as equal as the batch allows, one per thread (or
-    /// per row, for a batch smaller than that); returns each part's share of the rows.
-    fn scatter(&mut self, x: &Inputs, obs_dim: usize, act_dim: usize) -> Vec<f32> {
-        let n = self.threads().min(x.batch.max(1));
-        let bounds: Vec<usize> = (0..=n).map(|i| i * x.batch / n).collect();
-        for (i, part) in self.parts.iter_mut().take(n).enumerate() {
-            x.copy_rows(bounds[i], bounds[i + 1], obs_dim, act_dim, part);
-        }
-        (0..n).map(|i| (bounds[i + 1] - bounds[i]) as f32 / x.batch.max(1) as f32).collect()
+    /// Each thread's rows of a batch of `batch`: contiguous parts as equal as the batch allows
+    /// (one per row, for a batch smaller than the threads).
+    fn parts(&self, batch: usize) -> Vec<Range<usize>> {
+        let n = self.threads().min(batch.max(1));
+        (0..n).map(|i| i * batch / n..(i + 1) * batch / n).collect()
     }
 
-    /// Runs `phase` on the first `n` parts: parts 1.. on the helpers, part 0 here; returns the
-    /// parts' results in part order.
-    fn phase(&mut self, nets: &Arc<Nets>, phase: Phase, n: usize) -> Vec<Result<PhaseResult, AgentError>> {
-        for (k, helper) in self.helpers.iter().enumerate().take(n.saturating_sub(1)) {
-            let part = std::mem::take(&mut self.parts[k + 1]);
-            let work = std::mem::take(&mut self.works[k + 1]);
-            helper.jobs.put(Some(Job { nets: Arc::clone(nets), phase, part, work }));
-        }
-        let mut own = Job {
+    /// Runs one job per entry of `jobs` (at most one per thread): the first here, the others
+    /// on the helpers; returns their results in order.
+    fn phase(
+        &mut self,
+        nets: &Arc<Nets>,
+        inputs: &Arc<Inputs>,
+        jobs: &[(Phase, Range<usize>)],
+    ) -> Vec<Result<Output, AgentError>> {
+        let jobs = &jobs[..jobs.len().min(self.threads())];
+        let job = |k: usize, works: &mut Vec<Workspace>| Job {
             nets: Arc::clone(nets),
-            phase,
-            part: std::mem::take(&mut self.parts[0]),
-            work: std::mem::take(&mut self.works[0]),
+            phase: jobs[k].0,
+            inputs: Arc::clone(inputs),
+            rows: jobs[k].1.clone(),
+            gathered: Arc::clone(&self.gathered),
+            work: std::mem::take(&mut works[k]),
         };
-        let mut results = vec![run(&mut own)];
-        self.parts[0] = own.part;
-        self.works[0] = own.work;
-        for (k, helper) in self.helpers.iter().enumerate().take(n.saturating_sub(1)) {
-            let done = helper.done.take(CALLER_SPIN);
-            self.parts[k + 1] = done.part;
-            self.works[k + 1] = done.work;
+        for k in 1..jobs.len() {
+            self.helpers[k - 1].jobs.put(Some(job(k, &mut self.works)));
+        }
+        let mut results = Vec::with_capacity(jobs.len());
+        if !jobs.is_empty() {
+            let mut own = job(0, &mut self.works);
+            results.push(run(&mut own));
+            self.works[0] = own.work;
+        }
+        for k in 1..jobs.len() {
+            let done = self.helpers[k - 1].done.take(CALLER_SPIN);
+            self.works[k] = done.work;
             results.push(done.result);
         }
         results
     }
+
+    /// Gathers the parts' samples of [`Phase::Draw`] into [`Split::gathered`], in part order.
+    fn gather(&mut self, parts: usize) {
+        let g = Arc::make_mut(&mut self.gathered);
+        for v in [&mut g.next_action, &mut g.q_hat, &mut g.action, &mut g.log_prob] {
+            v.clear();
+        }
+        for work in &self.works[..parts] {
+            let s = &work.samples;
+            g.next_action.extend_from_slice(&s.head_next.action);
+            g.q_hat.extend_from_slice(&s.q_hat);
+            g.action.extend_from_slice(&s.head.action);
+            g.log_prob.extend_from_slice(&s.head.log_prob);
+        }
+    }
+
+    /// Passes 1 and 2 with nothing stepped: the samples on every part, then the twins here
+    /// and Q_c on the first helper, Q_c's gradient slots copied into the twins' buffers.
+    /// Returns the critic's figures; its gradients are in [`Split::critic_grads`].
+    fn critic_gradients(&mut self, nets: &Arc<Nets>, inputs: &Arc<Inputs>) -> Result<UpdateStats, AgentError> {
+        let parts = self.parts(inputs.batch);
+        let draws: Vec<_> = parts.iter().map(|rows| (Phase::Draw, rows.clone())).collect();
+        self.phase(nets, inputs, &draws).into_iter().try_for_each(|r| r.and_then(|o| expect_drawn(&o)))?;
+        self.gather(parts.len());
+
+        let whole = 0..inputs.batch;
+        let halves = [(Phase::Twins, whole.clone()), (Phase::Cost, whole)];
+        let mut stats = self.phase(nets, inputs, &halves).into_iter().map(|r| r.and_then(expect_critic));
+        let twins = stats.next().ok_or_else(mismatch)??;
+        let cost = stats.next().ok_or_else(|| AgentError::Threads("no helper for Q_c's pass".into()))??;
+        let (first, others) = self.works.split_at_mut(1);
+        first[0].critic.grads.copy_member(&others[0].critic.grads, COST_CRITIC, CRITIC_MEMBERS);
+        Ok(merged(twins, cost))
+    }
+
+    /// The critic's gradients of the last [`Split::critic_gradients`].
+    fn critic_grads(&self) -> &EnsembleGrads {
+        &self.works[0].critic.grads
+    }
+
+    /// Pass 3 on every part, and the row-weighted sum of the parts' policy gradients into the
+    /// first's ([`Split::policy_grads`]); returns the batch's actor loss.
+    fn actor_gradients(&mut self, nets: &Arc<Nets>, inputs: &Arc<Inputs>, alpha: f64) -> Result<f64, AgentError> {
+        let parts = self.parts(inputs.batch);
+        let jobs: Vec<_> = parts.iter().map(|rows| (Phase::Actor(alpha), rows.clone())).collect();
+        let losses = self
+            .phase(nets, inputs, &jobs)
+            .into_iter()
+            .map(|r| r.and_then(expect_loss))
+            .collect::<Result<Vec<_>, _>>()?;
+        let batch = inputs.batch.max(1) as f32;
+        let weights: Vec<f32> = parts.iter().map(|p| p.len() as f32 / batch).collect();
+        let mut grads: Vec<&mut EnsembleGrads> =
+            self.works[..parts.len()].iter_mut().map(|w| &mut w.actor.grads).collect();
+        reduce(&mut grads, &weights);
+        Ok(losses.iter().zip(&weights).map(|(l, &w)| f64::from(w) * l).sum())
+    }
+
+    /// The policy's gradients of the last [`Split::actor_gradients`].
+    fn policy_grads(&self) -> &EnsembleGrads {
+        &self.works[0].actor.grads
+    }
+
+    /// The batch's mean log-density at s, from the gathered samples.
+    fn mean_log_prob(&self) -> f64 {
+        super::mean(&self.gathered.log_prob)
+    }
 }
 
-impl Inputs {
-    /// Copies rows `start..end` into `part` (its buffers keep their capacity).
-    fn copy_rows(&self, start: usize, end: usize, obs_dim: usize, act_dim: usize, part: &mut Inputs) {
-        let copy = |dst: &mut Vec<f32>, src: &[f32], width: usize| {
-            dst.clear();
-            dst.extend_from_slice(&src[start * width..end * width]);
-        };
-        part.batch = end - start;
-        copy(&mut part.obs, &self.obs, obs_dim);
-        copy(&mut part.next_obs, &self.next_obs, obs_dim);
-        copy(&mut part.reward, &self.reward, 1);
-        copy(&mut part.cost, &self.cost, 1);
-        copy(&mut part.not_done, &self.not_done, 1);
-        copy(&mut part.w, &self.w, 1);
-        copy(&mut part.x_q, &self.x_q, obs_dim + act_dim + 1);
-        copy(&mut part.x_pi, &self.x_pi, obs_dim + 1);
-        copy(&mut part.x_pi_next, &self.x_pi_next, obs_dim + 1);
-        copy(&mut part.eps, &self.eps, act_dim);
-        copy(&mut part.eps_next, &self.eps_next, act_dim);
-    }
+fn mismatch() -> AgentError {
+    AgentError::Threads("a helper answered another pass".into())
+}
+
+fn expect_drawn(output: &Output) -> Result<(), AgentError> {
+    if let Output::Drawn = output { Ok(()) } else { Err(mismatch()) }
+}
+
+fn expect_critic(output: Output) -> Result<UpdateStats, AgentError> {
+    if let Output::Critic(s) = output { Ok(s) } else { Err(mismatch()) }
+}
+
+fn expect_loss(output: Output) -> Result<f64, AgentError> {
+    if let Output::Actor(l) = output { Ok(l) } else { Err(mismatch()) }
 }
 
 /// `Σ weightᵢ · gradsᵢ` into the first part's gradients, in part order.
@@ -246,76 +352,30 @@ fn reduce(grads: &mut [&mut EnsembleGrads], weights: &[f32]) {
     }
 }
 
-/// The row-weighted mean of each part's loss figures.
-fn weighted(stats: &[UpdateStats], weights: &[f32]) -> UpdateStats {
-    let mut out = UpdateStats::default();
-    for (s, &w) in stats.iter().zip(weights) {
-        out.critic_loss += w * s.critic_loss;
-        out.cost_critic_loss += w * s.cost_critic_loss;
-        out.conservative += w * s.conservative;
-        out.q_mean += w * s.q_mean;
-        out.qc_mean += w * s.qc_mean;
-    }
-    out
-}
-
-fn mismatch() -> AgentError {
-    AgentError::Threads("a helper answered another phase".into())
-}
-
-/// Each part's critic figures, or the first error.
-fn critic_results(results: Vec<Result<PhaseResult, AgentError>>) -> Result<Vec<UpdateStats>, AgentError> {
-    results
-        .into_iter()
-        .map(|r| r.and_then(|p| if let PhaseResult::Critic(s) = p { Ok(s) } else { Err(mismatch()) }))
-        .collect()
-}
-
-/// Each part's actor loss, or the first error.
-fn actor_results(results: Vec<Result<PhaseResult, AgentError>>) -> Result<Vec<f64>, AgentError> {
-    results
-        .into_iter()
-        .map(|r| r.and_then(|p| if let PhaseResult::Actor(l) = p { Ok(l) } else { Err(mismatch()) }))
-        .collect()
-}
-
 impl Dvac {
-    /// The update's passes on `split`'s threads: every part's critic pass, one reduction and
-    /// the critic's step, then every part's actor pass, one reduction and the policy's step.
-    /// Returns the figures and the batch's mean log-density (for α).
+    /// The update's passes on `split`'s threads: the critic's gradients and its step, then
+    /// the actor's gradients and the policy's step. Returns the figures and the batch's mean
+    /// log-density (for α).
     pub(crate) fn update_split(
         &mut self,
-        x: &Inputs,
+        inputs: &Arc<Inputs>,
         alpha: f64,
         split: &mut Split,
     ) -> Result<(UpdateStats, f64), AgentError> {
-        let weights = split.scatter(x, self.obs_dim, self.act_dim);
-        let n = weights.len();
-        // The handles share the agent's storage: the actor phase sees the stepped critic.
+        // The handles share the agent's storage: the actor's pass sees the stepped critic.
         let nets = Arc::new(self.nets());
-
-        let stats = critic_results(split.phase(&nets, Phase::Critic, n))?;
-        let mut grads: Vec<&mut EnsembleGrads> = split.works[..n].iter_mut().map(|w| &mut w.critic_grads).collect();
-        reduce(&mut grads, &weights);
-        self.critic_step(&split.works[0].critic_grads)?;
-
-        let losses = actor_results(split.phase(&nets, Phase::Actor(alpha), n))?;
-        let actor_loss: f64 = losses.iter().zip(&weights).map(|(l, &w)| f64::from(w) * l).sum();
-        let mut grads: Vec<&mut EnsembleGrads> = split.works[..n].iter_mut().map(|w| &mut w.policy_grads).collect();
-        reduce(&mut grads, &weights);
-        self.policy_step(&split.works[0].policy_grads)?;
-
-        let works = &split.works[..n];
-        let mean_log_prob: f64 =
-            works.iter().zip(&weights).map(|(w, &f)| f64::from(f) * super::mean(&w.head.log_prob)).sum();
-        Ok((UpdateStats { actor_loss: actor_loss as f32, ..weighted(&stats, &weights) }, mean_log_prob))
+        let stats = split.critic_gradients(&nets, inputs)?;
+        self.critic_step(split.critic_grads())?;
+        let actor_loss = split.actor_gradients(&nets, inputs, alpha)?;
+        self.policy_step(split.policy_grads())?;
+        Ok((UpdateStats { actor_loss: actor_loss as f32, ..stats }, split.mean_log_prob()))
     }
 }
 
 #[cfg(test)]
 impl Dvac {
-    /// The critic and policy gradients of `x` computed on `threads` parts and reduced, with the
-    /// networks as they are (no step between): what [`Dvac::update_split`] reduces, for the
+    /// The critic and policy gradients of `x` computed on `threads` threads, with the
+    /// networks as they are (no step between): what [`Dvac::update_split`] steps on, for the
     /// gradient checks against candle's autograd.
     pub(crate) fn split_gradients(
         &self,
@@ -324,15 +384,9 @@ impl Dvac {
         threads: usize,
     ) -> Result<(EnsembleGrads, EnsembleGrads), AgentError> {
         let mut split = Split::new(threads)?;
-        let weights = split.scatter(x, self.obs_dim, self.act_dim);
-        let n = weights.len();
-        let nets = Arc::new(self.nets());
-        critic_results(split.phase(&nets, Phase::Critic, n))?;
-        actor_results(split.phase(&nets, Phase::Actor(alpha), n))?;
-        let mut grads: Vec<&mut EnsembleGrads> = split.works[..n].iter_mut().map(|w| &mut w.critic_grads).collect();
-        reduce(&mut grads, &weights);
-        let mut grads: Vec<&mut EnsembleGrads> = split.works[..n].iter_mut().map(|w| &mut w.policy_grads).collect();
-        reduce(&mut grads, &weights);
-        Ok((split.works[0].critic_grads.clone(), split.works[0].policy_grads.clone()))
+        let (nets, inputs) = (Arc::new(self.nets()), Arc::new(x.clone()));
+        split.critic_gradients(&nets, &inputs)?;
+        split.actor_gradients(&nets, &inputs, alpha)?;
+        Ok((split.critic_grads().clone(), split.policy_grads().clone()))
     }
 }

@@ -1,12 +1,27 @@
-//! The passes of one update, differentiated by hand on gemm: Bellman targets, the critic
-//! gradients and the actor gradients, with every buffer kept in a [`Workspace`] that lives
-//! across updates.
+//! The passes of one update, differentiated by hand on gemm, with every buffer kept in a
+//! [`Workspace`] that lives across updates. An update is three passes, in order:
+//!
+//! 1. [`Nets::draw`], row by row: the policy's samples at s′ and the twins' Bellman targets
+//!    from them (eq. 30), and the policy's samples at s (for the conservative term and the
+//!    actor loss);
+//! 2. the critic's gradients, in two halves that share no parameter: [`Nets::twin_pass`]
+//!    (the twins' residuals, eq. 28) and [`Nets::cost_pass`] (Q_c's target and residuals,
+//!    eq. 29 and 31, with eq. 32's term), each over the whole batch;
+//! 3. [`Nets::actor_gradients`] through the stepped critic, row by row.
+//!
+//! One thread runs them one after the other; [`super::split`] runs the row-wise passes on
+//! parts of the batch and the two critic halves side by side.
+
+use std::ops::Range;
 
 use super::{Dvac, Inputs, UpdateStats, mean};
 use crate::ensemble::{EnsembleData, EnsembleGrads, Pass, Scratch};
 use crate::error::AgentError;
 use crate::head::Head;
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Layers, LogStdBounds};
+
+/// The twin members of the critic ensemble; [`COST_CRITIC`] follows them.
+const TWINS: usize = 2;
 
 /// What the passes read: the networks, as tensor handles that share the agent's storage (an
 /// optimiser step in place is seen by every holder), and the figures of the losses. Cheap to
@@ -49,48 +64,143 @@ impl Dvac {
             reward_scale: self.config.reward_scale as f32,
             universal: traits.universal(),
             beta: if traits.conservative { self.config.conservative_weight as f32 } else { 0.0 },
-            actor_members: if traits.actor_reads_cost_critic { CRITIC_MEMBERS } else { 2 },
+            actor_members: if traits.actor_reads_cost_critic { CRITIC_MEMBERS } else { TWINS },
             w: self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32),
         }
     }
 }
 
-/// The buffers of one update; they grow on the first update and are reused after.
+/// Rows of a batch's [`Inputs`] as slices: the whole batch, or one thread's part of it.
+#[derive(Clone, Copy)]
+pub(crate) struct Rows<'a> {
+    pub(crate) batch: usize,
+    obs: &'a [f32],
+    next_obs: &'a [f32],
+    reward: &'a [f32],
+    cost: &'a [f32],
+    not_done: &'a [f32],
+    w: &'a [f32],
+    x_q: &'a [f32],
+    x_pi: &'a [f32],
+    x_pi_next: &'a [f32],
+    eps: &'a [f32],
+    eps_next: &'a [f32],
+}
+
+impl Inputs {
+    /// Rows `range` of the batch (`range` within `0..batch`).
+    pub(crate) fn rows(&self, range: Range<usize>, obs_dim: usize, act_dim: usize) -> Rows<'_> {
+        let (start, end) = (range.start.min(self.batch), range.end.min(self.batch));
+        let end = end.max(start);
+        fn cut(v: &[f32], width: usize, start: usize, end: usize) -> &[f32] {
+            v.get(start * width..end * width).unwrap_or(&[])
+        }
+        Rows {
+            batch: end - start,
+            obs: cut(&self.obs, obs_dim, start, end),
+            next_obs: cut(&self.next_obs, obs_dim, start, end),
+            reward: cut(&self.reward, 1, start, end),
+            cost: cut(&self.cost, 1, start, end),
+            not_done: cut(&self.not_done, 1, start, end),
+            w: cut(&self.w, 1, start, end),
+            x_q: cut(&self.x_q, obs_dim + act_dim + 1, start, end),
+            x_pi: cut(&self.x_pi, obs_dim + 1, start, end),
+            x_pi_next: cut(&self.x_pi_next, obs_dim + 1, start, end),
+            eps: cut(&self.eps, act_dim, start, end),
+            eps_next: cut(&self.eps_next, act_dim, start, end),
+        }
+    }
+}
+
+/// What [`Nets::draw`] yields on some rows: the policy's passes (kept for the actor's
+/// backward) and the twins' targets.
 #[derive(Default)]
-pub(crate) struct Workspace {
-    /// π at s′ (targets).
+pub(crate) struct Samples {
+    /// π at s′.
     pi_next: Pass,
     pub(crate) head_next: Head,
     /// `[s′, a′, w]` rows.
     x_q_next: Vec<f32>,
-    /// The target critics at `(s′, a′)`.
+    /// The target twins at `(s′, a′)`.
     target: Pass,
-    /// Q̂ (eq. 30) and Q̂_c (eq. 31), `[B]` each.
+    /// Q̂ of eq. 30, `[B]`.
     pub(crate) q_hat: Vec<f32>,
-    pub(crate) qc_hat: Vec<f32>,
-    /// π at s, kept for the actor's backward.
-    pub(crate) pi: Pass,
+    /// π at s.
+    pi: Pass,
     pub(crate) head: Head,
+}
+
+impl Samples {
+    /// The samples as the critic passes read them.
+    pub(crate) fn drawn(&self) -> Drawn<'_> {
+        Drawn { next_action: &self.head_next.action, q_hat: &self.q_hat, action: &self.head.action }
+    }
+}
+
+/// What the critic passes read of [`Nets::draw`]'s results over the whole batch.
+#[derive(Clone, Copy)]
+pub(crate) struct Drawn<'a> {
+    /// `a′ ~ π(·|s′, λ)`, `[B, A]`.
+    pub(crate) next_action: &'a [f32],
+    /// Q̂ of eq. 30, `[B]`.
+    pub(crate) q_hat: &'a [f32],
+    /// `a_π ~ π(·|s, λ)`, `[B, A]`.
+    pub(crate) action: &'a [f32],
+}
+
+/// The buffers of the critic passes.
+#[derive(Default)]
+pub(crate) struct CriticWork {
+    /// `[s′, a′, w]` rows.
+    x_q_next: Vec<f32>,
+    /// The target Q_c at `(s′, a′)`.
+    target: Pass,
+    /// Q̂_c of eq. 31, `[B]`.
+    pub(crate) y: Vec<f32>,
     /// `[s, a_π, w]` rows.
-    pub(crate) x_q_pi: Vec<f32>,
-    /// The critics at replay pairs and Q_c at the policy's actions.
-    critic_replay: Pass,
-    critic_policy: Pass,
+    x_q_pi: Vec<f32>,
+    /// The critics at replay pairs, and Q_c at the policy's actions.
+    replay: Pass,
+    policy: Pass,
     grad_q: Vec<f32>,
     grad_qc: Vec<f32>,
-    pub(crate) critic_grads: EnsembleGrads,
-    /// The updated twin Q at `(s, a_π)`, and the actor's gradients.
-    twin: Pass,
-    pick: Vec<f32>,
-    dq_da: Vec<f32>,
-    grad_head: Vec<f32>,
-    pub(crate) policy_grads: EnsembleGrads,
+    pub(crate) grads: EnsembleGrads,
     scratch: Scratch,
 }
 
+/// The buffers of the actor pass.
+#[derive(Default)]
+pub(crate) struct ActorWork {
+    /// `[s, a_π, w]` rows.
+    x_q_pi: Vec<f32>,
+    /// The stepped critic at `(s, a_π)`.
+    q: Pass,
+    pick: Vec<f32>,
+    dq_da: Vec<f32>,
+    grad_head: Vec<f32>,
+    pub(crate) grads: EnsembleGrads,
+    scratch: Scratch,
+}
+
+/// The buffers of one update; they grow on the first update and are reused after.
+#[derive(Default)]
+pub(crate) struct Workspace {
+    pub(crate) samples: Samples,
+    pub(crate) critic: CriticWork,
+    pub(crate) actor: ActorWork,
+}
+
 impl Nets {
+    pub(crate) fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub(crate) fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
     /// `a ~ π(·|s, λ)` for the rows `x_pi = [s, w]` and noise `eps`, into `pass` and `head`.
-    pub(crate) fn sample_policy_into(
+    fn sample_policy_into(
         &self,
         x_pi: &[f32],
         eps: &[f32],
@@ -102,114 +212,151 @@ impl Nets {
         Ok(())
     }
 
-    /// The critic half of an update on the rows of `x`: Bellman targets, one policy sample at
-    /// s (for the conservative term, as a constant, and later the actor loss), and the critic
-    /// gradients (lines 11–12: twin-Q and cost-Q Bellman residuals, eq. 28–29, plus eq. 32's
-    /// term).
-    pub(crate) fn critic_pass(&self, x: &Inputs, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
-        self.bellman_targets(x, work)?;
-        self.sample_policy_into(&x.x_pi, &x.eps, &mut work.pi, &mut work.head)?;
-        let blocks = [(&x.obs[..], self.obs_dim), (&work.head.action[..], self.act_dim), (&x.w[..], 1)];
-        crate::nets::concat_rows_into(&mut work.x_q_pi, x.batch, &blocks);
-        self.critic_gradients(x, work)
+    /// Pass 1 on the rows of `x`: one policy sample at s′ and the twins' targets from it,
+    /// and one policy sample at s.
+    pub(crate) fn draw(&self, x: &Rows, samples: &mut Samples) -> Result<(), AgentError> {
+        self.sample_policy_into(x.x_pi_next, x.eps_next, &mut samples.pi_next, &mut samples.head_next)?;
+        self.twin_targets(x, samples)?;
+        self.sample_policy_into(x.x_pi, x.eps, &mut samples.pi, &mut samples.head)
     }
 
-    /// Bellman targets (eq. 11–12, 30–31) into `work.q_hat` and `work.qc_hat`, from the
-    /// current policy at s′ and the target critics; nothing here is differentiated (they are
-    /// constants of the critic loss: semi-gradient).
-    pub(crate) fn bellman_targets(&self, x: &Inputs, work: &mut Workspace) -> Result<(), AgentError> {
+    /// The whole critic half of an update on one thread: [`Nets::draw`], then both critic
+    /// passes (lines 11–12).
+    pub(crate) fn critic_pass(&self, x: &Rows, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
+        self.draw(x, &mut work.samples)?;
+        let twins = self.twin_pass(x, work.samples.drawn(), &mut work.critic)?;
+        let cost = self.cost_pass(x, work.samples.drawn(), &mut work.critic)?;
+        Ok(merged(twins, cost))
+    }
+
+    /// The target critics' members `members` at `(s′, a′)` (rows `x_q_next`, built here) into
+    /// `target`; nothing here is differentiated (targets are constants of the critic loss:
+    /// semi-gradient).
+    fn target_values(
+        &self,
+        x: &Rows,
+        next_action: &[f32],
+        members: Range<usize>,
+        x_q_next: &mut Vec<f32>,
+        target: &mut Pass,
+    ) -> Result<(), AgentError> {
+        let blocks = [(x.next_obs, self.obs_dim), (next_action, self.act_dim), (x.w, 1)];
+        crate::nets::concat_rows_into(x_q_next, x.batch, &blocks);
+        let data = EnsembleData::new(&self.critic_target.weights, &self.critic_target.biases)?;
+        data.forward(members.start, members.len(), x_q_next, target)?;
+        Ok(())
+    }
+
+    /// Q̂ of eq. 30 (and 11) into `samples.q_hat`, from the policy's sample at s′ in
+    /// `samples` and the target twins.
+    fn twin_targets(&self, x: &Rows, samples: &mut Samples) -> Result<(), AgentError> {
         let b = x.batch;
-        self.sample_policy_into(&x.x_pi_next, &x.eps_next, &mut work.pi_next, &mut work.head_next)?;
-        let blocks = [(&x.next_obs[..], self.obs_dim), (&work.head_next.action[..], self.act_dim), (&x.w[..], 1)];
-        crate::nets::concat_rows_into(&mut work.x_q_next, b, &blocks);
-        let target = EnsembleData::new(&self.critic_target.weights, &self.critic_target.biases)?;
-        target.forward(0, CRITIC_MEMBERS, &work.x_q_next, &mut work.target)?;
-        let q_next = work.target.output();
-        let (alpha, gamma) = (self.alpha, self.gamma);
-        work.q_hat.clear();
-        work.qc_hat.clear();
-        let (universal, scale) = (self.universal, self.reward_scale);
+        let Samples { head_next, x_q_next, target, q_hat, .. } = samples;
+        self.target_values(x, &head_next.action, 0..TWINS, x_q_next, target)?;
+        let q_next = target.output();
+        let (alpha, gamma, universal, scale) = (self.alpha, self.gamma, self.universal, self.reward_scale);
+        q_hat.clear();
         for r in 0..b {
-            let soft_v = q_next[r].min(q_next[b + r]) - alpha * work.head_next.log_prob[r];
+            let soft_v = q_next[r].min(q_next[b + r]) - alpha * head_next.log_prob[r];
             // DVAC: the Lagrangian reward R̂_λ = (1 − w)·r − w·c (eq. 5 with w = λ/(1+λ)). The
             // baselines' twins learn the reward alone; λ enters only their actor loss.
             let w = x.w[r];
             let reward = scale * x.reward[r];
             let r_hat = if universal { (1.0 - w) * reward - w * x.cost[r] } else { reward };
             // `not_done` masks only true termination: truncated transitions bootstrap.
-            let discount = gamma * x.not_done[r];
-            work.q_hat.push(r_hat + discount * soft_v);
-            // The cost target has no entropy term: Q_c estimates the plain discounted cost. Costs
-            // are non-negative, so is their discounted sum: the target is held at ≥ 0. Without
-            // it a critic the policy exploits (it picks actions where Q, and so −w·Q_c, is
-            // optimistic) drifts below any possible cost; measured: Q_c ≈ −4 on replay pairs.
-            work.qc_hat.push((x.cost[r] + discount * q_next[COST_CRITIC * b + r]).max(0.0));
+            q_hat.push(r_hat + gamma * x.not_done[r] * soft_v);
         }
         Ok(())
     }
 
-    /// Gradients of the critic loss (eq. 28 for both twins, eq. 32 with eq. 29 for Q_c) with
-    /// respect to the critic ensemble's parameters into `work.critic_grads`, by a manual
-    /// backward: `∂L/∂q = (q − y)/B` per member, `+β/B` on Q_c at replay actions and `−β/B`
-    /// on Q_c at the policy's actions (rows `work.x_q_pi`). Returns the loss figures.
-    pub(crate) fn critic_gradients(&self, x: &Inputs, work: &mut Workspace) -> Result<UpdateStats, AgentError> {
+    /// Q̂_c of eq. 31 (and 12) into `work.y`, from the current policy at s′ and the target Q_c.
+    pub(crate) fn cost_targets(&self, x: &Rows, drawn: Drawn, work: &mut CriticWork) -> Result<(), AgentError> {
+        let members = COST_CRITIC..CRITIC_MEMBERS;
+        self.target_values(x, drawn.next_action, members, &mut work.x_q_next, &mut work.target)?;
+        let q_next = work.target.output();
+        work.y.clear();
+        for ((&cost, &not_done), &q) in x.cost.iter().zip(x.not_done).zip(q_next) {
+            // No entropy term: Q_c estimates the plain discounted cost. Costs are non-negative,
+            // so is their discounted sum: the target is held at ≥ 0. Without it a critic the
+            // policy exploits (it picks actions where Q, and so −w·Q_c, is optimistic) drifts
+            // below any possible cost; measured: Q_c ≈ −4 on replay pairs.
+            work.y.push((cost + self.gamma * not_done * q).max(0.0));
+        }
+        Ok(())
+    }
+
+    /// The twins' half of the critic gradients (line 11, eq. 28 for both): `∂L/∂q = (q − Q̂)/B`
+    /// per twin by a manual backward into their slots of `work.grads`. Returns the twins' loss
+    /// figures.
+    pub(crate) fn twin_pass(&self, x: &Rows, drawn: Drawn, work: &mut CriticWork) -> Result<UpdateStats, AgentError> {
+        let data = EnsembleData::new(&self.critic.weights, &self.critic.biases)?;
+        data.forward(0, TWINS, x.x_q, &mut work.replay)?;
+        let sq = residuals(work.replay.output(), drawn.q_hat, TWINS, 0.0, &mut work.grad_q);
+        data.backward(&work.replay, x.x_q, &work.grad_q, &mut work.scratch, &mut work.grads, false)?;
+        let half_over_b = 0.5 / x.batch as f64;
+        Ok(UpdateStats {
+            critic_loss: (half_over_b * sq) as f32,
+            q_mean: mean(work.replay.output()) as f32,
+            ..UpdateStats::default()
+        })
+    }
+
+    /// Q_c's half of the critic gradients (line 12, eq. 29 with eq. 32's term): its target,
+    /// then by a manual backward into its slots of `work.grads` `∂L/∂q = (q − y)/B + β/B` at
+    /// replay actions and `−β/B` at the policy's actions (rows `[s, a_π, w]`). Returns Q_c's
+    /// loss figures.
+    pub(crate) fn cost_pass(&self, x: &Rows, drawn: Drawn, work: &mut CriticWork) -> Result<UpdateStats, AgentError> {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
         // The conservative term is DVAC's (eq. 32); the baselines fit Q_c by Bellman alone.
         let beta = self.beta;
+        self.cost_targets(x, drawn, work)?;
         let data = EnsembleData::new(&self.critic.weights, &self.critic.biases)?;
-        data.forward(0, CRITIC_MEMBERS, &x.x_q, &mut work.critic_replay)?;
-        data.forward(COST_CRITIC, 1, &work.x_q_pi, &mut work.critic_policy)?;
-
-        let q = work.critic_replay.output();
-        work.grad_q.clear();
-        let mut sq = [0.0f64; CRITIC_MEMBERS];
-        for (e, sq) in sq.iter_mut().enumerate() {
-            let (y, shift) = if e == COST_CRITIC { (&work.qc_hat, beta * inv_b) } else { (&work.q_hat, 0.0) };
-            for (qv, yv) in q[e * rows..(e + 1) * rows].iter().zip(y) {
-                let d = qv - yv;
-                *sq += f64::from(d * d);
-                work.grad_q.push(d * inv_b + shift);
-            }
-        }
-        data.backward(&work.critic_replay, &x.x_q, &work.grad_q, &mut work.scratch, &mut work.critic_grads, false)?;
+        data.forward(COST_CRITIC, 1, x.x_q, &mut work.replay)?;
+        let blocks = [(x.obs, self.obs_dim), (drawn.action, self.act_dim), (x.w, 1)];
+        crate::nets::concat_rows_into(&mut work.x_q_pi, rows, &blocks);
+        data.forward(COST_CRITIC, 1, &work.x_q_pi, &mut work.policy)?;
+        let sq = residuals(work.replay.output(), &work.y, 1, beta * inv_b, &mut work.grad_q);
+        data.backward(&work.replay, x.x_q, &work.grad_q, &mut work.scratch, &mut work.grads, false)?;
         if beta > 0.0 {
             work.grad_qc.clear();
             work.grad_qc.resize(rows, -beta * inv_b);
             // Q_c's gradients at the policy's actions add onto its replay-pair gradients.
-            let policy = &work.critic_policy;
-            data.backward(policy, &work.x_q_pi, &work.grad_qc, &mut work.scratch, &mut work.critic_grads, true)?;
+            data.backward(&work.policy, &work.x_q_pi, &work.grad_qc, &mut work.scratch, &mut work.grads, true)?;
         }
-
-        let q = work.critic_replay.output();
-        let qc_replay = mean(&q[COST_CRITIC * rows..]);
-        let half_over_b = 0.5 / rows as f64;
+        let qc_replay = mean(work.replay.output());
         Ok(UpdateStats {
-            critic_loss: (half_over_b * (sq[0] + sq[1])) as f32,
-            cost_critic_loss: (half_over_b * sq[COST_CRITIC]) as f32,
-            conservative: (qc_replay - mean(work.critic_policy.output())) as f32,
-            q_mean: mean(&q[..2 * rows]) as f32,
+            cost_critic_loss: (0.5 / rows as f64 * sq) as f32,
+            conservative: (qc_replay - mean(work.policy.output())) as f32,
             qc_mean: qc_replay as f32,
             ..UpdateStats::default()
         })
     }
 
-    /// Gradients of the actor loss with respect to the policy's parameters into
-    /// `work.policy_grads`, for the sample in `work.pi` and `work.head`, and the loss's value.
+    /// Gradients of the actor loss with respect to the policy's parameters into `work.grads`,
+    /// for the rows of `x` and their samples in `samples`, and the loss's value.
     ///
     /// DVAC: `E[α log π − min_i Q_i(s, a_π, λ)]` (eq. 33). The baselines, at their one λ with
     /// w = λ/(1+λ): `E[(α log π − min_i Q_r,i + λ Q_c)/(1+λ)]`
     /// `= E[(1 − w)(α log π − min_i Q_r,i) + w Q_c]`. The critics (as they are now) enter only
     /// through `∂Q/∂a`, from a backward to the action columns of their input that forms no
     /// weight gradient.
-    pub(crate) fn actor_gradients(&self, x: &Inputs, alpha: f64, work: &mut Workspace) -> Result<f64, AgentError> {
+    pub(crate) fn actor_gradients(
+        &self,
+        x: &Rows,
+        alpha: f64,
+        samples: &Samples,
+        work: &mut ActorWork,
+    ) -> Result<f64, AgentError> {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
         // The baselines' weights on the reward and cost terms; DVAC's λ lives inside its critic.
         let (w, members) = (self.w, self.actor_members);
+        let blocks = [(x.obs, self.obs_dim), (&samples.head.action[..], self.act_dim), (x.w, 1)];
+        crate::nets::concat_rows_into(&mut work.x_q_pi, rows, &blocks);
         let data = EnsembleData::new(&self.critic.weights, &self.critic.biases)?;
-        data.forward(0, members, &work.x_q_pi, &mut work.twin)?;
-        let q = work.twin.output();
+        data.forward(0, members, &work.x_q_pi, &mut work.q)?;
+        let q = work.q.output();
         // ∂ min(Q₁, Q₂)/∂Q_i picks the smaller twin (the first on ties), over B for the mean;
         // the loss is `… − Σ pick·Q`, so Q_c's `+w` weight enters as a pick of `−w/B`.
         work.pick.clear();
@@ -226,17 +373,41 @@ impl Nets {
         }
         work.dq_da.resize(rows * self.act_dim, 0.0);
         let actions = self.obs_dim..self.obs_dim + self.act_dim;
-        data.input_gradient(&work.twin, &work.pick, actions, &mut work.scratch, &mut work.dq_da)?;
+        data.input_gradient(&work.q, &work.pick, actions, &mut work.scratch, &mut work.dq_da)?;
         drop(data);
 
         let log_prob_weight = f64::from(1.0 - w) * alpha / rows as f64;
-        work.head.backward(&work.dq_da, log_prob_weight as f32, self.bounds, &mut work.grad_head);
+        samples.head.backward(&work.dq_da, log_prob_weight as f32, self.bounds, &mut work.grad_head);
         let data = EnsembleData::new(&self.policy.weights, &self.policy.biases)?;
-        data.backward(&work.pi, &x.x_pi, &work.grad_head, &mut work.scratch, &mut work.policy_grads, false)?;
+        data.backward(&samples.pi, x.x_pi, &work.grad_head, &mut work.scratch, &mut work.grads, false)?;
         let n = rows.max(1) as f64;
         let w = f64::from(w);
-        Ok((1.0 - w) * (alpha * mean(&work.head.log_prob) - q_min / n) + w * q_c / n)
+        Ok((1.0 - w) * (alpha * mean(&samples.head.log_prob) - q_min / n) + w * q_c / n)
     }
+}
+
+/// `∂L/∂q = (q − y)/B + shift` into `grad` for each of `members` blocks of `q` (`[members, B]`)
+/// against the one target `y` (`[B]`); returns `Σ (q − y)²` over them.
+fn residuals(q: &[f32], y: &[f32], members: usize, shift: f32, grad: &mut Vec<f32>) -> f64 {
+    let rows = y.len();
+    let inv_b = 1.0 / rows as f32;
+    grad.clear();
+    let mut total = 0.0f64;
+    for e in 0..members {
+        let mut sq = 0.0f64;
+        for (qv, yv) in q[e * rows..(e + 1) * rows].iter().zip(y) {
+            let d = qv - yv;
+            sq += f64::from(d * d);
+            grad.push(d * inv_b + shift);
+        }
+        total += sq;
+    }
+    total
+}
+
+/// The twins' figures and Q_c's, as one update's critic figures.
+pub(crate) fn merged(twins: UpdateStats, cost: UpdateStats) -> UpdateStats {
+    UpdateStats { critic_loss: twins.critic_loss, q_mean: twins.q_mean, ..cost }
 }
 
 #[cfg(test)]
@@ -307,21 +478,19 @@ mod tests {
         let inputs = agent.inputs(&batch, &w, vec![0.1, 0.2, -0.3], vec![0.3, 0.4, 0.5]).expect("inputs");
         let targets = agent.targets(&inputs).expect("targets");
         let mut work = Workspace::default();
-        agent.nets().bellman_targets(&inputs, &mut work).expect("targets");
-        agent.nets().sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
-        work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
-        let stats = agent.nets().critic_gradients(&inputs, &mut work).expect("manual");
+        let stats = agent.nets().critic_pass(&inputs.rows(0..3, 2, 1), &mut work).expect("manual");
+        let x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.samples.head.action, 1), (&w, 1)]);
 
         let critic = agent.critic.tracked();
         let q = critic.forward(&matrix(inputs.x_q.clone(), 3, 4).expect("x")).expect("q");
         let bellman =
             ((&q - &targets.all).expect("d").sqr().expect("s").sum_all().expect("s") * (0.5 / 3.0)).expect("b");
-        let xq_pi = matrix(work.x_q_pi.clone(), 3, 4).expect("x");
+        let xq_pi = matrix(x_q_pi, 3, 4).expect("x");
         let qc_policy = critic.members(COST_CRITIC, 1).expect("m").forward(&xq_pi).expect("f").mean_all().expect("m");
         let qc_replay = member(&q, COST_CRITIC).expect("m").mean_all().expect("m");
         let loss = (&bellman + ((qc_replay - qc_policy).expect("c") * 0.7).expect("w")).expect("l");
         let grads = loss.backward().expect("backward");
-        for (var, manual) in params(&agent.critic).into_iter().zip(work.critic_grads.slices()) {
+        for (var, manual) in params(&agent.critic).into_iter().zip(work.critic.grads.slices()) {
             assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
         }
         // The same batch split across 2 and 3 workers (uneven parts of 3 rows), reduced.
@@ -345,18 +514,17 @@ mod tests {
         let w = [0.2f32, 0.5, 0.8];
         let eps = vec![1.3f32, -0.7, 2.1];
         let inputs = agent.inputs(&batch, &w, eps.clone(), vec![0.0; 3]).expect("inputs");
-        let mut work = Workspace::default();
-        agent.nets().sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
-        work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
-        let loss_manual = agent.nets().actor_gradients(&inputs, 0.4, &mut work).expect("manual");
+        let (mut work, nets, rows) = (Workspace::default(), agent.nets(), inputs.rows(0..3, 2, 1));
+        nets.draw(&rows, &mut work.samples).expect("pi");
+        let loss_manual = nets.actor_gradients(&rows, 0.4, &work.samples, &mut work.actor).expect("manual");
 
         // The actor loss of eq. 33 on candle's autograd, through the whole graph: policy,
         // tanh-Gaussian head, and the twin critics with their weights detached.
         let x_pi = matrix(inputs.x_pi.clone(), 3, 3).expect("x");
         let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, 3, 1).expect("e"), agent.bounds())
             .expect("sample");
-        assert_close(&values(&pi.action), &work.head.action, 1e-6);
-        assert_close(&values(&pi.log_prob), &work.head.log_prob, 1e-5);
+        assert_close(&values(&pi.action), &work.samples.head.action, 1e-6);
+        assert_close(&values(&pi.log_prob), &work.samples.head.log_prob, 1e-5);
         let obs = matrix(batch.obs.clone(), 3, 2).expect("obs");
         let w_column = matrix(w.to_vec(), 3, 1).expect("w");
         let xq_pi = Tensor::cat(&[&obs, &pi.action, &w_column], 1).expect("cat");
@@ -366,7 +534,7 @@ mod tests {
         let loss_auto = f64::from(loss.to_scalar::<f32>().expect("v"));
         assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
         let grads = loss.backward().expect("backward");
-        for (var, manual) in params(&agent.policy).into_iter().zip(work.policy_grads.slices()) {
+        for (var, manual) in params(&agent.policy).into_iter().zip(work.actor.grads.slices()) {
             assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
         }
         for threads in [2, 3] {
@@ -418,11 +586,10 @@ mod tests {
         let w = [0.6f32; 3];
         let eps = vec![0.4f32, -1.2, 0.8];
         let inputs = agent.inputs(&batch, &w, eps.clone(), vec![0.0; 3]).expect("inputs");
-        let mut work = Workspace::default();
-        agent.nets().sample_policy_into(&inputs.x_pi, &inputs.eps, &mut work.pi, &mut work.head).expect("pi");
-        work.x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.head.action, 1), (&w, 1)]);
+        let (mut work, nets, rows) = (Workspace::default(), agent.nets(), inputs.rows(0..3, 2, 1));
+        nets.draw(&rows, &mut work.samples).expect("pi");
         let alpha = 0.3;
-        let loss_manual = agent.nets().actor_gradients(&inputs, alpha, &mut work).expect("manual");
+        let loss_manual = nets.actor_gradients(&rows, alpha, &work.samples, &mut work.actor).expect("manual");
 
         let x_pi = matrix(inputs.x_pi.clone(), 3, 3).expect("x");
         let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, 3, 1).expect("e"), agent.bounds())
@@ -440,7 +607,7 @@ mod tests {
         let loss_auto = f64::from(loss.to_scalar::<f32>().expect("v"));
         assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
         let grads = loss.backward().expect("backward");
-        for (var, manual) in params(&agent.policy).into_iter().zip(work.policy_grads.slices()) {
+        for (var, manual) in params(&agent.policy).into_iter().zip(work.actor.grads.slices()) {
             assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
         }
         let (_, split) = agent.split_gradients(&inputs, alpha, 2).expect("split");
