@@ -63,8 +63,8 @@ impl Default for EvalSection {
 }
 
 /// `service.learner_threads` by default: one. On the 2-core machine the project targets, with
-/// two actors beside the learner, a second update thread made the cluster slower, not faster
-/// (docs/BENCHMARKS.md); on a machine with cores to spare, raise it.
+/// two actors beside the learner, a second update thread did not make the cluster faster
+/// (docs/BENCHMARKS.md); on a machine with two cores to spare, raise it to 2.
 pub const DEFAULT_LEARNER_THREADS: usize = 1;
 
 /// How the service behaves.
@@ -86,8 +86,8 @@ pub struct ServiceSection {
     /// Env steps the inserts may run ahead of what the configured updates per env step have
     /// consumed before actors are slowed (Reverb's error buffer); at least two batches.
     pub insert_slack_env_steps: u64,
-    /// Threads each update runs on (the batch's rows split between long-lived workers; 1: the
-    /// training thread alone). Not stored in checkpoints: a resumed run may pick another.
+    /// Threads each update runs on (long-lived workers, see [`dvac_agent::Dvac::set_threads`];
+    /// 1: the training thread alone). Not stored in checkpoints: a resumed run may pick another.
     pub learner_threads: usize,
     /// Updates between weight publications.
     pub publish_every_updates: u64,

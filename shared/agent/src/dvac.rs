@@ -254,10 +254,12 @@ impl Dvac {
         })
     }
 
-    /// Runs each update on `threads` long-lived worker threads, the batch's rows split between
-    /// them (1: on the calling thread, the default). Not part of the config or a checkpoint: a
-    /// resumed run may pick another count. The same seed and thread count give bit-identical
-    /// runs; counts differ by the order floating-point sums are taken in.
+    /// Runs each update on `threads` threads, the calling one and long-lived helpers (1: on the
+    /// calling thread, the default): the policy's samples and the actor's gradients on as many
+    /// parts of the batch's rows, the twins' and Q_c's critic passes side by side on two. Not
+    /// part of the config or a checkpoint: a resumed run may pick another count. The same seed
+    /// and thread count give bit-identical runs; counts differ by the order floating-point sums
+    /// are taken in.
     ///
     /// # Errors
     /// [`AgentError::Threads`] when the workers cannot be started, or for 0 threads.
