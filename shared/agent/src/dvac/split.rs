@@ -64,6 +64,15 @@ impl<T> Mailbox<T> {
         self.ready.notify_one();
     }
 
+    /// The item, if one is there, without waiting.
+    fn try_take(&self) -> Option<T> {
+        let item = self.lock().take();
+        if item.is_some() {
+            self.full.store(false, Ordering::Release);
+        }
+        item
+    }
+
     /// Waits for an item: spinning for [`SPIN`], then until `spin` yielding the core between
     /// looks (to an actor, when one is waiting for it; straight back otherwise), then asleep.
     fn take(&self, spin: Duration) -> T {
@@ -184,6 +193,15 @@ impl Helper {
     }
 }
 
+#[cfg(test)]
+impl Helper {
+    /// A helper that never picks up a job (its thread never runs): every job sent to it is
+    /// reclaimed by the caller.
+    fn stalled() -> Self {
+        Self { jobs: Arc::new(Mailbox::new()), done: Arc::new(Mailbox::new()), thread: None }
+    }
+}
+
 impl Drop for Helper {
     fn drop(&mut self) {
         self.jobs.put(None);
@@ -208,6 +226,14 @@ impl Split {
         let helpers = (1..threads.max(2)).map(Helper::start).collect::<Result<Vec<_>, _>>()?;
         let works = (0..threads.max(2)).map(|_| Workspace::default()).collect();
         Ok(Self { helpers, works, gathered: Arc::default() })
+    }
+
+    /// [`Split::new`] with helpers that never pick up a job.
+    #[cfg(test)]
+    fn stalled(threads: usize) -> Self {
+        let helpers = (1..threads.max(2)).map(|_| Helper::stalled()).collect();
+        let works = (0..threads.max(2)).map(|_| Workspace::default()).collect();
+        Self { helpers, works, gathered: Arc::default() }
     }
 
     /// Threads an update runs on.
@@ -249,9 +275,17 @@ impl Split {
             self.works[0] = own.work;
         }
         for k in 1..jobs.len() {
-            let done = self.helpers[k - 1].done.take(CALLER_SPIN);
-            self.works[k] = done.work;
-            results.push(done.result);
+            let helper = &self.helpers[k - 1];
+            // A job its helper has not picked up yet (it is descheduled, or asleep) is run here
+            // instead of waited for: an update is never slower than on one thread for it.
+            if let Some(Some(mut job)) = helper.jobs.try_take() {
+                results.push(run(&mut job));
+                self.works[k] = job.work;
+            } else {
+                let done = helper.done.take(CALLER_SPIN);
+                self.works[k] = done.work;
+                results.push(done.result);
+            }
         }
         results
     }
@@ -383,10 +417,50 @@ impl Dvac {
         alpha: f64,
         threads: usize,
     ) -> Result<(EnsembleGrads, EnsembleGrads), AgentError> {
-        let mut split = Split::new(threads)?;
+        self.gradients_on(x, alpha, Split::new(threads)?)
+    }
+
+    fn gradients_on(
+        &self,
+        x: &Inputs,
+        alpha: f64,
+        mut split: Split,
+    ) -> Result<(EnsembleGrads, EnsembleGrads), AgentError> {
         let (nets, inputs) = (Arc::new(self.nets()), Arc::new(x.clone()));
         split.critic_gradients(&nets, &inputs)?;
         split.actor_gradients(&nets, &inputs, alpha)?;
         Ok((split.critic_grads().clone(), split.policy_grads().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::DvacConfig;
+    use crate::replay::Batch;
+
+    #[test]
+    fn jobs_a_helper_has_not_picked_up_run_on_the_caller_with_the_same_values() {
+        let config =
+            DvacConfig { hidden: vec![12, 6], batch_size: 5, conservative_weight: 0.7, ..DvacConfig::default() };
+        let agent = Dvac::new(config, 2, 1).expect("agent");
+        let batch = Batch {
+            obs: (0..10).map(|i| 0.1 * i as f32 - 0.4).collect(),
+            action: vec![0.5, -0.5, 0.9, 0.0, -0.2],
+            reward: vec![1.0, 0.0, -0.3, 0.2, 0.7],
+            cost: vec![0.0, 1.0, 0.4, 0.0, 1.0],
+            next_obs: (0..10).map(|i| 0.3 - 0.05 * i as f32).collect(),
+            terminated: vec![0.0, 1.0, 0.0, 0.0, 0.0],
+        };
+        let w = [0.1f32, 0.3, 0.5, 0.7, 0.9];
+        let inputs =
+            agent.inputs(&batch, &w, vec![0.2, -0.1, 1.1, 0.4, -0.8], vec![0.3, 0.0, -0.6, 0.9, 0.1]).expect("x");
+        for threads in [2, 3] {
+            let helped = agent.gradients_on(&inputs, 0.2, Split::new(threads).expect("split")).expect("helped");
+            let alone = agent.gradients_on(&inputs, 0.2, Split::stalled(threads)).expect("alone");
+            for (h, a) in [(&helped.0, &alone.0), (&helped.1, &alone.1)] {
+                assert_eq!((&h.dw, &h.db), (&a.dw, &a.db), "{threads} threads: reclaimed jobs gave other values");
+            }
+        }
     }
 }
