@@ -19,13 +19,15 @@ build: mujoco
 # deploy/configs/dvac.toml (about 3 minutes on two cores, then the λ grid, the search and the
 # plots), shows progress on stderr, writes checkpoints, logs and a metrics snapshot to
 # runs/demo (cleared first: a learner resumes from the checkpoints it finds), and ends with
-# one JSON line. CONFIG=deploy/configs/smoke.toml is the one-minute smoke run.
+# one JSON line. CONFIG=deploy/configs/smoke.toml is the one-minute smoke run; ENV_STEPS=N
+# overrides the config's env-step budget.
 CONFIG ?= deploy/configs/dvac.toml
 TRANSPORT ?= shm
+ENV_STEPS ?=
 demo: build
 	@rm -rf runs/demo
 	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner cluster --config $(CONFIG) \
-	  --actors 2 --transport $(TRANSPORT) --run-dir runs/demo
+	  --actors 2 --transport $(TRANSPORT) --run-dir runs/demo $(if $(ENV_STEPS),--env-steps $(ENV_STEPS))
 
 # The experiments of docs/RESULTS.md (DVAC vs SAC-PID at 3 budgets and SAC at λ = 0.6, the
 # adaptation to 4 / 12 hazards, the main job on two more seeds): about 30 minutes on two cores, into runs/results.

@@ -112,7 +112,8 @@ enum Phase {
     Actor(f64),
 }
 
-/// The policy's samples over the whole batch, gathered from the parts of [`Phase::Draw`].
+/// Pass 1's results over the whole batch (the policy's samples and the twins' targets),
+/// gathered from the parts of [`Phase::Draw`].
 #[derive(Clone, Default)]
 struct Gathered {
     next_action: Vec<f32>,
@@ -290,7 +291,7 @@ impl Split {
         results
     }
 
-    /// Gathers the parts' samples of [`Phase::Draw`] into [`Split::gathered`], in part order.
+    /// Gathers the parts' results of [`Phase::Draw`] into [`Split::gathered`], in part order.
     fn gather(&mut self, parts: usize) {
         let g = Arc::make_mut(&mut self.gathered);
         for v in [&mut g.next_action, &mut g.q_hat, &mut g.action, &mut g.log_prob] {
