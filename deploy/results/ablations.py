@@ -24,6 +24,8 @@ def timings(out: Path) -> dict:
 
 def training(log: Path) -> dict:
     records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    # Before the first finished episode the recent sums are placeholders.
+    records = [r for r in records if r.get("episodes", 0) > 0]
     if not records:
         return {}
     last = records[-1]
@@ -59,7 +61,43 @@ def row(out: Path, name: str, seconds: dict) -> dict:
     log = run / "progress.jsonl"
     if log.exists():
         entry["training"] = training(log)
+    curve_path = run / "eval-curve.jsonl"
+    if curve_path.exists():
+        entry["curve"] = curve(curve_path)
     return entry
+
+
+def curve(path: Path) -> dict:
+    """The evaluation curve: per kept checkpoint the reward and cost sums at λ = 0 and λ_max;
+    the best λ = 0 reward and the last one's share of it."""
+    points = []
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        d = json.loads(line)
+        grid = sorted(d.get("frontier", []), key=lambda p: p["lambda"])
+        if not grid:
+            continue
+        points.append({
+            "env_steps": d.get("trained_env_steps"),
+            "reward_lambda_0": grid[0]["reward_sum"],
+            "cost_lambda_0": grid[0]["cost_sum"],
+            "reward_lambda_max": grid[-1]["reward_sum"],
+            "cost_lambda_max": grid[-1]["cost_sum"],
+        })
+    points.sort(key=lambda p: p["env_steps"] or 0)
+    if not points:
+        return {"points": []}
+    best = max(points, key=lambda p: p["reward_lambda_0"])
+    last = points[-1]
+    share = last["reward_lambda_0"] / best["reward_lambda_0"] if best["reward_lambda_0"] > 0 else None
+    return {
+        "best_reward_lambda_0": best["reward_lambda_0"],
+        "best_at_env_steps": best["env_steps"],
+        "last_reward_lambda_0": last["reward_lambda_0"],
+        "last_share_of_best": share,
+        "points": points,
+    }
 
 
 def main() -> None:
