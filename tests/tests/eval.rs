@@ -210,3 +210,81 @@ fn the_latest_search_serves_the_lambda_in_use_while_it_acts() {
     let refused = eval(&[&args[..], &["--every", "0", "--out-dir", out.to_str().expect("utf-8")]].concat());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("--every"), "a bad setting names its flag");
 }
+
+/// [`tiny_checkpoint`] saved as trained on `env_steps`, the only one kept under `root` (the
+/// learner rotates its checkpoints the same way).
+fn checkpoint_at(root: &Path, env_steps: u64) -> PathBuf {
+    let agent = Dvac::new(DvacConfig { hidden: vec![16, 16], ..DvacConfig::default() }, 24, 2).expect("agent");
+    checkpoint::save(&agent, root, &BTreeMap::from([("env_steps".to_owned(), env_steps)]), 1).expect("checkpoint")
+}
+
+/// The curve file's points so far.
+fn curve_points(path: &Path) -> Vec<serde_json::Value> {
+    json_lines(&std::fs::read_to_string(path).unwrap_or_default())
+}
+
+#[test]
+fn the_watch_evaluates_each_checkpoint_due_and_ends_at_the_budget() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (root, curve) = (dir.path().join("ckpt"), dir.path().join("run").join("eval-curve.jsonl"));
+    checkpoint_at(&root, 0);
+    let mut cmd = Command::new(binary("dvac-eval"));
+    cmd.args(["watch", "--checkpoint"])
+        .arg(&root)
+        .args(["--lambdas", "0,1", "--episodes", "2", "--envs", "2", "--horizon", "50"])
+        .args(["--every-env-steps", "1000", "--until-env-steps", "2500", "--metrics-addr", "127.0.0.1:0", "--out"])
+        .arg(&curve)
+        .env("RUST_LOG", "warn");
+    let mut watch = Proc::start("dvac-eval watch", cmd);
+    let serving = watch.wait_json("watch", std::time::Duration::from_secs(30));
+    let url = serving["metrics"].as_str().expect("metrics url").to_owned();
+    let samples = scrape_until(&url, "dvac_eval_evaluations_total", 0.0, std::time::Duration::from_secs(60));
+    assert_eq!(metric(&samples, "dvac_eval_env_steps"), 0.0);
+    for series in ["dvac_eval_reward_sum{lambda=\"0.0000\"}", "dvac_eval_cost_sum{lambda=\"1.0000\"}"] {
+        assert!(metric(&samples, series).is_finite(), "{series}");
+    }
+
+    // 500 is not due (the next point is at 1,000), 1,500 is; 2,600 passes the budget and ends it.
+    for (steps, points) in [(500, 1), (1500, 2), (2600, 3)] {
+        checkpoint_at(&root, steps);
+        let end = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        if steps == 500 {
+            std::thread::sleep(std::time::Duration::from_millis(1500));
+            assert_eq!(curve_points(&curve).len(), 1, "a checkpoint short of the cadence is not evaluated");
+            continue;
+        }
+        while curve_points(&curve).len() < points {
+            assert!(std::time::Instant::now() < end, "no point for the checkpoint at {steps} env steps");
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+    }
+    let (status, lines) = watch.wait(std::time::Duration::from_secs(60));
+    assert!(status.success(), "watch: {status} {lines:?}");
+    let summary = json_lines(&lines.join("\n")).pop().expect("summary");
+    assert_eq!((summary["watch"].as_str(), summary["points"].as_u64()), (Some("done"), Some(3)), "{summary}");
+    let points = curve_points(&curve);
+    let steps: Vec<u64> = points.iter().map(|p| p["env_steps"].as_u64().expect("env steps")).collect();
+    assert_eq!(steps, [0, 1500, 2600]);
+    for point in &points {
+        let lambdas: Vec<f64> =
+            point["lambdas"].as_array().expect("λ rows").iter().map(|r| r["lambda"].as_f64().expect("λ")).collect();
+        assert_eq!(lambdas, [0.0, 1.0], "{point}");
+        assert!(point["lambdas"][0]["reward_sum"].as_f64().is_some_and(f64::is_finite), "{point}");
+        assert_eq!(point["lambdas"][0]["episodes"], 2);
+    }
+    // The same layouts every time: an unchanged policy scores the same at every point.
+    assert_eq!(
+        points[0]["lambdas"], points[1]["lambdas"],
+        "the agent is re-initialised the same way, so the rows agree"
+    );
+
+    let refused = Command::new(binary("dvac-eval"))
+        .args(["watch", "--checkpoint"])
+        .arg(&root)
+        .args(["--every-env-steps", "0", "--out"])
+        .arg(dir.path().join("refused.jsonl"))
+        .output()
+        .expect("dvac-eval starts");
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--every-env-steps"), "a bad setting names its flag");
+}

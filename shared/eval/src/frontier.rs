@@ -656,6 +656,35 @@ fn plan(config: &EvalConfig) -> Result<Plan, EvalError> {
     Ok(Plan { dir, model, manifest, task, grid, lambdas, lambda_max, envs })
 }
 
+/// One checkpoint evaluated over its λ values, without files: what `dvac-eval watch` records.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CheckpointEval {
+    /// The checkpoint directory.
+    pub checkpoint: PathBuf,
+    /// Updates it was trained for.
+    pub updates: u64,
+    /// Env steps it was trained on, where the manifest counts them.
+    pub env_steps: Option<u64>,
+    /// The per-λ figures, in the order evaluated.
+    pub rows: Vec<FrontierRow>,
+}
+
+/// Evaluates `config.checkpoint` over its λ values (as [`run`] does, with no search and no
+/// files written).
+///
+/// # Errors
+/// As [`run`].
+pub fn evaluate_checkpoint(config: &EvalConfig) -> Result<CheckpointEval, EvalError> {
+    let plan = plan(&EvalConfig { budget: None, ..config.clone() })?;
+    let (_, rows) = evaluate_grid(&plan, config)?;
+    Ok(CheckpointEval {
+        env_steps: plan.manifest.counters.get("env_steps").copied(),
+        updates: plan.manifest.updates,
+        checkpoint: plan.dir,
+        rows,
+    })
+}
+
 /// Evaluate: every λ of the plan, and the per-λ rows with the cost the critic predicts.
 fn evaluate_grid(plan: &Plan, config: &EvalConfig) -> Result<(Vec<LambdaEval>, Vec<FrontierRow>), EvalError> {
     let mut evals = Vec::with_capacity(plan.lambdas.len());

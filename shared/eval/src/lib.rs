@@ -15,3 +15,5 @@
 pub mod frontier;
 pub mod plot;
 pub mod search;
+mod serve;
+pub mod watch;

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use dvac_envs::TaskArgs;
 use dvac_eval::frontier::{self, EvalConfig};
 use dvac_eval::search::{self, SearchArgs, SearchMethod};
+use dvac_eval::watch;
 
 // Evaluation allocates and frees many short-lived tensor buffers per batch of envs; mimalloc
 // reuses them where glibc's allocator returns large blocks to the OS.
@@ -106,6 +107,46 @@ enum Command {
         #[arg(long, env = "DVAC_METRICS_ADDR")]
         metrics_addr: Option<std::net::SocketAddr>,
     },
+    /// Follow a training run's checkpoint root and evaluate the newest checkpoint each time
+    /// training has passed another --every-env-steps env steps (deterministic actions, the
+    /// same layouts every time): the evaluation curve. One JSON line per point to --out, the
+    /// last point's figures on /metrics (dvac_eval_reward_sum / dvac_eval_cost_sum by λ).
+    /// Ends after the checkpoint at --until-env-steps, or on SIGTERM / Ctrl-C.
+    Watch {
+        /// The learner's checkpoint root (the directory whose LATEST names the newest).
+        #[arg(long, env = "DVAC_CHECKPOINT")]
+        checkpoint: PathBuf,
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Comma-separated λ values (default: --grid-points values even in λ/(1+λ) over
+        /// [0, λ_max of the checkpoint's prior]; a baseline's own λ).
+        #[arg(long, env = "DVAC_LAMBDAS", allow_hyphen_values = true)]
+        lambdas: Option<String>,
+        /// Size of the default λ grid.
+        #[arg(long, env = "DVAC_GRID_POINTS", default_value_t = 3)]
+        grid_points: usize,
+        /// Episodes per λ.
+        #[arg(long, env = "DVAC_EPISODES", default_value_t = 5)]
+        episodes: usize,
+        /// Parallel envs per λ (default: one per episode).
+        #[arg(long, env = "DVAC_ENVS")]
+        envs: Option<usize>,
+        /// Seed of the episode layouts, the same for every point.
+        #[arg(long, env = "DVAC_SEED", default_value_t = 0)]
+        seed: u64,
+        /// Env steps of training between two points.
+        #[arg(long, env = "DVAC_EVERY_ENV_STEPS")]
+        every_env_steps: u64,
+        /// Stop after the checkpoint trained on this many env steps (the run's budget).
+        #[arg(long, env = "DVAC_UNTIL_ENV_STEPS")]
+        until_env_steps: Option<u64>,
+        /// The curve file (JSON lines, appended to).
+        #[arg(long, env = "DVAC_OUT", default_value = "runs/eval/eval-curve.jsonl")]
+        out: PathBuf,
+        /// Serve the last point's figures on /metrics here (port 0: any free port).
+        #[arg(long, env = "DVAC_METRICS_ADDR")]
+        metrics_addr: Option<std::net::SocketAddr>,
+    },
 }
 
 /// Settings of the "latest" search (`search --method latest`, `frontier --search latest`).
@@ -191,6 +232,64 @@ fn try_main() -> anyhow::Result<()> {
             let report = search::run(&args, serving).context("search failed")?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
+        Command::Watch {
+            checkpoint,
+            task,
+            lambdas,
+            grid_points,
+            episodes,
+            envs,
+            seed,
+            every_env_steps,
+            until_env_steps,
+            out,
+            metrics_addr,
+        } => {
+            let eval = EvalConfig {
+                checkpoint,
+                options: task.options(),
+                task: task.task,
+                lambdas: lambdas.as_deref().map(frontier::parse_lambdas).transpose()?,
+                grid_points,
+                episodes,
+                envs,
+                seed,
+                out_dir: PathBuf::new(),
+                budget: None,
+                search: SearchMethod::Replay,
+                latest: dvac_agent::search::LatestConfig::default(),
+                baselines: Vec::new(),
+                training_log: None,
+                actions: frontier::EvalActions::Deterministic,
+            };
+            let config = watch::WatchConfig {
+                eval,
+                every_env_steps,
+                until_env_steps,
+                out,
+                poll: std::time::Duration::from_millis(500),
+            };
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            stop_on_signal(std::sync::Arc::clone(&stop))?;
+            let serving = |addr: std::net::SocketAddr| {
+                println!("{}", serde_json::json!({"watch": "serving", "metrics": format!("http://{addr}/metrics")}));
+            };
+            let metrics = watch::WatchMetrics::default();
+            let points = watch::run(&config, metrics_addr, &metrics, &stop, serving).context("watch failed")?;
+            let summary = serde_json::json!({"watch": "done", "points": points.len(), "out": config.out});
+            println!("{summary}");
+        }
     }
+    Ok(())
+}
+
+/// Sets `stop` on SIGTERM or Ctrl-C, from a thread of its own.
+fn stop_on_signal(stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let signal = runtime.block_on(async { dvac_transport::telemetry::shutdown_signal() })?;
+    std::thread::spawn(move || {
+        runtime.block_on(signal);
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    });
     Ok(())
 }

@@ -20,6 +20,8 @@ use dvac_core::{EpisodeSummary, VecEnv};
 use dvac_envs::Task;
 use serde::Serialize;
 
+use crate::serve::MetricsServer;
+
 /// Why a search could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum SearchCmdError {
@@ -320,51 +322,6 @@ pub struct SearchCommandReport {
     pub lambda_trace: Vec<(u64, f64)>,
 }
 
-/// `/metrics` served from a thread of its own while the search acts on this one.
-struct MetricsServer {
-    stop: tokio::sync::oneshot::Sender<()>,
-    thread: std::thread::JoinHandle<()>,
-}
-
-impl MetricsServer {
-    /// Binds `addr` now (so a taken port is an error before any episode runs) and serves.
-    fn start(
-        addr: std::net::SocketAddr,
-        registry: prometheus::Registry,
-    ) -> Result<(Self, std::net::SocketAddr), SearchCmdError> {
-        let bad = |e: std::io::Error| SearchCmdError::Argument(format!("--metrics-addr {addr}: {e}"));
-        let listener = std::net::TcpListener::bind(addr).map_err(bad)?;
-        listener.set_nonblocking(true).map_err(bad)?;
-        let bound = listener.local_addr().map_err(bad)?;
-        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(bad)?;
-        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let thread = std::thread::spawn(move || {
-            runtime.block_on(async move {
-                match tokio::net::TcpListener::from_std(listener) {
-                    Ok(listener) => {
-                        let shutdown = async move {
-                            let _ = stopped.await;
-                        };
-                        if let Err(e) = dvac_transport::telemetry::serve_metrics(listener, registry, shutdown).await {
-                            tracing::error!(error = %e, "metrics server failed");
-                        }
-                    }
-                    Err(e) => tracing::error!(error = %e, "metrics listener unusable"),
-                }
-            });
-        });
-        tracing::info!(metrics = %format!("http://{bound}/metrics"), "search metrics served.");
-        Ok((Self { stop, thread }, bound))
-    }
-
-    fn stop(self) {
-        let _ = self.stop.send(());
-        if self.thread.join().is_err() {
-            tracing::error!("metrics server thread panicked");
-        }
-    }
-}
-
 /// Runs `dvac-eval search`; `on_serving` gets the metrics address once "latest" serves it.
 ///
 /// # Errors
@@ -410,8 +367,13 @@ pub fn run(
             }
             let plan = EpisodePlan { episodes: args.episodes, envs: args.envs, seed: args.seed };
             let metrics = LatestMetrics::default();
-            let server =
-                args.metrics_addr.map(|addr| MetricsServer::start(addr, metrics.registry.clone())).transpose()?;
+            let server = args
+                .metrics_addr
+                .map(|addr| {
+                    MetricsServer::start(addr, metrics.registry.clone())
+                        .map_err(|e| SearchCmdError::Argument(format!("--metrics-addr {addr}: {e}")))
+                })
+                .transpose()?;
             let server = server.map(|(server, bound)| {
                 on_serving(bound);
                 server
