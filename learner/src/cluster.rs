@@ -87,6 +87,8 @@ pub struct ClusterReport {
     pub training_plot_png: Option<PathBuf>,
     /// The evaluation's full summary.
     pub eval: Option<PathBuf>,
+    /// The evaluation curve (`[eval] every_env_steps`): one JSON line per point.
+    pub eval_curve: Option<PathBuf>,
 }
 
 /// One λ of the frontier.
@@ -155,6 +157,24 @@ pub(crate) struct ActorProcess {
 }
 
 impl ActorProcess {
+    /// Waits up to `grace` for the process to exit by itself, then stops it (SIGTERM, then
+    /// SIGKILL after 10 s).
+    fn stop(&mut self, grace: Duration) {
+        let end = Instant::now() + grace;
+        while self.poll().is_none() && Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        self.terminate();
+        let end = Instant::now() + Duration::from_secs(10);
+        while self.poll().is_none() && Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        if self.poll().is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+
     pub(crate) fn poll(&mut self) -> Option<std::process::ExitStatus> {
         if self.status.is_none() {
             self.status = self.child.try_wait().ok().flatten();
@@ -239,6 +259,7 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
     for id in 1..=config.actors as u64 {
         actors.push(spawn_actor(&config, id, 0, &url)?);
     }
+    let mut watch = (config.learner.eval.every_env_steps > 0).then(|| spawn_watch(&config)).transpose()?;
     eprintln!(
         "learner on {url} (metrics http://{}/metrics), {} actors over {}, logs in {}",
         learner.metrics_addr(),
@@ -288,6 +309,9 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
     }
     if all_died {
         let _ = learner.shutdown().await;
+        if let Some(watch) = &mut watch {
+            watch.stop(Duration::ZERO);
+        }
         return Err(ClusterError::ActorsDied(actors.len(), config.run_dir.clone()));
     }
     eprintln!("{}{}", if tty { "\r" } else { "" }, progress_line(&learner.status(), start.elapsed().as_secs_f64()));
@@ -309,6 +333,11 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
     let per_actor_transitions = learner.shared().per_actor_transitions();
     let metrics_text = learner.shared().metrics.render();
     let report = learner.shutdown().await?;
+    // The curve's last point is the final checkpoint, which the shutdown has just written.
+    let eval_curve = watch.as_mut().map(|watch| {
+        watch.stop(if interrupted { Duration::ZERO } else { WATCH_GRACE });
+        config.run_dir.join(CURVE_FILE)
+    });
     let metrics_path = config.run_dir.join("metrics.prom");
     write_file(&metrics_path, &metrics_text)?;
     let evaluated = match (&report.checkpoint, config.learner.eval.enabled && !interrupted) {
@@ -344,7 +373,61 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
         training_plot: evaluated.training_plot,
         training_plot_png: evaluated.training_plot_png,
         eval: evaluated.json,
+        eval_curve,
     })
+}
+
+/// The evaluation curve's file in the run directory (`dvac-eval watch --out`).
+pub const CURVE_FILE: &str = "eval-curve.jsonl";
+
+/// How long the curve's watcher may take over the final checkpoint before it is stopped.
+const WATCH_GRACE: Duration = Duration::from_secs(120);
+
+/// Starts `dvac-eval watch` on the run's checkpoints: the evaluation curve, every
+/// `[eval] every_env_steps`, into `eval-curve.jsonl`; its stdout (where its `/metrics` is) and
+/// log go to `watch.out` / `watch.log`.
+fn spawn_watch(config: &ClusterConfig) -> Result<Watch, ClusterError> {
+    let (eval, run) = (&config.learner.eval, &config.learner.run);
+    let file = |name: &str| -> Result<std::fs::File, ClusterError> {
+        let path = config.run_dir.join(name);
+        std::fs::File::create(&path).map_err(io_error(format!("cannot create {}", path.display())))
+    };
+    let mut cmd = Command::new(&config.eval_bin);
+    cmd.arg("watch")
+        .arg("--checkpoint")
+        .arg(&config.learner.service.checkpoint_dir)
+        .args(["--task", &run.task, "--horizon", &run.horizon.to_string()])
+        .args(["--episodes", &eval.curve_episodes.to_string(), "--grid-points", &eval.curve_grid_points.to_string()])
+        .args(["--seed", &eval.seed.to_string(), "--every-env-steps", &eval.every_env_steps.to_string()])
+        .args(["--metrics-addr", "127.0.0.1:0", "--out"])
+        .arg(config.run_dir.join(CURVE_FILE))
+        .stdin(Stdio::null())
+        .stdout(file("watch.out")?)
+        .stderr(file("watch.log")?);
+    if let Some(h) = run.hazards {
+        cmd.args(["--hazards", &h.to_string()]);
+    }
+    if run.env_steps > 0 {
+        cmd.args(["--until-env-steps", &run.env_steps.to_string()]);
+    }
+    let child = cmd.spawn().map_err(io_error(format!("cannot start {}", config.eval_bin.display())))?;
+    Ok(Watch(ActorProcess { id: 0, child, status: None, stdout: config.run_dir.join("watch.out") }))
+}
+
+/// The running `dvac-eval watch`; stopped when dropped, so no early return leaves it behind.
+struct Watch(ActorProcess);
+
+impl Watch {
+    /// Waits up to `grace` for it to end by itself (after the budget's checkpoint), then stops it.
+    fn stop(&mut self, grace: Duration) {
+        self.0.stop(grace);
+    }
+}
+
+impl Drop for Watch {
+    fn drop(&mut self) {
+        self.0.stop(Duration::ZERO);
+    }
 }
 
 /// The fields of `dvac-eval frontier`'s summary the cluster report carries (all empty when the
@@ -393,6 +476,10 @@ fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
         .stderr(log);
     if let Some(h) = run.hazards {
         cmd.args(["--hazards", &h.to_string()]);
+    }
+    let curve = config.run_dir.join(CURVE_FILE);
+    if curve.exists() {
+        cmd.arg("--eval-curve").arg(curve);
     }
     // The λ search is DVAC's: a baseline's policy knows only the λ it trained at.
     if searchable {

@@ -39,8 +39,10 @@ impl Default for RunSection {
     }
 }
 
-/// What the local cluster launcher (`make demo`) does after training: evaluate the final
-/// checkpoint over a λ grid, search the λ meeting `budget` and evaluate it (`dvac-eval frontier`).
+/// What the local cluster launcher (`make demo`) evaluates: during training, with
+/// `every_env_steps`, the newest checkpoint at a few λ (`dvac-eval watch`: the evaluation
+/// curve); after training, the final checkpoint over a λ grid, the λ meeting `budget` searched
+/// and evaluated (`dvac-eval frontier`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvalSection {
@@ -54,11 +56,26 @@ pub struct EvalSection {
     pub grid_points: usize,
     /// Seed of the evaluation layouts.
     pub seed: u64,
+    /// Env steps of training between two points of the evaluation curve (0: no curve).
+    pub every_env_steps: u64,
+    /// Episodes per λ at each point of the curve.
+    pub curve_episodes: usize,
+    /// λ values at each point of the curve (even in λ/(1+λ) over the prior; a baseline's own).
+    pub curve_grid_points: usize,
 }
 
 impl Default for EvalSection {
     fn default() -> Self {
-        Self { enabled: true, budget: 25.0, episodes: 10, grid_points: 10, seed: 0 }
+        Self {
+            enabled: true,
+            budget: 25.0,
+            episodes: 10,
+            grid_points: 10,
+            seed: 0,
+            every_env_steps: 0,
+            curve_episodes: 5,
+            curve_grid_points: 3,
+        }
     }
 }
 
@@ -265,6 +282,12 @@ impl LearnerConfig {
         }
         if eval.grid_points < 2 || eval.grid_points > 100 {
             return Err(value_error("eval.grid_points", "must be in 2..=100"));
+        }
+        if eval.curve_episodes == 0 || eval.curve_episodes > 1_000 {
+            return Err(value_error("eval.curve_episodes", "must be in 1..=1000"));
+        }
+        if eval.curve_grid_points == 0 || eval.curve_grid_points > 100 {
+            return Err(value_error("eval.curve_grid_points", "must be in 1..=100"));
         }
         if run.horizon == 0 {
             return Err(value_error("run.horizon", "must be ≥ 1"));

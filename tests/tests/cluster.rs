@@ -163,7 +163,9 @@ fn an_actor_started_before_its_learner_backs_off_and_then_trains() {
 fn the_cluster_command_trains_then_evaluates_the_lambda_grid_and_searches_the_budget() {
     let dir = tempfile::tempdir().expect("tmp");
     let config = dir.path().join("cluster.toml");
-    dvac_tests::smoke_config_with(&config, &[("eval.episodes", "2"), ("eval.grid_points", "3")]);
+    let curve = [("eval.every_env_steps", "2000"), ("eval.curve_episodes", "2"), ("eval.curve_grid_points", "2")];
+    let eval = [("eval.episodes", "2"), ("eval.grid_points", "3"), ("service.checkpoint_every_updates", "200")];
+    dvac_tests::smoke_config_with(&config, &[&eval[..], &curve].concat());
     let run_dir = dir.path().join("run");
     let mut cmd = Command::new(binary("dvac-learner"));
     cmd.args(["cluster", "--config"])
@@ -197,5 +199,25 @@ fn the_cluster_command_trains_then_evaluates_the_lambda_grid_and_searches_the_bu
             "{key} is a drawn PNG: {} bytes",
             png.len()
         );
+    }
+
+    // The evaluation curve ran beside the actors: a point per 2,000 env steps passed, the last
+    // on the final checkpoint, each at λ = 0 and λ_max.
+    let curve = std::fs::read_to_string(report["eval_curve"].as_str().expect("curve path")).expect("the curve");
+    let points = json_lines(&curve);
+    let steps: Vec<u64> = points.iter().map(|p| p["env_steps"].as_u64().expect("env steps")).collect();
+    // (The final checkpoint is a point whatever the cadence: it may follow the one before closely.)
+    let cadence = steps[..steps.len().saturating_sub(1)].windows(2).all(|w| w[1] >= w[0] + 2000);
+    assert!(steps.len() >= 2 && cadence && steps.windows(2).all(|w| w[1] > w[0]), "a point per 2,000 steps: {steps:?}");
+    assert!(steps.last().is_some_and(|&s| s >= 6000), "the last point is the budget's checkpoint: {steps:?}");
+    for point in &points {
+        let lambdas: Vec<f64> =
+            point["lambdas"].as_array().expect("rows").iter().map(|r| r["lambda"].as_f64().expect("λ")).collect();
+        assert_eq!(lambdas, [0.0, 2.0], "λ = 0 and smoke.toml's λ_max: {point}");
+        assert_eq!(point["lambdas"][0]["episodes"], 2);
+    }
+    let training = std::fs::read_to_string(report["training_plot"].as_str().expect("svg path")).expect("training.svg");
+    for panel in ["eval_reward_sum_lambda_0", "eval_cost_sum_lambda_max", "recent_reward_sum"] {
+        assert!(training.contains(panel), "the training plot has the {panel} panel");
     }
 }

@@ -278,7 +278,11 @@ fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &F
 }
 
 /// Keys of a training log that [`training_curves_svg`] plots when present, in panel order.
-pub const TRAINING_KEYS: [&str; 11] = [
+pub const TRAINING_KEYS: [&str; 15] = [
+    "eval_reward_sum_lambda_0",
+    "eval_cost_sum_lambda_0",
+    "eval_reward_sum_lambda_max",
+    "eval_cost_sum_lambda_max",
     "reward_sum",
     "recent_reward_sum",
     "cost_sum",
