@@ -17,3 +17,8 @@ scrape_configs:
     # Give actors fixed ports (dvac-actor run --metrics-addr 127.0.0.1:9201, …) to list them here.
     static_configs:
       - targets: ["127.0.0.1:9201", "127.0.0.1:9202"]
+  - job_name: dvac-eval-watch
+    # The evaluation curve's process (dvac-eval watch): give it a fixed port with
+    # [eval] curve_metrics_addr = "127.0.0.1:9103" (or watch --metrics-addr) to scrape it.
+    static_configs:
+      - targets: ["127.0.0.1:9103"]

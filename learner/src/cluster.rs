@@ -399,7 +399,7 @@ fn spawn_watch(config: &ClusterConfig) -> Result<Watch, ClusterError> {
         .args(["--task", &run.task, "--horizon", &run.horizon.to_string()])
         .args(["--episodes", &eval.curve_episodes.to_string(), "--grid-points", &eval.curve_grid_points.to_string()])
         .args(["--seed", &eval.seed.to_string(), "--every-env-steps", &eval.every_env_steps.to_string()])
-        .args(["--metrics-addr", "127.0.0.1:0", "--out"])
+        .args(["--metrics-addr", &eval.curve_metrics_addr.to_string(), "--out"])
         .arg(config.run_dir.join(CURVE_FILE))
         .stdin(Stdio::null())
         .stdout(file("watch.out")?)

@@ -62,6 +62,9 @@ pub struct EvalSection {
     pub curve_episodes: usize,
     /// λ values at each point of the curve (even in λ/(1+λ) over the prior; a baseline's own).
     pub curve_grid_points: usize,
+    /// Where the curve's process serves its `/metrics` (port 0: any free port, written to
+    /// `watch.out`; a fixed one for a Prometheus scrape config).
+    pub curve_metrics_addr: std::net::SocketAddr,
 }
 
 impl Default for EvalSection {
@@ -75,6 +78,7 @@ impl Default for EvalSection {
             every_env_steps: 0,
             curve_episodes: 5,
             curve_grid_points: 3,
+            curve_metrics_addr: std::net::SocketAddr::from(([127, 0, 0, 1], 0)),
         }
     }
 }

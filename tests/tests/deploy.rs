@@ -14,7 +14,11 @@ const DOCS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs");
 
 /// Metrics `docs/METRICS.md` documents that neither the learner nor the actor exports, each with
 /// the process that does (this test does not start it; `tests/tests/eval.rs` scrapes it).
-const EXPORTED_ELSEWHERE: [(&str, &str); 5] = [
+const EXPORTED_ELSEWHERE: [(&str, &str); 9] = [
+    ("dvac_eval_reward_sum", "dvac-eval watch"),
+    ("dvac_eval_cost_sum", "dvac-eval watch"),
+    ("dvac_eval_env_steps", "dvac-eval watch"),
+    ("dvac_eval_evaluations_total", "dvac-eval watch"),
     ("dvac_actor_search_lambda", "dvac-eval search --method latest"),
     ("dvac_actor_search_predicted_cost_sum", "dvac-eval search --method latest"),
     ("dvac_actor_search_budget", "dvac-eval search --method latest"),
@@ -81,7 +85,9 @@ fn deploy_files_and_metrics_docs_name_only_exported_metrics() {
     for (file, text) in [("alerts.yml", &alerts), ("dvac-dashboard.json", &dashboard_text)] {
         let used = metric_names(text);
         assert!(used.len() >= 8, "{file} names metrics: {used:?}");
-        let missing: Vec<_> = used.iter().filter(|m| !names.contains(*m)).collect();
+        // The evaluation curve's gauges come from `dvac-eval watch` (tested in eval.rs).
+        let elsewhere = |m: &str| EXPORTED_ELSEWHERE.iter().any(|&(name, _)| name == m);
+        let missing: Vec<_> = used.iter().filter(|m| !names.contains(*m) && !elsewhere(m)).collect();
         assert!(missing.is_empty(), "{file} names metrics nobody exports: {missing:?}");
     }
 
