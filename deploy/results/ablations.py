@@ -3,8 +3,9 @@
 
 For each run: the evaluated frontier's ends (reward and cost sums at λ = 0 and at λ_max, over
 its episodes), ρ(λ, cost), the search's outcome, the training log's last and best recent
-reward sum (the actors' episodes, over a sliding window), α and Q_c at the end, and the
-run's wall time. Usage: ablations.py OUT > OUT/ablations.json
+reward sum (the actors' episodes, over a sliding window), α and Q_c at the end, the run's
+wall time, and its evaluation curves: every kept checkpoint (`checkpoint-curve.jsonl`) and,
+where the run had one, the live curve of `dvac-eval watch` (`eval-curve.jsonl`). Usage: ablations.py OUT > OUT/ablations.json
 """
 import json
 import sys
@@ -61,25 +62,25 @@ def row(out: Path, name: str, seconds: dict) -> dict:
     log = run / "progress.jsonl"
     if log.exists():
         entry["training"] = training(log)
-    curve_path = run / "eval-curve.jsonl"
-    if curve_path.exists():
-        entry["curve"] = curve(curve_path)
+    for key, name in [("curve", "checkpoint-curve.jsonl"), ("live_curve", "eval-curve.jsonl")]:
+        if (run / name).exists():
+            entry[key] = curve(run / name)
     return entry
 
 
 def curve(path: Path) -> dict:
-    """The evaluation curve: per kept checkpoint the reward and cost sums at λ = 0 and λ_max;
-    the best λ = 0 reward and the last one's share of it."""
+    """An evaluation curve (`dvac-eval watch` points): per point the reward and cost sums at
+    λ = 0 and λ_max; the best λ = 0 reward and the last one's share of it."""
     points = []
     for line in path.read_text().splitlines():
         if not line.strip():
             continue
         d = json.loads(line)
-        grid = sorted(d.get("frontier", []), key=lambda p: p["lambda"])
+        grid = sorted(d.get("lambdas", []), key=lambda p: p["lambda"])
         if not grid:
             continue
         points.append({
-            "env_steps": d.get("trained_env_steps"),
+            "env_steps": d.get("env_steps"),
             "reward_lambda_0": grid[0]["reward_sum"],
             "cost_lambda_0": grid[0]["cost_sum"],
             "reward_lambda_max": grid[-1]["reward_sum"],

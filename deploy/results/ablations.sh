@@ -4,11 +4,13 @@
 # $OUT/<name>/ (its config, logs, progress.jsonl, checkpoints, eval/) and its cluster's JSON
 # line to $OUT/<name>.json. Every run keeps a checkpoint per 100,000 updates, and after
 # training each is evaluated at λ = 0 and λ_max (CURVE_EPISODES episodes, deterministic
-# actions, the same layouts) into $OUT/<name>/eval-curve.jsonl: the evaluation curve the final
-# frontier alone cannot show. About 15 minutes a run on two cores, so this is resumable: a run
-# whose JSON line exists is not trained again, one that was cut off resumes from its
-# checkpoints, and an evaluated checkpoint is not evaluated again. At the end,
-# deploy/results/ablations.py writes the table to $OUT/ablations.json.
+# actions, the same layouts) into $OUT/<name>/checkpoint-curve.jsonl, in the format of
+# `dvac-eval watch`: the evaluation curve the final frontier alone cannot show, with more
+# episodes than the live curve (eval-curve.jsonl, [eval] every_env_steps) takes. About 15
+# minutes a run on two cores, so this is resumable: a run whose JSON line exists is not trained
+# again, one that was cut off resumes from its checkpoints, and an evaluated checkpoint is not
+# evaluated again. At the end, deploy/results/ablations.py writes the table to
+# $OUT/ablations.json.
 #
 #   deploy/results/ablations.sh                  # every ablation below
 #   deploy/results/ablations.sh replay-1e6 ...   # just these
@@ -68,17 +70,19 @@ config() { # settings…
   rm -f "$OUT/.config.tmp"
 }
 
-# Every kept checkpoint of run $1 at λ = 0 and λ_max, one JSON line each, oldest first.
+# Every kept checkpoint of run $1 at λ = 0 and λ_max, one JSON line each (the fields of a
+# `dvac-eval watch` point), oldest first.
 curve() { # name
-  local run=$OUT/$1 curve=$OUT/$1/eval-curve.jsonl
+  local run=$OUT/$1 curve=$OUT/$1/checkpoint-curve.jsonl
   touch "$curve"
   for ckpt in $(ls -d "$run"/checkpoints/ckpt-* 2>/dev/null | sort); do
     grep -q "\"checkpoint\":\"$ckpt\"" "$curve" && continue
     local line
     line=$("$BIN/dvac-eval" frontier --checkpoint "$ckpt" --grid-points 2 --episodes "$CURVE_EPISODES" \
       --out-dir "$run/curve/$(basename "$ckpt")" | tail -n 1)
-    python3 -c 'import json, sys; d = json.loads(sys.argv[1]); d["checkpoint"] = sys.argv[2]; print(json.dumps(d, separators=(",", ":")))' \
-      "$line" "$ckpt" >> "$curve"
+    python3 -c 'import json, sys; d = json.loads(sys.argv[1])
+print(json.dumps({"checkpoint": sys.argv[2], "updates": d["updates"], "env_steps": d["trained_env_steps"],
+                  "lambdas": d["frontier"]}, separators=(",", ":")))' "$line" "$ckpt" >> "$curve"
   done
 }
 
