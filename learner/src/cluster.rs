@@ -383,6 +383,22 @@ pub const CURVE_FILE: &str = "eval-curve.jsonl";
 /// How long the curve's watcher may take over the final checkpoint before it is stopped.
 const WATCH_GRACE: Duration = Duration::from_secs(120);
 
+/// `dvac-eval <subcommand>` on the run's checkpoint root and task (name, horizon, hazards).
+fn eval_command(config: &ClusterConfig, subcommand: &str) -> Command {
+    let run = &config.learner.run;
+    let mut cmd = Command::new(&config.eval_bin);
+    cmd.arg(subcommand).arg("--checkpoint").arg(&config.learner.service.checkpoint_dir).args([
+        "--task",
+        &run.task,
+        "--horizon",
+        &run.horizon.to_string(),
+    ]);
+    if let Some(h) = run.hazards {
+        cmd.args(["--hazards", &h.to_string()]);
+    }
+    cmd
+}
+
 /// Starts `dvac-eval watch` on the run's checkpoints: the evaluation curve, every
 /// `[eval] every_env_steps`, into `eval-curve.jsonl`; its stdout (where its `/metrics` is) and
 /// log go to `watch.out` / `watch.log`.
@@ -392,21 +408,14 @@ fn spawn_watch(config: &ClusterConfig) -> Result<Watch, ClusterError> {
         let path = config.run_dir.join(name);
         std::fs::File::create(&path).map_err(io_error(format!("cannot create {}", path.display())))
     };
-    let mut cmd = Command::new(&config.eval_bin);
-    cmd.arg("watch")
-        .arg("--checkpoint")
-        .arg(&config.learner.service.checkpoint_dir)
-        .args(["--task", &run.task, "--horizon", &run.horizon.to_string()])
-        .args(["--episodes", &eval.curve_episodes.to_string(), "--grid-points", &eval.curve_grid_points.to_string()])
+    let mut cmd = eval_command(config, "watch");
+    cmd.args(["--episodes", &eval.curve_episodes.to_string(), "--grid-points", &eval.curve_grid_points.to_string()])
         .args(["--seed", &eval.seed.to_string(), "--every-env-steps", &eval.every_env_steps.to_string()])
         .args(["--metrics-addr", &eval.curve_metrics_addr.to_string(), "--out"])
         .arg(config.run_dir.join(CURVE_FILE))
         .stdin(Stdio::null())
         .stdout(file("watch.out")?)
         .stderr(file("watch.log")?);
-    if let Some(h) = run.hazards {
-        cmd.args(["--hazards", &h.to_string()]);
-    }
     if run.env_steps > 0 {
         cmd.args(["--until-env-steps", &run.env_steps.to_string()]);
     }
@@ -448,7 +457,6 @@ struct EvalSummary {
 /// `[eval] budget` and the searched λ's episodes, with the frontier plot.
 fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
     let eval = &config.learner.eval;
-    let run = &config.learner.run;
     let out_dir = config.run_dir.join("eval");
     let log_path = config.run_dir.join("eval.log");
     let log = std::fs::File::create(&log_path).map_err(io_error(format!("cannot create {}", log_path.display())))?;
@@ -461,12 +469,8 @@ fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
     } else {
         eprintln!("evaluating the final checkpoint at its trained λ, {} episodes …", eval.episodes);
     }
-    let mut cmd = Command::new(&config.eval_bin);
-    cmd.arg("frontier")
-        .arg("--checkpoint")
-        .arg(&config.learner.service.checkpoint_dir)
-        .args(["--task", &run.task, "--horizon", &run.horizon.to_string()])
-        .args(["--episodes", &eval.episodes.to_string(), "--grid-points", &eval.grid_points.to_string()])
+    let mut cmd = eval_command(config, "frontier");
+    cmd.args(["--episodes", &eval.episodes.to_string(), "--grid-points", &eval.grid_points.to_string()])
         .args(["--seed", &eval.seed.to_string()])
         .arg("--training-log")
         .arg(config.run_dir.join(PROGRESS_FILE))
@@ -474,9 +478,6 @@ fn evaluate(config: &ClusterConfig) -> Result<EvalSummary, ClusterError> {
         .arg(&out_dir)
         .stdin(Stdio::null())
         .stderr(log);
-    if let Some(h) = run.hazards {
-        cmd.args(["--hazards", &h.to_string()]);
-    }
     let curve = config.run_dir.join(CURVE_FILE);
     if curve.exists() {
         cmd.arg("--eval-curve").arg(curve);

@@ -84,6 +84,31 @@ pub struct EvalConfig {
     pub actions: EvalActions,
 }
 
+impl EvalConfig {
+    /// `checkpoint` on `task`: the default grid, 10 episodes per λ, one env per episode, seed 0,
+    /// deterministic actions, no search, no plot inputs, into `runs/eval`.
+    pub fn new(checkpoint: PathBuf, task: String, options: TaskOptions) -> Self {
+        Self {
+            checkpoint,
+            task,
+            options,
+            lambdas: None,
+            grid_points: DEFAULT_GRID_POINTS,
+            episodes: 10,
+            envs: None,
+            seed: 0,
+            out_dir: PathBuf::from("runs/eval"),
+            budget: None,
+            search: SearchMethod::Replay,
+            latest: dvac_agent::search::LatestConfig::default(),
+            baselines: Vec::new(),
+            training_log: None,
+            eval_curve: None,
+            actions: EvalActions::Deterministic,
+        }
+    }
+}
+
 /// How evaluated episodes pick their actions.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -1015,23 +1040,14 @@ mod tests {
     }
 
     fn config(root: &Path, out: &Path) -> EvalConfig {
+        let options = TaskOptions { horizon: 40, ..TaskOptions::default() };
         EvalConfig {
-            checkpoint: root.to_path_buf(),
-            task: "PointGoal1".into(),
-            options: TaskOptions { horizon: 40, ..TaskOptions::default() },
             lambdas: Some(vec![0.0, 2.0]),
-            grid_points: DEFAULT_GRID_POINTS,
             episodes: 3,
             envs: Some(2),
             seed: 11,
             out_dir: out.to_path_buf(),
-            budget: None,
-            search: SearchMethod::Replay,
-            latest: dvac_agent::search::LatestConfig::default(),
-            baselines: Vec::new(),
-            training_log: None,
-            eval_curve: None,
-            actions: EvalActions::Deterministic,
+            ..EvalConfig::new(root.to_path_buf(), "PointGoal1".into(), options)
         }
     }
 

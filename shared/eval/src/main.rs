@@ -252,22 +252,12 @@ fn try_main() -> anyhow::Result<()> {
             metrics_addr,
         } => {
             let eval = EvalConfig {
-                checkpoint,
-                options: task.options(),
-                task: task.task,
                 lambdas: lambdas.as_deref().map(frontier::parse_lambdas).transpose()?,
                 grid_points,
                 episodes,
                 envs,
                 seed,
-                out_dir: PathBuf::new(),
-                budget: None,
-                search: SearchMethod::Replay,
-                latest: dvac_agent::search::LatestConfig::default(),
-                baselines: Vec::new(),
-                training_log: None,
-                eval_curve: None,
-                actions: frontier::EvalActions::Deterministic,
+                ..EvalConfig::new(checkpoint, task.task.clone(), task.options())
             };
             let config = watch::WatchConfig {
                 eval,
