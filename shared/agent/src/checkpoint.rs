@@ -22,6 +22,7 @@ use crate::dvac::{Dvac, params};
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Layers, LogStdBounds};
 use crate::optim::{Moments, ScalarAdam};
 use crate::policy::{CostModel, Policy, PolicyShape};
+use crate::trust_agent::TrustAgent;
 
 /// Identifies the manifest's format.
 pub const FORMAT: &str = "dvac-checkpoint";
@@ -90,6 +91,10 @@ pub struct Manifest {
 impl Manifest {
     /// The baselines' λ at the checkpoint, as [`Dvac::lambda`] gives it; `None` for DVAC.
     pub fn lambda(&self) -> Option<f64> {
+        if self.config.algorithm.traits().trust_region() {
+            // The trust regions' policy is the universal network with its λ input at 0.
+            return Some(0.0);
+        }
         let held = self.updates < self.config.lambda_curriculum_start;
         self.multiplier.as_ref().map(|m| m.acting_lambda(held))
     }
@@ -223,48 +228,6 @@ pub fn save_with(
     keep: usize,
     extra: &[(&str, &[u8])],
 ) -> Result<PathBuf, CheckpointError> {
-    fs::create_dir_all(root).map_err(io(root))?;
-    for (file, _) in extra {
-        let plain = !file.is_empty() && !file.starts_with('.') && !file.contains(['/', '\\']);
-        if !plain || [WEIGHTS_FILE, MANIFEST_FILE, CONFIG_FILE].contains(file) {
-            return Err(CheckpointError::Manifest {
-                path: root.join(file),
-                reason: "not a usable extra file name".into(),
-            });
-        }
-    }
-    // A directory of the same name (e.g. left by a crash before LATEST was updated, or the
-    // checkpoint LATEST names when no update happened since) is never removed: the new one
-    // gets a suffix.
-    let base = format!("ckpt-{:012}", agent.updates);
-    let mut name = base.clone();
-    let mut n = 1;
-    while root.join(&name).exists() {
-        name = format!("{base}-{n}");
-        n += 1;
-    }
-    let tmp = root.join(format!(".tmp-{name}-{}", std::process::id()));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-    }
-    fs::create_dir(&tmp).map_err(io(&tmp))?;
-
-    let tensors = collect(agent)?;
-    let mut entries = BTreeMap::new();
-    let mut encoded: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
-    for (name, shape, values) in tensors {
-        let bytes = f32_bytes(&values);
-        entries.insert(name.clone(), TensorEntry { shape: shape.clone(), fnv1a64: fnv1a64(&bytes) });
-        encoded.push((name, shape, bytes));
-    }
-    let views = encoded
-        .iter()
-        .map(|(name, shape, bytes)| TensorView::new(Dtype::F32, shape.clone(), bytes).map(|v| (name.clone(), v)))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| CheckpointError::Weights { path: tmp.join(WEIGHTS_FILE), reason: e.to_string() })?;
-    let weights = safetensors::serialize(views, None)
-        .map_err(|e| CheckpointError::Weights { path: tmp.join(WEIGHTS_FILE), reason: e.to_string() })?;
-
     let manifest = Manifest {
         format: FORMAT.into(),
         format_version: FORMAT_VERSION,
@@ -278,13 +241,143 @@ pub fn save_with(
         policy_adam_steps: agent.policy_opt.steps,
         critic_adam_steps: agent.critic_opt.steps,
         rng: agent.rng.clone(),
-        tensors: entries,
+        tensors: BTreeMap::new(),
         multiplier: agent.multiplier.clone(),
     };
+    write_checkpoint(root, collect(agent)?, manifest, keep, extra)
+}
+
+/// [`save_with`] for a trust-region baseline: the policy (named as DVAC's, so that actors and
+/// evaluation read it alike), both value networks and their Adam state, the generator and
+/// the update count. OffTRC's replay is not stored: a resumed run refills it.
+///
+/// # Errors
+/// As [`save_with`].
+pub fn save_trust(
+    agent: &TrustAgent,
+    root: &Path,
+    counters: &BTreeMap<String, u64>,
+    keep: usize,
+    extra: &[(&str, &[u8])],
+) -> Result<PathBuf, CheckpointError> {
+    let nets = agent.nets();
+    let mut tensors = Vec::new();
+    for (name, var) in nets.policy.named_params() {
+        let t = var.as_tensor();
+        tensors.push((format!("policy.{name}"), t.dims().to_vec(), tensor_values(t)?));
+    }
+    for ((name, var), m) in nets.values.net.named_params().into_iter().zip(&nets.values.opt.moments) {
+        let t = var.as_tensor();
+        let shape = t.dims().to_vec();
+        tensors.push((format!("value.{name}"), shape.clone(), tensor_values(t)?));
+        tensors.push((format!("value.{name}.adam_m"), shape.clone(), m.m.clone()));
+        tensors.push((format!("value.{name}.adam_v"), shape, m.v.clone()));
+    }
+    let manifest = Manifest {
+        format: FORMAT.into(),
+        format_version: FORMAT_VERSION,
+        obs_dim: nets.shape.obs_dim,
+        act_dim: nets.shape.act_dim,
+        config: agent.config().clone(),
+        updates: agent.updates(),
+        counters: counters.clone(),
+        log_alpha: 0.0,
+        alpha_adam: ScalarAdam::default(),
+        policy_adam_steps: 0,
+        critic_adam_steps: nets.values.opt.steps,
+        rng: nets.rng.clone(),
+        tensors: BTreeMap::new(),
+        multiplier: None,
+    };
+    write_checkpoint(root, tensors, manifest, keep, extra)
+}
+
+/// Loads a trust-region baseline's checkpoint ([`save_trust`]), its budget spread over
+/// episodes of `horizon` steps, verifying every tensor as [`load`] does.
+///
+/// # Errors
+/// As [`load`]; [`CheckpointError::Agent`] when the checkpoint is an actor-critic's.
+pub fn load_trust(dir: &Path, horizon: u32) -> Result<(TrustAgent, Manifest), CheckpointError> {
+    let manifest = read_manifest(dir)?;
+    let path = dir.join(WEIGHTS_FILE);
+    let bytes = fs::read(&path).map_err(io(&path))?;
+    let file = SafeTensors::deserialize(&bytes)
+        .map_err(|e| CheckpointError::Weights { path: path.clone(), reason: e.to_string() })?;
+    let mut agent = TrustAgent::new(manifest.config.clone(), manifest.obs_dim, manifest.act_dim, horizon)?;
+    let read = |name: &str, shape: &[usize]| read_listed(&file, &manifest, name, shape);
+    let nets = agent.nets_mut();
+    for (name, var) in nets.policy.named_params() {
+        let shape = var.as_tensor().dims().to_vec();
+        var.set(&Tensor::from_vec(read(&format!("policy.{name}"), &shape)?, shape.as_slice(), &Device::Cpu)?)?;
+    }
+    let mut moments = Vec::new();
+    for (name, var) in nets.values.net.named_params() {
+        let shape = var.as_tensor().dims().to_vec();
+        var.set(&Tensor::from_vec(read(&format!("value.{name}"), &shape)?, shape.as_slice(), &Device::Cpu)?)?;
+        moments.push(Moments {
+            m: read(&format!("value.{name}.adam_m"), &shape)?,
+            v: read(&format!("value.{name}.adam_v"), &shape)?,
+        });
+    }
+    nets.values.opt.moments = moments;
+    nets.values.opt.steps = manifest.critic_adam_steps;
+    nets.rng = manifest.rng.clone();
+    agent.set_updates(manifest.updates);
+    Ok((agent, manifest))
+}
+
+/// Writes `tensors` and `manifest` (its tensor list filled in here) as `root/ckpt-<updates>/`
+/// with `extra` files, atomically, and prunes to the `keep` newest.
+fn write_checkpoint(
+    root: &Path,
+    tensors: Vec<Stored>,
+    mut manifest: Manifest,
+    keep: usize,
+    extra: &[(&str, &[u8])],
+) -> Result<PathBuf, CheckpointError> {
+    fs::create_dir_all(root).map_err(io(root))?;
+    for (file, _) in extra {
+        let plain = !file.is_empty() && !file.starts_with('.') && !file.contains(['/', '\\']);
+        if !plain || [WEIGHTS_FILE, MANIFEST_FILE, CONFIG_FILE].contains(file) {
+            return Err(CheckpointError::Manifest {
+                path: root.join(file),
+                reason: "not a usable extra file name".into(),
+            });
+        }
+    }
+    // A directory of the same name (e.g. left by a crash before LATEST was updated, or the
+    // checkpoint LATEST names when no update happened since) is never removed: the new one
+    // gets a suffix.
+    let base = format!("ckpt-{:012}", manifest.updates);
+    let mut name = base.clone();
+    let mut n = 1;
+    while root.join(&name).exists() {
+        name = format!("{base}-{n}");
+        n += 1;
+    }
+    let tmp = root.join(format!(".tmp-{name}-{}", std::process::id()));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir(&tmp).map_err(io(&tmp))?;
+
+    let mut encoded: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
+    for (name, shape, values) in tensors {
+        let bytes = f32_bytes(&values);
+        manifest.tensors.insert(name.clone(), TensorEntry { shape: shape.clone(), fnv1a64: fnv1a64(&bytes) });
+        encoded.push((name, shape, bytes));
+    }
+    let views = encoded
+        .iter()
+        .map(|(name, shape, bytes)| TensorView::new(Dtype::F32, shape.clone(), bytes).map(|v| (name.clone(), v)))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| CheckpointError::Weights { path: tmp.join(WEIGHTS_FILE), reason: e.to_string() })?;
+    let weights = safetensors::serialize(views, None)
+        .map_err(|e| CheckpointError::Weights { path: tmp.join(WEIGHTS_FILE), reason: e.to_string() })?;
     let manifest_json = serde_json::to_vec_pretty(&manifest)
         .map_err(|e| CheckpointError::Manifest { path: tmp.join(MANIFEST_FILE), reason: e.to_string() })?;
     write_synced(&tmp.join(WEIGHTS_FILE), &weights)?;
-    write_synced(&tmp.join(CONFIG_FILE), agent.config.to_toml().as_bytes())?;
+    write_synced(&tmp.join(CONFIG_FILE), manifest.config.to_toml().as_bytes())?;
     for (file, bytes) in extra {
         write_synced(&tmp.join(file), bytes)?;
     }
@@ -485,15 +578,21 @@ pub fn load_cost_model(dir: &Path) -> Result<(CostModel, Manifest), CheckpointEr
     let file = SafeTensors::deserialize(&bytes)
         .map_err(|e| CheckpointError::Weights { path: path.clone(), reason: e.to_string() })?;
     let c = &manifest.config;
+    let (min, max) = c.policy_log_std();
     let shape = PolicyShape {
         obs_dim: manifest.obs_dim,
         act_dim: manifest.act_dim,
-        hidden: c.hidden.clone(),
-        bounds: LogStdBounds { min: c.log_std_min, max: c.log_std_max },
+        hidden: c.policy_hidden().to_vec(),
+        bounds: LogStdBounds { min, max },
     };
     let mut policy = Vec::new();
     for (name, dims) in shape.tensors() {
         policy.push(Tensor::from_vec(read_listed(&file, &manifest, &name, &dims)?, dims.as_slice(), &Device::Cpu)?);
+    }
+    let policy = Policy::from_tensors(policy, shape);
+    if c.algorithm.traits().trust_region() {
+        // No cost critic: its values are state values, not Q_c of a λ.
+        return Ok((CostModel::policy_only(policy), manifest));
     }
     let mut sizes = vec![manifest.obs_dim + manifest.act_dim + 1];
     sizes.extend(&c.hidden);
@@ -508,7 +607,7 @@ pub fn load_cost_model(dir: &Path) -> Result<(CostModel, Manifest), CheckpointEr
         weights.push(w.narrow(0, COST_CRITIC, 1)?.contiguous()?);
         biases.push(b.narrow(0, COST_CRITIC, 1)?.contiguous()?);
     }
-    let model = CostModel::new(Policy::from_tensors(policy, shape), Layers { weights, biases });
+    let model = CostModel::new(policy, Layers { weights, biases });
     Ok((model, manifest))
 }
 
@@ -518,8 +617,20 @@ pub fn load_cost_model(dir: &Path) -> Result<(CostModel, Manifest), CheckpointEr
 /// # Errors
 /// Tensor conversion failures.
 pub fn policy_weights(agent: &Dvac) -> Result<Vec<u8>, CheckpointError> {
+    encode_policy(&agent.policy)
+}
+
+/// [`policy_weights`] of a trust-region baseline: the same names and layout.
+///
+/// # Errors
+/// Tensor conversion failures.
+pub fn trust_policy_weights(agent: &TrustAgent) -> Result<Vec<u8>, CheckpointError> {
+    encode_policy(&agent.nets().policy)
+}
+
+fn encode_policy(policy: &crate::nets::Ensemble) -> Result<Vec<u8>, CheckpointError> {
     let mut encoded: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    for (name, var) in agent.policy.named_params() {
+    for (name, var) in policy.named_params() {
         let t = var.as_tensor();
         encoded.push((format!("policy.{name}"), t.dims().to_vec(), f32_bytes(&tensor_values(t)?)));
     }

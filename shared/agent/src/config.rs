@@ -2,6 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::cpo::CpoConfig;
+use crate::offtrc::OffTrcConfig;
 use crate::pid::PidConfig;
 use crate::prior::LambdaPrior;
 
@@ -17,14 +19,27 @@ pub enum Algorithm {
     SacPid,
     /// SAC with one fixed λ: the SAC-PID update with λ held at the fixed prior's value.
     SacLag,
+    /// CPO (Achiam et al. 2017): on-policy trust-region steps from rollouts of one policy
+    /// version, every key in `cpo`.
+    Cpo,
+    /// Off-policy TRC (Kim & Oh 2022) with the CVaR cut-off at 1: trust-region steps from a
+    /// per-env replay with the behaviour policy's log-probabilities, every key in `offtrc`.
+    #[serde(rename = "offtrc")]
+    OffTrc,
 }
 
-/// Where an algorithm's updates learn from. Every method today is off-policy; the on-policy
-/// trust-region baseline (CPO) will learn from rollouts of one policy version instead.
+/// Where an algorithm's updates learn from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Learning {
-    /// Uniform batches from the replay, paced by the samples-per-insert limiter.
+    /// Uniform batches from the replay, paced by the samples-per-insert limiter (DVAC, the SAC
+    /// baselines).
     OffPolicy,
+    /// Rollouts of the current policy version alone, discarded after the update; transitions
+    /// acted with an older version are counted and dropped (CPO).
+    OnPolicy,
+    /// Each env's transitions in order with the behaviour policy's log-probability, paced by
+    /// the limiter (OffTRC).
+    Trajectories,
 }
 
 /// What λ is to an algorithm.
@@ -37,6 +52,9 @@ pub enum LambdaRole {
     Fixed,
     /// One multiplier a PID controller moves from measured episode cost sums (`sac-pid`).
     Controlled,
+    /// None: a trust region's constraint holds the budget, and the policy's λ input stays at 0
+    /// (CPO, OffTRC).
+    Absent,
 }
 
 /// What distinguishes one algorithm from the others, decided in one place
@@ -68,6 +86,24 @@ impl Traits {
     pub fn controls_lambda(&self) -> bool {
         self.lambda == LambdaRole::Controlled
     }
+
+    /// Transitions carry their env index and behaviour log-probability, in acting order per
+    /// env (`RunConfig.trajectories`): the trust-region baselines' GAE and importance ratios.
+    pub fn trajectories(&self) -> bool {
+        self.learning != Learning::OffPolicy
+    }
+
+    /// The update is a trust-region step on a policy and two value networks, not DVAC's
+    /// actor-critic update.
+    pub fn trust_region(&self) -> bool {
+        self.lambda == LambdaRole::Absent
+    }
+
+    /// The trained budget is part of the algorithm (SAC-PID's controller, the trust regions'
+    /// constraint): evaluation reports it.
+    pub fn trains_to_budget(&self) -> bool {
+        self.controls_lambda() || self.trust_region()
+    }
 }
 
 impl Algorithm {
@@ -90,6 +126,8 @@ impl Algorithm {
             },
             Algorithm::SacPid => Traits { lambda: LambdaRole::Controlled, ..baseline },
             Algorithm::SacLag => baseline,
+            Algorithm::Cpo => Traits { lambda: LambdaRole::Absent, learning: Learning::OnPolicy, ..baseline },
+            Algorithm::OffTrc => Traits { lambda: LambdaRole::Absent, learning: Learning::Trajectories, ..baseline },
         }
     }
 
@@ -99,6 +137,8 @@ impl Algorithm {
             Algorithm::Dvac => "dvac",
             Algorithm::SacPid => "sac-pid",
             Algorithm::SacLag => "sac-lag",
+            Algorithm::Cpo => "cpo",
+            Algorithm::OffTrc => "offtrc",
         }
     }
 }
@@ -140,7 +180,8 @@ pub enum AlphaMode {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DvacConfig {
-    /// The update: `dvac`, or the `sac-pid` and `sac-lag` baselines on the same runtime.
+    /// The update: `dvac`, the `sac-pid` and `sac-lag` baselines, or the trust-region
+    /// baselines `cpo` and `offtrc` (which read their own table, `cpo` or `offtrc`, alone).
     pub algorithm: Algorithm,
     /// Discount factor γ.
     pub gamma: f64,
@@ -205,6 +246,10 @@ pub struct DvacConfig {
     pub pid: PidConfig,
     /// Seed of initialisation, noise, λ draws and replay sampling.
     pub seed: u64,
+    /// CPO's hyperparameters (`algorithm = "cpo"`): every key it reads, seed and widths too.
+    pub cpo: CpoConfig,
+    /// OffTRC's hyperparameters (`algorithm = "offtrc"`): every key it reads.
+    pub offtrc: OffTrcConfig,
 }
 
 impl Default for DvacConfig {
@@ -234,6 +279,8 @@ impl Default for DvacConfig {
             cost_budget: 25.0,
             pid: PidConfig::default(),
             seed: 0,
+            cpo: CpoConfig::default(),
+            offtrc: OffTrcConfig::default(),
         }
     }
 }
@@ -275,6 +322,77 @@ impl DvacConfig {
     /// # Errors
     /// [`ConfigError::Value`] for the first bad key.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.algorithm.traits().trust_region() {
+            return self.validate_trust_region();
+        }
+        self.validate_actor_critic()
+    }
+
+    /// The trust-region baselines read their own table alone: it is validated, and a key of
+    /// DVAC's that differs from its default is refused rather than silently ignored.
+    fn validate_trust_region(&self) -> Result<(), ConfigError> {
+        let (table, checked) = match self.algorithm {
+            Algorithm::Cpo => ("cpo", self.cpo.validate()),
+            _ => ("offtrc", self.offtrc.validate()),
+        };
+        checked.map_err(|e| match e {
+            ConfigError::Value { key, reason } => ConfigError::Value { key: format!("{table}.{key}"), reason },
+            other => other,
+        })?;
+        let plain = Self { algorithm: self.algorithm, cpo: self.cpo.clone(), offtrc: self.offtrc.clone(), ..Self::default() };
+        let (mine, defaults) = (toml::Table::try_from(self), toml::Table::try_from(&plain));
+        if let (Ok(mine), Ok(defaults)) = (mine, defaults)
+            && let Some(key) = mine.keys().find(|k| mine.get(*k) != defaults.get(*k))
+        {
+            let reason = format!(
+                "is DVAC's and the SAC baselines' key; algorithm = \"{}\" reads the [{table}] table alone \
+                 (set {table}.{key} there where it has one)",
+                self.algorithm.name()
+            );
+            return Err(ConfigError::Value { key: key.clone(), reason });
+        }
+        Ok(())
+    }
+
+    /// The policy network's hidden widths, as the configured algorithm builds it.
+    pub fn policy_hidden(&self) -> &[usize] {
+        match self.algorithm {
+            Algorithm::Cpo => &self.cpo.hidden,
+            Algorithm::OffTrc => &self.offtrc.hidden,
+            _ => &self.hidden,
+        }
+    }
+
+    /// The policy's log σ bounds `(min, max)`, as the configured algorithm builds it.
+    pub fn policy_log_std(&self) -> (f64, f64) {
+        match self.algorithm {
+            Algorithm::Cpo => (self.cpo.log_std_min, self.cpo.log_std_max),
+            Algorithm::OffTrc => (self.offtrc.log_std_min, self.offtrc.log_std_max),
+            _ => (self.log_std_min, self.log_std_max),
+        }
+    }
+
+    /// The configured algorithm's seed.
+    pub fn run_seed(&self) -> u64 {
+        match self.algorithm {
+            Algorithm::Cpo => self.cpo.seed,
+            Algorithm::OffTrc => self.offtrc.seed,
+            _ => self.seed,
+        }
+    }
+
+    /// The per-episode cost budget the algorithm trains to, where it trains to one (SAC-PID,
+    /// CPO, OffTRC).
+    pub fn trained_budget(&self) -> Option<f64> {
+        match self.algorithm {
+            Algorithm::Cpo => Some(self.cpo.cost_budget),
+            Algorithm::OffTrc => Some(self.offtrc.cost_budget),
+            Algorithm::SacPid => Some(self.cost_budget),
+            Algorithm::Dvac | Algorithm::SacLag => None,
+        }
+    }
+
+    fn validate_actor_critic(&self) -> Result<(), ConfigError> {
         let bad = |key: &str, reason: String| Err(ConfigError::Value { key: key.into(), reason });
         let unit = |key: &str, v: f64, low_open: bool| -> Result<(), ConfigError> {
             let ok = v.is_finite() && v <= 1.0 && if low_open { v > 0.0 } else { v >= 0.0 };

@@ -55,8 +55,14 @@ pub struct CpoConfig {
     pub value_batch: usize,
     /// The budget d: cost sum per episode.
     pub cost_budget: f64,
-    /// The episode length T the budget is spread over.
+    /// The episode length T the budget is spread over: not a key, the learner sets it from
+    /// `run.horizon` (1,000 until then).
+    #[serde(skip)]
     pub horizon: u32,
+    /// Env steps per rollout, over all actors' envs: the learner gathers this many transitions
+    /// acted with the current policy version, updates, and discards them (4,000; OmniSafe's
+    /// Safety-Gymnasium runs use 20,000 per epoch).
+    pub rollout_env_steps: u64,
     /// Bounds of the policy's log σ.
     pub log_std_min: f64,
     /// Upper bound of log σ.
@@ -81,6 +87,7 @@ impl Default for CpoConfig {
             value_batch: 128,
             cost_budget: 25.0,
             horizon: 1000,
+            rollout_env_steps: 4_000,
             log_std_min: -5.0,
             log_std_max: 2.0,
             seed: 1,
@@ -95,6 +102,9 @@ impl CpoConfig {
     /// [`ConfigError::Value`] for the first bad key.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.shared_keys().validate()?;
+        if self.rollout_env_steps == 0 {
+            return Err(ConfigError::Value { key: "rollout_env_steps".into(), reason: "must be ≥ 1".into() });
+        }
         if self.value_batch == 0 {
             return Err(ConfigError::Value { key: "value_batch".into(), reason: "must be ≥ 1".into() });
         }
@@ -212,6 +222,18 @@ impl Cpo {
     /// Updates done.
     pub fn updates(&self) -> u64 {
         self.updates
+    }
+
+    pub(crate) fn nets(&self) -> &TrustNets {
+        &self.nets
+    }
+
+    pub(crate) fn nets_mut(&mut self) -> &mut TrustNets {
+        &mut self.nets
+    }
+
+    pub(crate) fn set_updates(&mut self, updates: u64) {
+        self.updates = updates;
     }
 
     /// The policy's shape (λ input included, held at 0).

@@ -166,7 +166,7 @@ impl Multiplier {
     /// [`PidError`] for a bad controller config or budget.
     pub fn of_config(config: &DvacConfig) -> Result<Option<Self>, PidError> {
         Ok(match config.algorithm.traits().lambda {
-            LambdaRole::Input => None,
+            LambdaRole::Input | LambdaRole::Absent => None,
             LambdaRole::Fixed => Some(Multiplier::Fixed { lambda: config.lambda_prior.lambda_max() }),
             LambdaRole::Controlled => {
                 Some(Multiplier::Pid(PidLagrangian::new(config.pid.clone(), config.cost_budget)?))
@@ -219,6 +219,10 @@ impl Dvac {
     /// An invalid config, or tensor allocation failure.
     pub fn new(config: DvacConfig, obs_dim: usize, act_dim: usize) -> Result<Self, AgentError> {
         config.validate()?;
+        if config.algorithm.traits().trust_region() {
+            let expected = "an actor-critic (dvac, sac-pid, sac-lag): build it as a TrustAgent";
+            return Err(AgentError::WrongLearner { algorithm: config.algorithm.name(), expected });
+        }
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
         let sizes = |input: usize, output: usize| {
             let mut s = vec![input];

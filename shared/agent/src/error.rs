@@ -22,6 +22,15 @@ pub enum AgentError {
         /// Received length.
         got: usize,
     },
+    /// The algorithm is not the kind of learner asked for (a trust-region baseline built as
+    /// DVAC's actor-critic, or the other way round).
+    #[error("algorithm `{algorithm}` is not {expected}")]
+    WrongLearner {
+        /// The configured algorithm.
+        algorithm: &'static str,
+        /// What the caller builds.
+        expected: &'static str,
+    },
     /// The update's worker threads could not be started.
     #[error("cannot start the update's worker threads: {0}")]
     Threads(String),

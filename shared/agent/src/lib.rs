@@ -32,6 +32,7 @@ pub mod replay;
 pub mod search;
 pub mod serial;
 pub mod trust;
+pub mod trust_agent;
 mod values;
 
 pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig, LambdaRole, Learning, Pace, Traits};
@@ -39,6 +40,7 @@ pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig, LambdaRole, Lear
 pub use dvac::Targets;
 pub use dvac::{Dvac, Inputs, Multiplier, UpdateStats};
 pub use error::AgentError;
+pub use trust_agent::{TrustAgent, TrustLearner};
 pub use pid::{PidConfig, PidError, PidLagrangian};
 pub use policy::{ActMode, Policy, PolicyShape, WeightsError};
 pub use prior::{LambdaPrior, lambda_of_w, w_of_lambda};

@@ -68,8 +68,12 @@ pub struct OffTrcConfig {
     pub batch_steps: usize,
     /// The budget d: cost sum per episode.
     pub cost_budget: f64,
-    /// The episode length T the budget is spread over.
+    /// The episode length T the budget is spread over: not a key, the learner sets it from
+    /// `run.horizon` (1,000 until then).
+    #[serde(skip)]
     pub horizon: u32,
+    /// Env steps between two updates, over all actors' envs (1,000).
+    pub update_every_env_steps: u64,
     /// Bounds of the policy's log σ (the project's; OffTRC's code uses [−4, 2]).
     pub log_std_min: f64,
     /// Upper bound of log σ.
@@ -96,6 +100,7 @@ impl Default for OffTrcConfig {
             batch_steps: 5_000,
             cost_budget: 25.0,
             horizon: 1000,
+            update_every_env_steps: 1_000,
             log_std_min: -5.0,
             log_std_max: 2.0,
             seed: 1,
@@ -111,6 +116,9 @@ impl OffTrcConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.shared_keys().validate()?;
         let bad = |key: &str, reason: &str| Err(ConfigError::Value { key: key.into(), reason: reason.into() });
+        if self.update_every_env_steps == 0 {
+            return bad("update_every_env_steps", "must be ≥ 1");
+        }
         if self.replay_per_env == 0 {
             return bad("replay_per_env", "must be ≥ 1");
         }
@@ -219,6 +227,39 @@ impl OffTrcReplay {
     }
 }
 
+/// One update's batch, copied out of the replay ([`OffTrc::draw`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct OffTrcBatch {
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    action: Vec<f32>,
+    rows: Vec<BatchRow>,
+}
+
+impl OffTrcBatch {
+    /// Transitions in the batch.
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// Whether it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+}
+
+/// A batch row's scalars: its segment (`chain`) and whether it is among the latest.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct BatchRow {
+    log_prob: f32,
+    reward: f32,
+    cost: f32,
+    done: bool,
+    terminal: bool,
+    chain: u32,
+    latest: bool,
+}
+
 #[derive(Default)]
 struct Drawn<'a> {
     rows: Vec<&'a OffTrcRow>,
@@ -276,6 +317,18 @@ impl OffTrc {
         self.updates
     }
 
+    pub(crate) fn nets(&self) -> &TrustNets {
+        &self.nets
+    }
+
+    pub(crate) fn nets_mut(&mut self) -> &mut TrustNets {
+        &mut self.nets
+    }
+
+    pub(crate) fn set_updates(&mut self, updates: u64) {
+        self.updates = updates;
+    }
+
     /// The policy's shape (λ input included, held at 0).
     pub fn policy_shape(&self) -> PolicyShape {
         self.nets.shape.clone()
@@ -289,12 +342,23 @@ impl OffTrc {
         self.nets.snapshot()
     }
 
-    /// One OffTRC update from `replay`.
+    /// One OffTRC update from `replay`: [`OffTrc::draw`], then [`OffTrc::update_on`].
     ///
     /// # Errors
     /// [`AgentError::ReplayTooSmall`] for an empty replay, [`AgentError::Dimension`] for rows
     /// of the wrong width; tensor errors.
     pub fn update(&mut self, replay: &OffTrcReplay) -> Result<OffTrcStats, AgentError> {
+        let batch = self.draw(replay)?;
+        self.update_on(&batch)
+    }
+
+    /// The next update's batch, copied out of `replay` (the learner draws under the replay's
+    /// lock and updates outside it): per env its latest rows and one window of older ones.
+    ///
+    /// # Errors
+    /// [`AgentError::ReplayTooSmall`] for an empty replay, [`AgentError::Dimension`] for rows
+    /// of the wrong width.
+    pub fn draw(&mut self, replay: &OffTrcReplay) -> Result<OffTrcBatch, AgentError> {
         let envs = replay.envs.len().max(1);
         let latest = (self.config.latest_steps / envs).max(1);
         let window = (self.config.batch_steps / envs).saturating_sub(latest);
@@ -315,15 +379,47 @@ impl OffTrc {
             }
             Ok(out)
         };
-        let obs_flat = column(|r| &r.obs, o, "replay obs")?;
-        let next_flat = column(|r| &r.next_obs, o, "replay next_obs")?;
-        let action = column(|r| &r.action, a, "replay action")?;
+        Ok(OffTrcBatch {
+            obs: column(|r| &r.obs, o, "replay obs")?,
+            next_obs: column(|r| &r.next_obs, o, "replay next_obs")?,
+            action: column(|r| &r.action, a, "replay action")?,
+            rows: drawn
+                .rows
+                .iter()
+                .zip(drawn.chain.iter().zip(&drawn.latest))
+                .map(|(r, (&chain, &latest))| BatchRow {
+                    log_prob: r.log_prob,
+                    reward: r.reward,
+                    cost: r.cost,
+                    done: r.done,
+                    terminal: r.terminal,
+                    chain,
+                    latest,
+                })
+                .collect(),
+        })
+    }
+
+    /// One OffTRC update on a batch from [`OffTrc::draw`].
+    ///
+    /// # Errors
+    /// [`AgentError::Dimension`] for a batch of the wrong width; tensor errors.
+    pub fn update_on(&mut self, drawn: &OffTrcBatch) -> Result<OffTrcStats, AgentError> {
+        let (o, a) = (self.nets.shape.obs_dim, self.nets.shape.act_dim);
+        let n = drawn.rows.len();
+        let fields = [("batch obs", drawn.obs.len(), n * o), ("batch next_obs", drawn.next_obs.len(), n * o), ("batch action", drawn.action.len(), n * a)];
+        for (what, got, expected) in fields {
+            if got != expected || n == 0 {
+                return Err(AgentError::Dimension { what, expected: expected.max(1), got });
+            }
+        }
+        let (obs_flat, next_flat, action) = (&drawn.obs, &drawn.next_obs, &drawn.action);
         let device = Device::Cpu;
         let (obs, next_obs) =
-            (Tensor::from_slice(&obs_flat, (n, o), &device)?, Tensor::from_slice(&next_flat, (n, o), &device)?);
+            (Tensor::from_slice(obs_flat, (n, o), &device)?, Tensor::from_slice(next_flat, (n, o), &device)?);
 
         // 2. ρ̄ = min(1, π_old/μ) and the behaviour's distance, over the batch's actions.
-        let batch = PolicyBatch::new(&self.nets.policy, self.nets.shape.bounds, &obs_flat, o, &action, a)?;
+        let batch = PolicyBatch::new(&self.nets.policy, self.nets.shape.bounds, obs_flat, o, action, a)?;
         let old_log_prob = batch.old_log_prob_squashed()?;
         let log_ratio: Vec<f64> =
             old_log_prob.iter().zip(&drawn.rows).map(|(&p, r)| f64::from(p) - f64::from(r.log_prob)).collect();
@@ -335,11 +431,11 @@ impl OffTrc {
         // 3. λ-returns with traces cut by the next row's ρ̄.
         let values = self.nets.values.predict(&obs)?;
         let next_values = self.nets.values.predict(&next_obs)?;
-        let returns = |signal: fn(&OffTrcRow) -> f32, m: usize| {
+        let returns = |signal: fn(&BatchRow) -> f32, m: usize| {
             let rows: Vec<TrajectoryRow> = (0..n)
                 .map(|i| TrajectoryRow {
-                    env: drawn.chain[i],
-                    reward: signal(drawn.rows[i]),
+                    env: drawn.rows[i].chain,
+                    reward: signal(&drawn.rows[i]),
                     value: values[m][i],
                     next_value: next_values[m][i],
                     done: drawn.rows[i].done,
@@ -357,7 +453,7 @@ impl OffTrc {
         let cost_weights: Vec<f32> =
             centred(&weigh(&cost_adv.advantages)).iter().map(|&w| (f64::from(w) * discount) as f32).collect();
         let recent: Vec<f64> =
-            drawn.rows.iter().zip(&drawn.latest).filter(|(_, l)| **l).map(|(r, _)| f64::from(r.cost)).collect();
+            drawn.rows.iter().filter(|r| r.latest).map(|r| f64::from(r.cost)).collect();
         let cost_rate = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
         let budget_rate = self.config.cost_budget / f64::from(self.config.horizon);
         let constraint = (cost_rate - budget_rate) * discount;

@@ -246,14 +246,19 @@ fn draw<R: Rng + ?Sized>(
 #[derive(Clone)]
 pub struct CostModel {
     policy: Policy,
-    /// The `E = 1` layers of Q_c, input `[s, a, w]`.
-    cost_critic: Layers,
+    /// The `E = 1` layers of Q_c, input `[s, a, w]` (none for the trust-region baselines).
+    cost_critic: Option<Layers>,
 }
 
 impl CostModel {
     /// Pairs `policy` with the cost critic's layers.
     pub(crate) fn new(policy: Policy, cost_critic: Layers) -> Self {
-        Self { policy, cost_critic }
+        Self { policy, cost_critic: Some(cost_critic) }
+    }
+
+    /// A policy without a cost critic (CPO, OffTRC): evaluated, never searched.
+    pub(crate) fn policy_only(policy: Policy) -> Self {
+        Self { policy, cost_critic: None }
     }
 
     /// The policy.
@@ -280,7 +285,11 @@ impl CostModel {
         if !x_q.len().is_multiple_of(width) {
             return Err(AgentError::Dimension { what: "x_q", expected: width, got: x_q.len() % width });
         }
+        let critic = self.cost_critic.as_ref().ok_or(AgentError::WrongLearner {
+            algorithm: "a trust-region baseline",
+            expected: "searchable: its checkpoint has no cost critic Q_c",
+        })?;
         let x = Tensor::from_vec(x_q.to_vec(), (x_q.len() / width, width), &Device::Cpu)?;
-        Ok(self.cost_critic.forward(&x)?.flatten_all()?.to_vec1()?)
+        Ok(critic.forward(&x)?.flatten_all()?.to_vec1()?)
     }
 }

@@ -294,8 +294,8 @@ impl TrustNets {
 /// The reward value `V` (member 0) and the cost value `V_c` (member 1) of the state, and their
 /// optimiser.
 pub(crate) struct ValueNets {
-    net: Ensemble,
-    opt: Adam,
+    pub(crate) net: Ensemble,
+    pub(crate) opt: Adam,
 }
 
 impl ValueNets {
