@@ -45,6 +45,11 @@ pub struct ClusterReport {
     pub demo: &'static str,
     /// Transport used.
     pub transport: &'static str,
+    /// The algorithm trained (`agent.algorithm`).
+    pub algorithm: &'static str,
+    /// The per-episode cost budget it trained to, for the algorithms that train to one
+    /// (SAC-PID, CPO, OffTRC).
+    pub trained_budget: Option<f64>,
     /// Actor processes.
     pub actors: usize,
     /// Env steps over the run.
@@ -353,6 +358,8 @@ pub async fn run(mut config: ClusterConfig, shutdown: impl Future<Output = ()>) 
     Ok(ClusterReport {
         demo: if interrupted { "interrupted" } else { "done" },
         transport: config.transport.label(),
+        algorithm: config.learner.agent.algorithm.name(),
+        trained_budget: config.learner.agent.trained_budget(),
         actors: config.actors,
         env_steps: report.env_steps,
         updates: report.updates,

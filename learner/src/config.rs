@@ -359,8 +359,15 @@ impl LearnerConfig {
         if !(service.actor_timeout_s.is_finite() && service.actor_timeout_s > 0.0) {
             return Err(value_error("service.actor_timeout_s", "must be > 0"));
         }
-        if self.agent.updates_per_env_step <= 0.0 {
+        let traits = self.agent.algorithm.traits();
+        if !traits.trust_region() && self.agent.updates_per_env_step <= 0.0 {
             return Err(value_error("agent.updates_per_env_step", "must be > 0 for the distributed learner"));
+        }
+        if traits.trust_region() && service.persist_replay {
+            return Err(value_error(
+                "service.persist_replay",
+                format!("stores DVAC's replay; {} keeps no replay in checkpoints", self.agent.algorithm.name()),
+            ));
         }
         Ok(())
     }
@@ -388,6 +395,8 @@ mod tests {
             ("deploy/configs/results-sac-pid.toml", include_str!("../../deploy/configs/results-sac-pid.toml")),
             ("deploy/configs/results-sac-lag.toml", include_str!("../../deploy/configs/results-sac-lag.toml")),
             ("deploy/configs/soak.toml", include_str!("../../deploy/configs/soak.toml")),
+            ("deploy/configs/cpo.toml", include_str!("../../deploy/configs/cpo.toml")),
+            ("deploy/configs/offtrc.toml", include_str!("../../deploy/configs/offtrc.toml")),
             ("deploy/k8s/learner.toml", include_str!("../../deploy/k8s/learner.toml")),
         ];
         for (path, text) in shipped {

@@ -26,7 +26,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use dvac_agent::{Dvac, Replay, checkpoint};
+use dvac_agent::{Dvac, Replay, TrustAgent, checkpoint};
 use dvac_proto::v1::learner_server::LearnerServer;
 use serde::Serialize;
 use tokio::net::TcpListener;
@@ -37,7 +37,7 @@ use crate::config::LearnerConfig;
 use crate::progress::ProgressLog;
 use crate::service::LearnerService;
 use crate::state::{Counters, Shared};
-use crate::trainer::TrainerOutcome;
+use crate::trainer::{Agent, TrainerOutcome};
 
 /// Why the learner could not start or finish.
 #[derive(Debug, thiserror::Error)]
@@ -167,14 +167,53 @@ pub(crate) async fn wait_true(mut rx: watch::Receiver<bool>) {
 
 /// Resumes from the newest checkpoint under the config's checkpoint directory, or starts fresh;
 /// with `service.persist_replay` also returns the replay stored beside it.
-fn build_agent(
-    config: &LearnerConfig,
-    obs: usize,
-    act: usize,
-) -> Result<(Dvac, Counters, Option<Replay>), LearnerError> {
+fn build_agent(config: &LearnerConfig, obs: usize, act: usize) -> Result<(Agent, Counters, Option<Replay>), LearnerError> {
+    if config.agent.algorithm.traits().trust_region() {
+        let (agent, counters) = restore_or_new_trust(config, obs, act)?;
+        return Ok((Agent::TrustRegion(agent), counters, None));
+    }
     let (mut agent, counters, replay) = restore_or_new(config, obs, act)?;
     agent.set_threads(config.service.learner_threads)?;
-    Ok((agent, counters, replay))
+    Ok((Agent::ActorCritic(agent), counters, replay))
+}
+
+/// The newest checkpoint under the checkpoint directory, if any, checked against this run
+/// (dimensions, networks, algorithm, task).
+fn resumable(config: &LearnerConfig, obs: usize, act: usize) -> Result<Option<PathBuf>, LearnerError> {
+    let dir = &config.service.checkpoint_dir;
+    let resume_error = |source| LearnerError::Resume { dir: dir.clone(), source: Box::new(source) };
+    let Some(path) = checkpoint::latest(dir).map_err(resume_error)? else { return Ok(None) };
+    let manifest = checkpoint::read_manifest(&path).map_err(resume_error)?;
+    checkpoint::check_compatible(&manifest, &config.agent, obs, act).map_err(resume_error)?;
+    checkpoint::check_task(&path, &config.run.task).map_err(resume_error)?;
+    Ok(Some(path))
+}
+
+/// The counters a checkpoint's manifest carries.
+fn counters_of(manifest: &checkpoint::Manifest) -> Counters {
+    let get = |k: &str| manifest.counters.get(k).copied().unwrap_or(0);
+    Counters {
+        env_steps: get(trainer::ENV_STEPS),
+        episodes: get(trainer::EPISODES),
+        policy_version: get(trainer::POLICY_VERSION),
+    }
+}
+
+fn restore_or_new_trust(config: &LearnerConfig, obs: usize, act: usize) -> Result<(TrustAgent, Counters), LearnerError> {
+    let horizon = config.run.horizon;
+    match resumable(config, obs, act)? {
+        Some(path) => {
+            let (agent, manifest) = checkpoint::load_trust(&path, horizon).map_err(|source| LearnerError::Resume {
+                dir: config.service.checkpoint_dir.clone(),
+                source: Box::new(source),
+            })?;
+            let counters = counters_of(&manifest);
+            tracing::info!(path = %path.display(), updates = agent.updates(), env_steps = counters.env_steps,
+                policy_version = counters.policy_version, "resuming from checkpoint");
+            Ok((agent, counters))
+        }
+        None => Ok((TrustAgent::new(config.agent.clone(), obs, act, horizon)?, Counters::default())),
+    }
 }
 
 fn restore_or_new(
@@ -184,18 +223,10 @@ fn restore_or_new(
 ) -> Result<(Dvac, Counters, Option<Replay>), LearnerError> {
     let dir = &config.service.checkpoint_dir;
     let resume_error = |source| LearnerError::Resume { dir: dir.clone(), source: Box::new(source) };
-    match checkpoint::latest(dir).map_err(resume_error)? {
+    match resumable(config, obs, act)? {
         Some(path) => {
-            let manifest = checkpoint::read_manifest(&path).map_err(resume_error)?;
-            checkpoint::check_compatible(&manifest, &config.agent, obs, act).map_err(resume_error)?;
-            checkpoint::check_task(&path, &config.run.task).map_err(resume_error)?;
             let (agent, manifest) = checkpoint::load(&path).map_err(resume_error)?;
-            let get = |k: &str| manifest.counters.get(k).copied().unwrap_or(0);
-            let counters = Counters {
-                env_steps: get(trainer::ENV_STEPS),
-                episodes: get(trainer::EPISODES),
-                policy_version: get(trainer::POLICY_VERSION),
-            };
+            let counters = counters_of(&manifest);
             let snapshot = path.join(checkpoint::REPLAY_FILE);
             let replay = if config.service.persist_replay && snapshot.is_file() {
                 let bytes = std::fs::read(&snapshot)?;
@@ -424,7 +455,7 @@ impl Learner {
             learner: "done",
             env_steps: counters.env_steps,
             episodes: counters.episodes,
-            updates: outcome.agent.updates(),
+            updates: outcome.updates,
             policy_version: counters.policy_version,
             replay: self.shared.replay_len(),
             checkpoint: outcome.checkpoint,

@@ -95,6 +95,12 @@ pub struct Metrics {
     pub streams_refused: IntCounter,
     /// Open gRPC streams, by kind (`transitions`, `weights`).
     pub open_streams: IntGaugeVec,
+    /// On-policy learning (CPO): transitions acted with an older policy version than the
+    /// rollout being gathered, counted in the env steps and never learned from.
+    pub stale_transitions: IntCounter,
+    /// The trust-region baselines' latest step, by figure (`kl`, `max_kl`, `constraint`,
+    /// `step_fraction`, `behaviour_kl`).
+    pub trust_region: GaugeVec,
 }
 
 impl Metrics {
@@ -161,7 +167,19 @@ impl Metrics {
         for kind in ["transitions", "weights"] {
             open_streams.with_label_values(&[kind]);
         }
+        let trust_region = telemetry::register(
+            &registry,
+            GaugeVec::new(
+                Opts::new("dvac_trust_region", "CPO and OffTRC: figures of the latest trust-region step."),
+                &["figure"],
+            ),
+        );
         Self {
+            stale_transitions: counter(
+                "dvac_stale_transitions_total",
+                "On-policy learning: transitions acted with an older policy version, discarded (counted in env steps).",
+            ),
+            trust_region,
             env_steps: counter("dvac_env_steps_total", "Transitions inserted into the replay buffer."),
             episodes: counter("dvac_episodes_total", "Episodes reported by actors."),
             episode_reward: histogram("dvac_episode_reward", "Reward sum per episode.", reward_buckets.clone()),

@@ -153,13 +153,15 @@ pub fn append_curve(log: &Path, curve: &Path, seconds: f64) -> std::io::Result<u
 }
 
 /// One line of the log. A baseline has one λ, DVAC a prior: each logs its own, the other key
-/// is null.
+/// is null; the trust-region baselines add their step's KL and constraint and their value
+/// losses, and on-policy learning counts the stale transitions it dropped.
 fn record(shared: &Shared, updates: u64, seconds: f64) -> String {
     let counters = shared.counters();
     let recent = shared.recent();
     let m = &shared.metrics;
     let gauge = |v: &prometheus::GaugeVec, label: &str| v.with_label_values(&[label]).get();
-    let universal = shared.config.agent.algorithm.traits().universal();
+    let traits = shared.config.agent.algorithm.traits();
+    let (universal, trust) = (traits.universal(), traits.trust_region());
     serde_json::json!({
         "seconds": seconds,
         "env_steps": counters.env_steps,
@@ -174,6 +176,11 @@ fn record(shared: &Shared, updates: u64, seconds: f64) -> String {
         "qc_mean": gauge(&m.critic_value, "q_c"),
         "lambda": (!universal).then(|| m.lagrange_lambda.get()),
         "lambda_prior_max": universal.then(|| m.lambda_prior_max.get()),
+        "stale_transitions": m.stale_transitions.get(),
+        "trust_kl": trust.then(|| gauge(&m.trust_region, "kl")),
+        "trust_constraint": trust.then(|| gauge(&m.trust_region, "constraint")),
+        "value_loss": trust.then(|| gauge(&m.loss, "value")),
+        "cost_value_loss": trust.then(|| gauge(&m.loss, "cost_value")),
     })
     .to_string()
 }

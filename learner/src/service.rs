@@ -97,7 +97,7 @@ impl LearnerService {
             lambda_prior: Some(prior_to_wire(
                 &self.shared.acting_prior().unwrap_or_else(|| c.agent.lambda_prior.clone()),
             )),
-            seed: actor_run_seed(c.agent.seed, actor_id, registrations),
+            seed: actor_run_seed(c.agent.run_seed(), actor_id, registrations),
             envs: c.run.envs_per_actor as u32,
             batch_transitions: c.service.batch_transitions as u32,
             max_batches_in_flight: c.service.max_batches_in_flight as u32,
@@ -105,9 +105,9 @@ impl LearnerService {
             warmup_steps: c.run.actor_warmup_steps,
             obs_dim: self.shared.shape.obs_dim as u32,
             act_dim: self.shared.shape.act_dim as u32,
-            hidden: c.agent.hidden.iter().map(|&h| h as u32).collect(),
-            log_std_min: c.agent.log_std_min,
-            log_std_max: c.agent.log_std_max,
+            hidden: c.agent.policy_hidden().iter().map(|&h| h as u32).collect(),
+            log_std_min: c.agent.policy_log_std().0,
+            log_std_max: c.agent.policy_log_std().1,
             trajectories: self.shared.shape.trajectories.present(),
         }
     }

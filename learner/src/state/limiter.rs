@@ -1,8 +1,10 @@
 //! The samples-per-insert limiter: updates may not run ahead of the env steps inserted (after the
 //! warm-up, [`Pace::updates_due`]), and inserts may not run more than a slack ahead of what the
 //! updates consumed (Reverb's sample-to-insert ratio with an error buffer). Both counts are this
-//! process's, so a resumed run with an empty replay warms up again. It also carries the stop
-//! signal, as every wait it makes must end on it.
+//! process's, so a resumed run with an empty replay warms up again. On-policy learning (CPO)
+//! is paced by rollouts instead: inserts are let in while the rollout is short of its size,
+//! then held until the update is published and the next rollout opens. It also carries the
+//! stop signal, as every wait it makes must end on it.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -12,13 +14,32 @@ use tokio::sync::Notify;
 
 use crate::metrics::Metrics;
 
+/// How updates and inserts are paced.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Pacing {
+    /// Updates per env step after a warm-up ([`Pace`]); inserts run at most `slack_env_steps`
+    /// ahead of what the updates consumed.
+    Ratio {
+        /// The rule.
+        pace: Pace,
+        /// How far inserts may run ahead.
+        slack_env_steps: u64,
+    },
+    /// One update per rollout of `env_steps` fresh transitions; inserts wait while a full
+    /// rollout is being learned from.
+    Rollouts {
+        /// Fresh transitions per rollout.
+        env_steps: u64,
+    },
+}
+
 /// The limiter's counts and its wake-ups.
 pub struct Limiter {
-    pace: Pace,
-    slack_env_steps: u64,
+    pacing: Pacing,
     /// Updates applied during this process's lifetime.
     updates: AtomicU64,
-    /// Env steps inserted during this process's lifetime.
+    /// Env steps inserted during this process's lifetime; with [`Pacing::Rollouts`], fresh
+    /// transitions in the rollout being gathered.
     steps: AtomicU64,
     /// Notified after updates (wakes inserts waiting for room) and on stop.
     updated: Notify,
@@ -31,9 +52,13 @@ pub struct Limiter {
 impl Limiter {
     /// A limiter at `pace`, letting inserts run `slack_env_steps` ahead of the updates.
     pub fn new(pace: Pace, slack_env_steps: u64) -> Self {
+        Self::with(Pacing::Ratio { pace, slack_env_steps })
+    }
+
+    /// A limiter paced by `pacing`.
+    pub fn with(pacing: Pacing) -> Self {
         Self {
-            pace,
-            slack_env_steps,
+            pacing,
             updates: AtomicU64::new(0),
             steps: AtomicU64::new(0),
             updated: Notify::new(),
@@ -49,15 +74,33 @@ impl Limiter {
         self.updates.load(Ordering::Acquire)
     }
 
-    /// Whether another update is due: `updates < ratio × (steps − warm-up)`.
+    /// Whether another update is due: `updates < ratio × (steps − warm-up)`, or a whole
+    /// rollout is gathered.
     pub fn may_update(&self) -> bool {
-        self.updates() < self.pace.updates_due(self.steps.load(Ordering::Acquire))
+        let steps = self.steps.load(Ordering::Acquire);
+        match self.pacing {
+            Pacing::Ratio { pace, .. } => self.updates() < pace.updates_due(steps),
+            Pacing::Rollouts { env_steps } => steps >= env_steps,
+        }
     }
 
-    /// Whether `n` more env steps may be inserted now. Never blocks during the warm-up.
+    /// Whether `n` more env steps may be inserted now. Never blocks during the warm-up; with
+    /// rollouts, while the rollout is short (its last batch may overfill it).
     pub fn may_insert(&self, n: usize) -> bool {
-        let steps = self.steps.load(Ordering::Acquire) + n as u64;
-        steps as f64 <= self.pace.env_steps_consumed(self.updates()) + self.slack_env_steps as f64
+        let steps = self.steps.load(Ordering::Acquire);
+        match self.pacing {
+            Pacing::Ratio { pace, slack_env_steps } => {
+                (steps + n as u64) as f64 <= pace.env_steps_consumed(self.updates()) + slack_env_steps as f64
+            }
+            Pacing::Rollouts { env_steps } => steps < env_steps,
+        }
+    }
+
+    /// With rollouts: the rollout was learned from and the new version published; inserts
+    /// are let in again for the next one.
+    pub fn next_rollout(&self) {
+        self.steps.store(0, Ordering::Release);
+        self.updated.notify_waiters();
     }
 
     /// Waits (asynchronously) until `n` env steps may be inserted or the limiter stops,
@@ -88,7 +131,7 @@ impl Limiter {
         self.updated.notify_waiters();
     }
 
-    /// Counts `n` inserted env steps.
+    /// Counts `n` inserted env steps (with rollouts: fresh transitions filed).
     pub fn add_steps(&self, n: u64) {
         self.steps.fetch_add(n, Ordering::AcqRel);
     }
@@ -131,6 +174,21 @@ mod tests {
         assert!(l.may_insert(100), "the updates consumed 100 steps: room again");
         assert!(!l.may_insert(101));
         assert!(l.training_seconds() >= 0.0);
+    }
+
+    #[test]
+    fn rollouts_hold_inserts_from_a_full_rollout_until_the_next_opens() {
+        let l = Limiter::with(Pacing::Rollouts { env_steps: 100 });
+        assert!(!l.may_update() && l.may_insert(60));
+        l.add_steps(60);
+        assert!(l.may_insert(60), "a batch may overfill the rollout");
+        l.add_steps(60);
+        assert!(l.may_update(), "the rollout is full");
+        assert!(!l.may_insert(1), "held while it is learned from");
+        l.add_update();
+        assert!(!l.may_insert(1), "still held until the new version is out");
+        l.next_rollout();
+        assert!(l.may_insert(60) && !l.may_update());
     }
 
     #[test]

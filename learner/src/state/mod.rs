@@ -14,7 +14,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Duration;
 
 use dvac_agent::replay::Columns;
-use dvac_agent::{LambdaPrior, Pace, Replay};
+use dvac_agent::{LambdaPrior, Learning, Pace, Replay};
 use dvac_proto::v1::PolicyWeights;
 use dvac_transport::TransportKind;
 use dvac_transport::batch::{self, BatchView, Reject, RejectReason, Shape, Trajectories};
@@ -28,12 +28,14 @@ mod limiter;
 mod publisher;
 mod registry;
 mod streams;
+mod trust;
 
 pub use episodes::{CostQueue, EpisodeStats, RECENT_EPISODES, Recent};
-pub use limiter::Limiter;
+pub use limiter::{Limiter, Pacing};
 pub use publisher::Publisher;
 pub use registry::{ActorEntry, Gone, RegisterError, Registered, Registration, Registry};
 pub use streams::{StreamKind, StreamSlot, StreamSlots};
+pub use trust::{Filed, RolloutStore, TrajectoryStore, TrustStore};
 
 /// Counters that survive a restart through checkpoints.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -59,6 +61,12 @@ pub struct Ack {
     pub stop: bool,
 }
 
+/// Locks `m`; a panic while holding it cannot leave a row half-filed (rows are filed whole),
+/// so a poisoned lock is still usable.
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 /// State shared by the gRPC service, the shared-memory ingest thread and the training thread.
 pub struct Shared {
     /// The config.
@@ -71,6 +79,9 @@ pub struct Shared {
     pub learner_run_id: u64,
     registry: Registry,
     replay: Mutex<Replay>,
+    /// The trust-region baselines' data, which they keep instead of the replay (which stays
+    /// empty); `None` for DVAC and the SAC baselines.
+    trust: Option<Mutex<TrustStore>>,
     /// Signalled when transitions are inserted (wakes the training loop), with `replay`'s lock.
     inserted: Condvar,
     limiter: Limiter,
@@ -87,22 +98,39 @@ pub struct Shared {
 impl Shared {
     /// State for `config`, networks of `obs_dim`/`act_dim`, continuing from `counters`.
     pub fn new(config: LearnerConfig, obs_dim: usize, act_dim: usize, counters: Counters, learner_run_id: u64) -> Self {
-        // No algorithm the learner runs takes the trajectory columns yet (the trust-region
-        // baselines will): actors are told not to send them (`RunConfig.trajectories`).
+        let agent = &config.agent;
+        let traits = agent.algorithm.traits();
+        // The trust-region baselines take each row's env and behaviour log-probability; actors
+        // are told to send them (`RunConfig.trajectories`), and others not to.
         let shape = Shape {
             obs_dim,
             act_dim,
             max_count: config.service.batch_transitions,
             envs: config.run.envs_per_actor,
-            trajectories: Trajectories::Absent,
+            trajectories: Trajectories::of(traits.trajectories()),
         };
         let metrics = Metrics::new();
         metrics.policy_version.set(counters.policy_version as i64);
-        let agent = &config.agent;
-        // The warm-up, and never an update before one batch is stored.
-        let pace = Pace {
-            warmup: agent.warmup_steps.max(agent.batch_size as u64),
-            updates_per_env_step: agent.updates_per_env_step,
+        let slack_env_steps = config.service.insert_slack_env_steps;
+        let (pacing, trust) = match traits.learning {
+            // The warm-up, and never an update before one batch is stored.
+            Learning::OffPolicy => {
+                let pace = Pace {
+                    warmup: agent.warmup_steps.max(agent.batch_size as u64),
+                    updates_per_env_step: agent.updates_per_env_step,
+                };
+                (Pacing::Ratio { pace, slack_env_steps }, None)
+            }
+            Learning::OnPolicy => (
+                Pacing::Rollouts { env_steps: agent.cpo.rollout_env_steps },
+                Some(TrustStore::Rollout(RolloutStore::default())),
+            ),
+            Learning::Trajectories => {
+                let pace =
+                    Pace { warmup: 0, updates_per_env_step: 1.0 / agent.offtrc.update_every_env_steps as f64 };
+                let store = TrajectoryStore::new(agent.offtrc.replay_per_env);
+                (Pacing::Ratio { pace, slack_env_steps }, Some(TrustStore::Trajectories(store)))
+            }
         };
         let service = &config.service;
         Self {
@@ -115,8 +143,9 @@ impl Shared {
                 config.run.envs_per_actor,
             ),
             replay: Mutex::new(Replay::new(obs_dim, act_dim, agent.replay_capacity)),
+            trust: trust.map(Mutex::new),
             inserted: Condvar::new(),
-            limiter: Limiter::new(pace, service.insert_slack_env_steps),
+            limiter: Limiter::with(pacing),
             publisher: Publisher::new(counters.policy_version),
             streams: Arc::new(StreamSlots::new(service.max_streams)),
             episodes: EpisodeStats::default(),
@@ -150,9 +179,32 @@ impl Shared {
         self.metrics.replay_size.set(len as i64);
     }
 
-    /// Transitions in the replay.
+    /// Transitions in the replay (the trust-region baselines: in their store).
     pub fn replay_len(&self) -> usize {
-        self.replay().len()
+        match &self.trust {
+            Some(store) => lock(store).len(),
+            None => self.replay().len(),
+        }
+    }
+
+    /// Runs `f` with the trust-region baselines' store (locked); `None` for the others.
+    pub(crate) fn with_trust<T>(&self, f: impl FnOnce(&mut TrustStore) -> T) -> Option<T> {
+        self.trust.as_ref().map(|store| f(&mut lock(store)))
+    }
+
+    /// With rollouts (CPO): gathers rows acted with `version` from now on and lets inserts in
+    /// again; the training loop calls it once `version` is published.
+    pub(crate) fn open_rollout(&self, version: u64) {
+        let opened = self.with_trust(|store| match store {
+            TrustStore::Rollout(r) => {
+                r.open(version);
+                true
+            }
+            TrustStore::Trajectories(_) => false,
+        });
+        if opened == Some(true) {
+            self.limiter.next_rollout();
+        }
     }
 
     /// Runs `f` with the replay (locked).
@@ -275,13 +327,22 @@ impl Shared {
             terminated: |i| flags.get(i).unwrap_or(false),
             lambda: view.lambda,
         };
-        let replay_len = {
-            let mut replay = self.replay();
-            if let Err(e) = replay.insert_columns(&columns) {
-                // Validated before; the replay re-checks and refuses without storing anything.
-                return Err(Reject::new(RejectReason::WrongDims, e.to_string()));
+        let (replay_len, filed) = match &self.trust {
+            Some(store) => {
+                let mut store = lock(store);
+                let filed = store
+                    .file(view, self.shape.obs_dim, self.shape.act_dim)
+                    .map_err(|e| Reject::new(RejectReason::WrongDims, e))?;
+                (store.len(), filed)
             }
-            replay.len()
+            None => {
+                let mut replay = self.replay();
+                if let Err(e) = replay.insert_columns(&columns) {
+                    // Validated before; the replay re-checks and refuses without storing anything.
+                    return Err(Reject::new(RejectReason::WrongDims, e.to_string()));
+                }
+                (replay.len(), Filed { fresh: view.count, stale: 0 })
+            }
         };
         actors.record(view);
         let env_steps = self.env_steps.fetch_add(n, Ordering::AcqRel) + n;
@@ -292,9 +353,10 @@ impl Shared {
         let stop = self.over_budget(env_steps);
         self.costs.push(&view.episodes);
         self.episodes.record(&view.episodes, &self.metrics);
-        self.limiter.add_steps(n);
+        self.limiter.add_steps(filed.fresh as u64);
         self.inserted.notify_all();
         let m = &self.metrics;
+        m.stale_transitions.inc_by(filed.stale as u64);
         m.env_steps.inc_by(n);
         m.episodes.inc_by(view.episodes.len() as u64);
         m.replay_size.set(replay_len as i64);

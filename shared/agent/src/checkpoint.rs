@@ -822,8 +822,13 @@ pub fn check_compatible(
     if manifest.act_dim != act_dim {
         diffs.push(format!("act_dim {} in the checkpoint, {act_dim} here", manifest.act_dim));
     }
-    if manifest.config.hidden != config.hidden {
-        diffs.push(format!("hidden {:?} in the checkpoint, {:?} here", manifest.config.hidden, config.hidden));
+    if manifest.config.algorithm != config.algorithm {
+        let (theirs, ours) = (manifest.config.algorithm.name(), config.algorithm.name());
+        diffs.push(format!("algorithm {theirs} in the checkpoint, {ours} here"));
+    }
+    let (theirs, ours) = (manifest.config.policy_hidden(), config.policy_hidden());
+    if theirs != ours {
+        diffs.push(format!("hidden {theirs:?} in the checkpoint, {ours:?} here"));
     }
     if manifest.config.lambda_prior != config.lambda_prior {
         diffs.push(format!(

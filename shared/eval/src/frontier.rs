@@ -637,7 +637,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
         actions: config.actions,
         lambda_max: plan.lambda_max,
         algorithm: manifest.config.algorithm.name(),
-        trained_budget: manifest.config.algorithm.traits().controls_lambda().then_some(manifest.config.cost_budget),
+        trained_budget: manifest.config.trained_budget(),
         grid: plan.grid,
         baselines,
         cost_lambda_spearman: spearman(
@@ -836,6 +836,10 @@ fn predicted_cost_sums(
     lambdas: &[f64],
     horizon: u32,
 ) -> Vec<Option<f64>> {
+    if manifest.config.algorithm.traits().trust_region() {
+        // No cost critic to predict with.
+        return vec![None; lambdas.len()];
+    }
     let estimate = || -> Result<Vec<f64>, String> {
         let conversion = BudgetConversion::new(manifest.config.gamma, horizon, BudgetScale::Stationary)
             .map_err(|e| e.to_string())?;
