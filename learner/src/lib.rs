@@ -167,14 +167,18 @@ pub(crate) async fn wait_true(mut rx: watch::Receiver<bool>) {
 
 /// Resumes from the newest checkpoint under the config's checkpoint directory, or starts fresh;
 /// with `service.persist_replay` also returns the replay stored beside it.
-fn build_agent(config: &LearnerConfig, obs: usize, act: usize) -> Result<(Agent, Counters, Option<Replay>), LearnerError> {
+fn build_agent(
+    config: &LearnerConfig,
+    obs: usize,
+    act: usize,
+) -> Result<(Agent, Counters, Option<Replay>), LearnerError> {
     if config.agent.algorithm.traits().trust_region() {
         let (agent, counters) = restore_or_new_trust(config, obs, act)?;
         return Ok((Agent::TrustRegion(agent), counters, None));
     }
     let (mut agent, counters, replay) = restore_or_new(config, obs, act)?;
     agent.set_threads(config.service.learner_threads)?;
-    Ok((Agent::ActorCritic(agent), counters, replay))
+    Ok((Agent::ActorCritic(Box::new(agent)), counters, replay))
 }
 
 /// The newest checkpoint under the checkpoint directory, if any, checked against this run
@@ -199,7 +203,11 @@ fn counters_of(manifest: &checkpoint::Manifest) -> Counters {
     }
 }
 
-fn restore_or_new_trust(config: &LearnerConfig, obs: usize, act: usize) -> Result<(TrustAgent, Counters), LearnerError> {
+fn restore_or_new_trust(
+    config: &LearnerConfig,
+    obs: usize,
+    act: usize,
+) -> Result<(TrustAgent, Counters), LearnerError> {
     let horizon = config.run.horizon;
     match resumable(config, obs, act)? {
         Some(path) => {

@@ -98,6 +98,8 @@ pub struct Metrics {
     /// On-policy learning (CPO): transitions acted with an older policy version than the
     /// rollout being gathered, counted in the env steps and never learned from.
     pub stale_transitions: IntCounter,
+    /// On-policy learning (CPO): transitions in the rollouts updates learned from.
+    pub rollout_transitions: IntCounter,
     /// The trust-region baselines' latest step, by figure (`kl`, `max_kl`, `constraint`,
     /// `step_fraction`, `behaviour_kl`).
     pub trust_region: GaugeVec,
@@ -178,6 +180,10 @@ impl Metrics {
             stale_transitions: counter(
                 "dvac_stale_transitions_total",
                 "On-policy learning: transitions acted with an older policy version, discarded (counted in env steps).",
+            ),
+            rollout_transitions: counter(
+                "dvac_rollout_transitions_total",
+                "On-policy learning: transitions in the rollouts updates learned from.",
             ),
             trust_region,
             env_steps: counter("dvac_env_steps_total", "Transitions inserted into the replay buffer."),

@@ -23,8 +23,8 @@ pub const POLICY_VERSION: &str = "policy_version";
 
 /// The learner the loop trains.
 pub enum Agent {
-    /// DVAC, SAC-PID, SAC-λ.
-    ActorCritic(Dvac),
+    /// DVAC, SAC-PID, SAC-λ (boxed: the variants differ in size by kilobytes).
+    ActorCritic(Box<Dvac>),
     /// CPO, OffTRC.
     TrustRegion(TrustAgent),
 }
@@ -122,7 +122,8 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
     if let Some(bytes) = &replay {
         extra.push((checkpoint::REPLAY_FILE, bytes));
     }
-    let written = checkpoint::save_with(agent, &service.checkpoint_dir, &counters(shared), service.checkpoint_keep, &extra);
+    let written =
+        checkpoint::save_with(agent, &service.checkpoint_dir, &counters(shared), service.checkpoint_keep, &extra);
     saved(shared, written, agent.updates())
 }
 
@@ -184,7 +185,7 @@ fn feed_controller(shared: &Shared, agent: &mut Dvac) {
 /// Runs the loop until the learner stops ([`Shared::stop`]), then writes the final checkpoint.
 pub fn run(shared: &Arc<Shared>, agent: Agent) -> TrainerOutcome {
     match agent {
-        Agent::ActorCritic(agent) => run_actor_critic(shared, agent),
+        Agent::ActorCritic(agent) => run_actor_critic(shared, *agent),
         Agent::TrustRegion(agent) => run_trust_region(shared, agent),
     }
 }
@@ -213,6 +214,7 @@ fn trust_update(shared: &Shared, agent: &mut TrustAgent) -> Result<TrustFigures,
                 .flatten()
                 .ok_or_else(no_store)?;
             let stats = cpo.update(&rollout).map_err(|e| e.to_string())?;
+            shared.metrics.rollout_transitions.inc_by(rollout.len() as u64);
             Ok(TrustFigures {
                 kl: stats.step.kl,
                 max_kl: cpo.config().max_kl,

@@ -256,6 +256,10 @@ pub fn parse_prometheus(text: &str) -> std::collections::BTreeMap<String, f64> {
 
 /// `deploy/configs/smoke.toml`, the config the cluster tests run.
 pub const SMOKE_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/smoke.toml");
+/// The CPO config (`deploy/configs/cpo.toml`).
+pub const CPO_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/cpo.toml");
+/// The OffTRC config (`deploy/configs/offtrc.toml`).
+pub const OFFTRC_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/offtrc.toml");
 
 /// A running `dvac-learner serve` and where it listens.
 pub struct Served {
@@ -315,7 +319,15 @@ pub fn serve<S: AsRef<std::ffi::OsStr>>(
 /// # Panics
 /// When the file cannot be written.
 pub fn smoke_config_with(path: &std::path::Path, overrides: &[(&str, &str)]) {
-    let text = std::fs::read_to_string(SMOKE_CONFIG).unwrap_or_else(|e| panic!("{SMOKE_CONFIG}: {e}"));
+    config_with(SMOKE_CONFIG, path, overrides);
+}
+
+/// [`smoke_config_with`] on another config file, `base`.
+///
+/// # Panics
+/// When `base` cannot be read or the file cannot be written.
+pub fn config_with(base: &str, path: &std::path::Path, overrides: &[(&str, &str)]) {
+    let text = std::fs::read_to_string(base).unwrap_or_else(|e| panic!("{base}: {e}"));
     let overrides: Vec<(&str, &str, &str)> = overrides
         .iter()
         .map(|&(k, v)| {

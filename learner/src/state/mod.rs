@@ -126,8 +126,7 @@ impl Shared {
                 Some(TrustStore::Rollout(RolloutStore::default())),
             ),
             Learning::Trajectories => {
-                let pace =
-                    Pace { warmup: 0, updates_per_env_step: 1.0 / agent.offtrc.update_every_env_steps as f64 };
+                let pace = Pace { warmup: 0, updates_per_env_step: 1.0 / agent.offtrc.update_every_env_steps as f64 };
                 let store = TrajectoryStore::new(agent.offtrc.replay_per_env);
                 (Pacing::Ratio { pace, slack_env_steps }, Some(TrustStore::Trajectories(store)))
             }
@@ -634,6 +633,76 @@ mod tests {
         assert_eq!(s.check(&BatchView::from_proto(&stale)).map_err(|r| r.reason), Err(RejectReason::StaleRun));
         assert_eq!(s.replay_len(), 5);
         assert_eq!(s.register(1, 8), Ok(Registration::Reconnect));
+    }
+
+    /// A traced batch of `n` rows of env 0 acted with `version`.
+    fn traced(actor: u64, run: u64, seq: u64, n: usize, version: u64, reward: f32) -> dvac_proto::v1::TransitionBatch {
+        let mut b = BatchBuilder::with_trajectories(2, 1, n, Trajectories::Present);
+        for _ in 0..n {
+            let row = Transition {
+                obs: &[0.1, 0.2],
+                action: &[0.5],
+                reward,
+                cost: 0.0,
+                next_obs: &[0.2, 0.3],
+                terminated: false,
+                truncated: false,
+                lambda: 0.0,
+            };
+            b.push_traced(&row, 0, -0.7).expect("widths");
+        }
+        dvac_proto::v1::TransitionBatch::from(&b.take(actor, run, seq, version))
+    }
+
+    #[test]
+    fn on_policy_rollouts_keep_the_current_version_alone_and_count_the_rest() {
+        let mut config = LearnerConfig::default();
+        config.agent.algorithm = dvac_agent::Algorithm::Cpo;
+        config.agent.cpo.rollout_env_steps = 20;
+        config.run.envs_per_actor = 1;
+        config.service.batch_transitions = 10;
+        config.service.insert_slack_env_steps = 20;
+        let s = Shared::new(config, 2, 1, Counters::default(), 1);
+        assert!(s.shape.trajectories.present(), "actors are asked for the trajectory columns");
+        s.register(1, 7).expect("register");
+        let commit = |seq: u64, version: u64, reward: f32| {
+            let m = traced(1, 7, seq, 10, version, reward);
+            let view = BatchView::from_proto(&m);
+            s.check(&view).expect("valid");
+            s.commit(&view, TransportKind::Grpc, 0).expect("commit");
+        };
+        // Before the first publication every row is stale: nothing is gathered.
+        commit(0, 0, 9.0);
+        assert_eq!((s.replay_len(), s.metrics.stale_transitions.get()), (0, 10));
+        let v1 = s.publish(0, vec![1], None);
+        s.open_rollout(v1);
+        commit(1, v1, 1.0);
+        commit(2, 0, 9.0);
+        assert_eq!((s.replay_len(), s.metrics.stale_transitions.get()), (10, 20), "the old version's rows dropped");
+        assert!(s.may_insert(10) && !s.may_update());
+        commit(3, v1, 1.0);
+        assert!(s.may_update() && !s.may_insert(1), "a full rollout holds the actors");
+        let rollout = s
+            .with_trust(|store| match store {
+                TrustStore::Rollout(r) => Some(r.take()),
+                TrustStore::Trajectories(_) => None,
+            })
+            .flatten()
+            .expect("a rollout store");
+        assert_eq!(rollout.len(), 20);
+        assert!(rollout.reward.iter().all(|&r| r == 1.0), "only the current version's rows were learned from");
+        assert_eq!(rollout.env, vec![0; 20], "one env, one chain");
+        // Until the next version is published nothing is gathered, even rows of the version
+        // just learned from.
+        assert!(!s.may_insert(1));
+        commit(4, v1, 9.0);
+        assert_eq!((s.replay_len(), s.metrics.stale_transitions.get()), (0, 30));
+        let v2 = s.publish(1, vec![2], None);
+        s.open_rollout(v2);
+        assert!(s.may_insert(10) && !s.may_update(), "the next rollout opens");
+        commit(5, v2, 2.0);
+        assert_eq!(s.replay_len(), 10);
+        assert_eq!(s.counters().env_steps, 60, "every env step counts, learned from or not");
     }
 
     #[test]

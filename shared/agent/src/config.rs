@@ -339,7 +339,8 @@ impl DvacConfig {
             ConfigError::Value { key, reason } => ConfigError::Value { key: format!("{table}.{key}"), reason },
             other => other,
         })?;
-        let plain = Self { algorithm: self.algorithm, cpo: self.cpo.clone(), offtrc: self.offtrc.clone(), ..Self::default() };
+        let plain =
+            Self { algorithm: self.algorithm, cpo: self.cpo.clone(), offtrc: self.offtrc.clone(), ..Self::default() };
         let (mine, defaults) = (toml::Table::try_from(self), toml::Table::try_from(&plain));
         if let (Ok(mine), Ok(defaults)) = (mine, defaults)
             && let Some(key) = mine.keys().find(|k| mine.get(*k) != defaults.get(*k))

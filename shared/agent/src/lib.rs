@@ -40,7 +40,6 @@ pub use config::{Algorithm, AlphaMode, ConfigError, DvacConfig, LambdaRole, Lear
 pub use dvac::Targets;
 pub use dvac::{Dvac, Inputs, Multiplier, UpdateStats};
 pub use error::AgentError;
-pub use trust_agent::{TrustAgent, TrustLearner};
 pub use pid::{PidConfig, PidError, PidLagrangian};
 pub use policy::{ActMode, Policy, PolicyShape, WeightsError};
 pub use prior::{LambdaPrior, lambda_of_w, w_of_lambda};
@@ -49,3 +48,4 @@ pub use search::{
     BudgetConversion, BudgetScale, Ema, InvalidValue, LatestConfig, LatestSearch, SearchError, SearchOptions,
     SearchOutcome, SearchReport, SearchStatus, search, try_search,
 };
+pub use trust_agent::{TrustAgent, TrustLearner};

@@ -407,7 +407,11 @@ impl OffTrc {
     pub fn update_on(&mut self, drawn: &OffTrcBatch) -> Result<OffTrcStats, AgentError> {
         let (o, a) = (self.nets.shape.obs_dim, self.nets.shape.act_dim);
         let n = drawn.rows.len();
-        let fields = [("batch obs", drawn.obs.len(), n * o), ("batch next_obs", drawn.next_obs.len(), n * o), ("batch action", drawn.action.len(), n * a)];
+        let fields = [
+            ("batch obs", drawn.obs.len(), n * o),
+            ("batch next_obs", drawn.next_obs.len(), n * o),
+            ("batch action", drawn.action.len(), n * a),
+        ];
         for (what, got, expected) in fields {
             if got != expected || n == 0 {
                 return Err(AgentError::Dimension { what, expected: expected.max(1), got });
@@ -452,8 +456,7 @@ impl OffTrc {
         let discount = 1.0 / (1.0 - self.config.gamma);
         let cost_weights: Vec<f32> =
             centred(&weigh(&cost_adv.advantages)).iter().map(|&w| (f64::from(w) * discount) as f32).collect();
-        let recent: Vec<f64> =
-            drawn.rows.iter().filter(|r| r.latest).map(|r| f64::from(r.cost)).collect();
+        let recent: Vec<f64> = drawn.rows.iter().filter(|r| r.latest).map(|r| f64::from(r.cost)).collect();
         let cost_rate = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
         let budget_rate = self.config.cost_budget / f64::from(self.config.horizon);
         let constraint = (cost_rate - budget_rate) * discount;
