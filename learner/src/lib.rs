@@ -174,7 +174,7 @@ fn build_agent(
 ) -> Result<(Agent, Counters, Option<Replay>), LearnerError> {
     if config.agent.algorithm.traits().trust_region() {
         let (agent, counters) = restore_or_new_trust(config, obs, act)?;
-        return Ok((Agent::TrustRegion(agent), counters, None));
+        return Ok((Agent::TrustRegion(Box::new(agent)), counters, None));
     }
     let (mut agent, counters, replay) = restore_or_new(config, obs, act)?;
     agent.set_threads(config.service.learner_threads)?;

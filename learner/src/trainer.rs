@@ -23,10 +23,10 @@ pub const POLICY_VERSION: &str = "policy_version";
 
 /// The learner the loop trains.
 pub enum Agent {
-    /// DVAC, SAC-PID, SAC-λ (boxed: the variants differ in size by kilobytes).
+    /// DVAC, SAC-PID, SAC-λ.
     ActorCritic(Box<Dvac>),
-    /// CPO, OffTRC.
-    TrustRegion(TrustAgent),
+    /// CPO, OffTRC. (Both boxed: each is kilobytes, and they differ.)
+    TrustRegion(Box<TrustAgent>),
 }
 
 impl Agent {
@@ -186,7 +186,7 @@ fn feed_controller(shared: &Shared, agent: &mut Dvac) {
 pub fn run(shared: &Arc<Shared>, agent: Agent) -> TrainerOutcome {
     match agent {
         Agent::ActorCritic(agent) => run_actor_critic(shared, *agent),
-        Agent::TrustRegion(agent) => run_trust_region(shared, agent),
+        Agent::TrustRegion(agent) => run_trust_region(shared, *agent),
     }
 }
 
