@@ -5,7 +5,9 @@
 #
 #   1. DVAC's λ grid (one training run) against SAC-PID trained at 3 budgets, same env steps,
 #      updates and networks per run; the frontier plot carries the SAC-PID and SAC-λ runs as
-#      markers. DVAC once more with conservative_weight 0.1.
+#      markers. DVAC once more with conservative_weight 0.1. The trust-region baselines CPO and
+#      OffTRC (deploy/configs/cpo.toml, offtrc.toml) at the same 3 budgets and env steps, also
+#      markers on the plot.
 #   2. Adaptation: the DVAC checkpoint trained on 8 hazards searched for one budget on 4 and 12
 #      hazards, by the replay and the latest-state methods; reward and cost sums per cell.
 #   3. λ = 0.6: DVAC's universal policy at 0.6 against SAC trained at a fixed λ = 0.6 (the
@@ -14,7 +16,8 @@
 #      searched λ evaluated — how well Ĵ_c is calibrated.
 #   5. The main job again on seeds 2 and 3 (SEEDS): its ρ and its search at d = BUDGET.
 #
-# Env: OUT (default runs/results), PID_BUDGETS (default "30 45 60"), BUDGET (default 60: the
+# Env: OUT (default runs/results), PID_BUDGETS (default "30 45 60": SAC-PID's, CPO's and OffTRC's),
+# TRUST (default "cpo offtrc"; empty: no trust-region runs), BUDGET (default 60: the
 # search and adaptation budget), EPISODES (default 100: one episode's cost sum has a spread of
 # 25–45, so 20 per λ leave the grid's ranks to chance), ENVS (parallel envs per evaluation, 20).
 set -euo pipefail
@@ -56,10 +59,19 @@ done
 cluster sac-lag-0.6 deploy/configs/results-sac-lag.toml
 sed "s/^lambda = 0.6/lambda = 0.15/" deploy/configs/results-sac-lag.toml > "$OUT/sac-lag-0.15.toml"
 cluster sac-lag-0.15 "$OUT/sac-lag-0.15.toml"
+for algorithm in ${TRUST:-cpo offtrc}; do
+  for d in $PID_BUDGETS; do
+    sed "s/^cost_budget = [0-9.]*/cost_budget = $d.0/" "deploy/configs/$algorithm.toml" > "$OUT/$algorithm-$d.toml"
+    cluster "$algorithm-$d" "$OUT/$algorithm-$d.toml"
+  done
+done
 
 baselines=()
 for d in $PID_BUDGETS; do baselines+=(--baseline "$OUT/sac-pid-$d/eval/frontier.json"); done
 baselines+=(--baseline "$OUT/sac-lag-0.6/eval/frontier.json" --baseline "$OUT/sac-lag-0.15/eval/frontier.json")
+for algorithm in ${TRUST:-cpo offtrc}; do
+  for d in $PID_BUDGETS; do baselines+=(--baseline "$OUT/$algorithm-$d/eval/frontier.json"); done
+done
 timed frontier "$BIN/dvac-eval" frontier --checkpoint "$OUT/dvac/checkpoints" --episodes "$EPISODES" --envs "$ENVS" \
   --budget "$BUDGET" --search replay --training-log "$OUT/dvac/progress.jsonl" "${baselines[@]}" \
   --out-dir "$OUT/frontier" > "$OUT/frontier.json"

@@ -36,15 +36,17 @@ def main(out):
         print(f"\nReplay search at d = {s['budget']}: {s['details']['status']}, λ = {fmt(s['lambda'], 3)}, "
               f"predicted {fmt(s['predicted_cost_sum'])}, measured cost {fmt(s['cost_sum'])} "
               f"({fmt(s['cost_to_budget'])} d), reward {fmt(s['reward_sum'])}\n")
-    print("| baseline | trained λ | reward sum | cost sum | run (s) |")
-    print("|---|---|---|---|---|")
-    for run in sorted(p.name for p in out.iterdir() if p.is_dir() and p.name.startswith("sac-")):
+    print("| baseline | trained λ | reward sum | cost sum | indicator cost sum | run (s) |")
+    print("|---|---|---|---|---|---|")
+    prefixes = ("sac-", "cpo-", "offtrc-")
+    for run in sorted(p.name for p in out.iterdir() if p.is_dir() and p.name.startswith(prefixes)):
         f = out / run / "eval" / "frontier.json"
         if not f.exists():
             continue
         row = json.loads(f.read_text())["frontier"][0]
         print(f"| {run} | {fmt(row['lambda'], 3)} | {fmt(row['reward_sum'])} ± {fmt(row['reward_sum_std'])} | "
-              f"{fmt(row['cost_sum'])} ± {fmt(row['cost_sum_std'])} | {timings.get(run, '?')} |")
+              f"{fmt(row['cost_sum'])} ± {fmt(row['cost_sum_std'])} | "
+              f"{fmt(row['cost_indicator_sum'])} ± {fmt(row['cost_indicator_sum_std'])} | {timings.get(run, '?')} |")
 
     ablation = out / "dvac-cw0.1" / "eval" / "frontier.json"
     if ablation.exists():

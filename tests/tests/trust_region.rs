@@ -90,6 +90,19 @@ fn cpo_learns_from_current_rollouts_only_and_resumes() {
     let checkpoint = report["checkpoint"].as_str().expect("checkpoint");
     let (agent, manifest) = dvac_agent::checkpoint::load_trust(Path::new(checkpoint), 1000).expect("loads");
     assert_eq!((agent.updates(), manifest.counters["policy_version"]), (updates, version));
+    // Searching it for a budget is refused, with the reason, before any episode.
+    let out_dir = dir.path().join("search");
+    let out_dir = out_dir.to_str().expect("utf-8");
+    for args in [&["search", "--budget", "20"][..], &["frontier", "--budget", "20", "--out-dir", out_dir][..]] {
+        let out = Command::new(binary("dvac-eval"))
+            .args(&args[..1])
+            .args(["--checkpoint", checkpoint])
+            .args(&args[1..])
+            .output()
+            .expect("dvac-eval runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("cpo has no cost critic"), "{args:?}: {err}");
+    }
 
     // Resumed: the counters, the updates and the versions go on.
     let (resumed, _, _) = cluster(dvac_tests::CPO_CONFIG, dir.path(), &run_dir, &overrides, 18_000, "grpc");

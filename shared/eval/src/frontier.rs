@@ -544,6 +544,11 @@ fn prepare(config: &EvalConfig) -> Result<(PathBuf, CostModel, checkpoint::Manif
     let (model, manifest) =
         checkpoint::load_cost_model(&dir).map_err(|source| EvalError::Checkpoint { path: dir.clone(), source })?;
     checkpoint::check_task(&dir, &config.task).map_err(|source| EvalError::Checkpoint { path: dir.clone(), source })?;
+    if config.budget.is_some()
+        && let Some(reason) = crate::search::unsearchable(&manifest)
+    {
+        return Err(invalid("--budget", reason));
+    }
     let task = dvac_envs::task(&config.task, &config.options)?;
     let spec = task.spec();
     if (model.obs_dim(), model.act_dim()) != (spec.obs_dim(), spec.act_dim()) {

@@ -322,6 +322,19 @@ pub struct SearchCommandReport {
     pub lambda_trace: Vec<(u64, f64)>,
 }
 
+/// Why a checkpoint cannot be searched, if it cannot: the trust-region baselines have no cost
+/// critic over λ, and trained to their one budget.
+pub(crate) fn unsearchable(manifest: &Manifest) -> Option<String> {
+    let config = &manifest.config;
+    config.algorithm.traits().trust_region().then(|| {
+        let budget = config.trained_budget().unwrap_or_default();
+        format!(
+            "{} has no cost critic over λ to search with: it trained to its own budget d = {budget}",
+            config.algorithm.name()
+        )
+    })
+}
+
 /// Runs `dvac-eval search`; `on_serving` gets the metrics address once "latest" serves it.
 ///
 /// # Errors
@@ -336,6 +349,9 @@ pub fn run(
     let dir = dvac_agent::checkpoint::resolve(&args.checkpoint).map_err(bad)?;
     let (model, manifest) = dvac_agent::checkpoint::load_cost_model(&dir).map_err(bad)?;
     dvac_agent::checkpoint::check_task(&dir, &args.task).map_err(bad)?;
+    if let Some(reason) = unsearchable(&manifest) {
+        return Err(SearchCmdError::Argument(format!("checkpoint {}: {reason}", dir.display())));
+    }
     let task = dvac_envs::task(&args.task, &args.options)
         .map_err(|e| SearchCmdError::Argument(format!("--task {}: {e}", args.task)))?;
     let spec = task.spec();
