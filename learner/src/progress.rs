@@ -153,8 +153,9 @@ pub fn append_curve(log: &Path, curve: &Path, seconds: f64) -> std::io::Result<u
 }
 
 /// One line of the log. A baseline has one λ, DVAC a prior: each logs its own, the other key
-/// is null; the trust-region baselines add their step's KL and constraint and their value
-/// losses, and on-policy learning counts the stale transitions it dropped.
+/// is null. The trust-region baselines log their step's KL and constraint and their value
+/// losses instead of the actor-critic's figures (null for them), and on-policy learning counts
+/// the stale transitions it dropped.
 fn record(shared: &Shared, updates: u64, seconds: f64) -> String {
     let counters = shared.counters();
     let recent = shared.recent();
@@ -169,14 +170,14 @@ fn record(shared: &Shared, updates: u64, seconds: f64) -> String {
         "episodes": counters.episodes,
         "recent_reward_sum": recent.reward_sum,
         "recent_cost_sum": recent.cost_sum,
-        "alpha": m.alpha.get(),
-        "critic_loss": gauge(&m.loss, "critic"),
-        "cost_critic_loss": gauge(&m.loss, "cost_critic"),
-        "actor_loss": gauge(&m.loss, "actor"),
-        "qc_mean": gauge(&m.critic_value, "q_c"),
+        "alpha": (!trust).then(|| m.alpha.get()),
+        "critic_loss": (!trust).then(|| gauge(&m.loss, "critic")),
+        "cost_critic_loss": (!trust).then(|| gauge(&m.loss, "cost_critic")),
+        "actor_loss": (!trust).then(|| gauge(&m.loss, "actor")),
+        "qc_mean": (!trust).then(|| gauge(&m.critic_value, "q_c")),
         "lambda": (!universal).then(|| m.lagrange_lambda.get()),
         "lambda_prior_max": universal.then(|| m.lambda_prior_max.get()),
-        "stale_transitions": m.stale_transitions.get(),
+        "stale_transitions": (traits.learning == dvac_agent::Learning::OnPolicy).then(|| m.stale_transitions.get()),
         "trust_kl": trust.then(|| gauge(&m.trust_region, "kl")),
         "trust_constraint": trust.then(|| gauge(&m.trust_region, "constraint")),
         "value_loss": trust.then(|| gauge(&m.loss, "value")),

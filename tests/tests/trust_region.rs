@@ -84,6 +84,11 @@ fn cpo_learns_from_current_rollouts_only_and_resumes() {
         assert!(count(a, "policy_version") + 1 >= version, "actor {a} behind learner v{version}");
         assert!(count(a, "env_steps") > 0, "{a}");
     }
+    // The training log counts the dropped rows, and logs the step instead of SAC's figures.
+    let log = json_lines(&std::fs::read_to_string(run_dir.join("progress.jsonl")).expect("progress.jsonl"));
+    let last = log.last().expect("a line");
+    assert_eq!(last["stale_transitions"].as_f64(), Some(stale), "{last}");
+    assert!(last["trust_kl"].is_f64() && last["value_loss"].is_f64() && last["alpha"].is_null(), "{last}");
     let frontier = report["frontier"].as_array().expect("frontier");
     assert_eq!(frontier.len(), 1, "one λ: {report}");
     assert_eq!(frontier[0]["lambda"].as_f64(), Some(0.0));

@@ -278,7 +278,7 @@ fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &F
 }
 
 /// Keys of a training log that [`training_curves_svg`] plots when present, in panel order.
-pub const TRAINING_KEYS: [&str; 15] = [
+pub const TRAINING_KEYS: [&str; 20] = [
     "eval_reward_sum_lambda_0",
     "eval_cost_sum_lambda_0",
     "eval_reward_sum_lambda_max",
@@ -294,6 +294,11 @@ pub const TRAINING_KEYS: [&str; 15] = [
     "qc_mean",
     "lambda",
     "lambda_prior_max",
+    "trust_kl",
+    "trust_constraint",
+    "value_loss",
+    "cost_value_loss",
+    "stale_transitions",
 ];
 
 /// One panel of training curves: a log key and its `(env_steps, value)` points.
