@@ -44,9 +44,13 @@ declare -A ABLATIONS=(
   [pointbutton1-replay-1e6]='run.task="PointButton1" run.hazards=4 agent.replay_capacity=1000000'
   # PointButton1 with a prior that ends where its trade-off does (λ ≈ 0.07, RESULTS.md section 6).
   [pointbutton1-lmax-0.07]='run.task="PointButton1" run.hazards=4 agent.replay_capacity=1000000 agent.lambda_prior.lambda_max=0.07'
+  # The 10⁶ replay with half of every batch from the newest 10⁵ transitions (the dip after the
+  # prior opens, RESULTS.md section 6, against what the 10⁵ replay keeps at 3·10⁵ env steps).
+  [recent-0.5]="agent.replay_recent_fraction=0.5 agent.replay_recent_window=100000"
+  [recent-0.25]="agent.replay_recent_fraction=0.25 agent.replay_recent_window=100000"
 )
 ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-updates-0.5 cargoal1-replay-1e6
-  pointbutton1-replay-1e6 pointbutton1-lmax-0.07)
+  pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 

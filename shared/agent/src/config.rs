@@ -219,6 +219,11 @@ pub struct DvacConfig {
     pub updates_per_env_step: f64,
     /// Replay capacity in transitions.
     pub replay_capacity: usize,
+    /// Share of each batch drawn from the latest `replay_recent_window` transitions, the rest
+    /// uniformly from the whole replay (0, the default: all uniform).
+    pub replay_recent_fraction: f64,
+    /// How many of the newest transitions `replay_recent_fraction` draws from.
+    pub replay_recent_window: usize,
     /// Lower clamp of the policy's log standard deviation.
     pub log_std_min: f64,
     /// Upper clamp of the policy's log standard deviation.
@@ -271,6 +276,8 @@ impl Default for DvacConfig {
             warmup_steps: 5_000,
             updates_per_env_step: 1.0,
             replay_capacity: 1_000_000,
+            replay_recent_fraction: 0.0,
+            replay_recent_window: 100_000,
             log_std_min: -5.0,
             log_std_max: 2.0,
             lambda_prior: LambdaPrior::default(),
@@ -429,6 +436,10 @@ impl DvacConfig {
         }
         if !(self.updates_per_env_step.is_finite() && self.updates_per_env_step >= 0.0) {
             return bad("updates_per_env_step", format!("must be ≥ 0, got {}", self.updates_per_env_step));
+        }
+        unit("replay_recent_fraction", self.replay_recent_fraction, false)?;
+        if self.replay_recent_window == 0 {
+            return bad("replay_recent_window", "must be at least 1".into());
         }
         if self.replay_capacity < self.batch_size {
             return bad("replay_capacity", format!("must hold at least one batch ({})", self.batch_size));

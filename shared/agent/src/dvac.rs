@@ -434,7 +434,12 @@ impl Dvac {
         if replay.len() < b {
             return Err(AgentError::ReplayTooSmall { held: replay.len(), batch: b });
         }
-        replay.sample_into(&mut self.rng, b, batch);
+        let recent = (self.config.replay_recent_fraction * b as f64).round() as usize;
+        if recent == 0 {
+            replay.sample_into(&mut self.rng, b, batch);
+        } else {
+            replay.sample_recent_into(&mut self.rng, b, recent, self.config.replay_recent_window, batch);
+        }
         Ok(())
     }
 

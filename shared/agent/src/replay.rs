@@ -297,6 +297,37 @@ impl Replay {
         }
     }
 
+    /// [`Replay::sample_into`] with `recent` of the `size` rows drawn uniformly from the latest
+    /// `window` transitions (all of them while fewer are held) and the rest from the whole
+    /// replay: a large replay that still weights what the current policy does (Wang & Ross's
+    /// emphasis on recent experience, at a fixed share).
+    ///
+    /// # Panics
+    /// On an empty replay, as [`Replay::sample_into`].
+    pub fn sample_recent_into<R: Rng + ?Sized>(
+        &self,
+        rng: &mut R,
+        size: usize,
+        recent: usize,
+        window: usize,
+        batch: &mut Batch,
+    ) {
+        self.sample_into(rng, size, batch);
+        let window = window.clamp(1, self.len);
+        let (o, a) = (self.obs_dim, self.act_dim);
+        for row in 0..recent.min(size) {
+            // The k-th newest row sits just before `next`, modulo the capacity (also while filling).
+            let k = rng.random_range(0..window);
+            let i = (self.next + self.capacity - 1 - k) % self.capacity;
+            batch.obs[row * o..(row + 1) * o].copy_from_slice(&self.obs[i * o..(i + 1) * o]);
+            batch.action[row * a..(row + 1) * a].copy_from_slice(&self.action[i * a..(i + 1) * a]);
+            batch.reward[row] = self.reward[i];
+            batch.cost[row] = self.cost[i];
+            batch.next_obs[row * o..(row + 1) * o].copy_from_slice(&self.next_obs[i * o..(i + 1) * o]);
+            batch.terminated[row] = self.terminated[i];
+        }
+    }
+
     /// The held transitions oldest first, one `[len, width]` column per field.
     fn columns_oldest_first(&self) -> [Vec<f32>; 7] {
         let (o, a) = (self.obs_dim, self.act_dim);
@@ -478,6 +509,29 @@ mod tests {
             assert_eq!(batch.obs[2 * row], r, "fields of one row stay together");
             assert_eq!(batch.next_obs[2 * row], r + 1.0);
             assert_eq!(batch.terminated[row], if r == 4.0 { 1.0 } else { 0.0 });
+        }
+    }
+
+    #[test]
+    fn recent_rows_come_from_the_newest_window_while_filling_and_across_the_wrap() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut batch = Batch::default();
+        // (capacity, rows inserted): filling, and wrapped (the newest rows straddle the ring's end).
+        for (capacity, rows) in [(100, 40), (10, 23)] {
+            let replay = filled(capacity, rows);
+            replay.sample_recent_into(&mut rng, 400, 300, 5, &mut batch);
+            let newest: Vec<f32> = (rows - 5..rows).map(|v| v as f32).collect();
+            let (recent, rest) = batch.reward.split_at(300);
+            assert!(recent.iter().all(|r| newest.contains(r)), "{capacity}/{rows}: {recent:?}");
+            for r in &newest {
+                assert!(recent.contains(r), "{capacity}/{rows}: every one of the window is drawn");
+            }
+            let oldest = (rows.saturating_sub(capacity)) as f32;
+            assert!(rest.iter().all(|&r| r >= oldest) && rest.iter().any(|&r| r < newest[0]), "the rest is uniform");
+            for row in 0..400 {
+                let r = batch.reward[row];
+                assert_eq!((batch.obs[2 * row], batch.next_obs[2 * row]), (r, r + 1.0), "rows stay whole");
+            }
         }
     }
 

@@ -193,7 +193,8 @@ fn render_png(
 }
 
 /// The frontier plot as SVG text: reward sum (y) against cost sum (x), one labelled marker per
-/// λ joined in order of λ, ±1 std whiskers, baselines as triangles, the searched λ ringed.
+/// λ joined in order of λ, ±1 std whiskers, baselines as markers (a shape per algorithm, a
+/// colour per run), the searched λ ringed.
 ///
 /// # Errors
 /// [`PlotError::Data`] for no points or non-finite values; [`PlotError::Draw`].
@@ -248,13 +249,55 @@ fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &F
         }))
         .map_err(draw_err)?;
 
-    for (i, b) in frontier.baselines.iter().enumerate() {
-        let color = BASELINE_COLORS[i % BASELINE_COLORS.len()];
-        chart
-            .draw_series(std::iter::once(TriangleMarker::new((b.cost, b.reward), 8, color.filled())))
-            .map_err(draw_err)?
-            .label(&b.label)
-            .legend(move |(x, y)| TriangleMarker::new((x + 10, y), 6, color.filled()));
+    // One marker shape per algorithm (the label's first word), one colour per run within it.
+    let mut families: Vec<(&str, usize)> = Vec::new();
+    for b in &frontier.baselines {
+        let family = b.label.split_whitespace().next().unwrap_or("");
+        let shape = match families.iter().position(|(f, _)| *f == family) {
+            Some(i) => i,
+            None => {
+                families.push((family, 0));
+                families.len() - 1
+            }
+        };
+        let color = BASELINE_COLORS[families[shape].1 % BASELINE_COLORS.len()];
+        families[shape].1 += 1;
+        let at = (b.cost, b.reward);
+        match shape % 4 {
+            0 => {
+                chart
+                    .draw_series(std::iter::once(TriangleMarker::new(at, 8, color.filled())))
+                    .map_err(draw_err)?
+                    .label(&b.label)
+                    .legend(move |(x, y)| TriangleMarker::new((x + 10, y), 6, color.filled()));
+            }
+            1 => {
+                chart
+                    .draw_series(std::iter::once(
+                        EmptyElement::at(at) + Rectangle::new([(-6, -6), (6, 6)], color.filled()),
+                    ))
+                    .map_err(draw_err)?
+                    .label(&b.label)
+                    .legend(move |(x, y)| Rectangle::new([(x + 5, y - 5), (x + 15, y + 5)], color.filled()));
+            }
+            2 => {
+                let diamond = vec![(0, -8), (8, 0), (0, 8), (-8, 0)];
+                chart
+                    .draw_series(std::iter::once(EmptyElement::at(at) + Polygon::new(diamond, color.filled())))
+                    .map_err(draw_err)?
+                    .label(&b.label)
+                    .legend(move |(x, y)| {
+                        Polygon::new(vec![(x + 10, y - 6), (x + 16, y), (x + 10, y + 6), (x + 4, y)], color.filled())
+                    });
+            }
+            _ => {
+                chart
+                    .draw_series(std::iter::once(Cross::new(at, 6, color.stroke_width(2))))
+                    .map_err(draw_err)?
+                    .label(&b.label)
+                    .legend(move |(x, y)| Cross::new((x + 10, y), 5, color.stroke_width(2)));
+            }
+        }
     }
     if let Some(s) = frontier.searched {
         let ring = SEARCHED_COLOR.stroke_width(3);
