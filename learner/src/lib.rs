@@ -2,9 +2,10 @@
 //!
 //! This crate owns the central process of a training cluster: the `dvac.v1.Learner` gRPC
 //! service ([`service`]), the iceoryx2 shared-memory ingest ([`shm_ingest`]), the actor
-//! registry, replay buffer and samples-per-insert limiter ([`state`]), the training loop on its
-//! own thread with weight publication and checkpoints ([`trainer`]), the Prometheus metrics
-//! ([`metrics`]) and the local cluster launcher ([`cluster`]).
+//! registry, replay buffer (the trust-region baselines: their rollout or per-env replay) and
+//! limiter ([`state`]), the training loop on its own thread with weight publication and
+//! checkpoints, for DVAC and the SAC baselines or for CPO and OffTRC ([`trainer`]), the
+//! Prometheus metrics ([`metrics`]) and the local cluster launcher ([`cluster`]).
 //!
 //! [`Learner::start`] takes already-bound listeners, so tests can start a learner in-process
 //! on port 0; [`run`] adds a shutdown future and is what the binary calls.

@@ -176,6 +176,11 @@ impl Metrics {
                 &["figure"],
             ),
         );
+        // Every figure from the start (0 until a trust-region step sets it), so that scrapes
+        // and dashboards see the family for every algorithm.
+        for figure in ["kl", "max_kl", "constraint", "step_fraction", "behaviour_kl"] {
+            trust_region.with_label_values(&[figure]);
+        }
         Self {
             stale_transitions: counter(
                 "dvac_stale_transitions_total",

@@ -292,21 +292,7 @@ impl Default for DvacConfig {
     }
 }
 
-/// A configuration that cannot be used, with the key at fault.
-#[derive(Debug, thiserror::Error, PartialEq)]
-pub enum ConfigError {
-    /// The TOML did not parse or named an unknown key.
-    #[error("invalid DVAC config: {0}")]
-    Parse(String),
-    /// A value is out of range.
-    #[error("invalid DVAC config: {key}: {reason}")]
-    Value {
-        /// The key.
-        key: String,
-        /// Why it was refused.
-        reason: String,
-    },
-}
+pub use crate::error::ConfigError;
 
 impl DvacConfig {
     /// Parses TOML (every key optional, unknown keys refused) and validates it.

@@ -20,8 +20,8 @@
 
 use candle_core::{Device, Tensor};
 
-use crate::config::ConfigError;
 use crate::error::AgentError;
+use crate::error::ConfigError;
 use crate::nets::LogStdBounds;
 use crate::policy::{Policy, PolicyShape};
 use crate::trust::policy::{PolicyBatch, SharedKeys, StepSettings, TrustNets, constrained_step};

@@ -1,11 +1,12 @@
-//! The agent's error: what building, updating or acting with the networks can fail with.
+//! The agent's errors: what building, updating or acting with the networks can fail with, and
+//! what a config can be refused for ([`ConfigError`], re-exported by `config`).
 
 /// Errors of building, updating or acting with the agent.
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
     /// The configuration is unusable.
     #[error(transparent)]
-    Config(#[from] crate::config::ConfigError),
+    Config(#[from] ConfigError),
     /// The SAC-PID controller refused a config value or a measured cost.
     #[error(transparent)]
     Pid(#[from] crate::pid::PidError),
@@ -41,5 +42,21 @@ pub enum AgentError {
         held: usize,
         /// Batch size.
         batch: usize,
+    },
+}
+
+/// A configuration that cannot be used, with the key at fault.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ConfigError {
+    /// The TOML did not parse or named an unknown key.
+    #[error("invalid DVAC config: {0}")]
+    Parse(String),
+    /// A value is out of range.
+    #[error("invalid DVAC config: {key}: {reason}")]
+    Value {
+        /// The key.
+        key: String,
+        /// Why it was refused.
+        reason: String,
     },
 }

@@ -5,10 +5,9 @@
 //! the replay buffer, hyperparameters, checkpoints and a single-process trainer,
 //! the λ search after training ([`mod@search`]), the `sac-pid` / `sac-lag` baselines on
 //! the same networks and update ([`Algorithm`], [`Multiplier`], [`pid`]), and the
-//! trust-region baselines' updates on the same policy network ([`cpo`], [`offtrc`], built on
-//! [`trust`]; not yet selectable as an [`Algorithm`]: the learner has no on-policy runtime for
-//! them yet). It knows nothing of transport or MuJoCo: environments reach it only through
-//! [`dvac_core::Env`].
+//! trust-region baselines CPO and OffTRC on the same policy network ([`cpo`], [`offtrc`], built
+//! on [`trust`], held as a [`TrustAgent`], with their checkpoints). It knows nothing of
+//! transport or MuJoCo: environments reach it only through [`dvac_core::Env`].
 //!
 //! Networks see λ through the bounded feature `w = λ/(1+λ)`; actions live in [-1, 1].
 

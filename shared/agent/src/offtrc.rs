@@ -27,9 +27,9 @@ use candle_core::{Device, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::config::ConfigError;
 use crate::cpo::{centred, normalised};
 use crate::error::AgentError;
+use crate::error::ConfigError;
 use crate::nets::LogStdBounds;
 use crate::policy::{Policy, PolicyShape};
 use crate::trust::policy::{PolicyBatch, SharedKeys, StepSettings, TrustNets, constrained_step};

@@ -224,9 +224,9 @@ pub(crate) struct SharedKeys<'a> {
 
 impl SharedKeys<'_> {
     /// Refuses the first out-of-range value, naming its key.
-    pub(crate) fn validate(&self) -> Result<(), crate::config::ConfigError> {
+    pub(crate) fn validate(&self) -> Result<(), crate::error::ConfigError> {
         let bad =
-            |key: &str, reason: &str| Err(crate::config::ConfigError::Value { key: key.into(), reason: reason.into() });
+            |key: &str, reason: &str| Err(crate::error::ConfigError::Value { key: key.into(), reason: reason.into() });
         let unit = |x: f64| x.is_finite() && (0.0..=1.0).contains(&x);
         if self.hidden.is_empty() || self.hidden.iter().any(|&h| h == 0 || h > 4096) {
             return bad("hidden", "must be 1 to 4096 units per layer, at least one layer");
