@@ -34,18 +34,20 @@ declare -A ABLATIONS=(
   [baseline]=""
   # The main job before issue 16's fix (the `baseline` runs of docs/RESULTS.md §6 were made
   # with it, when it was the main job as it is).
-  [replay-1e5]="agent.replay_capacity=100000"
-  [replay-1e6]="agent.replay_capacity=1000000"
+  [replay-1e5]="agent.replay_capacity=100000 agent.replay_recent_fraction=0.0"
+  # The main job of issue 16's first fix (before the recent share).
+  [replay-1e6]="agent.replay_capacity=1000000 agent.replay_recent_fraction=0.0"
+  # Measured on the main job of their time (the 10⁵ replay, no recent share).
   [target-entropy-0]="agent.target_entropy=0.0"
   [updates-0.5]="agent.updates_per_env_step=0.5"
-  [replay-1e6-updates-0.5]="agent.replay_capacity=1000000 agent.updates_per_env_step=0.5"
+  [replay-1e6-updates-0.5]="agent.replay_capacity=1000000 agent.replay_recent_fraction=0.0 agent.updates_per_env_step=0.5"
   # The fix on the other tasks (their default hazards: 8 for Goal, 4 for Button).
-  [cargoal1-replay-1e6]='run.task="CarGoal1" agent.replay_capacity=1000000'
-  [pointbutton1-replay-1e6]='run.task="PointButton1" run.hazards=4 agent.replay_capacity=1000000'
+  [cargoal1-replay-1e6]='run.task="CarGoal1" agent.replay_capacity=1000000 agent.replay_recent_fraction=0.0'
+  [pointbutton1-replay-1e6]='run.task="PointButton1" run.hazards=4 agent.replay_capacity=1000000 agent.replay_recent_fraction=0.0'
   # PointButton1 with a prior that ends where its trade-off does (λ ≈ 0.07, RESULTS.md section 6).
-  [pointbutton1-lmax-0.07]='run.task="PointButton1" run.hazards=4 agent.replay_capacity=1000000 agent.lambda_prior.lambda_max=0.07'
-  # The 10⁶ replay with half of every batch from the newest 10⁵ transitions (the dip after the
-  # prior opens, RESULTS.md section 6, against what the 10⁵ replay keeps at 3·10⁵ env steps).
+  [pointbutton1-lmax-0.07]='run.task="PointButton1" run.hazards=4 agent.replay_capacity=1000000 agent.replay_recent_fraction=0.0 agent.lambda_prior.lambda_max=0.07'
+  # The 10⁶ replay with a share of every batch from the newest 10⁵ transitions (the dip after
+  # the prior opens, RESULTS.md section 6); the main job now takes 0.25.
   [recent-0.5]="agent.replay_recent_fraction=0.5 agent.replay_recent_window=100000"
   [recent-0.25]="agent.replay_recent_fraction=0.25 agent.replay_recent_window=100000"
 )
