@@ -399,3 +399,30 @@ pub fn actor(id: u64, url: &str, transport: &str, extra: &[&str]) -> Proc {
         .env("RUST_LOG", "warn");
     Proc::start("dvac-actor", cmd)
 }
+
+/// `dvac-learner cluster --config <config> --actors 2 --env-steps <env_steps> --run-dir
+/// <run_dir>` plus `extra` flags, run to its end (5 minutes at most): its summary line and its
+/// metrics snapshot (`metrics.prom`).
+///
+/// # Panics
+/// When the cluster fails or its outputs are missing.
+pub fn run_cluster(
+    config: &std::path::Path,
+    run_dir: &std::path::Path,
+    env_steps: u64,
+    extra: &[&str],
+) -> (serde_json::Value, std::collections::BTreeMap<String, f64>) {
+    let mut cmd = Command::new(binary("dvac-learner"));
+    cmd.args(["cluster", "--config"])
+        .arg(config)
+        .args(["--actors", "2", "--env-steps", &env_steps.to_string(), "--run-dir"])
+        .arg(run_dir)
+        .args(extra)
+        .env("RUST_LOG", "warn");
+    let mut cluster = Proc::start("dvac-learner cluster", cmd);
+    let (status, lines) = cluster.wait(std::time::Duration::from_secs(300));
+    assert!(status.success(), "cluster: {status} {lines:?}");
+    let report = json_lines(&lines.join("\n")).pop().expect("summary");
+    let metrics = parse_prometheus(&std::fs::read_to_string(run_dir.join("metrics.prom")).expect("metrics snapshot"));
+    (report, metrics)
+}

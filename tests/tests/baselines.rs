@@ -5,10 +5,8 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
-use std::time::Duration;
 
-use dvac_tests::{Proc, binary, json_lines, parse_prometheus};
+use dvac_tests::json_lines;
 
 /// The smoke config with `overrides` trained for `env_steps` by a 2-actor cluster in `dir`:
 /// its summary line, its metrics snapshot and its run directory.
@@ -20,17 +18,7 @@ fn cluster(
     let config = dir.join("config.toml");
     dvac_tests::smoke_config_with(&config, overrides);
     let run_dir = dir.join("run");
-    let mut cmd = Command::new(binary("dvac-learner"));
-    cmd.args(["cluster", "--config"])
-        .arg(&config)
-        .args(["--actors", "2", "--env-steps", &env_steps.to_string(), "--run-dir"])
-        .arg(&run_dir)
-        .env("RUST_LOG", "warn");
-    let mut cluster = Proc::start("dvac-learner cluster", cmd);
-    let (status, lines) = cluster.wait(Duration::from_secs(300));
-    assert!(status.success(), "cluster: {status} {lines:?}");
-    let report = json_lines(&lines.join("\n")).pop().expect("summary");
-    let metrics = parse_prometheus(&std::fs::read_to_string(run_dir.join("metrics.prom")).expect("metrics snapshot"));
+    let (report, metrics) = dvac_tests::run_cluster(&config, &run_dir, env_steps, &[]);
     (report, metrics, run_dir)
 }
 

@@ -8,9 +8,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::Duration;
 
-use dvac_tests::{Proc, binary, json_lines, parse_prometheus};
+use dvac_tests::{binary, json_lines};
 
 /// `base` with `overrides`, trained by a 2-actor cluster over `transport` in `run_dir`: its
 /// summary line, its metrics snapshot and its actors' summaries.
@@ -24,17 +23,7 @@ fn cluster(
 ) -> (serde_json::Value, BTreeMap<String, f64>, Vec<serde_json::Value>) {
     let config = dir.join("config.toml");
     dvac_tests::config_with(base, &config, overrides);
-    let mut cmd = Command::new(binary("dvac-learner"));
-    cmd.args(["cluster", "--config"])
-        .arg(&config)
-        .args(["--actors", "2", "--transport", transport, "--env-steps", &env_steps.to_string(), "--run-dir"])
-        .arg(run_dir)
-        .env("RUST_LOG", "warn");
-    let mut cluster = Proc::start("dvac-learner cluster", cmd);
-    let (status, lines) = cluster.wait(Duration::from_secs(300));
-    assert!(status.success(), "cluster: {status} {lines:?}");
-    let report = json_lines(&lines.join("\n")).pop().expect("summary");
-    let metrics = parse_prometheus(&std::fs::read_to_string(run_dir.join("metrics.prom")).expect("metrics snapshot"));
+    let (report, metrics) = dvac_tests::run_cluster(&config, run_dir, env_steps, &["--transport", transport]);
     let actors = (1..=2)
         .map(|i| {
             let out = std::fs::read_to_string(run_dir.join(format!("actor-{i}.out"))).expect("actor output");

@@ -98,12 +98,6 @@ impl Traits {
     pub fn trust_region(&self) -> bool {
         self.lambda == LambdaRole::Absent
     }
-
-    /// The trained budget is part of the algorithm (SAC-PID's controller, the trust regions'
-    /// constraint): evaluation reports it.
-    pub fn trains_to_budget(&self) -> bool {
-        self.controls_lambda() || self.trust_region()
-    }
 }
 
 impl Algorithm {
