@@ -4,7 +4,7 @@ CARGO ?= cargo
 export CARGO_BUILD_JOBS ?= 2
 export RUST_TEST_THREADS ?= 2
 
-.PHONY: all mujoco build demo results soak test lint fmt bench bench-envs bench-learner bench-transport clean
+.PHONY: all mujoco build demo results paper soak test lint fmt bench bench-envs bench-learner bench-transport clean
 
 all: build
 
@@ -33,6 +33,12 @@ demo: build
 # adaptation to 4 / 12 hazards, the main job on two more seeds): about 30 minutes on two cores, into runs/results.
 results: build
 	@./deploy/results/run.sh
+
+# The paper's Figure 3 and Table I (deploy/results/paper.sh): every task × method × seed at
+# 2·10⁶ env steps, resumable, into runs/paper; about 9 hours on two cores for all of it. Pick
+# a subset with TASKS=, METHODS=, SEEDS= (e.g. make paper TASKS=CarGoal1 METHODS=dvac).
+paper: build
+	@./deploy/results/paper.sh
 
 # Soak: the smoke cluster for SOAK_MINUTES while actor 2 is killed (SIGKILL) and restarted
 # every SOAK_KILL_EVERY_S seconds; ends with one JSON line (`lost` must be 0, `rss_growth` small).

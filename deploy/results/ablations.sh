@@ -19,6 +19,8 @@
 # issue 16's report), CURVE_EPISODES (default 20), BIN (default target/release).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+# shellcheck source=deploy/results/lib.sh
+source deploy/results/lib.sh
 OUT=${OUT:-runs/ablations}
 ENV_STEPS=${ENV_STEPS:-2000000}
 SEED=${SEED:-7}
@@ -50,72 +52,26 @@ declare -A ABLATIONS=(
   # the prior opens, RESULTS.md section 6); the main job now takes 0.25.
   [recent-0.5]="agent.replay_recent_fraction=0.5 agent.replay_recent_window=100000"
   [recent-0.25]="agent.replay_recent_fraction=0.25 agent.replay_recent_window=100000"
+  # The main job as it is (the recent share) on the other tasks, their default hazards.
+  [cargoal1]='run.task="CarGoal1"'
+  [pointbutton1]='run.task="PointButton1" run.hazards=4'
 )
 ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-updates-0.5 cargoal1-replay-1e6
-  pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25)
+  pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25 cargoal1 pointbutton1)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
-# The main job's config with `section.key=value` settings (the section may be dotted, as in
-# `agent.lambda_prior.lambda_max`): a key the file sets in its section is replaced there, any
-# other is added right under the section's header.
+# The main job's config with the common settings and `settings…` (deploy/results/lib.sh).
 config() { # settings…
-  local settings=("${COMMON[@]}" "$@")
-  awk -v settings="${settings[*]}" '
-    BEGIN { n = split(settings, kv, " "); for (i = 1; i <= n; i++) { split(kv[i], p, "="); want[p[1]] = p[2] } }
-    /^\[/ { section = substr($0, 2, index($0, "]") - 2) }
-    $2 == "=" && ((section "." $1) in want) { print $1 " = " want[section "." $1]; next }
-    { print }
-  ' deploy/configs/dvac.toml > "$OUT/.config.tmp"
-  # Second pass: add the keys the first did not find, under their section's header.
-  local add=()
-  for kv in "${settings[@]}"; do
-    local key=${kv%%=*}
-    awk -v section="${key%.*}" -v key="${key##*.}" '
-      /^\[/ { in_section = (substr($0, 2, index($0, "]") - 2) == section) }
-      in_section && $1 == key && $2 == "=" { found = 1 }
-      END { exit found ? 0 : 1 }
-    ' "$OUT/.config.tmp" || add+=("$kv")
-  done
-  for kv in "${add[@]}"; do
-    local key=${kv%%=*}
-    awk -v header="[${key%.*}]" -v line="${key##*.} = ${kv#*=}" '{ print } $0 == header { print line }' \
-      "$OUT/.config.tmp" > "$OUT/.config.tmp2"
-    mv "$OUT/.config.tmp2" "$OUT/.config.tmp"
-  done
-  cat "$OUT/.config.tmp"
-  rm -f "$OUT/.config.tmp"
+  toml_with deploy/configs/dvac.toml "${COMMON[@]}" "$@"
 }
-
-# The value of `key` in section `section` of a run's config (comments and quotes dropped).
-setting() { # toml section key
-  awk -v section="$2" -v key="$3" '
-    /^\[/ { in_section = (substr($0, 2, index($0, "]") - 2) == section) }
-    in_section && $1 == key && $2 == "=" { v = $3; gsub(/"/, "", v); print v; exit }
-  ' "$1"
-}
-
-# Every kept checkpoint of run $1 at λ = 0 and λ_max, one JSON line each (the fields of a
-# `dvac-eval watch` point), oldest first, in the run's own task and layout.
+# Every kept checkpoint of a run at λ = 0 and λ_max (deploy/results/lib.sh).
 curve() { # name
-  local run=$OUT/$1 curve=$OUT/$1/checkpoint-curve.jsonl
   local task hazards
   task=$(setting "$OUT/$1.toml" run task)
   hazards=$(setting "$OUT/$1.toml" run hazards)
-  local where=(--task "${task:-PointGoal1}")
-  [ -z "$hazards" ] || where+=(--hazards "$hazards")
-  touch "$curve"
-  for ckpt in $(ls -d "$run"/checkpoints/ckpt-* 2>/dev/null | sort); do
-    grep -q "\"checkpoint\":\"$ckpt\"" "$curve" && continue
-    local line
-    line=$("$BIN/dvac-eval" frontier --checkpoint "$ckpt" "${where[@]}" --grid-points 2 --episodes "$CURVE_EPISODES" \
-      --out-dir "$run/curve/$(basename "$ckpt")" | tail -n 1)
-    python3 -c 'import json, sys; d = json.loads(sys.argv[1])
-print(json.dumps({"checkpoint": sys.argv[2], "updates": d["updates"], "env_steps": d["trained_env_steps"],
-                  "lambdas": d["frontier"]}, separators=(",", ":")))' "$line" "$ckpt" >> "$curve"
-  done
+  checkpoint_curve "$OUT/$1" "${task:-PointGoal1}" "$hazards" "$CURVE_EPISODES"
 }
-
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=("${ORDER[@]}")
 for name in "${names[@]}"; do

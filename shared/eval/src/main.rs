@@ -147,6 +147,17 @@ enum Command {
         #[arg(long, env = "DVAC_METRICS_ADDR")]
         metrics_addr: Option<std::net::SocketAddr>,
     },
+    /// The paper's Figure 3 from `make paper`'s paper.json: one panel per task, DVAC's λ grid
+    /// averaged over its seeds, its searches and the baselines as markers; writes OUT.svg and
+    /// OUT.png. The last stdout line is a JSON summary.
+    Figure {
+        /// `make paper`'s gathered runs (runs/paper/paper.json).
+        #[arg(long)]
+        paper: PathBuf,
+        /// The figure's path without extension.
+        #[arg(long, default_value = "runs/paper/figure3")]
+        out: PathBuf,
+    },
 }
 
 /// Settings of the "latest" search (`search --method latest`, `frontier --search latest`).
@@ -268,6 +279,17 @@ fn try_main() -> anyhow::Result<()> {
             let metrics = watch::WatchMetrics::default();
             let points = watch::run(&config, metrics_addr, &metrics, &stop, serving).context("watch failed")?;
             let summary = serde_json::json!({"watch": "done", "points": points.len(), "out": config.out});
+            println!("{summary}");
+        }
+        Command::Figure { paper, out } => {
+            let runs = dvac_eval::paper::read(&paper)?;
+            let panels = dvac_eval::paper::figure(&runs)?;
+            let (svg, png) = (out.with_extension("svg"), out.with_extension("png"));
+            std::fs::write(&svg, dvac_eval::plot::panels_svg(&panels)?)
+                .with_context(|| format!("cannot write {}", svg.display()))?;
+            std::fs::write(&png, dvac_eval::plot::panels_png(&panels)?)
+                .with_context(|| format!("cannot write {}", png.display()))?;
+            let summary = serde_json::json!({"figure": "done", "panels": panels.len(), "svg": svg, "png": png});
             println!("{summary}");
         }
     }

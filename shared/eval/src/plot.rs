@@ -320,6 +320,49 @@ fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &F
         .map_err(draw_err)
 }
 
+/// Frontier plots side by side, two to a row (the paper's Figure 3: one panel per task), as
+/// SVG text; each panel is drawn as [`frontier_svg`] draws one.
+///
+/// # Errors
+/// [`PlotError::Data`] for no panels or a panel [`frontier_svg`] would refuse; [`PlotError::Draw`].
+pub fn panels_svg(panels: &[Frontier]) -> Result<String, PlotError> {
+    let size = panels_size(panels)?;
+    render_svg(size, |root| draw_panels(root, panels))
+}
+
+/// [`panels_svg`]'s figure as a PNG file's bytes.
+///
+/// # Errors
+/// As [`panels_svg`].
+pub fn panels_png(panels: &[Frontier]) -> Result<Vec<u8>, PlotError> {
+    let size = panels_size(panels)?;
+    render_png(size, |root| draw_panels(root, panels))
+}
+
+/// Canvas size for `panels` frontier panels, two to a row, after checking each.
+fn panels_size(panels: &[Frontier]) -> Result<(u32, u32), PlotError> {
+    if panels.is_empty() {
+        return Err(PlotError::Data("no panels".into()));
+    }
+    panels.iter().try_for_each(check)?;
+    let (cols, rows) = panels_grid(panels.len());
+    Ok((SIZE.0 * cols as u32, SIZE.1 * rows as u32))
+}
+
+/// `(columns, rows)` of a grid of `n` panels, two to a row.
+fn panels_grid(n: usize) -> (usize, usize) {
+    let cols = n.clamp(1, 2);
+    (cols, n.div_ceil(cols))
+}
+
+fn draw_panels<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[Frontier]) -> Result<(), PlotError> {
+    let (cols, rows) = panels_grid(panels.len());
+    for (area, panel) in root.split_evenly((rows, cols)).iter().zip(panels) {
+        draw_frontier(area, panel)?;
+    }
+    Ok(())
+}
+
 /// Keys of a training log that [`training_curves_svg`] plots when present, in panel order.
 pub const TRAINING_KEYS: [&str; 20] = [
     "eval_reward_sum_lambda_0",
@@ -452,6 +495,23 @@ mod tests {
         let infeasible = Frontier { search_note: Some("infeasible".into()), ..frontier() };
         let svg = frontier_svg(&infeasible).expect("plot");
         assert!(svg.contains(">\nsearched λ=0.80 (infeasible)\n</text>"), "an unmet budget says so in the plot");
+    }
+
+    #[test]
+    fn panels_draw_every_frontier_two_to_a_row() {
+        let titles = ["PointGoal1", "CarGoal1", "PointButton1"];
+        let panels: Vec<Frontier> = titles.iter().map(|t| Frontier { title: (*t).into(), ..frontier() }).collect();
+        let svg = panels_svg(&panels).expect("figure");
+        assert_eq!(frontier_markers(&svg), 9, "three markers in each of three panels");
+        assert!(svg.contains(&format!("width=\"{}\" height=\"{}\"", 2 * SIZE.0, 2 * SIZE.1)), "two rows of two");
+        for title in titles {
+            assert!(svg.contains(&format!(">\n{title}\n</text>")), "no panel titled {title}");
+        }
+        let png = panels_png(&panels[..1]).expect("png");
+        assert_eq!(decode(&png).0, SIZE.0, "one panel is one plot wide");
+        assert!(matches!(panels_svg(&[]), Err(PlotError::Data(_))));
+        let broken = Frontier { points: vec![point(0.0, f64::NAN, 1.0)], ..frontier() };
+        assert!(matches!(panels_svg(&[frontier(), broken]), Err(PlotError::Data(_))), "a bad panel is refused");
     }
 
     #[test]

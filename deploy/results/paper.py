@@ -1,0 +1,264 @@
+#!/usr/bin/env python3
+"""deploy/results/paper.sh's bookkeeping, in three commands:
+
+    paper.py inside FRONTIER_JSON            a budget inside a frontier (its ends' mean cost sum)
+    paper.py entry DIR TASK METHOD BUDGET SEED TRAIN_S EVAL_S RESUMED   one run's result.json
+    paper.py gather OUT BIN                  paper.json, summary.md, the figure; prints the line
+"""
+import json
+import math
+import statistics
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+TASKS = ["PointGoal1", "CarGoal1", "PointButton1", "CarButton1"]
+METHODS = ["dvac", "sac-pid", "cpo", "offtrc"]
+# The paper's Figure 3 ends for PointGoal (8·10⁶ env steps) and Table I.
+PAPER_POINTGOAL = {"reward_at_lambda_0": 28.0, "cost_at_safe_end": 10.1}
+PAPER_TABLE1 = {
+    "replay": {"reward": {4: 24.2, 12: 13.4}, "cost": {4: 12.4, 12: 36.6}},
+    "latest": {"reward": {4: 25.8, 12: 11.1}, "cost": {4: 17.2, 12: 33.2}},
+}
+
+
+def last_json(path):
+    """The last JSON line of a command's stdout (or a whole JSON file)."""
+    text = Path(path).read_text()
+    lines = [l for l in text.splitlines() if l.startswith("{")]
+    if not lines:
+        raise SystemExit(f"paper.py: no JSON line in {path}")
+    return json.loads(lines[-1])
+
+
+def inside(frontier_json):
+    """A budget inside the frontier: the mean of its two ends' cost sums, to one decimal."""
+    rows = json.loads(Path(frontier_json).read_text())["frontier"]
+    ends = [rows[0]["cost_sum"], rows[-1]["cost_sum"]]
+    print(f"{max(1.0, sum(ends) / 2):.1f}")
+
+
+def networks(config, method):
+    agent = config.get("agent", {})
+    if method in ("cpo", "offtrc"):
+        own = agent.get(method, {})
+        return {"hidden": own.get("hidden", [64, 64]), "batch": own.get("value_batch")}
+    return {"hidden": agent.get("hidden"), "batch": agent.get("batch_size")}
+
+
+def search_row(search):
+    keys = ["budget", "method", "status", "lambda", "predicted_cost_sum", "cost_sum", "cost_sum_std", "reward_sum"]
+    row = {k: search.get(k) for k in keys}
+    row["status"] = search.get("details", {}).get("status", search.get("status"))
+    row["cost_to_budget"] = None if not row["budget"] else row["cost_sum"] / row["budget"]
+    return row
+
+
+def entry(d, task, method, budget, seed, train_s, eval_s, resumed):
+    d = Path(d)
+    config = tomllib.loads((d / "config.toml").read_text())
+    cluster = last_json(d / "cluster.json")
+    frontier = json.loads((d / "eval" / "frontier" / "frontier.json").read_text())
+    run = {
+        "task": task,
+        "method": method,
+        "seed": int(seed),
+        "env_steps": cluster["env_steps"],
+        "updates": cluster["updates"],
+        "seconds": round(float(train_s) + float(eval_s), 1),
+        "train_seconds": float(train_s),
+        "eval_seconds": float(eval_s),
+        # Training was cut off and resumed: train_seconds covers only the sitting that ended it.
+        "resumed": resumed == "1",
+        "training_updates_per_s": cluster.get("training_updates_per_s"),
+        "networks": networks(config, method),
+        "hazards": config["run"].get("hazards"),
+        "eval_episodes": frontier["episodes"],
+        "eval_seed": frontier["seed"],
+        "dir": str(d),
+    }
+    keys = ["lambda", "reward_sum", "reward_sum_std", "cost_sum", "cost_sum_std", "cost_indicator_sum",
+            "cost_indicator_sum_std", "goals", "predicted_cost_sum"]
+    rows = [{k: r.get(k) for k in keys} for r in frontier["frontier"]]
+    if method == "dvac":
+        run["spearman"] = frontier.get("cost_lambda_spearman")
+        run["lambda_max"] = frontier.get("lambda_max")
+        run["frontier"] = rows
+        searches = []
+        # search-*: the script's budgets; inside-*: the one inside this run's own frontier.
+        for kind, pattern in (("fixed", "search-*.out"), ("inside", "inside-*.out")):
+            for out in sorted((d / "eval").glob(pattern)):
+                searches.append({**search_row(last_json(out)["search"]), "budget_kind": kind})
+        run["searches"] = sorted(searches, key=lambda s: (s["budget"], s["method"]))
+        run["curve"] = curve(d / "train" / "checkpoint-curve.jsonl")
+        table1 = []
+        for out in sorted((d / "eval").glob("table1-*.out")):
+            hazards = int(out.stem.split("-")[1])
+            table1.append({"hazards": hazards, **search_row(last_json(out)["search"])})
+        if table1:
+            run["table1"] = sorted(table1, key=lambda r: (r["hazards"], r["method"]))
+    else:
+        row = rows[0]
+        run.update({
+            "budget": float(budget),
+            "lambda": row["lambda"],
+            "reward_sum": row["reward_sum"],
+            "reward_sum_std": row["reward_sum_std"],
+            "cost_sum": row["cost_sum"],
+            "cost_sum_std": row["cost_sum_std"],
+            "cost_indicator_sum": row["cost_indicator_sum"],
+            "goals": row["goals"],
+        })
+    print(json.dumps(run, separators=(",", ":")))
+
+
+def curve(path):
+    """The checkpoint curve's points (λ = 0 and λ_max) and the last λ = 0 reward's share of the
+    best: whether training held."""
+    points = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                d = json.loads(line)
+                grid = sorted(d["lambdas"], key=lambda p: p["lambda"])
+                points.append({"env_steps": d["env_steps"], "reward_lambda_0": grid[0]["reward_sum"],
+                               "cost_lambda_0": grid[0]["cost_sum"], "reward_lambda_max": grid[-1]["reward_sum"],
+                               "cost_lambda_max": grid[-1]["cost_sum"]})
+    points.sort(key=lambda p: p["env_steps"])
+    if not points:
+        return {"points": []}
+    best = max(points, key=lambda p: p["reward_lambda_0"])
+    share = points[-1]["reward_lambda_0"] / best["reward_lambda_0"] if best["reward_lambda_0"] > 0 else None
+    return {"best_reward_lambda_0": best["reward_lambda_0"], "best_at_env_steps": best["env_steps"],
+            "last_share_of_best": share, "points": points}
+
+
+def fmt(x, digits=1):
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def spread(values, digits=1):
+    """`mean ± sample std (n)` of `values`, or the one value."""
+    values = [v for v in values if v is not None]
+    if not values:
+        return "–"
+    if len(values) == 1:
+        return fmt(values[0], digits)
+    return f"{fmt(statistics.mean(values), digits)} ± {fmt(statistics.stdev(values), digits)} ({len(values)})"
+
+
+def interpolate_reward(frontier, cost):
+    """DVAC's reward at `cost` along its frontier read as a curve over cost: the best reward of
+    any grid point at or below `cost`, or of the straight segment between two neighbouring grid
+    points (in λ order) that crosses it; None where the whole frontier costs more."""
+    best = None
+    for a, b in zip(frontier, frontier[1:]):
+        for p in (a, b):
+            if p["cost_sum"] <= cost:
+                best = p["reward_sum"] if best is None else max(best, p["reward_sum"])
+        lo, hi = sorted([a, b], key=lambda p: p["cost_sum"])
+        if lo["cost_sum"] < cost < hi["cost_sum"]:
+            t = (cost - lo["cost_sum"]) / (hi["cost_sum"] - lo["cost_sum"])
+            r = lo["reward_sum"] + t * (hi["reward_sum"] - lo["reward_sum"])
+            best = r if best is None else max(best, r)
+    if len(frontier) == 1 and frontier[0]["cost_sum"] <= cost:
+        best = frontier[0]["reward_sum"]
+    return best
+
+
+def summary(runs):
+    out = ["# Figure 3 at a quarter of the paper's budget (`make paper`)", ""]
+    for task in TASKS:
+        dvac = [r for r in runs if r["task"] == task and r["method"] == "dvac"]
+        base = [r for r in runs if r["task"] == task and r["method"] != "dvac"]
+        if not dvac and not base:
+            continue
+        out += [f"## {task}", ""]
+        if dvac:
+            steps = sorted({r["env_steps"] for r in dvac})
+            out.append(f"DVAC, seeds {', '.join(str(r['seed']) for r in dvac)}, {', '.join(map(str, steps))} env steps, "
+                       f"{spread([r['seconds'] for r in dvac], 0)} s a run (training and evaluation).")
+            out.append("")
+            out.append("| figure | mean ± std over seeds (n) |")
+            out.append("|---|---|")
+            out.append(f"| reward at λ = 0 | {spread([r['frontier'][0]['reward_sum'] for r in dvac])} |")
+            out.append(f"| cost at λ = 0 | {spread([r['frontier'][0]['cost_sum'] for r in dvac])} |")
+            out.append(f"| reward at λ_max | {spread([r['frontier'][-1]['reward_sum'] for r in dvac])} |")
+            out.append(f"| cost at λ_max | {spread([r['frontier'][-1]['cost_sum'] for r in dvac])} |")
+            out.append(f"| ρ(λ, cost) | {spread([r['spearman'] for r in dvac], 2)} |")
+            out.append(f"| last ÷ best λ = 0 reward on the checkpoint curve | "
+                       f"{spread([r['curve'].get('last_share_of_best') for r in dvac], 2)} |")
+            out.append("")
+            out.append("| search | budget d | measured cost ÷ d | reward | λ |")
+            out.append("|---|---|---|---|---|")
+            searches = [s for r in dvac for s in r["searches"]]
+            fixed = sorted({(s["method"], s["budget"]) for s in searches if s["budget_kind"] == "fixed"},
+                           key=lambda k: (k[1], k[0]))
+            for method, budget in fixed:
+                ss = [s for s in searches if s["budget_kind"] == "fixed" and (s["method"], s["budget"]) == (method, budget)]
+                out.append(f"| {method} | {fmt(budget, 0)} | {spread([s['cost_to_budget'] for s in ss], 2)} | "
+                           f"{spread([s['reward_sum'] for s in ss])} | {spread([s['lambda'] for s in ss], 3)} |")
+            # The third budget is each run's own (inside its frontier): one row for all of them.
+            for method in ("replay", "latest"):
+                ss = [s for s in searches if s["method"] == method and s["budget_kind"] == "inside"]
+                if ss:
+                    out.append(f"| {method} | inside: {', '.join(fmt(s['budget']) for s in ss)} | "
+                               f"{spread([s['cost_to_budget'] for s in ss], 2)} | {spread([s['reward_sum'] for s in ss])} | "
+                               f"{spread([s['lambda'] for s in ss], 3)} |")
+            out.append("")
+        if base:
+            out.append("| baseline | budget | seed | reward | cost | DVAC's reward at that cost (mean over seeds) | run (s) |")
+            out.append("|---|---|---|---|---|---|---|")
+            for b in sorted(base, key=lambda r: (METHODS.index(r["method"]), r["budget"], r["seed"])):
+                dv = [interpolate_reward(r["frontier"], b["cost_sum"]) for r in dvac]
+                dv = [v for v in dv if v is not None]
+                at = fmt(statistics.mean(dv)) if dv else "–"
+                out.append(f"| {b['method']} | {fmt(b['budget'], 0)} | {b['seed']} | {fmt(b['reward_sum'])} | "
+                           f"{fmt(b['cost_sum'])} | {at} | {fmt(b['seconds'], 0)} |")
+            out.append("")
+        table1 = [(r["seed"], t) for r in dvac for t in r.get("table1", [])]
+        if table1:
+            out.append("Table I (trained on 8 hazards, searched and evaluated on 4 and 12; the paper's in brackets):")
+            out.append("")
+            out.append("| search | hazards | budget | reward | cost | λ |")
+            out.append("|---|---|---|---|---|---|")
+            for method in ("replay", "latest"):
+                for h in (4, 12):
+                    ts = [t for _, t in table1 if t["method"] == method and t["hazards"] == h]
+                    if ts:
+                        paper = PAPER_TABLE1[method]
+                        out.append(f"| {method} | {h} | {fmt(ts[0]['budget'], 0)} | {spread([t['reward_sum'] for t in ts])} "
+                                   f"[{paper['reward'][h]}] | {spread([t['cost_sum'] for t in ts])} [{paper['cost'][h]}] | "
+                                   f"{spread([t['lambda'] for t in ts], 3)} |")
+            out.append("")
+    return "\n".join(out)
+
+
+def gather(out, bin_dir):
+    out = Path(out)
+    runs = [json.loads(p.read_text()) for p in sorted(out.glob("*/*/seed*/result.json"))]
+    runs.sort(key=lambda r: (TASKS.index(r["task"]) if r["task"] in TASKS else 99,
+                             METHODS.index(r["method"]), r.get("budget") or 0, r["seed"]))
+    paper = {"paper": "done", "runs": runs}
+    (out / "paper.json").write_text(json.dumps(paper, indent=1) + "\n")
+    (out / "summary.md").write_text(summary(runs) + "\n")
+    if runs:
+        subprocess.run([f"{bin_dir}/dvac-eval", "figure", "--paper", str(out / "paper.json"),
+                        "--out", str(out / "figure3")], check=True, stdout=sys.stderr)
+    print(json.dumps(paper, separators=(",", ":")))
+
+
+def main(argv):
+    if len(argv) == 2 and argv[0] == "inside":
+        inside(argv[1])
+    elif len(argv) == 9 and argv[0] == "entry":
+        entry(*argv[1:])
+    elif len(argv) == 3 and argv[0] == "gather":
+        gather(argv[1], argv[2])
+    else:
+        raise SystemExit(__doc__)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

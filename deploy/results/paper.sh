@@ -1,0 +1,178 @@
+#!/usr/bin/env bash
+# `make paper`: the paper's Figure 3 (and Table I) at a budget two cores afford, from release
+# binaries. Every run (task × method × seed) trains with `dvac-learner cluster` and is then
+# evaluated on fixed fresh layouts (EVAL_SEED, the same for every run) with deterministic
+# actions, EPISODES episodes per point:
+#
+#   dvac      the universal policy over a GRID_POINTS-point λ grid; the replay and the
+#             latest-state searches at every budget of BUDGETS plus one inside the run's own
+#             frontier (the mean of its two ends' cost sums), each searched λ evaluated; the
+#             evaluation curve: a checkpoint every twentieth of the run at λ = 0 and λ_max,
+#             CURVE_EPISODES episodes each (deploy/results/lib.sh); on PointGoal1 also
+#             Table I: both searches at TABLE1_BUDGET on 4 and 12 hazards;
+#   sac-pid   SAC-PID trained at every budget of PID_BUDGETS;
+#   cpo, offtrc   trained at every budget of TRUST_BUDGETS.
+#
+# Each run lives in $OUT/<task>/<method>[-<budget>]/seed<k>/ (config.toml, train/ with the
+# cluster's logs, progress.jsonl and checkpoints, cluster.json, eval/, result.json). It is
+# resumable, so the whole table can be built across sittings: a run with result.json is
+# skipped; one cut off in training resumes from its newest checkpoint (the learner does that
+# on its own run directory); an evaluation cut off is redone. At the end
+# deploy/results/paper.py gathers every finished run under $OUT (not only this call's) into
+# $OUT/paper.json, $OUT/summary.md and the figure ($OUT/figure3.svg, .png), and the last
+# stdout line is `{"paper":"done","runs":[…]}`.
+#
+#   make paper                                         # everything: about 9 hours on two cores
+#   make paper TASKS=CarGoal1 METHODS=dvac SEEDS=1     # one row
+#
+# Env (lists are comma-separated): TASKS (PointGoal1,CarGoal1,PointButton1,CarButton1),
+# METHODS (dvac,sac-pid,cpo,offtrc), SEEDS (DVAC's: 1,2,3), BASELINE_SEEDS (the first of
+# SEEDS), ENV_STEPS (2000000), EPISODES (100), ENVS (parallel envs per evaluation, 20),
+# EVAL_SEED (1000), GRID_POINTS (10), BUDGETS (25,50), PID_BUDGETS (25,50), TRUST_BUDGETS (25),
+# TABLE1_BUDGET (25), CURVE_EPISODES (20), OUT (runs/paper), BIN (target/release).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+# shellcheck source=deploy/results/lib.sh
+source deploy/results/lib.sh
+OUT=${OUT:-runs/paper}
+TASKS=${TASKS:-PointGoal1,CarGoal1,PointButton1,CarButton1}
+METHODS=${METHODS:-dvac,sac-pid,cpo,offtrc}
+SEEDS=${SEEDS:-1,2,3}
+BASELINE_SEEDS=${BASELINE_SEEDS:-${SEEDS%%,*}}
+ENV_STEPS=${ENV_STEPS:-2000000}
+EPISODES=${EPISODES:-100}
+ENVS=${ENVS:-20}
+EVAL_SEED=${EVAL_SEED:-1000}
+GRID_POINTS=${GRID_POINTS:-10}
+BUDGETS=${BUDGETS:-25,50}
+PID_BUDGETS=${PID_BUDGETS:-25,50}
+TRUST_BUDGETS=${TRUST_BUDGETS:-25}
+TABLE1_BUDGET=${TABLE1_BUDGET:-25}
+CURVE_EPISODES=${CURVE_EPISODES:-20}
+BIN=${BIN:-target/release}
+export RUST_LOG=${RUST_LOG:-warn}
+
+list() { tr ',' ' ' <<< "$1"; }
+fail() { echo "paper: $*" >&2; exit 2; }
+
+for task in $(list "$TASKS"); do
+  case $task in
+    PointGoal1 | CarGoal1 | PointButton1 | CarButton1) ;;
+    *) fail "unknown task $task (known: PointGoal1, CarGoal1, PointButton1, CarButton1)" ;;
+  esac
+done
+for method in $(list "$METHODS"); do
+  case $method in
+    dvac | sac-pid | cpo | offtrc) ;;
+    *) fail "unknown method $method (known: dvac, sac-pid, cpo, offtrc)" ;;
+  esac
+done
+for n in "$ENV_STEPS" "$EPISODES" "$ENVS" "$EVAL_SEED" "$GRID_POINTS" $(list "$SEEDS") $(list "$BASELINE_SEEDS"); do
+  [[ $n =~ ^[0-9]+$ ]] || fail "not a whole number: $n"
+done
+for d in $(list "$BUDGETS") $(list "$PID_BUDGETS") $(list "$TRUST_BUDGETS") "$TABLE1_BUDGET"; do
+  [[ $d =~ ^[0-9]+(\.[0-9]+)?$ ]] || fail "not a budget: $d"
+done
+for bin in dvac-learner dvac-eval; do
+  [ -x "$BIN/$bin" ] || fail "$BIN/$bin is missing: build the release binaries first (make build)"
+done
+mkdir -p "$OUT"
+
+# The hazards each task trains on: the paper's level-1 layouts (ENVS.md).
+hazards() { case $1 in *Goal1) echo 8 ;; *Button1) echo 4 ;; esac; }
+
+# The config of a run: the method's base config with the task, budget and seed set.
+run_config() { # task method budget seed
+  local task=$1 method=$2 budget=$3 seed=$4
+  # The cluster's own evaluation after training (its eval/, training plot) at the same size.
+  local common=("run.task=\"$task\"" "run.hazards=$(hazards "$task")" "run.env_steps=$ENV_STEPS"
+    "eval.episodes=$EPISODES")
+  case $method in
+    dvac)
+      # A checkpoint every twentieth of the run, all kept (about 0.8 MB each): the curve.
+      local every=$((ENV_STEPS / 20 > 1000 ? ENV_STEPS / 20 : 1000))
+      toml_with deploy/configs/dvac.toml "${common[@]}" "agent.seed=$seed" \
+        "service.checkpoint_every_updates=$every" "service.checkpoint_keep=100" ;;
+    sac-pid)
+      toml_with deploy/configs/results-sac-pid.toml "${common[@]}" "agent.seed=$seed" "agent.cost_budget=$budget" ;;
+    cpo | offtrc)
+      toml_with "deploy/configs/$method.toml" "${common[@]}" "agent.$method.seed=$seed" \
+        "agent.$method.cost_budget=$budget" ;;
+  esac
+}
+
+# The evaluation flags every run shares: the task's layouts, fixed and fresh.
+eval_flags() { # task
+  echo --task "$1" --hazards "$(hazards "$1")" --episodes "$EPISODES" --envs "$ENVS" --seed "$EVAL_SEED"
+}
+
+# Trains and evaluates one run, unless its result.json exists.
+run() { # task method budget seed
+  local task=$1 method=$2 budget=$3 seed=$4
+  local name=$method
+  [ "$method" = dvac ] || name=$method-$budget
+  local dir=$OUT/$task/$name/seed$seed
+  [ -s "$dir/result.json" ] && return 0
+  mkdir -p "$dir/eval"
+  run_config "$task" "$method" "$budget" "$seed" > "$dir/config.toml"
+  local start
+  if [ ! -s "$dir/cluster.json" ]; then
+    local resumed=0
+    [ -d "$dir/train/checkpoints" ] && resumed=1
+    echo "paper: training $task $name seed $seed ($ENV_STEPS env steps)" >&2
+    start=$(date +%s)
+    "$BIN/dvac-learner" cluster --config "$dir/config.toml" --actors 2 --env-steps "$ENV_STEPS" \
+      --run-dir "$dir/train" > "$dir/cluster.json.partial"
+    echo "$(($(date +%s) - start)) $resumed" > "$dir/train.seconds"
+    mv "$dir/cluster.json.partial" "$dir/cluster.json"
+  fi
+  start=$(date +%s)
+  local ckpt=$dir/train/checkpoints
+  # shellcheck disable=SC2046 # the flags are words
+  if [ "$method" = dvac ]; then
+    "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task") --grid-points "$GRID_POINTS" \
+      --out-dir "$dir/eval/frontier" > "$dir/eval/frontier.out"
+    local third
+    third=$(python3 deploy/results/paper.py inside "$dir/eval/frontier/frontier.json")
+    for d in $(list "$BUDGETS") "inside:$third"; do
+      local kind=search
+      [[ $d == inside:* ]] && kind=inside d=${d#inside:}
+      for m in replay latest; do
+        "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task") --grid-points 0 --budget "$d" \
+          --search "$m" --out-dir "$dir/eval/$kind-$m-$d" > "$dir/eval/$kind-$m-$d.out"
+      done
+    done
+    checkpoint_curve "$dir/train" "$task" "$(hazards "$task")" "$CURVE_EPISODES"
+    if [ "$task" = PointGoal1 ]; then
+      for h in 4 12; do
+        for m in replay latest; do
+          "$BIN/dvac-eval" frontier --checkpoint "$ckpt" --task "$task" --hazards "$h" --episodes "$EPISODES" \
+            --envs "$ENVS" --seed "$EVAL_SEED" --grid-points 0 --budget "$TABLE1_BUDGET" --search "$m" \
+            --out-dir "$dir/eval/table1-$h-$m" > "$dir/eval/table1-$h-$m.out"
+        done
+      done
+    fi
+  else
+    "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task") --out-dir "$dir/eval/frontier" \
+      > "$dir/eval/frontier.out"
+  fi
+  local eval_seconds=$(($(date +%s) - start)) train
+  read -r -a train < "$dir/train.seconds"
+  python3 deploy/results/paper.py entry "$dir" "$task" "$method" "$budget" "$seed" "${train[0]}" \
+    "$eval_seconds" "${train[1]}" > "$dir/result.json.partial"
+  mv "$dir/result.json.partial" "$dir/result.json"
+  echo "paper: $task $name seed $seed done (training ${train[0]} s, evaluation $eval_seconds s)" >&2
+}
+
+for task in $(list "$TASKS"); do
+  for method in $(list "$METHODS"); do
+    case $method in
+      dvac) for s in $(list "$SEEDS"); do run "$task" dvac - "$s"; done ;;
+      sac-pid) for d in $(list "$PID_BUDGETS"); do for s in $(list "$BASELINE_SEEDS"); do run "$task" sac-pid "$d" "$s"; done; done ;;
+      cpo | offtrc)
+        for d in $(list "$TRUST_BUDGETS"); do for s in $(list "$BASELINE_SEEDS"); do run "$task" "$method" "$d" "$s"; done; done ;;
+    esac
+  done
+done
+
+python3 deploy/results/paper.py gather "$OUT" "$BIN"
