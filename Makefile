@@ -4,7 +4,7 @@ CARGO ?= cargo
 export CARGO_BUILD_JOBS ?= 2
 export RUST_TEST_THREADS ?= 2
 
-.PHONY: all mujoco build demo results paper soak test lint fmt bench bench-envs bench-learner bench-transport clean
+.PHONY: all mujoco tools build demo results paper soak test lint fmt bench bench-envs bench-learner bench-transport clean
 
 all: build
 
@@ -49,9 +49,13 @@ soak: build
 	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner soak --config deploy/configs/soak.toml \
 	  --minutes $(SOAK_MINUTES) --kill-every-s $(SOAK_KILL_EVERY_S) --transport $(TRANSPORT) --run-dir runs/soak
 
+# The deploy files' checkers (promtool, kubernetes-validate) into .tools, for make test.
+tools:
+	@./deploy/fetch-tools.sh
+
 # Everything CI runs: formatting, lints, then the whole test suite (unit, MuJoCo and
-# multi-process integration tests).
-test: mujoco lint
+# multi-process integration tests, and the deploy files read by their consumers' tools).
+test: mujoco tools lint
 	$(CARGO) build --workspace --bins
 	$(CARGO) test --workspace
 

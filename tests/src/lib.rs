@@ -43,6 +43,44 @@ fn build_binaries() -> Result<PathBuf, String> {
     Ok(dir)
 }
 
+/// Where `deploy/fetch-tools.sh` installs the deploy files' checkers (`make test` runs it first).
+pub fn tools_dir() -> PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.tools")
+}
+
+/// Path of `promtool` (Debian's prometheus package, unpacked by `deploy/fetch-tools.sh`).
+///
+/// # Panics
+/// When it is not there: the deploy checks cannot run without it, and never skip.
+pub fn promtool() -> PathBuf {
+    let path = tools_dir().join("prometheus/usr/bin/promtool");
+    assert!(path.is_file(), "{} is missing: run deploy/fetch-tools.sh (make test runs it)", path.display());
+    path
+}
+
+/// Runs `promtool` with `args` in `dir`, feeding it `stdin`; returns whether it succeeded and
+/// what it printed (stdout and stderr).
+///
+/// # Panics
+/// When promtool is missing or cannot be started.
+pub fn run_promtool(dir: &std::path::Path, args: &[&str], stdin: &str) -> (bool, String) {
+    use std::io::Write;
+    let mut child = Command::new(promtool())
+        .args(args)
+        .current_dir(dir)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot start promtool: {e}"));
+    if let Some(mut input) = child.stdin.take() {
+        input.write_all(stdin.as_bytes()).unwrap_or_else(|e| panic!("promtool's stdin: {e}"));
+    }
+    let out = child.wait_with_output().unwrap_or_else(|e| panic!("promtool: {e}"));
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    (out.status.success(), text)
+}
+
 /// Parses every line of `text` as JSON, panicking with the offending line.
 pub fn json_lines(text: &str) -> Vec<serde_json::Value> {
     text.lines()

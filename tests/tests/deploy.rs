@@ -1,13 +1,13 @@
 //! The deploy files (Prometheus alert rules, the Grafana dashboard) and the metrics reference
 //! (`docs/METRICS.md`) only name metrics that a live learner and actor really export, the
-//! reference documents every metric they export, and the dashboard is valid JSON with a query
-//! per panel.
+//! reference documents every metric they export, the dashboard is valid JSON with a query per
+//! panel, and `promtool check metrics` passes on both processes' live `/metrics`.
 #![allow(missing_docs)]
 
 use std::collections::BTreeSet;
 use std::time::Duration;
 
-use dvac_tests::{actor, scrape, scrape_until, serve_learner};
+use dvac_tests::{actor, http_get, run_promtool, scrape, scrape_until, serve_learner};
 
 const DEPLOY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy");
 const DOCS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs");
@@ -75,6 +75,11 @@ fn deploy_files_and_metrics_docs_name_only_exported_metrics() {
     scrape_until(&learner.metrics, "dvac_episodes_total", 0.0, Duration::from_secs(120));
     let mut names = exported(&scrape(&learner.metrics));
     names.extend(exported(&scrape(&actor_metrics)));
+    // Prometheus's own linter on what each process serves (naming, HELP and TYPE lines).
+    for url in [&learner.metrics, &actor_metrics] {
+        let (ok, said) = run_promtool(dir.path(), &["check", "metrics"], &http_get(url));
+        assert!(ok && said.trim().is_empty(), "promtool check metrics on {url}: {said}");
+    }
     for series in names.clone() {
         for suffix in ["_bucket", "_sum", "_count"] {
             if let Some(family) = series.strip_suffix(suffix) {
