@@ -144,3 +144,114 @@ fn every_kubernetes_manifest_and_the_kustomize_output_match_the_schemas() {
         assert!(!ok, "{what} passed the schemas: {said}");
     }
 }
+
+/// A free loopback port (bound and let go: the server that takes it next is started at once).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("a free port").port()
+}
+
+/// `GET url` parsed as JSON (the Prometheus HTTP API), or `None` while the server is not up.
+fn api(url: &str) -> Option<serde_json::Value> {
+    std::net::TcpStream::connect(url.trim_start_matches("http://").split('/').next()?).ok()?;
+    serde_json::from_str(&dvac_tests::http_get(url)).ok()
+}
+
+/// Polls `check` on the API's `path` every 500 ms until it holds (panics after `timeout`).
+fn until(
+    base: &str,
+    path: &str,
+    timeout: std::time::Duration,
+    what: &str,
+    mut check: impl FnMut(&serde_json::Value) -> bool,
+) {
+    let end = std::time::Instant::now() + timeout;
+    let mut last = None;
+    while std::time::Instant::now() < end {
+        if let Some(v) = api(&format!("{base}{path}")) {
+            if check(&v) {
+                return;
+            }
+            last = Some(v);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    }
+    panic!("{what} within {timeout:?}; last answer: {last:?}");
+}
+
+/// The shipped scrape config pointed at this test's processes: the learner's and the actors'
+/// targets replaced, the scrape and rule intervals cut to 1 s so that the test takes seconds,
+/// and the evaluation-curve job left out (no `dvac-eval watch` runs here).
+fn scrape_config_for(learner: &str, actors: &[String]) -> String {
+    let shipped = std::fs::read_to_string(deploy().join("prometheus/prometheus.yml")).expect("prometheus.yml");
+    let targets = |hosts: Vec<String>| {
+        format!("targets: [{}]", hosts.iter().map(|h| format!("\"{h}\"")).collect::<Vec<_>>().join(", "))
+    };
+    let replacements = [
+        ("scrape_interval: 5s", "scrape_interval: 1s".to_owned()),
+        ("evaluation_interval: 15s", "evaluation_interval: 1s".to_owned()),
+        ("targets: [\"127.0.0.1:9100\"]", targets(vec![learner.to_owned()])),
+        ("targets: [\"127.0.0.1:9201\", \"127.0.0.1:9202\"]", targets(actors.to_vec())),
+    ];
+    let mut config = shipped.split("  - job_name: dvac-eval-watch").next().expect("text").to_owned();
+    for (from, to) in replacements {
+        assert!(config.contains(from), "prometheus.yml no longer has {from:?}: update this test");
+        config = config.replace(from, &to);
+    }
+    config
+}
+
+#[test]
+fn a_real_prometheus_scrapes_a_cluster_and_the_learner_down_alert_goes_pending_when_it_dies() {
+    let prometheus = tools_dir().join("prometheus/usr/bin/prometheus");
+    assert!(prometheus.is_file(), "{} is missing: run deploy/fetch-tools.sh", prometheus.display());
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut learner = dvac_tests::serve_learner::<&str>(&dir.path().join("ckpt"), "prometheus", &[]);
+    let mut actors: Vec<dvac_tests::Proc> =
+        (1..=2).map(|id| dvac_tests::actor(id, &learner.grpc, "grpc", &[])).collect();
+    let actor_targets: Vec<String> = actors
+        .iter_mut()
+        .map(|a| {
+            let url =
+                a.wait_json("actor", std::time::Duration::from_secs(60))["metrics"].as_str().expect("url").to_owned();
+            url.trim_start_matches("http://").trim_end_matches("/metrics").to_owned()
+        })
+        .collect();
+    let learner_target = learner.metrics.trim_start_matches("http://").trim_end_matches("/metrics").to_owned();
+
+    let config = dir.path().join("prometheus.yml");
+    std::fs::write(&config, scrape_config_for(&learner_target, &actor_targets)).expect("write");
+    std::fs::copy(deploy().join("prometheus/alerts.yml"), dir.path().join("alerts.yml")).expect("copy");
+    let port = free_port();
+    let mut command = Command::new(&prometheus);
+    command
+        .arg(format!("--config.file={}", config.display()))
+        .arg(format!("--storage.tsdb.path={}", dir.path().join("tsdb").display()))
+        .arg(format!("--web.listen-address=127.0.0.1:{port}"))
+        .arg("--log.level=warn");
+    let _server = dvac_tests::Proc::start("prometheus", command);
+    let base = format!("http://127.0.0.1:{port}");
+    let minute = std::time::Duration::from_secs(60);
+
+    until(&base, "/api/v1/targets", minute, "every target up", |v| {
+        let active = v["data"]["activeTargets"].as_array().cloned().unwrap_or_default();
+        active.len() == 3 && active.iter().all(|t| t["health"] == "up")
+    });
+    let updates = |v: &serde_json::Value| -> Option<f64> { v["data"]["result"][0]["value"][1].as_str()?.parse().ok() };
+    let mut first = None;
+    until(&base, "/api/v1/query?query=dvac_updates_total", minute, "dvac_updates_total rising", |v| {
+        match (first, updates(v)) {
+            (Some(before), Some(now)) => now > before,
+            (None, now) => {
+                first = now;
+                false
+            }
+            (Some(_), None) => false,
+        }
+    });
+    learner.proc.kill();
+    until(&base, "/api/v1/alerts", minute, "DvacLearnerDown pending", |v| {
+        v["data"]["alerts"].as_array().is_some_and(|alerts| {
+            alerts.iter().any(|a| a["labels"]["alertname"] == "DvacLearnerDown" && a["state"] == "pending")
+        })
+    });
+}
