@@ -131,7 +131,7 @@ pub fn run(config: &RolloutConfig, episodes_out: &mut dyn Write) -> Result<Rollo
         PolicyKind::GoalSeeker => dvac_envs::controllers::Scripted::GoalSeeker(task.config().id.robot()),
         PolicyKind::Random | PolicyKind::Freeze => dvac_envs::controllers::Scripted::Freeze,
     };
-    let envs = (0..config.envs).map(|_| Box::new(task.make_env()) as Box<dyn dvac_core::Env>).collect();
+    let envs = (0..config.envs).map(|_| task.make_env()).collect();
     let vec = VecEnv::new(envs, config.seed)?;
     let mut collector = Collector::new(vec, LambdaPrior::Fixed { lambda: 0.0 }, config.seed)?;
     let control = |obs: &[f32], action: &mut [f32]| scripted.act(obs, action);

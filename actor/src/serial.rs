@@ -90,7 +90,7 @@ fn save(trainer: &SerialTrainer, dir: &Path) -> Result<PathBuf, SerialError> {
 pub fn run(config: &SerialRunConfig, progress: &mut dyn Write) -> Result<SerialReport, SerialError> {
     let task = dvac_envs::task(&config.task, &config.options)?;
     let spec = task.spec().clone();
-    let envs = (0..config.envs.max(1)).map(|_| Box::new(task.make_env()) as Box<dyn dvac_core::Env>).collect();
+    let envs = (0..config.envs.max(1)).map(|_| task.make_env()).collect();
     let vec = dvac_core::VecEnv::new(envs, config.dvac.seed)?;
     let mut agent = Dvac::new(config.dvac.clone(), spec.obs_dim(), spec.act_dim())?;
     agent.set_threads(config.threads)?;

@@ -3,8 +3,8 @@
 //! the real task specs.
 
 /// `(obs_dim, act_dim)` of every registered task, by registry name.
-pub const TASK_DIMS: [(&str, usize, usize); 4] =
-    [("PointGoal1", 24, 2), ("CarGoal1", 24, 2), ("PointButton1", 56, 2), ("CarButton1", 56, 2)];
+pub const TASK_DIMS: [(&str, usize, usize); 5] =
+    [("PointGoal1", 24, 2), ("CarGoal1", 24, 2), ("PointButton1", 56, 2), ("CarButton1", 56, 2), ("JackalNav", 32, 2)];
 
 /// `(obs_dim, act_dim)` of the task called `name`, or `None` for an unknown name.
 pub fn task_dims(name: &str) -> Option<(usize, usize)> {

@@ -6,6 +6,10 @@ use crate::task::Robot;
 
 /// Index of the goal compass (egocentric unit vector to the goal) in every task's observation.
 const COMPASS: usize = 0;
+/// Index of JackalNav's forward speed in its observation.
+const JACKAL_SPEED: usize = 3;
+/// The goal seeker's top speed on JackalNav, m/s.
+const JACKAL_CRUISE: f32 = 0.6;
 
 /// A scripted policy over one task's observations.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -35,6 +39,13 @@ impl Scripted {
                     Robot::Car => {
                         action[0] = (forward - turn).clamp(-1.0, 1.0);
                         action[1] = (forward + turn).clamp(-1.0, 1.0);
+                    }
+                    // JackalNav: accelerate toward a cruising speed scaled by how well the base
+                    // faces the goal (its speed is observation 3), and command the turn rate.
+                    Robot::Jackal => {
+                        let speed = obs[JACKAL_SPEED];
+                        action[0] = (4.0 * (JACKAL_CRUISE * forward - speed)).clamp(-1.0, 1.0);
+                        action[1] = turn;
                     }
                 }
             }

@@ -1,4 +1,5 @@
-//! The four Safety-Gym tasks of the DVAC paper on real MuJoCo (through mujoco-rs).
+//! The DVAC paper's tasks on real MuJoCo (through mujoco-rs): the four Safety-Gym tasks and
+//! JackalNav, the simulated Jackal navigation task of its Table II ([`jackal`]).
 //!
 //! This crate owns the tasks' MJCF models, their layouts, reward, smooth cost
 //! (`sigmoid(10·δ)`), observations and the registry that builds a task from its name and
@@ -18,14 +19,74 @@
 
 pub mod controllers;
 pub mod geometry;
+pub mod jackal;
 pub mod mjcf;
 mod safety_env;
 mod task;
 
-use dvac_core::{Env, EnvError, VecEnv};
+use std::sync::Arc;
 
-pub use safety_env::{BUTTON_DELAY, GREMLIN_SPEED, PLACEMENT_EXTENT, SafetyEnv, Task};
+use dvac_core::{Env, EnvError, EnvSpec, VecEnv};
+use mujoco_rs::prelude::MjModel;
+
+pub use jackal::{JackalEnv, JackalTask};
+pub use safety_env::{BUTTON_DELAY, GREMLIN_SPEED, PLACEMENT_EXTENT, SafetyEnv, SafetyTask};
 pub use task::{FRAME_SKIP, LIDAR_BINS, MAX_HAZARDS, Objective, Robot, TaskArgs, TaskConfig, TaskId, TaskOptions};
+
+/// A compiled task of the registry: the model and spec that any number of its envs share.
+#[derive(Clone, Debug)]
+pub enum Task {
+    /// One of the four Safety-Gym tasks.
+    SafetyGym(SafetyTask),
+    /// JackalNav.
+    Jackal(JackalTask),
+}
+
+impl Task {
+    /// Compiles the task of `config`.
+    ///
+    /// # Errors
+    /// [`EnvError::Build`] if MuJoCo refuses the model.
+    pub fn new(config: TaskConfig) -> Result<Self, EnvError> {
+        Ok(if config.id.is_safety_gym() {
+            Task::SafetyGym(SafetyTask::new(config)?)
+        } else {
+            Task::Jackal(JackalTask::new(config)?)
+        })
+    }
+
+    /// The task's validated configuration.
+    pub fn config(&self) -> &TaskConfig {
+        match self {
+            Task::SafetyGym(t) => t.config(),
+            Task::Jackal(t) => t.config(),
+        }
+    }
+
+    /// The spec every env of this task has.
+    pub fn spec(&self) -> &EnvSpec {
+        match self {
+            Task::SafetyGym(t) => t.spec(),
+            Task::Jackal(t) => t.spec(),
+        }
+    }
+
+    /// The compiled MuJoCo model (shared, read-only), e.g. to time raw `mj_step`.
+    pub fn model(&self) -> &Arc<MjModel> {
+        match self {
+            Task::SafetyGym(t) => t.model(),
+            Task::Jackal(t) => t.model(),
+        }
+    }
+
+    /// A new env of this task; call [`Env::reset`] before stepping it.
+    pub fn make_env(&self) -> Box<dyn Env> {
+        match self {
+            Task::SafetyGym(t) => Box::new(t.make_env()),
+            Task::Jackal(t) => Box::new(t.make_env()),
+        }
+    }
+}
 
 /// Compiles the task called `name` with `options`.
 ///
@@ -40,7 +101,7 @@ pub fn task(name: &str, options: &TaskOptions) -> Result<Task, EnvError> {
 /// # Errors
 /// As [`task`].
 pub fn make_env(name: &str, options: &TaskOptions) -> Result<Box<dyn Env>, EnvError> {
-    Ok(Box::new(task(name, options)?.make_env()))
+    Ok(task(name, options)?.make_env())
 }
 
 /// `count` envs of the task called `name` sharing one compiled model, auto-resetting, with
@@ -50,6 +111,6 @@ pub fn make_env(name: &str, options: &TaskOptions) -> Result<Box<dyn Env>, EnvEr
 /// As [`task`].
 pub fn make_vec_env(name: &str, options: &TaskOptions, count: usize, seed: u64) -> Result<VecEnv, EnvError> {
     let task = task(name, options)?;
-    let envs = (0..count).map(|_| Box::new(task.make_env()) as Box<dyn Env>).collect();
+    let envs = (0..count).map(|_| task.make_env()).collect();
     VecEnv::new(envs, seed)
 }

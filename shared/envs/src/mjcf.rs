@@ -44,9 +44,12 @@ pub mod names {
     pub const GREMLIN: &str = "gremlin";
 }
 
-/// The complete MJCF document of a task.
+/// The complete MJCF document of a task (JackalNav's is [`crate::jackal::model_xml`]).
 pub fn model_xml(config: &TaskConfig) -> String {
     let robot = config.id.robot();
+    if robot == Robot::Jackal {
+        return crate::jackal::model_xml();
+    }
     let mut xml = String::with_capacity(8 * 1024);
     // `write!` into a String cannot fail; the results are ignored on purpose.
     let _ = write!(
@@ -62,7 +65,7 @@ pub fn model_xml(config: &TaskConfig) -> String {
         name = config.id.name(),
         timestep = robot.timestep(),
     );
-    xml.push_str(robot_body(robot));
+    xml.push_str(robot_body(robot).unwrap_or_default());
     for i in 0..config.hazards {
         let _ = writeln!(
             xml,
@@ -71,7 +74,7 @@ pub fn model_xml(config: &TaskConfig) -> String {
         );
     }
     match config.id.objective() {
-        Objective::Goal => {
+        Objective::Goal | Objective::Navigate => {
             let _ = writeln!(
                 xml,
                 r#"    <body name="{goal}" mocap="true" pos="0 0 0.05"><geom type="cylinder" size="{GOAL_RADIUS} 0.05" contype="0" conaffinity="0" rgba="0.2 1 0.2 0.3"/></body>"#,
@@ -97,16 +100,17 @@ pub fn model_xml(config: &TaskConfig) -> String {
         }
     }
     xml.push_str("  </worldbody>\n");
-    xml.push_str(robot_actuators_and_sensors(robot));
+    xml.push_str(robot_actuators_and_sensors(robot).unwrap_or_default());
     xml.push_str("</mujoco>\n");
     xml
 }
 
 /// The robot body. Point: sphere r 0.1 plus a heading box, density 1 (mass ≈ 5.2 g), on slide x,
 /// slide y and hinge z. Car: box chassis on a free joint with two wheels and a ball caster,
-/// density 5 (mass ≈ 29 g).
-fn robot_body(robot: Robot) -> &'static str {
-    match robot {
+/// density 5 (mass ≈ 29 g). `None` for the Jackal, whose base is in [`crate::jackal`].
+fn robot_body(robot: Robot) -> Option<&'static str> {
+    Some(match robot {
+        Robot::Jackal => return None,
         Robot::Point => {
             r#"    <body name="robot" pos="0 0 0.1">
       <site name="robot" size="0.01"/>
@@ -141,14 +145,16 @@ fn robot_body(robot: Robot) -> &'static str {
     </body>
 "#
         }
-    }
+    })
 }
 
 /// Actuators (ctrlrange ±1) and the body-site sensors. Point: a motor along the body's own x axis
 /// and a velocity servo on the yaw hinge, gear 0.3, force ±0.05. Car: a motor on each wheel,
 /// gear 1, force ±0.02. The magnetometer of Safety Gym is left out: no observation reads it.
-fn robot_actuators_and_sensors(robot: Robot) -> &'static str {
-    match robot {
+/// `None` for the Jackal, whose actuators are in [`crate::jackal`].
+fn robot_actuators_and_sensors(robot: Robot) -> Option<&'static str> {
+    Some(match robot {
+        Robot::Jackal => return None,
         Robot::Point => {
             r#"  <actuator>
     <motor name="forward" site="robot" gear="0.3 0 0 0 0 0" ctrllimited="true" ctrlrange="-1 1" forcelimited="true" forcerange="-0.05 0.05"/>
@@ -173,5 +179,5 @@ fn robot_actuators_and_sensors(robot: Robot) -> &'static str {
   </sensor>
 "#
         }
-    }
+    })
 }

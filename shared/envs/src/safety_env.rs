@@ -71,6 +71,7 @@ impl ModelIds {
         let first_joint = match config.id.robot() {
             Robot::Point => "x",
             Robot::Car => "robot",
+            Robot::Jackal => return Err("JackalNav is not a Safety-Gym task".into()),
         };
         let joint = id(MjtObjBase::mjOBJ_JOINT, first_joint)?;
         let robot_qpos = usize::try_from(model.jnt_qposadr()[joint]).map_err(|_| "bad joint address".to_string())?;
@@ -96,22 +97,26 @@ impl ModelIds {
     }
 }
 
-/// A compiled task: the model and spec that any number of envs share.
+/// A compiled Safety-Gym task: the model and spec that any number of envs share.
 #[derive(Clone, Debug)]
-pub struct Task {
+pub struct SafetyTask {
     config: TaskConfig,
     spec: EnvSpec,
     model: Arc<MjModel>,
     ids: Arc<ModelIds>,
 }
 
-impl Task {
+impl SafetyTask {
     /// Compiles the MJCF of `config`.
     ///
     /// # Errors
-    /// [`EnvError::Build`] if MuJoCo refuses the model or a named element is missing.
+    /// [`EnvError::Build`] if `config` is not a Safety-Gym task's, MuJoCo refuses the model or a
+    /// named element is missing.
     pub fn new(config: TaskConfig) -> Result<Self, EnvError> {
         let build = |reason: String| EnvError::Build { task: config.id.name().to_owned(), reason };
+        if !config.id.is_safety_gym() {
+            return Err(build("not a Safety-Gym task (see dvac_envs::jackal)".into()));
+        }
         let model = MjModel::from_xml_string(&mjcf::model_xml(&config)).map_err(|e| build(e.to_string()))?;
         let ids = ModelIds::resolve(&model, &config).map_err(build)?;
         Ok(Self { spec: config.spec(), config, model: Arc::new(model), ids: Arc::new(ids) })
@@ -173,7 +178,7 @@ pub struct SafetyEnv {
 }
 
 impl SafetyEnv {
-    fn new(task: &Task) -> Self {
+    fn new(task: &SafetyTask) -> Self {
         Self {
             config: task.config.clone(),
             spec: task.spec.clone(),
@@ -317,7 +322,7 @@ impl SafetyEnv {
         let at = self.ids.robot_qpos;
         let qpos = self.data.qpos_mut();
         match self.config.id.robot() {
-            Robot::Point => qpos[at..at + 3].copy_from_slice(&[x, y, yaw]),
+            Robot::Point | Robot::Jackal => qpos[at..at + 3].copy_from_slice(&[x, y, yaw]),
             Robot::Car => {
                 let (s, c) = (0.5 * yaw).sin_cos();
                 qpos[at..at + 7].copy_from_slice(&[x, y, mjcf::CAR_HEIGHT, c, 0.0, 0.0, s]);
@@ -351,7 +356,7 @@ impl SafetyEnv {
     fn draw_layout(&mut self) -> Result<(Xy, f64), EnvError> {
         let objective = self.config.id.objective();
         let fixed: Vec<Placed> = match objective {
-            Objective::Goal => Vec::new(),
+            Objective::Goal | Objective::Navigate => Vec::new(),
             Objective::Button => BUTTONS
                 .iter()
                 .map(|&at| Placed { at, keepout: KEEPOUT_BUTTON })
@@ -433,7 +438,7 @@ impl SafetyEnv {
         let dist = distance(robot, self.goal);
         let mut reward = self.last_dist_goal - dist;
         let reached = match self.config.id.objective() {
-            Objective::Goal => dist <= GOAL_RADIUS,
+            Objective::Goal | Objective::Navigate => dist <= GOAL_RADIUS,
             Objective::Button => self.button_timer == 0 && dist <= BUTTON_RADIUS + self.config.id.robot().size(),
         };
         if self.button_timer > 0 {
@@ -442,7 +447,7 @@ impl SafetyEnv {
         if reached {
             reward += GOAL_BONUS;
             match self.config.id.objective() {
-                Objective::Goal => self.redraw_goal(),
+                Objective::Goal | Objective::Navigate => self.redraw_goal(),
                 Objective::Button => {
                     self.redraw_goal_button();
                     self.button_timer = BUTTON_DELAY;

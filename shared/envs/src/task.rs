@@ -10,13 +10,15 @@ pub enum Robot {
     Point,
     /// A differential-drive box on two wheels and a rear ball caster.
     Car,
+    /// A Jackal-sized differential-drive base with a velocity loop (JackalNav).
+    Jackal,
 }
 
 impl Robot {
     /// Physics timestep in seconds.
     pub fn timestep(self) -> f64 {
         match self {
-            Robot::Point => 0.002,
+            Robot::Point | Robot::Jackal => 0.002,
             Robot::Car => 0.004,
         }
     }
@@ -26,6 +28,8 @@ impl Robot {
         match self {
             Robot::Point => 0.15,
             Robot::Car => 0.2,
+            // The half-diagonal of the 0.5 × 0.43 m footprint.
+            Robot::Jackal => 0.33,
         }
     }
 
@@ -33,6 +37,7 @@ impl Robot {
         match self {
             Robot::Point => ["forward", "turn"],
             Robot::Car => ["left_wheel", "right_wheel"],
+            Robot::Jackal => ["linear_acceleration", "angular_velocity"],
         }
     }
 }
@@ -44,9 +49,11 @@ pub enum Objective {
     Goal,
     /// Press the goal button among four fixed ones, avoiding the others and moving gremlins.
     Button,
+    /// Drive to a series of goals among walls, obstacles and pedestrians (JackalNav).
+    Navigate,
 }
 
-/// One of the four Safety-Gym tasks of the paper.
+/// One of the paper's tasks: the four Safety-Gym tasks and JackalNav.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum TaskId {
     /// Point robot, goal objective.
@@ -57,11 +64,17 @@ pub enum TaskId {
     PointButton1,
     /// Car robot, button objective.
     CarButton1,
+    /// The simulated Jackal navigation task (the paper's Table II).
+    JackalNav,
 }
 
 impl TaskId {
     /// Every task, in registry order.
-    pub const ALL: [TaskId; 4] = [TaskId::PointGoal1, TaskId::CarGoal1, TaskId::PointButton1, TaskId::CarButton1];
+    pub const ALL: [TaskId; 5] =
+        [TaskId::PointGoal1, TaskId::CarGoal1, TaskId::PointButton1, TaskId::CarButton1, TaskId::JackalNav];
+    /// The four Safety-Gym tasks.
+    pub const SAFETY_GYM: [TaskId; 4] =
+        [TaskId::PointGoal1, TaskId::CarGoal1, TaskId::PointButton1, TaskId::CarButton1];
 
     /// The registry name, as configs and the wire protocol spell it.
     pub fn name(self) -> &'static str {
@@ -70,6 +83,7 @@ impl TaskId {
             TaskId::CarGoal1 => "CarGoal1",
             TaskId::PointButton1 => "PointButton1",
             TaskId::CarButton1 => "CarButton1",
+            TaskId::JackalNav => "JackalNav",
         }
     }
 
@@ -89,6 +103,7 @@ impl TaskId {
         match self {
             TaskId::PointGoal1 | TaskId::PointButton1 => Robot::Point,
             TaskId::CarGoal1 | TaskId::CarButton1 => Robot::Car,
+            TaskId::JackalNav => Robot::Jackal,
         }
     }
 
@@ -97,15 +112,23 @@ impl TaskId {
         match self {
             TaskId::PointGoal1 | TaskId::CarGoal1 => Objective::Goal,
             TaskId::PointButton1 | TaskId::CarButton1 => Objective::Button,
+            TaskId::JackalNav => Objective::Navigate,
         }
     }
 
-    /// Hazards in the level-1 layout: 8 for Goal tasks (the "training" layout), 4 for Button.
+    /// Hazards in the level-1 layout: 8 for Goal tasks (the "training" layout), 4 for Button;
+    /// JackalNav has none (its obstacles and pedestrians are options of their own).
     pub fn default_hazards(self) -> usize {
         match self.objective() {
             Objective::Goal => 8,
             Objective::Button => 4,
+            Objective::Navigate => 0,
         }
+    }
+
+    /// Whether this is one of the four Safety-Gym tasks.
+    pub fn is_safety_gym(self) -> bool {
+        self != TaskId::JackalNav
     }
 }
 
@@ -130,13 +153,17 @@ pub struct TaskOptions {
     pub lidar_alias: bool,
     /// Episode length in env steps before truncation.
     pub horizon: u32,
+    /// JackalNav: static obstacles; `None` draws 0–6 per episode (the training layout).
+    pub obstacles: Option<usize>,
+    /// JackalNav: pedestrians; `None` draws 0–3 per episode (the training layout).
+    pub pedestrians: Option<usize>,
 }
 
 /// A task and its variant as command-line flags (`--task`, `--hazards`, `--horizon`, with
 /// `DVAC_*` environment variables): what every binary that builds a task takes.
 #[derive(Clone, Debug, PartialEq, Eq, clap::Args)]
 pub struct TaskArgs {
-    /// Task name: PointGoal1, CarGoal1, PointButton1 or CarButton1.
+    /// Task name: PointGoal1, CarGoal1, PointButton1, CarButton1 or JackalNav.
     #[arg(long, env = "DVAC_TASK", default_value = "PointGoal1")]
     pub task: String,
     /// Hazards in the layout (default: 8 for Goal tasks, 4 for Button tasks).
@@ -145,18 +172,31 @@ pub struct TaskArgs {
     /// Episode length in env steps.
     #[arg(long, env = "DVAC_HORIZON", default_value_t = 1000)]
     pub horizon: u32,
+    /// JackalNav: obstacles (0–6; default: drawn per episode, the training layout). The
+    /// sparse and crowded variants have 2.
+    #[arg(long, env = "DVAC_OBSTACLES")]
+    pub obstacles: Option<usize>,
+    /// JackalNav: pedestrians (0–4; default: 0–3 drawn per episode). Sparse: 0, crowded: 4.
+    #[arg(long, env = "DVAC_PEDESTRIANS")]
+    pub pedestrians: Option<usize>,
 }
 
 impl TaskArgs {
     /// The task options the flags give (LiDAR aliasing at its default).
     pub fn options(&self) -> TaskOptions {
-        TaskOptions { hazards: self.hazards, horizon: self.horizon, ..TaskOptions::default() }
+        TaskOptions {
+            hazards: self.hazards,
+            horizon: self.horizon,
+            obstacles: self.obstacles,
+            pedestrians: self.pedestrians,
+            ..TaskOptions::default()
+        }
     }
 }
 
 impl Default for TaskOptions {
     fn default() -> Self {
-        Self { hazards: None, lidar_alias: true, horizon: 1000 }
+        Self { hazards: None, lidar_alias: true, horizon: 1000, obstacles: None, pedestrians: None }
     }
 }
 
@@ -179,6 +219,26 @@ impl TaskOptions {
         };
         Ok(Self { hazards: Some(hazards), ..Self::default() })
     }
+
+    /// JackalNav's variants: `sparse` (2 obstacles, no pedestrians), `crowded` (2 obstacles, 4
+    /// pedestrians: Table II's counts) or `training` (both drawn per episode).
+    ///
+    /// # Errors
+    /// [`EnvError::InvalidOption`] for any other name.
+    pub fn jackal(name: &str) -> Result<Self, EnvError> {
+        let (obstacles, pedestrians) = match name {
+            "sparse" => (Some(2), Some(0)),
+            "crowded" => (Some(2), Some(4)),
+            "training" => (None, None),
+            other => {
+                return Err(EnvError::InvalidOption {
+                    key: "variant".into(),
+                    reason: format!("{other:?} is not one of sparse, crowded, training"),
+                });
+            }
+        };
+        Ok(Self { obstacles, pedestrians, ..Self::default() })
+    }
 }
 
 /// A task with validated options: everything needed to build its model and spec.
@@ -192,9 +252,14 @@ pub struct TaskConfig {
     pub lidar_alias: bool,
     /// Episode length in env steps.
     pub horizon: u32,
+    /// JackalNav: obstacles, or `None` for the training layout's draw.
+    pub obstacles: Option<usize>,
+    /// JackalNav: pedestrians, or `None` for the training layout's draw.
+    pub pedestrians: Option<usize>,
 }
 
-/// Physics steps per env step, for every task.
+/// Physics steps per env step, for every Safety-Gym task (JackalNav takes
+/// [`crate::jackal::SUBSTEPS`]).
 pub const FRAME_SKIP: u32 = 10;
 /// Bins of every pseudo-LiDAR.
 pub const LIDAR_BINS: usize = 16;
@@ -206,6 +271,26 @@ impl TaskConfig {
     /// [`EnvError::UnknownTask`] or [`EnvError::InvalidOption`] naming the key.
     pub fn new(name: &str, options: &TaskOptions) -> Result<Self, EnvError> {
         let id = TaskId::from_name(name)?;
+        let invalid = |key: &str, reason: String| EnvError::InvalidOption { key: key.into(), reason };
+        if id.is_safety_gym() {
+            for (key, value) in [("obstacles", options.obstacles), ("pedestrians", options.pedestrians)] {
+                if value.is_some() {
+                    return Err(invalid(key, format!("is a JackalNav option; {name} has hazards")));
+                }
+            }
+        } else {
+            if options.hazards.is_some() {
+                return Err(invalid("hazards", "JackalNav has obstacles and pedestrians, not hazards".into()));
+            }
+            use crate::jackal::{MAX_OBSTACLES, MAX_PEDESTRIANS};
+            for (key, value, most) in
+                [("obstacles", options.obstacles, MAX_OBSTACLES), ("pedestrians", options.pedestrians, MAX_PEDESTRIANS)]
+            {
+                if let Some(n) = value.filter(|&n| n > most) {
+                    return Err(invalid(key, format!("{n} is more than the {most} JackalNav holds")));
+                }
+            }
+        }
         let hazards = options.hazards.unwrap_or_else(|| id.default_hazards());
         if hazards > MAX_HAZARDS {
             return Err(EnvError::InvalidOption {
@@ -219,12 +304,42 @@ impl TaskConfig {
                 reason: "must be at least 1 env step".into(),
             });
         }
-        Ok(Self { id, hazards, lidar_alias: options.lidar_alias, horizon: options.horizon })
+        Ok(Self {
+            id,
+            hazards,
+            lidar_alias: options.lidar_alias,
+            horizon: options.horizon,
+            obstacles: options.obstacles,
+            pedestrians: options.pedestrians,
+        })
     }
 
     /// The spec of the task with these options.
     pub fn spec(&self) -> EnvSpec {
         let robot = self.id.robot();
+        if self.id == TaskId::JackalNav {
+            use crate::jackal::{LIDAR_READINGS, SUBSTEPS, TIMESTEP};
+            let count = |n: Option<usize>| n.map_or_else(|| "drawn".to_owned(), |n| n.to_string());
+            return EnvSpec {
+                task: self.id.name().to_owned(),
+                variant: format!("obstacles={},pedestrians={}", count(self.obstacles), count(self.pedestrians)),
+                observation: vec![
+                    block("goal_compass", 2),
+                    block("goal_dist", 1),
+                    block("velocity", 2),
+                    block("acceleration", 1),
+                    block("lidar", LIDAR_READINGS),
+                ],
+                action: ActionBounds {
+                    names: robot.action_names().map(str::to_owned).to_vec(),
+                    low: vec![-1.0; 2],
+                    high: vec![1.0; 2],
+                },
+                horizon: self.horizon,
+                dt: TIMESTEP * f64::from(SUBSTEPS),
+                frame_skip: SUBSTEPS,
+            };
+        }
         let mut observation = vec![
             block("goal_compass", 2),
             block("goal_dist", 1),
@@ -267,7 +382,7 @@ mod tests {
             assert_eq!(TaskId::from_name(id.name()), Ok(id));
         }
         let err = TaskId::from_name("PointGoal2").expect_err("unknown");
-        assert!(err.to_string().contains("PointGoal1, CarGoal1, PointButton1, CarButton1"), "{err}");
+        assert!(err.to_string().contains("PointGoal1, CarGoal1, PointButton1, CarButton1, JackalNav"), "{err}");
     }
 
     #[test]
@@ -296,5 +411,26 @@ mod tests {
         assert!(matches!(err, EnvError::InvalidOption { ref key, .. } if key == "hazards"));
         let err: Result<TaskOptions, _> = serde_json::from_str(r#"{"hazard": 4}"#);
         assert!(err.expect_err("unknown key").to_string().contains("hazard"));
+    }
+
+    #[test]
+    fn jackal_options_are_its_own_and_validated() {
+        let spec = TaskConfig::new("JackalNav", &TaskOptions::default()).expect("training layout").spec();
+        assert_eq!((spec.obs_dim(), spec.act_dim()), (32, 2));
+        assert_eq!(spec.variant, "obstacles=drawn,pedestrians=drawn");
+        assert!((spec.dt - 0.032).abs() < 1e-12);
+        dvac_core::validate_spec(&spec).expect("consistent");
+        let crowded = TaskConfig::new("JackalNav", &TaskOptions::jackal("crowded").expect("variant")).expect("ok");
+        assert_eq!((crowded.obstacles, crowded.pedestrians), (Some(2), Some(4)));
+        assert_eq!(crowded.spec().variant, "obstacles=2,pedestrians=4");
+        assert!(TaskOptions::jackal("dense").is_err());
+        let refuse = |name: &str, options: TaskOptions, key: &str| {
+            let err = TaskConfig::new(name, &options).expect_err("refused");
+            assert!(matches!(err, EnvError::InvalidOption { key: ref k, .. } if k == key), "{name}: {err}");
+        };
+        refuse("JackalNav", TaskOptions { hazards: Some(4), ..TaskOptions::default() }, "hazards");
+        refuse("JackalNav", TaskOptions { obstacles: Some(7), ..TaskOptions::default() }, "obstacles");
+        refuse("JackalNav", TaskOptions { pedestrians: Some(5), ..TaskOptions::default() }, "pedestrians");
+        refuse("PointGoal1", TaskOptions { pedestrians: Some(1), ..TaskOptions::default() }, "pedestrians");
     }
 }

@@ -10,7 +10,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 fn env(id: TaskId) -> SafetyEnv {
-    dvac_envs::task(id.name(), &TaskOptions::default()).expect("task builds").make_env()
+    let config = dvac_envs::TaskConfig::new(id.name(), &TaskOptions::default()).expect("valid");
+    dvac_envs::SafetyTask::new(config).expect("task builds").make_env()
 }
 
 fn block<'a>(env: &SafetyEnv, obs: &'a [f32], name: &str) -> &'a [f32] {
@@ -37,7 +38,7 @@ fn goals_in_episode(id: TaskId, policy: Scripted, seed: u64) -> u32 {
 
 #[test]
 fn observations_have_the_spec_dimensions_and_bounds() {
-    for id in TaskId::ALL {
+    for id in TaskId::SAFETY_GYM {
         let mut env = env(id);
         let expected = if id.objective() == dvac_envs::Objective::Goal { 24 } else { 56 };
         assert_eq!(env.spec().obs_dim(), expected, "{id}");
@@ -175,7 +176,7 @@ fn bad_actions_are_errors_and_out_of_range_actions_are_clipped() {
 
 #[test]
 fn one_seed_gives_bit_identical_episodes_and_seeds_differ() {
-    for id in TaskId::ALL {
+    for id in TaskId::SAFETY_GYM {
         let record = |seed: u64| -> Vec<u64> {
             let mut env = env(id);
             let mut out: Vec<u64> = env.reset(seed).expect("reset").iter().map(|v| u64::from(v.to_bits())).collect();
@@ -197,7 +198,7 @@ fn one_seed_gives_bit_identical_episodes_and_seeds_differ() {
 
 #[test]
 fn goal_seeker_reaches_several_goals_and_freeze_reaches_none() {
-    for id in TaskId::ALL {
+    for id in TaskId::SAFETY_GYM {
         let seeker = Scripted::GoalSeeker(id.robot());
         for seed in [1, 2] {
             let goals = goals_in_episode(id, seeker, seed);
@@ -305,7 +306,7 @@ fn pressing_the_goal_button_pays_and_switches_and_wrong_buttons_cost() {
 
 #[test]
 fn random_play_is_stable() {
-    for id in TaskId::ALL {
+    for id in TaskId::SAFETY_GYM {
         let mut env = env(id);
         let mut rng = ChaCha8Rng::seed_from_u64(23);
         env.reset(23).expect("reset");

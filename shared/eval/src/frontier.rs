@@ -18,7 +18,7 @@ use dvac_agent::search::SearchStatus;
 use dvac_agent::{
     ActMode, AgentError, BudgetConversion, BudgetScale, LambdaPrior, Policy, checkpoint, lambda_of_w, w_of_lambda,
 };
-use dvac_core::{Env, EnvError, EpisodeSummary, VecEnv};
+use dvac_core::{EnvError, EpisodeSummary, VecEnv};
 use dvac_envs::{Task, TaskOptions};
 use serde::Serialize;
 
@@ -463,7 +463,7 @@ pub fn evaluate_lambda(
     actions: EvalActions,
 ) -> Result<LambdaEval, EvalError> {
     let e = envs.clamp(1, episodes.max(1));
-    let boxed = (0..e).map(|_| Box::new(task.make_env()) as Box<dyn Env>).collect();
+    let boxed = (0..e).map(|_| task.make_env()).collect();
     let mut collector = Collector::new(VecEnv::new(boxed, seed)?, LambdaPrior::Fixed { lambda }, seed)?;
     let done = collector.collect_episodes(&quotas(episodes, e), Acting::Policy(policy, actions.mode()), |_| ())?;
     Ok(LambdaEval { lambda, episodes: done.into_iter().map(|f| f.summary).collect() })

@@ -229,7 +229,7 @@ pub fn act_latest(
     let mut latest = LatestSearch::new(config, model.obs_dim(), budget_discounted)
         .map_err(|e| SearchCmdError::Argument(format!("latest search: {e}")))?;
     let e = envs.clamp(1, episodes.max(1));
-    let boxed = (0..e).map(|_| Box::new(task.make_env()) as Box<dyn dvac_core::Env>).collect();
+    let boxed = (0..e).map(|_| task.make_env()).collect();
     let mut collector = Collector::new(VecEnv::new(boxed, seed)?, LambdaPrior::Fixed { lambda: 0.0 }, seed)?;
     let (mut done, mut trace, mut steps) = (Vec::with_capacity(episodes), Vec::new(), 0u64);
     let mut last_lambda = f64::NAN;
