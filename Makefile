@@ -44,10 +44,12 @@ paper: build
 # every SOAK_KILL_EVERY_S seconds; ends with one JSON line (`lost` must be 0, `rss_growth` small).
 SOAK_MINUTES ?= 10
 SOAK_KILL_EVERY_S ?= 30
+SOAK_SAMPLE_EVERY_S ?= 30
 soak: build
 	@rm -rf runs/soak
 	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner soak --config deploy/configs/soak.toml \
-	  --minutes $(SOAK_MINUTES) --kill-every-s $(SOAK_KILL_EVERY_S) --transport $(TRANSPORT) --run-dir runs/soak
+	  --minutes $(SOAK_MINUTES) --kill-every-s $(SOAK_KILL_EVERY_S) --sample-every-s $(SOAK_SAMPLE_EVERY_S) \
+	  --transport $(TRANSPORT) --run-dir runs/soak
 
 # The deploy files' checkers (promtool, kubernetes-validate) into .tools, for make test.
 tools:

@@ -108,6 +108,9 @@ enum Command {
         /// Seconds between kills.
         #[arg(long, default_value_t = 30.0)]
         kill_every_s: f64,
+        /// Seconds between two samples of the memory series (from the full replay on).
+        #[arg(long, default_value_t = 30.0)]
+        sample_every_s: f64,
         /// Actor processes (the last one is the one killed).
         #[arg(long, default_value_t = 2)]
         actors: usize,
@@ -258,14 +261,19 @@ fn try_main() -> anyhow::Result<()> {
             })?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Soak { config, minutes, kill_every_s, actors, transport, run_dir, actor_bin } => {
+        Command::Soak { config, minutes, kill_every_s, sample_every_s, actors, transport, run_dir, actor_bin } => {
             anyhow::ensure!(minutes.is_finite() && minutes > 0.0, "--minutes must be a positive number");
             anyhow::ensure!(kill_every_s.is_finite() && kill_every_s > 0.0, "--kill-every-s must be a positive number");
+            anyhow::ensure!(
+                sample_every_s.is_finite() && sample_every_s > 0.0,
+                "--sample-every-s must be a positive number"
+            );
             anyhow::ensure!(actors >= 2, "--actors must be ≥ 2 (one is killed, the others keep training)");
             let soak = SoakConfig {
                 cluster: local_cluster(load_config(config.as_ref())?, actors, transport, run_dir, actor_bin, None),
                 duration: std::time::Duration::from_secs_f64(minutes * 60.0),
                 kill_every: std::time::Duration::from_secs_f64(kill_every_s),
+                sample_every: std::time::Duration::from_secs_f64(sample_every_s),
             };
             let report = runtime.block_on(async move {
                 let shutdown = dvac_transport::telemetry::shutdown_signal()?;

@@ -1,6 +1,8 @@
 //! The soak run (`make soak`): the local cluster for a fixed time while one actor is killed
 //! (`SIGKILL`) and restarted on a schedule. It reports whether anything acknowledged was lost
-//! and whether the learner's memory stayed flat once the replay buffer was full.
+//! and whether the learner's memory stayed flat once the replay buffer was full: a series of
+//! the learner's (and every live actor's) resident memory, sampled on a schedule from then on,
+//! with the second half's growth and a fitted slope, so that a leak shows apart from warm-up.
 //!
 //! `lost` adds up two independent checks:
 //! - acknowledgements the learner sent for transitions it did not insert
@@ -26,6 +28,8 @@ pub struct SoakConfig {
     pub duration: Duration,
     /// Time between kills of the last actor.
     pub kill_every: Duration,
+    /// Time between two samples of the memory series.
+    pub sample_every: Duration,
 }
 
 /// The soak's summary line.
@@ -54,6 +58,15 @@ pub struct SoakReport {
     pub rss_mb_end: f64,
     /// `rss_mb_end / rss_mb_start − 1`.
     pub rss_growth: f64,
+    /// The learner's resident memory from `rss_mb_start` on, every `sample_every`:
+    /// `[seconds since the soak began, MiB]`.
+    pub rss_mb_series: Vec<[f64; 2]>,
+    /// The last sample over the middle one, minus 1 (`None` with fewer than 3 samples).
+    pub rss_growth_second_half: Option<f64>,
+    /// The least-squares slope of the series, MiB per hour (`None` with fewer than 2 samples).
+    pub rss_slope_mb_per_hour: Option<f64>,
+    /// Every live actor's resident memory at the same instants: `[seconds, [MiB by actor id]]`.
+    pub actor_rss_mb_series: Vec<(f64, Vec<f64>)>,
     /// Seconds until the replay was full, if it filled.
     pub replay_full_at_s: Option<f64>,
     /// Env steps over the soak.
@@ -68,12 +81,39 @@ pub struct SoakReport {
 
 /// Resident set size of this process, MiB (0 where `/proc` is unavailable).
 pub fn rss_mb() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    rss_mb_of("self")
+}
+
+/// Resident set size of process `pid` (`"self"` for this one), MiB; 0 where `/proc` has no
+/// such process.
+fn rss_mb_of(pid: &str) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
     status
         .lines()
         .find_map(|l| l.strip_prefix("VmRSS:"))
         .and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok())
         .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// The last sample of `series` over its middle one, minus 1: growth over the second half.
+pub fn second_half_growth(series: &[[f64; 2]]) -> Option<f64> {
+    if series.len() < 3 {
+        return None;
+    }
+    let (middle, last) = (series[series.len() / 2][1], series[series.len() - 1][1]);
+    (middle > 0.0).then(|| last / middle - 1.0)
+}
+
+/// The least-squares slope of `[seconds, MiB]` samples, in MiB per hour.
+pub fn slope_mb_per_hour(series: &[[f64; 2]]) -> Option<f64> {
+    if series.len() < 2 {
+        return None;
+    }
+    let n = series.len() as f64;
+    let (mx, my) = (series.iter().map(|p| p[0]).sum::<f64>() / n, series.iter().map(|p| p[1]).sum::<f64>() / n);
+    let sxx: f64 = series.iter().map(|p| (p[0] - mx).powi(2)).sum();
+    let sxy: f64 = series.iter().map(|p| (p[0] - mx) * (p[1] - my)).sum();
+    (sxx > 0.0).then(|| sxy / sxx * 3600.0)
 }
 
 /// The last JSON line of an actor's stdout: `(run_id, transitions_acked)`.
@@ -110,6 +150,8 @@ pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> 
     let (mut restarts, mut unexpected, mut incarnation) = (0u64, 0u64, 0u32);
     let (mut rss_start, mut full_at) = (None::<f64>, None::<f64>);
     let mut first_update_at = None::<Instant>;
+    let (mut series, mut actor_series) = (Vec::<[f64; 2]>::new(), Vec::<(f64, Vec<f64>)>::new());
+    let mut last_sample = None::<Instant>;
     let mut last_kill = Instant::now();
     let mut interrupted = false;
     {
@@ -131,6 +173,12 @@ pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> 
             }
             if rss_start.is_none() && first_update_at.is_some_and(|t| t.elapsed() > Duration::from_secs(60)) {
                 rss_start = Some(rss_mb());
+            }
+            if rss_start.is_some() && last_sample.is_none_or(|t| t.elapsed() >= config.sample_every) {
+                let at = start.elapsed().as_secs_f64();
+                series.push([at, rss_mb()]);
+                actor_series.push((at, actors.iter().map(|a| rss_mb_of(&a.child.id().to_string())).collect()));
+                last_sample = Some(Instant::now());
             }
             if last_kill.elapsed() >= config.kill_every
                 && let Some(victim) = actors.last_mut()
@@ -210,10 +258,34 @@ pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> 
         rss_mb_start: rss_start,
         rss_mb_end: rss_end,
         rss_growth: if rss_start > 0.0 { rss_end / rss_start - 1.0 } else { 0.0 },
+        rss_growth_second_half: second_half_growth(&series),
+        rss_slope_mb_per_hour: slope_mb_per_hour(&series),
+        rss_mb_series: series,
+        actor_rss_mb_series: actor_series,
         replay_full_at_s: full_at,
         env_steps: report.env_steps,
         updates: report.updates,
         policy_version: status.policy_version,
         partial_episodes_dropped: dropped,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_series_figures_tell_growth_from_a_flat_line() {
+        let flat = [[0.0, 60.0], [30.0, 61.0], [60.0, 60.0], [90.0, 61.0], [120.0, 60.0]];
+        assert_eq!(second_half_growth(&flat), Some(0.0));
+        assert!(slope_mb_per_hour(&flat).is_some_and(|s| s.abs() < 1.0));
+        // 1 MiB a minute is 60 MiB an hour; the second half grows 64/62 − 1.
+        let leak: Vec<[f64; 2]> = (0..5).map(|i| [60.0 * f64::from(i), 60.0 + f64::from(i)]).collect();
+        assert!((slope_mb_per_hour(&leak).expect("slope") - 60.0).abs() < 1e-9);
+        assert!((second_half_growth(&leak).expect("growth") - (64.0 / 62.0 - 1.0)).abs() < 1e-12);
+        assert_eq!(second_half_growth(&leak[..2]), None);
+        assert_eq!(slope_mb_per_hour(&leak[..1]), None);
+        assert!(rss_mb() > 0.0, "this process has a resident set");
+        assert_eq!(rss_mb_of("no-such-process"), 0.0);
+    }
 }

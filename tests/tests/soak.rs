@@ -1,5 +1,5 @@
 //! A short soak with the real binaries: `dvac-learner soak` kills and restarts an actor on a
-//! schedule and reports no acknowledged transition lost.
+//! schedule, reports no acknowledged transition lost, and samples the memory series.
 #![allow(missing_docs)]
 
 use std::process::Command;
@@ -12,7 +12,8 @@ fn a_short_soak_with_actor_kills_loses_nothing_acknowledged() {
     let dir = tempfile::tempdir().expect("tmp");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/soak.toml");
     let mut cmd = Command::new(binary("dvac-learner"));
-    cmd.args(["soak", "--config", config, "--minutes", "0.75", "--kill-every-s", "10", "--run-dir"])
+    cmd.args(["soak", "--config", config, "--minutes", "0.75", "--kill-every-s", "10", "--sample-every-s", "4"])
+        .arg("--run-dir")
         .arg(dir.path())
         .env("RUST_LOG", "warn");
     let mut soak = Proc::start("dvac-learner soak", cmd);
@@ -29,4 +30,13 @@ fn a_short_soak_with_actor_kills_loses_nothing_acknowledged() {
     assert!(get("partial_episodes_dropped") >= 1.0, "the kills interrupted episodes: {report}");
     assert!(get("rss_mb_start") > 0.0 && get("rss_mb_end") > 0.0, "{report}");
     assert!(get("updates") > 0.0, "{report}");
+    // The memory series, from the full replay on, every 4 s: the learner's and both actors'.
+    assert!(report["replay_full_at_s"].as_f64().is_some_and(|t| t < 40.0), "{report}");
+    let series = report["rss_mb_series"].as_array().expect("series");
+    assert!(series.len() >= 2, "{report}");
+    assert!(series.iter().all(|p| p[1].as_f64().is_some_and(|mb| mb > 0.0)), "{report}");
+    assert!(report["rss_slope_mb_per_hour"].is_number(), "{report}");
+    let actors = report["actor_rss_mb_series"].as_array().expect("actor series");
+    assert_eq!(actors.len(), series.len(), "{report}");
+    assert!(actors.iter().all(|p| p[1].as_array().is_some_and(|mb| mb.len() == 2)), "{report}");
 }
