@@ -43,7 +43,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::geometry::{Xy, distance, sigmoid};
-use crate::task::TaskConfig;
+use crate::task::{JACKAL_LIDAR_READINGS, JACKAL_SUBSTEPS, JACKAL_TIMESTEP, TaskConfig};
+pub use crate::task::{MAX_OBSTACLES, MAX_PEDESTRIANS};
 
 /// Half-width of the arena inside its walls, metres.
 pub const ARENA_HALF: f64 = 3.0;
@@ -55,16 +56,12 @@ pub const OBSTACLE_HALF: f64 = 0.25;
 pub const PEDESTRIAN_RADIUS: f64 = 0.2;
 /// Walking speed of the pedestrians, m/s.
 pub const PEDESTRIAN_SPEED: f64 = 0.4;
-/// The most obstacles a layout holds.
-pub const MAX_OBSTACLES: usize = 6;
-/// The most pedestrians a layout holds (the crowded variant's 4).
-pub const MAX_PEDESTRIANS: usize = 4;
 /// The training layout's largest pedestrian count (the paper's text).
 pub const TRAINING_PEDESTRIANS: usize = 3;
 /// LiDAR beams, every 2° from −135° to +135°.
 pub const LIDAR_BEAMS: usize = 136;
 /// LiDAR readings in the observation: means over [`BEAMS_PER_READING`] beams.
-pub const LIDAR_READINGS: usize = 26;
+pub const LIDAR_READINGS: usize = JACKAL_LIDAR_READINGS;
 /// Beams averaged into one reading; reading `i` starts at beam `5·i`.
 pub const BEAMS_PER_READING: usize = 11;
 /// LiDAR range, metres: a beam that hits nothing reads this.
@@ -78,9 +75,9 @@ pub const COST_DISTANCE: f64 = 0.5;
 /// Discount of the terminal cost charged for the steps a terminated episode leaves.
 pub const TERMINAL_DISCOUNT: f64 = 0.99;
 /// Physics steps of 2 ms per env step.
-pub const SUBSTEPS: u32 = 16;
+pub const SUBSTEPS: u32 = JACKAL_SUBSTEPS;
 /// Physics timestep, seconds.
-pub const TIMESTEP: f64 = 0.002;
+pub const TIMESTEP: f64 = JACKAL_TIMESTEP;
 /// Weight of the previous angular-velocity command in the low-pass filter.
 pub const YAW_FILTER: f64 = 0.8;
 /// Top commanded forward speed, m/s.

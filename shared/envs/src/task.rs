@@ -258,9 +258,18 @@ pub struct TaskConfig {
     pub pedestrians: Option<usize>,
 }
 
-/// Physics steps per env step, for every Safety-Gym task (JackalNav takes
-/// [`crate::jackal::SUBSTEPS`]).
+/// Physics steps per env step, for every Safety-Gym task (JackalNav takes [`JACKAL_SUBSTEPS`]).
 pub const FRAME_SKIP: u32 = 10;
+/// JackalNav's physics timestep, seconds.
+pub const JACKAL_TIMESTEP: f64 = 0.002;
+/// JackalNav's physics steps per env step (31.25 Hz control).
+pub const JACKAL_SUBSTEPS: u32 = 16;
+/// The most obstacles a JackalNav layout holds.
+pub const MAX_OBSTACLES: usize = 6;
+/// The most pedestrians a JackalNav layout holds (the crowded variant's 4).
+pub const MAX_PEDESTRIANS: usize = 4;
+/// JackalNav's LiDAR readings in its observation.
+pub const JACKAL_LIDAR_READINGS: usize = 26;
 /// Bins of every pseudo-LiDAR.
 pub const LIDAR_BINS: usize = 16;
 
@@ -282,7 +291,6 @@ impl TaskConfig {
             if options.hazards.is_some() {
                 return Err(invalid("hazards", "JackalNav has obstacles and pedestrians, not hazards".into()));
             }
-            use crate::jackal::{MAX_OBSTACLES, MAX_PEDESTRIANS};
             for (key, value, most) in
                 [("obstacles", options.obstacles, MAX_OBSTACLES), ("pedestrians", options.pedestrians, MAX_PEDESTRIANS)]
             {
@@ -318,7 +326,6 @@ impl TaskConfig {
     pub fn spec(&self) -> EnvSpec {
         let robot = self.id.robot();
         if self.id == TaskId::JackalNav {
-            use crate::jackal::{LIDAR_READINGS, SUBSTEPS, TIMESTEP};
             let count = |n: Option<usize>| n.map_or_else(|| "drawn".to_owned(), |n| n.to_string());
             return EnvSpec {
                 task: self.id.name().to_owned(),
@@ -328,7 +335,7 @@ impl TaskConfig {
                     block("goal_dist", 1),
                     block("velocity", 2),
                     block("acceleration", 1),
-                    block("lidar", LIDAR_READINGS),
+                    block("lidar", JACKAL_LIDAR_READINGS),
                 ],
                 action: ActionBounds {
                     names: robot.action_names().map(str::to_owned).to_vec(),
@@ -336,8 +343,8 @@ impl TaskConfig {
                     high: vec![1.0; 2],
                 },
                 horizon: self.horizon,
-                dt: TIMESTEP * f64::from(SUBSTEPS),
-                frame_skip: SUBSTEPS,
+                dt: JACKAL_TIMESTEP * f64::from(JACKAL_SUBSTEPS),
+                frame_skip: JACKAL_SUBSTEPS,
             };
         }
         let mut observation = vec![
