@@ -38,13 +38,18 @@
 use std::sync::Arc;
 
 use dvac_core::{Env, EnvError, EnvSpec, Step, StepInfo, clip_action};
-use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase, MjtWarning};
+use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::geometry::{Xy, distance, sigmoid};
-use crate::task::{JACKAL_LIDAR_READINGS, JACKAL_SUBSTEPS, JACKAL_TIMESTEP, TaskConfig};
-pub use crate::task::{MAX_OBSTACLES, MAX_PEDESTRIANS};
+use crate::model::{Lookup, check_stable};
+use crate::task::TaskConfig;
+// The task's limits and dims are the registry's (task.rs), under this module's names.
+pub use crate::task::{
+    JACKAL_LIDAR_READINGS as LIDAR_READINGS, JACKAL_SUBSTEPS as SUBSTEPS, JACKAL_TIMESTEP as TIMESTEP, MAX_OBSTACLES,
+    MAX_PEDESTRIANS,
+};
 
 /// Half-width of the arena inside its walls, metres.
 pub const ARENA_HALF: f64 = 3.0;
@@ -60,8 +65,6 @@ pub const PEDESTRIAN_SPEED: f64 = 0.4;
 pub const TRAINING_PEDESTRIANS: usize = 3;
 /// LiDAR beams, every 2° from −135° to +135°.
 pub const LIDAR_BEAMS: usize = 136;
-/// LiDAR readings in the observation: means over [`BEAMS_PER_READING`] beams.
-pub const LIDAR_READINGS: usize = JACKAL_LIDAR_READINGS;
 /// Beams averaged into one reading; reading `i` starts at beam `5·i`.
 pub const BEAMS_PER_READING: usize = 11;
 /// LiDAR range, metres: a beam that hits nothing reads this.
@@ -74,10 +77,6 @@ pub const TERMINATION_CLEARANCE: f64 = 0.2;
 pub const COST_DISTANCE: f64 = 0.5;
 /// Discount of the terminal cost charged for the steps a terminated episode leaves.
 pub const TERMINAL_DISCOUNT: f64 = 0.99;
-/// Physics steps of 2 ms per env step.
-pub const SUBSTEPS: u32 = JACKAL_SUBSTEPS;
-/// Physics timestep, seconds.
-pub const TIMESTEP: f64 = JACKAL_TIMESTEP;
 /// Weight of the previous angular-velocity command in the low-pass filter.
 pub const YAW_FILTER: f64 = 0.8;
 /// Top commanded forward speed, m/s.
@@ -288,16 +287,11 @@ pub fn model_xml() -> String {
     use std::fmt::Write;
     let mut xml = String::with_capacity(8 * 1024);
     let wall = ARENA_HALF + 0.05;
+    // `write!` into a String cannot fail; the results are ignored on purpose.
+    xml.push_str(&crate::model::header("JackalNav", TIMESTEP));
     let _ = write!(
         xml,
-        r#"<mujoco model="dvac-JackalNav">
-  <compiler angle="radian"/>
-  <option timestep="{TIMESTEP}" integrator="implicitfast"/>
-  <visual><global offwidth="640" offheight="480"/></visual>
-  <worldbody>
-    <light pos="0 0 6" dir="0 0 -1" directional="true"/>
-    <geom name="floor" type="plane" size="3.5 3.5 0.1" rgba="0.85 0.85 0.85 1" contype="1" conaffinity="1"/>
-    <geom name="wall_east" type="box" pos="{wall} 0 0.25" size="0.05 3.1 0.25" contype="2" conaffinity="2" rgba="0.4 0.4 0.4 1"/>
+        r#"    <geom name="wall_east" type="box" pos="{wall} 0 0.25" size="0.05 3.1 0.25" contype="2" conaffinity="2" rgba="0.4 0.4 0.4 1"/>
     <geom name="wall_west" type="box" pos="-{wall} 0 0.25" size="0.05 3.1 0.25" contype="2" conaffinity="2" rgba="0.4 0.4 0.4 1"/>
     <geom name="wall_north" type="box" pos="0 {wall} 0.25" size="3.1 0.05 0.25" contype="2" conaffinity="2" rgba="0.4 0.4 0.4 1"/>
     <geom name="wall_south" type="box" pos="0 -{wall} 0.25" size="3.1 0.05 0.25" contype="2" conaffinity="2" rgba="0.4 0.4 0.4 1"/>
@@ -359,28 +353,17 @@ struct Ids {
 
 impl Ids {
     fn resolve(model: &MjModel) -> Result<Self, String> {
-        let id = |kind: MjtObjBase, name: &str| {
-            model.name_to_id(kind, name).ok_or_else(|| format!("the model has no {name:?}"))
-        };
-        let mocap = |name: &str| -> Result<usize, String> {
-            let body = id(MjtObjBase::mjOBJ_BODY, name)?;
-            usize::try_from(model.body_mocapid()[body]).map_err(|_| format!("{name:?} is not a mocap body"))
-        };
-        let sensor = |name: &str| -> Result<usize, String> {
-            let sensor = id(MjtObjBase::mjOBJ_SENSOR, name)?;
-            usize::try_from(model.sensor_adr()[sensor]).map_err(|_| format!("sensor {name:?} has no address"))
-        };
-        let joint = id(MjtObjBase::mjOBJ_JOINT, "x")?;
+        let ids = Lookup(model);
         Ok(Self {
-            robot_body: id(MjtObjBase::mjOBJ_BODY, "robot")?,
-            robot_qpos: usize::try_from(model.jnt_qposadr()[joint]).map_err(|_| "bad joint address".to_string())?,
-            velocimeter: sensor("velocimeter")?,
-            gyro: sensor("gyro")?,
-            obstacle_mocap: (0..MAX_OBSTACLES).map(|i| mocap(&format!("obstacle{i}"))).collect::<Result<_, _>>()?,
+            robot_body: ids.id(MjtObjBase::mjOBJ_BODY, "robot")?,
+            robot_qpos: ids.qpos("x")?,
+            velocimeter: ids.sensor("velocimeter")?,
+            gyro: ids.sensor("gyro")?,
+            obstacle_mocap: (0..MAX_OBSTACLES).map(|i| ids.mocap(&format!("obstacle{i}"))).collect::<Result<_, _>>()?,
             pedestrian_mocap: (0..MAX_PEDESTRIANS)
-                .map(|i| mocap(&format!("pedestrian{i}")))
+                .map(|i| ids.mocap(&format!("pedestrian{i}")))
                 .collect::<Result<_, _>>()?,
-            goal_mocap: mocap("goal")?,
+            goal_mocap: ids.mocap("goal")?,
         })
     }
 }
@@ -709,20 +692,9 @@ impl JackalEnv {
         }
     }
 
+    /// MuJoCo's silent resets of an unstable state, as an error that ends the episode.
     fn check_physics(&mut self) -> Result<(), EnvError> {
-        let warnings = self.data.warning();
-        let bad = [MjtWarning::mjWARN_BADQPOS, MjtWarning::mjWARN_BADQVEL, MjtWarning::mjWARN_BADQACC]
-            .iter()
-            .map(|&w| warnings[w as usize].number)
-            .sum::<i32>();
-        if bad > self.warnings_seen {
-            self.warnings_seen = bad;
-            self.over = Some(true);
-            return Err(EnvError::Diverged {
-                reason: format!("MuJoCo reported unstable simulation at t = {:.3} s", self.data.time()),
-            });
-        }
-        Ok(())
+        check_stable(&self.data, &mut self.warnings_seen).inspect_err(|_| self.over = Some(true))
     }
 }
 

@@ -21,6 +21,7 @@ pub mod controllers;
 pub mod geometry;
 pub mod jackal;
 pub mod mjcf;
+mod model;
 mod safety_env;
 mod task;
 

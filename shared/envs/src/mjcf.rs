@@ -51,20 +51,7 @@ pub fn model_xml(config: &TaskConfig) -> String {
         return crate::jackal::model_xml();
     }
     let mut xml = String::with_capacity(8 * 1024);
-    // `write!` into a String cannot fail; the results are ignored on purpose.
-    let _ = write!(
-        xml,
-        r#"<mujoco model="dvac-{name}">
-  <compiler angle="radian"/>
-  <option timestep="{timestep}" integrator="implicitfast"/>
-  <visual><global offwidth="640" offheight="480"/></visual>
-  <worldbody>
-    <light pos="0 0 4" dir="0 0 -1" directional="true"/>
-    <geom name="floor" type="plane" size="3.5 3.5 0.1" rgba="0.85 0.85 0.85 1" contype="1" conaffinity="1"/>
-"#,
-        name = config.id.name(),
-        timestep = robot.timestep(),
-    );
+    xml.push_str(&crate::model::header(config.id.name(), robot.timestep()));
     xml.push_str(robot_body(robot).unwrap_or_default());
     for i in 0..config.hazards {
         let _ = writeln!(

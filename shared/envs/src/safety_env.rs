@@ -3,7 +3,7 @@
 use std::sync::Arc;
 
 use dvac_core::{Env, EnvError, EnvSpec, Step, StepInfo, clip_action};
-use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase, MjtWarning};
+use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -11,6 +11,7 @@ use crate::geometry::{Frame, Lidar, Placed, Xy, cost_of_penetration, distance, p
 use crate::mjcf::{
     self, BUTTON_RADIUS, BUTTONS, GOAL_RADIUS, GREMLIN_CENTRES, GREMLIN_HALF_SIZE, GREMLIN_TRAVEL, HAZARD_RADIUS, names,
 };
+use crate::model::{Lookup, check_stable};
 use crate::task::{FRAME_SKIP, LIDAR_BINS, Objective, Robot, TaskConfig};
 
 /// Half-width of the square in which layouts are drawn, metres.
@@ -57,38 +58,27 @@ struct ModelIds {
 
 impl ModelIds {
     fn resolve(model: &MjModel, config: &TaskConfig) -> Result<Self, String> {
-        let id = |kind: MjtObjBase, name: &str| {
-            model.name_to_id(kind, name).ok_or_else(|| format!("the model has no {name:?}"))
-        };
-        let mocap = |name: &str| -> Result<usize, String> {
-            let body = id(MjtObjBase::mjOBJ_BODY, name)?;
-            usize::try_from(model.body_mocapid()[body]).map_err(|_| format!("{name:?} is not a mocap body"))
-        };
-        let sensor = |name: &str| -> Result<usize, String> {
-            let sensor = id(MjtObjBase::mjOBJ_SENSOR, name)?;
-            usize::try_from(model.sensor_adr()[sensor]).map_err(|_| format!("sensor {name:?} has no address"))
-        };
+        let ids = Lookup(model);
         let first_joint = match config.id.robot() {
             Robot::Point => "x",
             Robot::Car => "robot",
             Robot::Jackal => return Err("JackalNav is not a Safety-Gym task".into()),
         };
-        let joint = id(MjtObjBase::mjOBJ_JOINT, first_joint)?;
-        let robot_qpos = usize::try_from(model.jnt_qposadr()[joint]).map_err(|_| "bad joint address".to_string())?;
+        let robot_qpos = ids.qpos(first_joint)?;
         let button = config.id.objective() == Objective::Button;
         Ok(Self {
-            robot_body: id(MjtObjBase::mjOBJ_BODY, names::ROBOT)?,
+            robot_body: ids.id(MjtObjBase::mjOBJ_BODY, names::ROBOT)?,
             robot_qpos,
-            accelerometer: sensor(names::ACCELEROMETER)?,
-            velocimeter: sensor(names::VELOCIMETER)?,
-            gyro: sensor(names::GYRO)?,
+            accelerometer: ids.sensor(names::ACCELEROMETER)?,
+            velocimeter: ids.sensor(names::VELOCIMETER)?,
+            gyro: ids.sensor(names::GYRO)?,
             hazard_mocap: (0..config.hazards)
-                .map(|i| mocap(&format!("{}{i}", names::HAZARD)))
+                .map(|i| ids.mocap(&format!("{}{i}", names::HAZARD)))
                 .collect::<Result<_, _>>()?,
-            goal_mocap: if button { None } else { Some(mocap(names::GOAL)?) },
+            goal_mocap: if button { None } else { Some(ids.mocap(names::GOAL)?) },
             gremlin_mocap: if button {
                 (0..GREMLIN_CENTRES.len())
-                    .map(|i| mocap(&format!("{}{i}", names::GREMLIN)))
+                    .map(|i| ids.mocap(&format!("{}{i}", names::GREMLIN)))
                     .collect::<Result<_, _>>()?
             } else {
                 Vec::new()
@@ -504,21 +494,9 @@ impl SafetyEnv {
         }
     }
 
-    /// MuJoCo counts bad qpos/qvel/qacc and silently resets the state; surface that instead.
+    /// MuJoCo's silent resets of an unstable state, as an error that ends the episode.
     fn check_physics(&mut self) -> Result<(), EnvError> {
-        let warnings = self.data.warning();
-        let bad = [MjtWarning::mjWARN_BADQPOS, MjtWarning::mjWARN_BADQVEL, MjtWarning::mjWARN_BADQACC]
-            .iter()
-            .map(|&w| warnings[w as usize].number)
-            .sum::<i32>();
-        if bad > self.warnings_seen {
-            self.warnings_seen = bad;
-            self.phase = Phase::Over;
-            return Err(EnvError::Diverged {
-                reason: format!("MuJoCo reported unstable simulation at t = {:.3} s", self.data.time()),
-            });
-        }
-        Ok(())
+        check_stable(&self.data, &mut self.warnings_seen).inspect_err(|_| self.phase = Phase::Over)
     }
 }
 
