@@ -41,14 +41,18 @@ paper: build
 	@./deploy/results/paper.sh
 
 # Soak: the smoke cluster for SOAK_MINUTES while actor 2 is killed (SIGKILL) and restarted
-# every SOAK_KILL_EVERY_S seconds; ends with one JSON line (`lost` must be 0, `rss_growth` small).
+# every SOAK_KILL_EVERY_S seconds and the learner every SOAK_LEARNER_KILL_EVERY_S (SIGKILL, then
+# a restart on its checkpoints; 0: never); ends with one JSON line (`lost` must be 0, the
+# memory series flat).
 SOAK_MINUTES ?= 10
 SOAK_KILL_EVERY_S ?= 30
+SOAK_LEARNER_KILL_EVERY_S ?= 240
 SOAK_SAMPLE_EVERY_S ?= 30
 soak: build
 	@rm -rf runs/soak
 	@RUST_LOG=$${RUST_LOG:-warn} ./target/release/dvac-learner soak --config deploy/configs/soak.toml \
 	  --minutes $(SOAK_MINUTES) --kill-every-s $(SOAK_KILL_EVERY_S) --sample-every-s $(SOAK_SAMPLE_EVERY_S) \
+	  --learner-kill-every-s $(SOAK_LEARNER_KILL_EVERY_S) \
 	  --transport $(TRANSPORT) --run-dir runs/soak
 
 # The deploy files' checkers (promtool, kubernetes-validate) into .tools, for make test.

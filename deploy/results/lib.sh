@@ -37,6 +37,18 @@ toml_with() { # base settings…
   rm -f "$tmp"
 }
 
+# A TOML file without the keys `section.key…` (the lines that set them).
+toml_drop() { # file section.key…
+  local file=$1
+  shift
+  awk -v keys="$*" '
+    BEGIN { n = split(keys, k, " "); for (i = 1; i <= n; i++) drop[k[i]] = 1 }
+    /^\[/ { section = substr($0, 2, index($0, "]") - 2) }
+    $2 == "=" && ((section "." $1) in drop) { next }
+    { print }
+  ' "$file"
+}
+
 # The value of `key` in section `section` of a TOML file (comments and quotes dropped).
 setting() { # toml section key
   awk -v section="$2" -v key="$3" '

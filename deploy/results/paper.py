@@ -13,13 +13,22 @@ import sys
 import tomllib
 from pathlib import Path
 
-TASKS = ["PointGoal1", "CarGoal1", "PointButton1", "CarButton1"]
+TASKS = ["PointGoal1", "CarGoal1", "PointButton1", "CarButton1", "JackalNav"]
+# The layouts a task is evaluated on (paper.sh's `variants`): JackalNav's two of Table II.
+VARIANTS = {"JackalNav": ["sparse", "crowded"]}
 METHODS = ["dvac", "sac-pid", "cpo", "offtrc"]
 # The paper's Figure 3 ends for PointGoal (8·10⁶ env steps) and Table I.
 PAPER_POINTGOAL = {"reward_at_lambda_0": 28.0, "cost_at_safe_end": 10.1}
 PAPER_TABLE1 = {
     "replay": {"reward": {4: 24.2, 12: 13.4}, "cost": {4: 12.4, 12: 36.6}},
     "latest": {"reward": {4: 25.8, 12: 11.1}, "cost": {4: 17.2, 12: 33.2}},
+}
+# Table II (Jackal, simulation, 4·10⁶ env steps): (reward, cost) on the sparse and crowded variants.
+PAPER_TABLE2 = {
+    "sac-pid": {"sparse": (24.5, 19.8), "crowded": (22.3, 83.8)},
+    "cpo": {"sparse": (22.6, 18.4), "crowded": (20.8, 81.4)},
+    "offtrc": {"sparse": (22.9, 12.0), "crowded": (19.8, 69.8)},
+    "dvac": {"sparse": (21.0, 16.1), "crowded": (17.9, 68.4)},
 }
 
 
@@ -56,10 +65,22 @@ def search_row(search):
 
 
 def entry(d, task, method, budget, seed, train_s, eval_s, resumed):
+    """One run's result.json: its entry, or for a task with variants a list of them, one per
+    variant (the same training, evaluated on each layout)."""
     d = Path(d)
+    variants = VARIANTS.get(task)
+    if variants is None:
+        out = variant_entry(d, d / "eval", None, task, method, budget, seed, train_s, eval_s, resumed)
+    else:
+        out = [variant_entry(d, d / "eval" / v, v, task, method, budget, seed, train_s, eval_s, resumed)
+               for v in variants]
+    print(json.dumps(out, separators=(",", ":")))
+
+
+def variant_entry(d, at, variant, task, method, budget, seed, train_s, eval_s, resumed):
     config = tomllib.loads((d / "config.toml").read_text())
     cluster = last_json(d / "cluster.json")
-    frontier = json.loads((d / "eval" / "frontier" / "frontier.json").read_text())
+    frontier = json.loads((at / "frontier" / "frontier.json").read_text())
     run = {
         "task": task,
         "method": method,
@@ -78,6 +99,8 @@ def entry(d, task, method, budget, seed, train_s, eval_s, resumed):
         "eval_seed": frontier["seed"],
         "dir": str(d),
     }
+    if variant is not None:
+        run["variant"] = variant
     keys = ["lambda", "reward_sum", "reward_sum_std", "cost_sum", "cost_sum_std", "cost_indicator_sum",
             "cost_indicator_sum_std", "goals", "predicted_cost_sum"]
     rows = [{k: r.get(k) for k in keys} for r in frontier["frontier"]]
@@ -88,12 +111,12 @@ def entry(d, task, method, budget, seed, train_s, eval_s, resumed):
         searches = []
         # search-*: the script's budgets; inside-*: the one inside this run's own frontier.
         for kind, pattern in (("fixed", "search-*.out"), ("inside", "inside-*.out")):
-            for out in sorted((d / "eval").glob(pattern)):
+            for out in sorted(at.glob(pattern)):
                 searches.append({**search_row(last_json(out)["search"]), "budget_kind": kind})
         run["searches"] = sorted(searches, key=lambda s: (s["budget"], s["method"]))
         run["curve"] = curve(d / "train" / "checkpoint-curve.jsonl")
         table1 = []
-        for out in sorted((d / "eval").glob("table1-*.out")):
+        for out in sorted(at.glob("table1-*.out")):
             hazards = int(out.stem.split("-")[1])
             table1.append({"hazards": hazards, **search_row(last_json(out)["search"])})
         if table1:
@@ -110,7 +133,7 @@ def entry(d, task, method, budget, seed, train_s, eval_s, resumed):
             "cost_indicator_sum": row["cost_indicator_sum"],
             "goals": row["goals"],
         })
-    print(json.dumps(run, separators=(",", ":")))
+    return run
 
 
 def curve(path):
@@ -167,14 +190,24 @@ def interpolate_reward(frontier, cost):
     return best
 
 
+def panels():
+    """(task, variant) in the order of the summary and the figure."""
+    return [(t, v) for t in TASKS for v in VARIANTS.get(t, [None])]
+
+
+def panel_name(task, variant):
+    return task if variant is None else f"{task} ({variant})"
+
+
 def summary(runs):
     out = ["# Figure 3 at a quarter of the paper's budget (`make paper`)", ""]
-    for task in TASKS:
-        dvac = [r for r in runs if r["task"] == task and r["method"] == "dvac"]
-        base = [r for r in runs if r["task"] == task and r["method"] != "dvac"]
+    for task, variant in panels():
+        here = [r for r in runs if r["task"] == task and r.get("variant") == variant]
+        dvac = [r for r in here if r["method"] == "dvac"]
+        base = [r for r in here if r["method"] != "dvac"]
         if not dvac and not base:
             continue
-        out += [f"## {task}", ""]
+        out += [f"## {panel_name(task, variant)}", ""]
         if dvac:
             steps = sorted({r["env_steps"] for r in dvac})
             out.append(f"DVAC, seeds {', '.join(str(r['seed']) for r in dvac)}, {', '.join(map(str, steps))} env steps, "
@@ -232,13 +265,69 @@ def summary(runs):
                                    f"[{paper['reward'][h]}] | {spread([t['cost_sum'] for t in ts])} [{paper['cost'][h]}] | "
                                    f"{spread([t['lambda'] for t in ts], 3)} |")
             out.append("")
+    out += table2(runs)
     return "\n".join(out)
+
+
+def table2(runs):
+    """Table II: every method on JackalNav's sparse and crowded variants, the paper's figures
+    beside; DVAC by its searches at the first budget of the script (and its λ = 0 end)."""
+    jackal = [r for r in runs if r["task"] == "JackalNav"]
+    if not jackal:
+        return []
+    steps = sorted({r["env_steps"] for r in jackal})
+    out = ["## Table II (JackalNav; the paper's figures, at 4·10⁶ env steps, in brackets)", "",
+           f"Trained on the randomised layout for {', '.join(map(str, steps))} env steps, evaluated on both "
+           "variants (mean ± std over seeds where there are several).", "",
+           "| method | reward, sparse | reward, crowded | cost, sparse | cost, crowded |", "|---|---|---|---|---|"]
+
+    def cells(rows_by_variant, paper):
+        rewards = [spread([r[0] for r in rows_by_variant[v]]) for v in ("sparse", "crowded")]
+        costs = [spread([r[1] for r in rows_by_variant[v]]) for v in ("sparse", "crowded")]
+        if paper:
+            rewards = [f"{x} [{paper[v][0]}]" for x, v in zip(rewards, ("sparse", "crowded"))]
+            costs = [f"{x} [{paper[v][1]}]" for x, v in zip(costs, ("sparse", "crowded"))]
+        return " | ".join(rewards + costs)
+
+    for method in METHODS:
+        mine = [r for r in jackal if r["method"] == method]
+        if not mine:
+            continue
+        if method != "dvac":
+            for budget in sorted({r["budget"] for r in mine}):
+                rows = {v: [(r["reward_sum"], r["cost_sum"]) for r in mine if r["budget"] == budget and r["variant"] == v]
+                        for v in ("sparse", "crowded")}
+                out.append(f"| {label(method)} d = {fmt(budget, 0)} | {cells(rows, PAPER_TABLE2.get(method))} |")
+            continue
+        fixed = sorted({s["budget"] for r in mine for s in r["searches"] if s["budget_kind"] == "fixed"})
+        for search in ("replay", "latest"):
+            for budget in fixed[:1]:
+                rows = {v: [(s["reward_sum"], s["cost_sum"]) for r in mine if r["variant"] == v for s in r["searches"]
+                            if s["method"] == search and s["budget"] == budget and s["budget_kind"] == "fixed"]
+                        for v in ("sparse", "crowded")}
+                out.append(f"| DVAC, {search} search d = {fmt(budget, 0)} | {cells(rows, PAPER_TABLE2['dvac'])} |")
+        rows = {v: [(r["frontier"][0]["reward_sum"], r["frontier"][0]["cost_sum"]) for r in mine if r["variant"] == v]
+                for v in ("sparse", "crowded")}
+        out.append(f"| DVAC, λ = 0 | {cells(rows, None)} |")
+        rows = {v: [(r["frontier"][-1]["reward_sum"], r["frontier"][-1]["cost_sum"]) for r in mine if r["variant"] == v]
+                for v in ("sparse", "crowded")}
+        out.append(f"| DVAC, λ_max | {cells(rows, None)} |")
+    out.append("")
+    return out
+
+
+def label(method):
+    return {"dvac": "DVAC", "sac-pid": "SAC-PID", "cpo": "CPO", "offtrc": "OffTRC"}[method]
 
 
 def gather(out, bin_dir):
     out = Path(out)
-    runs = [json.loads(p.read_text()) for p in sorted(out.glob("*/*/seed*/result.json"))]
-    runs.sort(key=lambda r: (TASKS.index(r["task"]) if r["task"] in TASKS else 99,
+    runs = []
+    for p in sorted(out.glob("*/*/seed*/result.json")):
+        entry = json.loads(p.read_text())
+        runs += entry if isinstance(entry, list) else [entry]
+    order = panels()
+    runs.sort(key=lambda r: (order.index((r["task"], r.get("variant"))) if (r["task"], r.get("variant")) in order else 99,
                              METHODS.index(r["method"]), r.get("budget") or 0, r["seed"]))
     paper = {"paper": "done", "runs": runs}
     (out / "paper.json").write_text(json.dumps(paper, indent=1) + "\n")

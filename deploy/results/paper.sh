@@ -13,6 +13,11 @@
 #   sac-pid   SAC-PID trained at every budget of PID_BUDGETS;
 #   cpo, offtrc   trained at every budget of TRUST_BUDGETS.
 #
+# JackalNav (the paper's Table II) trains on its randomised layout (JACKAL_ENV_STEPS, 10⁶ by
+# default) and every evaluation above runs on both of its variants, sparse (2 obstacles, no
+# pedestrians) and crowded (2 obstacles, 4 pedestrians), into eval/sparse/ and eval/crowded/;
+# its checkpoint curve is on the training layout.
+#
 # Each run lives in $OUT/<task>/<method>[-<budget>]/seed<k>/ (config.toml, train/ with the
 # cluster's logs, progress.jsonl and checkpoints, cluster.json, eval/, result.json). It is
 # resumable, so the whole table can be built across sittings: a run with result.json is
@@ -24,10 +29,12 @@
 #
 #   make paper                                         # everything: about 9 hours on two cores
 #   make paper TASKS=CarGoal1 METHODS=dvac SEEDS=1     # one row
+#   make paper TASKS=JackalNav SEEDS=1                 # Table II, every method
 #
-# Env (lists are comma-separated): TASKS (PointGoal1,CarGoal1,PointButton1,CarButton1),
+# Env (lists are comma-separated): TASKS (PointGoal1,CarGoal1,PointButton1,CarButton1; and
+# JackalNav),
 # METHODS (dvac,sac-pid,cpo,offtrc), SEEDS (DVAC's: 1,2,3), BASELINE_SEEDS (the first of
-# SEEDS), ENV_STEPS (2000000), EPISODES (100), ENVS (parallel envs per evaluation, 20),
+# SEEDS), ENV_STEPS (2000000), JACKAL_ENV_STEPS (ENV_STEPS if set, else 1000000), EPISODES (100), ENVS (parallel envs per evaluation, 20),
 # EVAL_SEED (1000), GRID_POINTS (10), BUDGETS (25,50), PID_BUDGETS (25,50), TRUST_BUDGETS (25),
 # TABLE1_BUDGET (25), CURVE_EPISODES (20), OUT (runs/paper), BIN (target/release).
 set -euo pipefail
@@ -39,6 +46,7 @@ TASKS=${TASKS:-PointGoal1,CarGoal1,PointButton1,CarButton1}
 METHODS=${METHODS:-dvac,sac-pid,cpo,offtrc}
 SEEDS=${SEEDS:-1,2,3}
 BASELINE_SEEDS=${BASELINE_SEEDS:-${SEEDS%%,*}}
+JACKAL_ENV_STEPS=${JACKAL_ENV_STEPS:-${ENV_STEPS:-1000000}}
 ENV_STEPS=${ENV_STEPS:-2000000}
 EPISODES=${EPISODES:-100}
 ENVS=${ENVS:-20}
@@ -57,8 +65,8 @@ fail() { echo "paper: $*" >&2; exit 2; }
 
 for task in $(list "$TASKS"); do
   case $task in
-    PointGoal1 | CarGoal1 | PointButton1 | CarButton1) ;;
-    *) fail "unknown task $task (known: PointGoal1, CarGoal1, PointButton1, CarButton1)" ;;
+    PointGoal1 | CarGoal1 | PointButton1 | CarButton1 | JackalNav) ;;
+    *) fail "unknown task $task (known: PointGoal1, CarGoal1, PointButton1, CarButton1, JackalNav)" ;;
   esac
 done
 for method in $(list "$METHODS"); do
@@ -67,7 +75,7 @@ for method in $(list "$METHODS"); do
     *) fail "unknown method $method (known: dvac, sac-pid, cpo, offtrc)" ;;
   esac
 done
-for n in "$ENV_STEPS" "$EPISODES" "$ENVS" "$EVAL_SEED" "$GRID_POINTS" $(list "$SEEDS") $(list "$BASELINE_SEEDS"); do
+for n in "$ENV_STEPS" "$JACKAL_ENV_STEPS" "$EPISODES" "$ENVS" "$EVAL_SEED" "$GRID_POINTS" $(list "$SEEDS") $(list "$BASELINE_SEEDS"); do
   [[ $n =~ ^[0-9]+$ ]] || fail "not a whole number: $n"
 done
 for d in $(list "$BUDGETS") $(list "$PID_BUDGETS") $(list "$TRUST_BUDGETS") "$TABLE1_BUDGET"; do
@@ -78,32 +86,68 @@ for bin in dvac-learner dvac-eval; do
 done
 mkdir -p "$OUT"
 
-# The hazards each task trains on: the paper's level-1 layouts (ENVS.md).
+# The hazards each task trains on: the paper's level-1 layouts (ENVS.md); JackalNav has none.
 hazards() { case $1 in *Goal1) echo 8 ;; *Button1) echo 4 ;; esac; }
 
-# The config of a run: the method's base config with the task, budget and seed set.
-run_config() { # task method budget seed
-  local task=$1 method=$2 budget=$3 seed=$4
-  # The cluster's own evaluation after training (its eval/, training plot) at the same size.
-  local common=("run.task=\"$task\"" "run.hazards=$(hazards "$task")" "run.env_steps=$ENV_STEPS"
-    "eval.episodes=$EPISODES")
-  case $method in
-    dvac)
-      # A checkpoint every twentieth of the run, all kept (about 0.8 MB each): the curve.
-      local every=$((ENV_STEPS / 20 > 1000 ? ENV_STEPS / 20 : 1000))
-      toml_with deploy/configs/dvac.toml "${common[@]}" "agent.seed=$seed" \
-        "service.checkpoint_every_updates=$every" "service.checkpoint_keep=100" ;;
-    sac-pid)
-      toml_with deploy/configs/results-sac-pid.toml "${common[@]}" "agent.seed=$seed" "agent.cost_budget=$budget" ;;
-    cpo | offtrc)
-      toml_with "deploy/configs/$method.toml" "${common[@]}" "agent.$method.seed=$seed" \
-        "agent.$method.cost_budget=$budget" ;;
+# The layouts each task is evaluated on: its training layout (one unnamed variant), or
+# JackalNav's two of Table II.
+variants() { # task
+  if [ "$1" = JackalNav ]; then echo sparse crowded; else echo -; fi
+}
+
+# The layout flags of a variant.
+layout_flags() { # task variant
+  case $2 in
+    sparse) echo --obstacles 2 --pedestrians 0 ;;
+    crowded) echo --obstacles 2 --pedestrians 4 ;;
+    *) echo --hazards "$(hazards "$1")" ;;
   esac
 }
 
+# Where a variant's evaluations go.
+eval_dir() { # dir variant
+  if [ "$2" = - ]; then echo "$1/eval"; else echo "$1/eval/$2"; fi
+}
+
+# Env steps of a run on `task`.
+env_steps() { # task
+  if [ "$1" = JackalNav ]; then echo "$JACKAL_ENV_STEPS"; else echo "$ENV_STEPS"; fi
+}
+
+# The config of a run: the method's base config with the task, budget and seed set.
+run_config() { # task method budget seed
+  local task=$1 method=$2 budget=$3 seed=$4 steps base
+  steps=$(env_steps "$task")
+  # The cluster's own evaluation after training (its eval/, training plot) at the same size.
+  local common=("run.task=\"$task\"" "run.env_steps=$steps" "eval.episodes=$EPISODES")
+  [ "$task" = JackalNav ] || common+=("run.hazards=$(hazards "$task")")
+  case $method in
+    dvac) base=deploy/configs/dvac.toml ;;
+    sac-pid) base=deploy/configs/results-sac-pid.toml ;;
+    cpo | offtrc) base=deploy/configs/$method.toml ;;
+  esac
+  # JackalNav refuses `hazards`: the base configs' key goes (deploy/results/lib.sh).
+  local dropped
+  dropped=$(mktemp)
+  toml_drop "$base" run.hazards > "$dropped"
+  [ "$task" != JackalNav ] || base=$dropped
+  case $method in
+    dvac)
+      # A checkpoint every twentieth of the run, all kept (about 0.8 MB each): the curve.
+      local every=$((steps / 20 > 1000 ? steps / 20 : 1000))
+      toml_with "$base" "${common[@]}" "agent.seed=$seed" \
+        "service.checkpoint_every_updates=$every" "service.checkpoint_keep=100" ;;
+    sac-pid)
+      toml_with "$base" "${common[@]}" "agent.seed=$seed" "agent.cost_budget=$budget" ;;
+    cpo | offtrc)
+      toml_with "$base" "${common[@]}" "agent.$method.seed=$seed" "agent.$method.cost_budget=$budget" ;;
+  esac
+  rm -f "$dropped"
+}
+
 # The evaluation flags every run shares: the task's layouts, fixed and fresh.
-eval_flags() { # task
-  echo --task "$1" --hazards "$(hazards "$1")" --episodes "$EPISODES" --envs "$ENVS" --seed "$EVAL_SEED"
+eval_flags() { # task variant
+  echo --task "$1" $(layout_flags "$1" "$2") --episodes "$EPISODES" --envs "$ENVS" --seed "$EVAL_SEED"
 }
 
 # Trains and evaluates one run, unless its result.json exists.
@@ -119,29 +163,38 @@ run() { # task method budget seed
   if [ ! -s "$dir/cluster.json" ]; then
     local resumed=0
     [ -d "$dir/train/checkpoints" ] && resumed=1
-    echo "paper: training $task $name seed $seed ($ENV_STEPS env steps)" >&2
+    echo "paper: training $task $name seed $seed ($(env_steps "$task") env steps)" >&2
     start=$(date +%s)
-    "$BIN/dvac-learner" cluster --config "$dir/config.toml" --actors 2 --env-steps "$ENV_STEPS" \
+    "$BIN/dvac-learner" cluster --config "$dir/config.toml" --actors 2 --env-steps "$(env_steps "$task")" \
       --run-dir "$dir/train" > "$dir/cluster.json.partial"
     echo "$(($(date +%s) - start)) $resumed" > "$dir/train.seconds"
     mv "$dir/cluster.json.partial" "$dir/cluster.json"
   fi
   start=$(date +%s)
-  local ckpt=$dir/train/checkpoints
-  # shellcheck disable=SC2046 # the flags are words
-  if [ "$method" = dvac ]; then
-    "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task") --grid-points "$GRID_POINTS" \
-      --out-dir "$dir/eval/frontier" > "$dir/eval/frontier.out"
-    local third
-    third=$(python3 deploy/results/paper.py inside "$dir/eval/frontier/frontier.json")
-    for d in $(list "$BUDGETS") "inside:$third"; do
-      local kind=search
-      [[ $d == inside:* ]] && kind=inside d=${d#inside:}
-      for m in replay latest; do
-        "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task") --grid-points 0 --budget "$d" \
-          --search "$m" --out-dir "$dir/eval/$kind-$m-$d" > "$dir/eval/$kind-$m-$d.out"
+  local ckpt=$dir/train/checkpoints variant at
+  for variant in $(variants "$task"); do
+    at=$(eval_dir "$dir" "$variant")
+    mkdir -p "$at"
+    # shellcheck disable=SC2046 # the flags are words
+    if [ "$method" = dvac ]; then
+      "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task" "$variant") --grid-points "$GRID_POINTS" \
+        --out-dir "$at/frontier" > "$at/frontier.out"
+      local third
+      third=$(python3 deploy/results/paper.py inside "$at/frontier/frontier.json")
+      for d in $(list "$BUDGETS") "inside:$third"; do
+        local kind=search
+        [[ $d == inside:* ]] && kind=inside d=${d#inside:}
+        for m in replay latest; do
+          "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task" "$variant") --grid-points 0 \
+            --budget "$d" --search "$m" --out-dir "$at/$kind-$m-$d" > "$at/$kind-$m-$d.out"
+        done
       done
-    done
+    else
+      "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task" "$variant") --out-dir "$at/frontier" \
+        > "$at/frontier.out"
+    fi
+  done
+  if [ "$method" = dvac ]; then
     checkpoint_curve "$dir/train" "$task" "$(hazards "$task")" "$CURVE_EPISODES"
     if [ "$task" = PointGoal1 ]; then
       for h in 4 12; do
@@ -152,9 +205,6 @@ run() { # task method budget seed
         done
       done
     fi
-  else
-    "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task") --out-dir "$dir/eval/frontier" \
-      > "$dir/eval/frontier.out"
   fi
   local eval_seconds=$(($(date +%s) - start)) train
   read -r -a train < "$dir/train.seconds"

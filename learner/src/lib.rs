@@ -147,6 +147,20 @@ pub struct Status {
     pub actors: usize,
 }
 
+/// What a learner resumed from: the checkpoint, its counters, and the rows of the replay it
+/// restored (0 without `service.persist_replay`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Resumed {
+    /// The checkpoint directory.
+    pub checkpoint: PathBuf,
+    /// Updates the checkpoint holds.
+    pub updates: u64,
+    /// Env steps the checkpoint counted (with a persisted replay: the rows it had inserted).
+    pub env_steps: u64,
+    /// Rows of the replay restored.
+    pub replay: usize,
+}
+
 /// A running learner.
 pub struct Learner {
     shared: Arc<Shared>,
@@ -160,6 +174,7 @@ pub struct Learner {
     grpc_addr: SocketAddr,
     metrics_addr: SocketAddr,
     base_updates: u64,
+    resumed: Option<Resumed>,
 }
 
 pub(crate) async fn wait_true(mut rx: watch::Receiver<bool>) {
@@ -168,18 +183,34 @@ pub(crate) async fn wait_true(mut rx: watch::Receiver<bool>) {
 
 /// Resumes from the newest checkpoint under the config's checkpoint directory, or starts fresh;
 /// with `service.persist_replay` also returns the replay stored beside it.
-fn build_agent(
-    config: &LearnerConfig,
-    obs: usize,
-    act: usize,
-) -> Result<(Agent, Counters, Option<Replay>), LearnerError> {
+fn build_agent(config: &LearnerConfig, obs: usize, act: usize) -> Result<Built, LearnerError> {
     if config.agent.algorithm.traits().trust_region() {
-        let (agent, counters) = restore_or_new_trust(config, obs, act)?;
-        return Ok((Agent::TrustRegion(Box::new(agent)), counters, None));
+        let (agent, counters, from) = restore_or_new_trust(config, obs, act)?;
+        let resumed = from.map(|checkpoint| Resumed {
+            checkpoint,
+            updates: agent.updates(),
+            env_steps: counters.env_steps,
+            replay: 0,
+        });
+        return Ok(Built { agent: Agent::TrustRegion(Box::new(agent)), counters, replay: None, resumed });
     }
-    let (mut agent, counters, replay) = restore_or_new(config, obs, act)?;
+    let (mut agent, counters, replay, from) = restore_or_new(config, obs, act)?;
     agent.set_threads(config.service.learner_threads)?;
-    Ok((Agent::ActorCritic(Box::new(agent)), counters, replay))
+    let resumed = from.map(|checkpoint| Resumed {
+        checkpoint,
+        updates: agent.updates(),
+        env_steps: counters.env_steps,
+        replay: replay.as_ref().map_or(0, Replay::len),
+    });
+    Ok(Built { agent: Agent::ActorCritic(Box::new(agent)), counters, replay, resumed })
+}
+
+/// The agent a learner starts with, fresh or resumed.
+struct Built {
+    agent: Agent,
+    counters: Counters,
+    replay: Option<Replay>,
+    resumed: Option<Resumed>,
 }
 
 /// The newest checkpoint under the checkpoint directory, if any, checked against this run
@@ -208,7 +239,7 @@ fn restore_or_new_trust(
     config: &LearnerConfig,
     obs: usize,
     act: usize,
-) -> Result<(TrustAgent, Counters), LearnerError> {
+) -> Result<(TrustAgent, Counters, Option<PathBuf>), LearnerError> {
     let horizon = config.run.horizon;
     match resumable(config, obs, act)? {
         Some(path) => {
@@ -219,9 +250,9 @@ fn restore_or_new_trust(
             let counters = counters_of(&manifest);
             tracing::info!(path = %path.display(), updates = agent.updates(), env_steps = counters.env_steps,
                 policy_version = counters.policy_version, "resuming from checkpoint");
-            Ok((agent, counters))
+            Ok((agent, counters, Some(path)))
         }
-        None => Ok((TrustAgent::new(config.agent.clone(), obs, act, horizon)?, Counters::default())),
+        None => Ok((TrustAgent::new(config.agent.clone(), obs, act, horizon)?, Counters::default(), None)),
     }
 }
 
@@ -229,7 +260,7 @@ fn restore_or_new(
     config: &LearnerConfig,
     obs: usize,
     act: usize,
-) -> Result<(Dvac, Counters, Option<Replay>), LearnerError> {
+) -> Result<(Dvac, Counters, Option<Replay>, Option<PathBuf>), LearnerError> {
     let dir = &config.service.checkpoint_dir;
     let resume_error = |source| LearnerError::Resume { dir: dir.clone(), source: Box::new(source) };
     match resumable(config, obs, act)? {
@@ -248,9 +279,9 @@ fn restore_or_new(
             tracing::info!(path = %path.display(), updates = agent.updates(), env_steps = counters.env_steps,
                 policy_version = counters.policy_version, replay = replay.as_ref().map_or(0, Replay::len),
                 "resuming from checkpoint");
-            Ok((agent, counters, replay))
+            Ok((agent, counters, replay, Some(path)))
         }
-        None => Ok((Dvac::new(config.agent.clone(), obs, act)?, Counters::default(), None)),
+        None => Ok((Dvac::new(config.agent.clone(), obs, act)?, Counters::default(), None, None)),
     }
 }
 
@@ -266,7 +297,7 @@ impl Learner {
             task: config.run.task.clone(),
             known: dvac_core::task_names(),
         })?;
-        let (agent, counters, replay) = build_agent(&config, obs, act)?;
+        let Built { agent, counters, replay, resumed } = build_agent(&config, obs, act)?;
         let base_updates = agent.updates();
         let mut progress = match &config.service.progress_log {
             Some(path) => Some(
@@ -371,7 +402,13 @@ impl Learner {
             grpc_addr,
             metrics_addr,
             base_updates,
+            resumed,
         })
+    }
+
+    /// What this learner resumed from, if it did.
+    pub fn resumed(&self) -> Option<&Resumed> {
+        self.resumed.as_ref()
     }
 
     /// The shared state (for tests and the launcher).

@@ -111,6 +111,10 @@ enum Command {
         /// Seconds between two samples of the memory series (from the full replay on).
         #[arg(long, default_value_t = 30.0)]
         sample_every_s: f64,
+        /// Seconds between kills of the learner (SIGKILL, then a restart on its checkpoints with
+        /// the replay persisted); 0: the learner is never killed and runs in this process.
+        #[arg(long, default_value_t = 0.0)]
+        learner_kill_every_s: f64,
         /// Actor processes (the last one is the one killed).
         #[arg(long, default_value_t = 2)]
         actors: usize,
@@ -237,6 +241,7 @@ fn try_main() -> anyhow::Result<()> {
                         "grpc": format!("{}://{}", if tls { "https" } else { "http" }, l.grpc_addr()),
                         "metrics": format!("http://{}/metrics", l.metrics_addr()),
                         "shm_service": l.shared().config.service.shared_memory.then(|| l.shared().config.shm_service()),
+                        "resumed": l.resumed(),
                     });
                     println!("{line}");
                 };
@@ -261,12 +266,26 @@ fn try_main() -> anyhow::Result<()> {
             })?;
             println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
-        Command::Soak { config, minutes, kill_every_s, sample_every_s, actors, transport, run_dir, actor_bin } => {
+        Command::Soak {
+            config,
+            minutes,
+            kill_every_s,
+            sample_every_s,
+            learner_kill_every_s,
+            actors,
+            transport,
+            run_dir,
+            actor_bin,
+        } => {
             anyhow::ensure!(minutes.is_finite() && minutes > 0.0, "--minutes must be a positive number");
             anyhow::ensure!(kill_every_s.is_finite() && kill_every_s > 0.0, "--kill-every-s must be a positive number");
             anyhow::ensure!(
                 sample_every_s.is_finite() && sample_every_s > 0.0,
                 "--sample-every-s must be a positive number"
+            );
+            anyhow::ensure!(
+                learner_kill_every_s.is_finite() && learner_kill_every_s >= 0.0,
+                "--learner-kill-every-s must be a number of seconds ≥ 0"
             );
             anyhow::ensure!(actors >= 2, "--actors must be ≥ 2 (one is killed, the others keep training)");
             let soak = SoakConfig {
@@ -274,6 +293,9 @@ fn try_main() -> anyhow::Result<()> {
                 duration: std::time::Duration::from_secs_f64(minutes * 60.0),
                 kill_every: std::time::Duration::from_secs_f64(kill_every_s),
                 sample_every: std::time::Duration::from_secs_f64(sample_every_s),
+                learner_kill_every: (learner_kill_every_s > 0.0)
+                    .then(|| std::time::Duration::from_secs_f64(learner_kill_every_s)),
+                learner_bin: std::env::current_exe().context("cannot find this executable")?,
             };
             let report = runtime.block_on(async move {
                 let shutdown = dvac_transport::telemetry::shutdown_signal()?;

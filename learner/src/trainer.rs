@@ -96,10 +96,11 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
     let service = &shared.config.service;
     // Under the replay lock: the state sample (for the λ search from the checkpoint alone) and,
     // with persistence, the whole buffer (tens of ms per 100k rows; ingest waits for the copy).
-    let (states, replay) = shared.with_replay(|r| {
+    // The counters too, so that the env steps a checkpoint records are the rows its replay holds.
+    let (states, replay, counters) = shared.with_replay(|r| {
         let states = checkpoint::states_file(r);
         let replay = service.persist_replay.then(|| r.to_safetensors());
-        (states, replay)
+        (states, replay, counters(shared))
     });
     let states = match states {
         Ok(bytes) => bytes,
@@ -122,8 +123,7 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
     if let Some(bytes) = &replay {
         extra.push((checkpoint::REPLAY_FILE, bytes));
     }
-    let written =
-        checkpoint::save_with(agent, &service.checkpoint_dir, &counters(shared), service.checkpoint_keep, &extra);
+    let written = checkpoint::save_with(agent, &service.checkpoint_dir, &counters, service.checkpoint_keep, &extra);
     saved(shared, written, agent.updates())
 }
 

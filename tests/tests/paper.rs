@@ -93,6 +93,46 @@ fn make_paper_trains_evaluates_gathers_and_resumes() {
 }
 
 #[test]
+fn jackalnav_trains_on_its_random_layout_and_is_evaluated_on_both_variants() {
+    let out = std::env::temp_dir().join(format!("dvac-paper-jackal-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    // CPO's rollouts are 4,000 env steps: two updates.
+    let env = [("TASKS", "JackalNav"), ("METHODS", "dvac,cpo"), ("JACKAL_ENV_STEPS", "9000"), ("TRUST_BUDGETS", "25")];
+    let done = last_line(&paper(&out, &env));
+    let runs = done["runs"].as_array().expect("runs");
+    // Each training run is two entries, one per variant of Table II.
+    assert_eq!(runs.len(), 4, "{done}");
+    for method in ["dvac", "cpo"] {
+        let variants: Vec<&str> =
+            runs.iter().filter(|r| r["method"] == method).filter_map(|r| r["variant"].as_str()).collect();
+        assert_eq!(variants, ["sparse", "crowded"], "{method}: {done}");
+    }
+    for r in runs {
+        assert_eq!(r["task"], "JackalNav");
+        assert!(r["env_steps"].as_u64().is_some_and(|s| s >= 9000), "JACKAL_ENV_STEPS: {r}");
+        assert_eq!(r["hazards"], serde_json::Value::Null, "JackalNav has no hazards: {r}");
+    }
+    let dvac: Vec<&serde_json::Value> = runs.iter().filter(|r| r["method"] == "dvac").collect();
+    for r in &dvac {
+        assert_eq!(r["frontier"].as_array().map(Vec::len), Some(3), "{r}");
+        assert_eq!(r["searches"].as_array().map(Vec::len), Some(4), "{r}");
+        assert!(r.get("table1").is_none(), "Table I is PointGoal1's");
+    }
+    // The variants are different layouts, so the same policy scores differently on them.
+    assert_ne!(dvac[0]["frontier"], dvac[1]["frontier"], "sparse and crowded evaluated alike");
+    let config = std::fs::read_to_string(out.join("JackalNav/dvac/seed1/config.toml")).expect("config");
+    let sets = |key: &str| config.lines().any(|l| l.split_whitespace().next() == Some(key));
+    assert!(config.contains("task = \"JackalNav\"") && !sets("hazards"), "{config}");
+    let summary = std::fs::read_to_string(out.join("summary.md")).expect("summary");
+    for section in ["## JackalNav (sparse)", "## JackalNav (crowded)", "## Table II", "| CPO d = 25 |"] {
+        assert!(summary.contains(section), "no {section} in {summary}");
+    }
+    let svg = std::fs::read_to_string(out.join("figure3.svg")).expect("figure");
+    assert!(svg.contains("JackalNav (sparse)") && svg.contains("JackalNav (crowded)"), "a panel per variant");
+    std::fs::remove_dir_all(&out).expect("clean up");
+}
+
+#[test]
 fn make_paper_refuses_bad_input_before_it_trains() {
     let out = std::env::temp_dir().join(format!("dvac-paper-bad-{}", std::process::id()));
     for (key, value, says) in [

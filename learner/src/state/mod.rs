@@ -326,13 +326,15 @@ impl Shared {
             terminated: |i| flags.get(i).unwrap_or(false),
             lambda: view.lambda,
         };
-        let (replay_len, filed) = match &self.trust {
+        // The env-step count moves under the same lock as the rows, so that a checkpoint's
+        // counters and its replay snapshot (taken under that lock) agree to the row.
+        let (replay_len, filed, env_steps) = match &self.trust {
             Some(store) => {
                 let mut store = lock(store);
                 let filed = store
                     .file(view, self.shape.obs_dim, self.shape.act_dim)
                     .map_err(|e| Reject::new(RejectReason::WrongDims, e))?;
-                (store.len(), filed)
+                (store.len(), filed, self.env_steps.fetch_add(n, Ordering::AcqRel) + n)
             }
             None => {
                 let mut replay = self.replay();
@@ -340,11 +342,11 @@ impl Shared {
                     // Validated before; the replay re-checks and refuses without storing anything.
                     return Err(Reject::new(RejectReason::WrongDims, e.to_string()));
                 }
-                (replay.len(), Filed { fresh: view.count, stale: 0 })
+                let env_steps = self.env_steps.fetch_add(n, Ordering::AcqRel) + n;
+                (replay.len(), Filed { fresh: view.count, stale: 0 }, env_steps)
             }
         };
         actors.record(view);
-        let env_steps = self.env_steps.fetch_add(n, Ordering::AcqRel) + n;
         self.episode_count.fetch_add(view.episodes.len() as u64, Ordering::AcqRel);
         drop(actors);
 

@@ -222,6 +222,13 @@ pub struct DvacConfig {
     pub log_std_min: f64,
     /// Upper clamp of the policy's log standard deviation.
     pub log_std_max: f64,
+    /// Gain on the λ feature `w = λ/(1+λ)` as the networks learn it: they train as if their
+    /// input were `gain · w` (kept in the first layers: that input row starts `gain` times
+    /// larger and takes `gain` times Adam's step), while every network, published or
+    /// checkpointed, still takes `w` itself. 1 (the default): `w` as it is. A prior up to
+    /// λ_max spans w ∈ [0, λ_max/(1+λ_max)], 0.23 for λ_max = 0.3 against 0.95 for the paper's
+    /// 20; `1 + 1/λ_max` stretches it to [0, 1] (docs/RESULTS.md measures it).
+    pub lambda_feature_gain: f64,
     /// The prior Λ over λ (DVAC). `sac-lag` trains at the λ of a `fixed` prior; `sac-pid`
     /// ignores it.
     pub lambda_prior: LambdaPrior,
@@ -274,6 +281,7 @@ impl Default for DvacConfig {
             replay_recent_window: 100_000,
             log_std_min: -5.0,
             log_std_max: 2.0,
+            lambda_feature_gain: 1.0,
             lambda_prior: LambdaPrior::default(),
             lambda_curriculum_updates: 0,
             lambda_curriculum_start: 0,
@@ -427,6 +435,9 @@ impl DvacConfig {
         if !(self.log_std_min.is_finite() && self.log_std_max.is_finite() && self.log_std_min < self.log_std_max) {
             return bad("log_std_min", "log_std_min must be below log_std_max".into());
         }
+        if !(self.lambda_feature_gain.is_finite() && self.lambda_feature_gain > 0.0) {
+            return bad("lambda_feature_gain", format!("must be positive, got {}", self.lambda_feature_gain));
+        }
         self.lambda_prior.validate().map_err(|reason| ConfigError::Value { key: "lambda_prior".into(), reason })?;
         if self.algorithm.traits().lambda == LambdaRole::Fixed
             && !matches!(self.lambda_prior, LambdaPrior::Fixed { .. })
@@ -486,5 +497,10 @@ mod tests {
         assert!(err.to_string().contains("lambda_max"), "{err}");
         let err = DvacConfig::from_toml("replay_capacity = 10").expect_err("capacity");
         assert!(err.to_string().contains("replay_capacity"));
+        for gain in ["0.0", "-2.0", "nan", "inf"] {
+            let err = DvacConfig::from_toml(&format!("lambda_feature_gain = {gain}")).expect_err("gain");
+            assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "lambda_feature_gain"), "{gain}: {err}");
+        }
+        assert_eq!(DvacConfig::from_toml("lambda_feature_gain = 4.0").expect("gain").lambda_feature_gain, 4.0);
     }
 }

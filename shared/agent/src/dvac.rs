@@ -232,11 +232,17 @@ impl Dvac {
         };
         let policy_sizes = sizes(obs_dim + 1, 2 * act_dim);
         let critic_sizes = sizes(obs_dim + act_dim + 1, 1);
-        let policy = Ensemble::new(1, &policy_sizes, &mut rng)?;
-        let critic = Ensemble::new(CRITIC_MEMBERS, &critic_sizes, &mut rng)?;
+        let mut policy = Ensemble::new(1, &policy_sizes, &mut rng)?;
+        let mut critic = Ensemble::new(CRITIC_MEMBERS, &critic_sizes, &mut rng)?;
+        let mut policy_opt = Adam::new(config.actor_lr, &params(&policy));
+        let mut critic_opt = Adam::new(config.critic_lr, &params(&critic));
+        // The λ feature is every network's last input; its gain is kept in the first layers.
+        let gain = config.lambda_feature_gain as f32;
+        if gain != 1.0 {
+            policy_opt = policy_opt.with_row_gain(0, policy.gain_input_row(obs_dim, gain)?)?;
+            critic_opt = critic_opt.with_row_gain(0, critic.gain_input_row(obs_dim + act_dim, gain)?)?;
+        }
         let critic_target = critic.snapshot()?;
-        let policy_opt = Adam::new(config.actor_lr, &params(&policy));
-        let critic_opt = Adam::new(config.critic_lr, &params(&critic));
         Ok(Self {
             log_alpha: config.alpha_init.ln(),
             alpha_opt: ScalarAdam::default(),

@@ -507,6 +507,16 @@ pub(crate) struct AdamCoefficients {
     pub epsilon: f32,
 }
 
+impl AdamCoefficients {
+    /// The step of a parameter whose input is multiplied by `factor` ([`crate::optim::RowGain`]):
+    /// `factor` times the step with ε divided by it, which is exactly Adam on the unscaled
+    /// parameter seen through the scaled input (its gradients, and so `√v`, are `factor` times
+    /// larger there).
+    pub fn with_step_factor(self, factor: f32) -> Self {
+        Self { step: self.step * factor, epsilon: self.epsilon / factor, ..self }
+    }
+}
+
 vectorised! {
     /// One Adam step in PyTorch's form, `p −= lr/(1−β₁ᵗ) · m / (√v/√(1−β₂ᵗ) + ε)`, with the bias
     /// corrections folded into the step size and ε (one division per element instead of three).

@@ -8,6 +8,7 @@
 use candle_core::{CpuStorage, CustomOp2, D, Device, Layout, Shape, Tensor, Var};
 
 use crate::kernels::{Linear, relu_backward, storage_f32};
+use crate::optim::RowGain;
 use rand::Rng;
 
 /// Index of the cost critic Q_c in the critic ensemble; 0 and 1 are the twin Q.
@@ -52,6 +53,24 @@ impl Ensemble {
             biases.push(Var::from_tensor(&b)?);
         }
         Ok(Self { members, sizes: sizes.to_vec(), weights, biases })
+    }
+
+    /// Multiplies input `row` of the first layer's weights by `gain` and returns the
+    /// [`RowGain`] that, given to the optimiser of the first weights, makes the network train as
+    /// if that input were `gain` times larger (the published network still takes it as is).
+    ///
+    /// # Errors
+    /// A row past the inputs, or candle errors.
+    pub fn gain_input_row(&mut self, row: usize, gain: f32) -> candle_core::Result<RowGain> {
+        let (fan_in, fan_out) = (self.sizes[0], self.sizes[1]);
+        if row >= fan_in {
+            candle_core::bail!("input row {row} of a network with {fan_in} inputs");
+        }
+        let scale: Vec<f32> = (0..fan_in).map(|i| if i == row { gain } else { 1.0 }).collect();
+        let scale = Tensor::from_vec(scale, (1, fan_in, 1), &Device::Cpu)?;
+        let first = &self.weights[0];
+        first.set(&first.as_tensor().broadcast_mul(&scale)?)?;
+        Ok(RowGain { members: self.members, fan_in, fan_out, row, gain })
     }
 
     /// Number of MLPs.
@@ -371,5 +390,53 @@ mod tests {
             let g = f64::from(grad[i / 3][i % 3]);
             assert!((fd - g).abs() < 2e-3, "x[{i}]: {g} vs finite difference {fd}");
         }
+    }
+
+    #[test]
+    fn a_gained_input_row_trains_as_a_scaled_input_does() {
+        use crate::optim::Adam;
+        let (gain, members, sizes) = (4.0f32, 3, [3usize, 8, 8, 1]);
+        let fresh = || Ensemble::new(members, &sizes, &mut rand_chacha::ChaCha8Rng::seed_from_u64(5)).expect("net");
+        let rows = 16;
+        let x: Vec<f32> =
+            (0..rows * 3).map(|k| ((k * 37 % 23) as f32 / 11.0 - 1.0) * if k % 3 == 2 { 0.2 } else { 1.0 }).collect();
+        let y: Vec<f32> = (0..rows).map(|r| (x[3 * r] - 3.0 * x[3 * r + 2]).sin()).collect();
+        let y = Tensor::from_vec(y, (1, rows, 1), &Device::Cpu).expect("y");
+        let plain_x = Tensor::from_vec(x.clone(), (rows, 3), &Device::Cpu).expect("x");
+        let scaled: Vec<f32> = x.iter().enumerate().map(|(k, &v)| if k % 3 == 2 { gain * v } else { v }).collect();
+        let scaled_x = Tensor::from_vec(scaled, (rows, 3), &Device::Cpu).expect("x");
+        let train = |net: &Ensemble, adam: &mut Adam, x: &Tensor| {
+            for _ in 0..200 {
+                let out = net.tracked().forward(x).expect("fwd");
+                let loss = out.broadcast_sub(&y).expect("sub").sqr().expect("sq").mean_all().expect("mean");
+                let params: Vec<&Var> = net.weights.iter().zip(&net.biases).flat_map(|(w, b)| [w, b]).collect();
+                adam.step(&params, &loss.backward().expect("grad")).expect("step");
+            }
+            net.detached()
+        };
+        let params = |net: &Ensemble| -> Vec<Var> {
+            net.weights.iter().zip(&net.biases).flat_map(|(w, b)| [w.clone(), b.clone()]).collect()
+        };
+        // The reference: a plain network fed the scaled input.
+        let reference = fresh();
+        let mut adam = Adam::new(1e-2, &params(&reference).iter().collect::<Vec<_>>());
+        let reference = train(&reference, &mut adam, &scaled_x);
+        // The gained row, fed the input as it is.
+        let mut gained = fresh();
+        let row = gained.gain_input_row(2, gain).expect("gain");
+        let mut adam = Adam::new(1e-2, &params(&gained).iter().collect::<Vec<_>>()).with_row_gain(0, row).expect("row");
+        let gained = train(&gained, &mut adam, &plain_x);
+        // Without the gain in the optimiser: only the initial weights scaled.
+        let mut half = fresh();
+        half.gain_input_row(2, gain).expect("gain");
+        let mut adam = Adam::new(1e-2, &params(&half).iter().collect::<Vec<_>>());
+        let half = train(&half, &mut adam, &plain_x);
+        let flat =
+            |l: &Layers, x: &Tensor| l.forward(x).expect("f").flatten_all().expect("f").to_vec1::<f32>().expect("v");
+        let (a, b, c) = (flat(&reference, &scaled_x), flat(&gained, &plain_x), flat(&half, &plain_x));
+        let gap = |u: &[f32], v: &[f32]| u.iter().zip(v).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+        assert!(gap(&a, &b) < 1e-4, "the gained row trains as the scaled input: gap {}", gap(&a, &b));
+        assert!(gap(&a, &c) > 1e-2, "the optimiser's gain matters: gap {}", gap(&a, &c));
+        assert!(gap(&a, &flat(&fresh().detached(), &scaled_x)) > 1e-2, "the networks trained");
     }
 }

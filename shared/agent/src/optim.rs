@@ -4,6 +4,7 @@
 //! the dozen allocating tensor ops per parameter that a tensor-level optimizer costs.
 
 use std::cell::RefCell;
+use std::ops::Range;
 
 use candle_core::{CpuStorage, InplaceOp1, InplaceOp2, Layout, Tensor, Var, backprop::GradStore};
 
@@ -27,6 +28,53 @@ pub struct Adam {
     pub moments: Vec<Moments>,
     /// Steps taken (for bias correction).
     pub steps: u64,
+    /// Per parameter (same order), an input row that steps further than the rest.
+    pub row_gains: Vec<Option<RowGain>>,
+}
+
+/// One input row of a layer's weights `[members, fan_in, fan_out]` whose Adam step is `gain`
+/// times the rest's. With the row initialised `gain` times larger too, the layer trains exactly
+/// as if that input were multiplied by `gain` (Adam's step does not depend on the gradient's
+/// scale; up to its ε), while the layer itself still takes the input as it is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RowGain {
+    /// Ensemble members (the leading dimension).
+    pub members: usize,
+    /// Inputs of the layer.
+    pub fan_in: usize,
+    /// Outputs of the layer.
+    pub fan_out: usize,
+    /// The input row that steps further.
+    pub row: usize,
+    /// Its step's factor.
+    pub gain: f32,
+}
+
+impl RowGain {
+    /// The parameter's storage cut into runs, each with its step factor.
+    fn runs(&self, len: usize) -> candle_core::Result<Vec<(Range<usize>, f32)>> {
+        let member = self.fan_in * self.fan_out;
+        if len != self.members * member || self.row >= self.fan_in {
+            candle_core::bail!(
+                "adam: a row gain for [{}, {}, {}] (row {}) on a parameter of {len} elements",
+                self.members,
+                self.fan_in,
+                self.fan_out,
+                self.row
+            );
+        }
+        let mut runs = Vec::with_capacity(2 * self.members + 1);
+        let mut at = 0;
+        for e in 0..self.members {
+            let start = e * member + self.row * self.fan_out;
+            runs.push((at..start, 1.0));
+            runs.push((start..start + self.fan_out, self.gain));
+            at = start + self.fan_out;
+        }
+        runs.push((at..len, 1.0));
+        runs.retain(|(r, _)| !r.is_empty());
+        Ok(runs)
+    }
 }
 
 const BETA1: f64 = 0.9;
@@ -43,6 +91,7 @@ fn f32_slice_mut<'a>(storage: &'a mut CpuStorage, layout: &Layout, op: &str) -> 
 struct AdamStep<'a> {
     moments: RefCell<&'a mut Moments>,
     coefficients: AdamCoefficients,
+    row_gain: Option<RowGain>,
 }
 
 impl InplaceOp2 for AdamStep<'_> {
@@ -60,14 +109,26 @@ impl InplaceOp2 for AdamStep<'_> {
 impl Adam {
     /// Zero moments for `params`.
     pub fn new(lr: f64, params: &[&Var]) -> Self {
-        let moments = params
+        let moments: Vec<Moments> = params
             .iter()
             .map(|p| {
                 let n = p.as_tensor().elem_count();
                 Moments { m: vec![0.0; n], v: vec![0.0; n] }
             })
             .collect();
-        Self { lr, moments, steps: 0 }
+        Self { lr, row_gains: vec![None; moments.len()], moments, steps: 0 }
+    }
+
+    /// The same optimiser with `gain` on parameter `param` (an index into the parameter list).
+    ///
+    /// # Errors
+    /// An index past the list.
+    pub fn with_row_gain(mut self, param: usize, gain: RowGain) -> candle_core::Result<Self> {
+        let Some(slot) = self.row_gains.get_mut(param) else {
+            candle_core::bail!("adam: a row gain for parameter {param} of {}", self.moments.len());
+        };
+        *slot = Some(gain);
+        Ok(self)
     }
 
     /// One Adam step on `params` with gradients given as slices, in the same order.
@@ -84,8 +145,10 @@ impl Adam {
             );
         }
         let coefficients = self.next_step();
-        for ((param, moments), grad) in params.iter().zip(&mut self.moments).zip(grads) {
-            let step = AdamStep { moments: RefCell::new(moments), coefficients };
+        for (((param, moments), grad), &row_gain) in
+            params.iter().zip(&mut self.moments).zip(grads).zip(&self.row_gains)
+        {
+            let step = AdamStep { moments: RefCell::new(moments), coefficients, row_gain };
             param.as_tensor().inplace_op1(&AdamSliceStep { grad, step })?;
         }
         Ok(())
@@ -113,8 +176,9 @@ impl Adam {
             );
         }
         let coefficients = self.next_step();
-        for (((param, moments), grad), target) in params.iter().zip(&mut self.moments).zip(grads).zip(targets) {
-            let step = AdamStep { moments: RefCell::new(moments), coefficients };
+        let params = params.iter().zip(&mut self.moments).zip(grads).zip(targets).zip(&self.row_gains);
+        for ((((param, moments), grad), target), &row_gain) in params {
+            let step = AdamStep { moments: RefCell::new(moments), coefficients, row_gain };
             let op = AdamPolyakStep { grad, step, target, tau: tau as f32 };
             param.as_tensor().inplace_op1(&op)?;
         }
@@ -144,10 +208,10 @@ impl Adam {
             candle_core::bail!("adam: {} parameters for {} moment slots", params.len(), self.moments.len());
         }
         let coefficients = self.next_step();
-        for (param, moments) in params.iter().zip(&mut self.moments) {
+        for ((param, moments), &row_gain) in params.iter().zip(&mut self.moments).zip(&self.row_gains) {
             let Some(grad) = grads.get(param.as_tensor()) else { continue };
             let grad = grad.contiguous()?;
-            let op = AdamStep { moments: RefCell::new(moments), coefficients };
+            let op = AdamStep { moments: RefCell::new(moments), coefficients, row_gain };
             param.as_tensor().inplace_op2(&grad, &op)?;
         }
         Ok(())
@@ -211,7 +275,24 @@ impl InplaceOp1 for PolyakInto<'_, '_> {
         if p.len() != g.len() || p.len() != m.len() || p.len() != v.len() || p.len() != t.len() {
             candle_core::bail!("adam-polyak-step: parameter, gradient, moments and target differ in length");
         }
-        adam_polyak(&mut p, g, m, v, self.op.step.coefficients, t, self.op.tau);
+        let c = self.op.step.coefficients;
+        match self.op.step.row_gain {
+            None => adam_polyak(&mut p, g, m, v, c, t, self.op.tau),
+            Some(gain) => {
+                for (r, factor) in gain.runs(p.len())? {
+                    let c = c.with_step_factor(factor);
+                    adam_polyak(
+                        &mut p[r.clone()],
+                        &g[r.clone()],
+                        &mut m[r.clone()],
+                        &mut v[r.clone()],
+                        c,
+                        &mut t[r],
+                        self.op.tau,
+                    );
+                }
+            }
+        }
         Ok(())
     }
 }
@@ -223,7 +304,15 @@ impl AdamStep<'_> {
         if p.len() != g.len() || p.len() != m.len() || p.len() != v.len() {
             candle_core::bail!("adam-step: parameter, gradient and moments differ in length");
         }
-        adam(p, g, m, v, self.coefficients);
+        let c = self.coefficients;
+        match self.row_gain {
+            None => adam(p, g, m, v, c),
+            Some(gain) => {
+                for (r, factor) in gain.runs(p.len())? {
+                    adam(&mut p[r.clone()], &g[r.clone()], &mut m[r.clone()], &mut v[r], c.with_step_factor(factor));
+                }
+            }
+        }
         Ok(())
     }
 }

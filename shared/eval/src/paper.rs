@@ -22,6 +22,10 @@ pub struct PaperRuns {
 pub struct PaperRun {
     /// The task trained and evaluated on.
     pub task: String,
+    /// The layout evaluated on, for a task evaluated on several (JackalNav: `sparse`,
+    /// `crowded`); `None`: the task's training layout.
+    #[serde(default)]
+    pub variant: Option<String>,
     /// `dvac`, `sac-pid`, `cpo` or `offtrc`.
     pub method: String,
     /// The training seed.
@@ -40,6 +44,16 @@ pub struct PaperRun {
     pub reward_sum: Option<f64>,
     /// A baseline's mean cost sum.
     pub cost_sum: Option<f64>,
+}
+
+impl PaperRun {
+    /// The panel the run is drawn in: its task, and its variant if any.
+    pub fn panel(&self) -> String {
+        match &self.variant {
+            Some(v) => format!("{} ({v})", self.task),
+            None => self.task.clone(),
+        }
+    }
 }
 
 /// One λ of a DVAC run's grid.
@@ -150,7 +164,7 @@ fn grouped<T, K: PartialEq>(items: impl IntoIterator<Item = T>, key: impl Fn(&T)
     groups
 }
 
-/// The panels of Figure 3, one per task in order of first appearance: DVAC's grid, point by
+/// The panels of Figure 3, one per task (and variant) in order of first appearance: DVAC's grid, point by
 /// point the mean over its seeds (whiskers: the standard deviation over seeds), its searches
 /// at the script's budgets as markers (the mean over seeds of each method and budget), each
 /// baseline's method and budget as a marker (the mean over its seeds).
@@ -160,7 +174,7 @@ fn grouped<T, K: PartialEq>(items: impl IntoIterator<Item = T>, key: impl Fn(&T)
 /// lacks its point.
 pub fn figure(paper: &PaperRuns) -> Result<Vec<Frontier>, PaperError> {
     let mut panels = Vec::new();
-    for (task, runs) in grouped(&paper.runs, |r| r.task.clone()) {
+    for (task, runs) in grouped(&paper.runs, |r| r.panel()) {
         let dvac: Vec<&PaperRun> = runs.iter().copied().filter(|r| r.method == "dvac").collect();
         let points = dvac_grid(&task, &dvac)?;
         let mut baselines = Vec::new();
@@ -227,7 +241,9 @@ mod tests {
            "searches":[{"budget":25.0,"method":"replay","budget_kind":"fixed","reward_sum":10.0,"cost_sum":26.0},
                        {"budget":42.0,"method":"replay","budget_kind":"inside","reward_sum":11.0,"cost_sum":40.0}]},
           {"task":"PointGoal1","method":"sac-pid","seed":1,"env_steps":2000,"budget":25.0,"reward_sum":7.0,"cost_sum":27.0},
-          {"task":"CarGoal1","method":"cpo","seed":1,"env_steps":3000,"budget":25.0,"reward_sum":5.0,"cost_sum":20.0}
+          {"task":"CarGoal1","method":"cpo","seed":1,"env_steps":3000,"budget":25.0,"reward_sum":5.0,"cost_sum":20.0},
+          {"task":"JackalNav","variant":"sparse","method":"cpo","seed":1,"env_steps":1000,"budget":25.0,"reward_sum":9.0,"cost_sum":12.0},
+          {"task":"JackalNav","variant":"crowded","method":"cpo","seed":1,"env_steps":1000,"budget":25.0,"reward_sum":6.0,"cost_sum":40.0}
         ]}"#;
         serde_json::from_str(text).expect("paper.json")
     }
@@ -235,7 +251,7 @@ mod tests {
     #[test]
     fn a_panel_per_task_with_the_grid_averaged_over_seeds() {
         let panels = figure(&runs()).expect("figure");
-        assert_eq!(panels.len(), 2);
+        assert_eq!(panels.len(), 4);
         let p = &panels[0];
         assert!(p.title.starts_with("PointGoal1: DVAC over 2 seed(s)"), "{}", p.title);
         assert_eq!(p.points.len(), 2);
@@ -246,6 +262,13 @@ mod tests {
         assert_eq!(labels, ["DVAC replay search d=25", "SAC-PID d=25"], "the inside budgets are not drawn");
         assert!((p.baselines[0].cost - 25.0).abs() < 1e-12, "the mean over seeds");
         assert!(panels[1].points.is_empty() && panels[1].baselines[0].label == "CPO d=25");
+        // A task evaluated on two layouts: a panel each, each with its own point.
+        let titles: Vec<&str> = panels[2..].iter().map(|p| p.title.as_str()).collect();
+        assert!(
+            titles[0].starts_with("JackalNav (sparse): ") && titles[1].starts_with("JackalNav (crowded): "),
+            "{titles:?}"
+        );
+        assert!((panels[3].baselines[0].cost - 40.0).abs() < 1e-12);
         crate::plot::panels_svg(&panels).expect("the panels draw");
     }
 

@@ -1,5 +1,6 @@
 //! The soak run (`make soak`): the local cluster for a fixed time while one actor is killed
-//! (`SIGKILL`) and restarted on a schedule. It reports whether anything acknowledged was lost
+//! (`SIGKILL`) and restarted on a schedule, and, with a learner schedule, the learner too
+//! ([`learner_kills`]: it then runs as a process of its own). It reports whether anything acknowledged was lost
 //! and whether the learner's memory stayed flat once the replay buffer was full: a series of
 //! the learner's (and every live actor's) resident memory, sampled on a schedule from then on,
 //! with the second half's growth and a fitted slope, so that a leak shows apart from warm-up.
@@ -11,6 +12,10 @@
 //!   that the learner does not hold for its run (the actor's own count against the learner's).
 //!
 //! A killed actor's unacknowledged batches are not losses: they were never acknowledged.
+//! (With learner kills, the second check is replaced by those of [`learner_kills`]: an actor's
+//! count spans learners, and a learner's per-actor counts die with it.)
+
+mod learner_kills;
 
 use std::future::Future;
 use std::time::{Duration, Instant};
@@ -30,6 +35,10 @@ pub struct SoakConfig {
     pub kill_every: Duration,
     /// Time between two samples of the memory series.
     pub sample_every: Duration,
+    /// Time between kills of the learner (`None`: it is never killed, and runs in this process).
+    pub learner_kill_every: Option<Duration>,
+    /// The `dvac-learner` binary the soak restarts the learner with.
+    pub learner_bin: std::path::PathBuf,
 }
 
 /// The soak's summary line.
@@ -41,6 +50,8 @@ pub struct SoakReport {
     pub minutes: f64,
     /// Times the victim actor was killed and restarted.
     pub actor_restarts: u64,
+    /// Times the learner was killed and restarted.
+    pub learner_restarts: u64,
     /// Actor exits nobody asked for (each restarted).
     pub unexpected_exits: u64,
     /// Transitions in acknowledgements the learner sent.
@@ -51,6 +62,9 @@ pub struct SoakReport {
     pub transitions_in_replay: u64,
     /// Acknowledged transitions missing from the replay (see the module doc); must be 0.
     pub lost: u64,
+    /// Env steps a killed learner had inserted after its last checkpoint, gone with it: the
+    /// most a learner crash loses by design (one checkpoint interval); not counted in `lost`.
+    pub rolled_back_env_steps: u64,
     /// Resident memory of the learner process when the replay first filled (or, if it never
     /// did, after the first minute of training), MiB.
     pub rss_mb_start: f64,
@@ -61,10 +75,14 @@ pub struct SoakReport {
     /// The learner's resident memory from `rss_mb_start` on, every `sample_every`:
     /// `[seconds since the soak began, MiB]`.
     pub rss_mb_series: Vec<[f64; 2]>,
-    /// The last sample over the middle one, minus 1 (`None` with fewer than 3 samples).
+    /// The last sample over the middle one, minus 1 (`None` with fewer than 3 samples). With
+    /// learner kills this and the slope, `rss_mb_start` and `rss_growth` are over the last
+    /// learner's samples (a restarted process starts small again).
     pub rss_growth_second_half: Option<f64>,
     /// The least-squares slope of the series, MiB per hour (`None` with fewer than 2 samples).
     pub rss_slope_mb_per_hour: Option<f64>,
+    /// When each restarted learner started, seconds since the soak began.
+    pub learner_started_at_s: Vec<f64>,
     /// Every live actor's resident memory at the same instants: `[seconds, [MiB by actor id]]`.
     pub actor_rss_mb_series: Vec<(f64, Vec<f64>)>,
     /// Seconds until the replay was full, if it filled.
@@ -129,6 +147,9 @@ fn actor_summary(path: &std::path::Path) -> Option<(u64, u64)> {
 /// # Errors
 /// [`ClusterError`] when the learner or an actor cannot start.
 pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> Result<SoakReport, ClusterError> {
+    if let Some(every) = config.learner_kill_every {
+        return learner_kills::run(config, every, shutdown).await;
+    }
     let start = Instant::now();
     config.cluster.learner.run.env_steps = 0;
     let (learner, url) = cluster::start_learner(&mut config.cluster).await?;
@@ -250,17 +271,20 @@ pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> 
         soak: if interrupted { "interrupted" } else { "done" },
         minutes: start.elapsed().as_secs_f64() / 60.0,
         actor_restarts: restarts,
+        learner_restarts: 0,
         unexpected_exits: unexpected,
         transitions_acked: acked,
         transitions_inserted: inserted,
         transitions_in_replay: in_replay,
         lost: acked.saturating_sub(inserted) + short,
+        rolled_back_env_steps: 0,
         rss_mb_start: rss_start,
         rss_mb_end: rss_end,
         rss_growth: if rss_start > 0.0 { rss_end / rss_start - 1.0 } else { 0.0 },
         rss_growth_second_half: second_half_growth(&series),
         rss_slope_mb_per_hour: slope_mb_per_hour(&series),
         rss_mb_series: series,
+        learner_started_at_s: Vec::new(),
         actor_rss_mb_series: actor_series,
         replay_full_at_s: full_at,
         env_steps: report.env_steps,
