@@ -4,7 +4,7 @@ CARGO ?= cargo
 export CARGO_BUILD_JOBS ?= 2
 export RUST_TEST_THREADS ?= 2
 
-.PHONY: all mujoco tools build demo results paper soak test lint fmt bench bench-envs bench-learner bench-transport clean
+.PHONY: all mujoco tools build demo results paper soak rehearsal test lint fmt bench bench-envs bench-learner bench-transport clean
 
 all: build
 
@@ -54,6 +54,11 @@ soak: build
 	  --minutes $(SOAK_MINUTES) --kill-every-s $(SOAK_KILL_EVERY_S) --sample-every-s $(SOAK_SAMPLE_EVERY_S) \
 	  --learner-kill-every-s $(SOAK_LEARNER_KILL_EVERY_S) \
 	  --transport $(TRANSPORT) --run-dir runs/soak
+
+# The multi-host rehearsal (deploy/rehearsal.sh): learner and actors in network namespaces of
+# their own, gRPC over TLS with a token, netem delay and loss, a partition; needs root.
+rehearsal: build
+	@./deploy/rehearsal.sh
 
 # The deploy files' checkers (promtool, kubernetes-validate) into .tools, for make test.
 tools:

@@ -98,6 +98,51 @@ pub struct ActorReport {
     pub policy_version: u64,
     /// Re-registrations after losing the learner.
     pub reconnects: u64,
+    /// Median time from the learner publishing a version to this actor acting with it, ms
+    /// (`None` before any timed version; across hosts it includes their clocks' offset).
+    pub weights_latency_p50_ms: Option<f64>,
+    /// The 99th percentile of the same.
+    pub weights_latency_p99_ms: Option<f64>,
+}
+
+/// The publication-to-acting latencies of the versions an actor applied, for its summary.
+#[derive(Default)]
+struct Latencies {
+    ms: Vec<f64>,
+    last: f64,
+}
+
+impl Latencies {
+    /// At most this many are kept (the first ones: one per applied version, so hours of run).
+    const KEPT: usize = 1 << 16;
+
+    /// Records a version published at `published_unix_ms` and applied now. A publication
+    /// stamped later than this host's clock (clocks apart) counts as 0.
+    fn record(&mut self, published_unix_ms: u64) {
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX));
+        let ms = now.saturating_sub(published_unix_ms) as f64;
+        if self.ms.len() < Self::KEPT {
+            self.ms.push(ms);
+        }
+        self.last = ms;
+    }
+
+    fn last_s(&self) -> f64 {
+        self.last / 1000.0
+    }
+
+    /// The `q` quantile (nearest rank) of the kept latencies, ms.
+    fn quantile_ms(&self, q: f64) -> Option<f64> {
+        if self.ms.is_empty() {
+            return None;
+        }
+        let mut sorted = self.ms.clone();
+        sorted.sort_by(f64::total_cmp);
+        let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+        Some(sorted[rank - 1])
+    }
 }
 
 /// Why the actor failed for good.
@@ -136,6 +181,7 @@ pub struct ActorMetrics {
     transitions_acked: IntCounter,
     reconnects: IntCounter,
     weights_refused: IntCounter,
+    weights_latency: Histogram,
 }
 
 impl ActorMetrics {
@@ -155,6 +201,16 @@ impl ActorMetrics {
                     .buckets(vec![0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0]),
             ),
         );
+        let weights_latency = telemetry::register(
+            &registry,
+            Histogram::with_opts(
+                HistogramOpts::new(
+                    "dvac_actor_weights_latency_seconds",
+                    "From the learner publishing a policy version to this actor acting with it.",
+                )
+                .buckets(vec![0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0]),
+            ),
+        );
         Self {
             env_steps: counter("dvac_actor_env_steps_total", "Env steps taken (all envs)."),
             env_steps_per_s,
@@ -170,6 +226,7 @@ impl ActorMetrics {
             ),
             reconnects: counter("dvac_actor_reconnects_total", "Re-registrations after losing the learner."),
             weights_refused: counter("dvac_actor_weights_refused_total", "Weight messages that failed to load."),
+            weights_latency,
             registry,
         }
     }
@@ -425,6 +482,7 @@ struct Rollout {
     transitions_acked: u64,
     reconnects: u64,
     transport: String,
+    weights_latency: Latencies,
 }
 
 impl Rollout {
@@ -442,6 +500,7 @@ impl Rollout {
             acked: 0,
             transitions_acked: 0,
             reconnects: 0,
+            weights_latency: Latencies::default(),
             transport: String::new(),
         }
     }
@@ -471,6 +530,8 @@ impl Rollout {
             transitions_acked: self.transitions_acked,
             policy_version: self.world.as_ref().map_or(0, |w| w.version),
             reconnects: self.reconnects,
+            weights_latency_p50_ms: self.weights_latency.quantile_ms(0.5),
+            weights_latency_p99_ms: self.weights_latency.quantile_ms(0.99),
         }
     }
 
@@ -743,6 +804,10 @@ impl Rollout {
                             world.policy = Some(policy);
                             world.version = w.version;
                             self.metrics.policy_version.set(w.version as i64);
+                            if let Some(published) = w.published_unix_ms {
+                                self.weights_latency.record(published);
+                                self.metrics.weights_latency.observe(self.weights_latency.last_s());
+                            }
                             if let Some(prior) = prior {
                                 world.collector.set_prior(prior);
                             }
@@ -835,5 +900,20 @@ mod tests {
         let (task, rx) = spawn();
         drop(super::Tasks(vec![task]));
         assert_eq!(recv(rx, Duration::from_secs(5)).expect("closed in time"), None, "Tasks aborts on drop");
+    }
+
+    #[test]
+    fn latencies_give_nearest_rank_quantiles_and_never_go_negative() {
+        let mut l = super::Latencies::default();
+        assert_eq!(l.quantile_ms(0.5), None);
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).expect("clock").as_millis() as u64;
+        // Stamped in the future (clocks apart): 0, not a wrapped-around figure.
+        l.record(now + 60_000);
+        assert_eq!(l.quantile_ms(0.5), Some(0.0));
+        l.ms = vec![40.0, 10.0, 30.0, 20.0];
+        assert_eq!(l.quantile_ms(0.5), Some(20.0));
+        assert_eq!(l.quantile_ms(0.99), Some(40.0));
+        l.record(now.saturating_sub(250));
+        assert!((0.25..1.0).contains(&l.last_s()), "{}", l.last_s());
     }
 }

@@ -332,7 +332,10 @@ impl Learner {
         let max_bytes = shared.config.service.max_message_bytes;
         let (health, health_service) = tonic_health::server::health_reporter();
         health.set_serving::<LearnerServer<LearnerService>>().await;
-        let server = dvac_transport::grpc::server(shared.config.service.tls().as_ref())?
+        // Keepalive at half the actor timeout: an actor cut off by the network loses its
+        // connection, and with it its streams, within the timeout, and is declared gone.
+        let keepalive = Duration::from_secs_f64(shared.config.service.actor_timeout_s / 2.0);
+        let server = dvac_transport::grpc::server(shared.config.service.tls().as_ref(), keepalive)?
             .add_service(health_service)
             .add_service(tonic::service::interceptor::InterceptedService::new(
                 LearnerServer::new(service).max_decoding_message_size(max_bytes),

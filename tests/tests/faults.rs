@@ -87,6 +87,57 @@ fn an_actor_killed_mid_stream_is_marked_gone_and_its_restart_trains_on() {
 }
 
 #[test]
+fn a_frozen_actor_loses_its_connection_within_the_timeout_and_comes_back_losing_nothing() {
+    // A stopped process (SIGSTOP) is what a partition looks like to the learner: its kernel
+    // still holds the TCP connection open, but nothing answers. Only HTTP/2 keepalive notices;
+    // without it the actor's streams stay "open" and it is never declared gone.
+    let dir = tempfile::tempdir().expect("tmp");
+    let config = dir.path().join("learner.toml");
+    smoke_config_with(&config, &[("actor_timeout_s", "2.0")]);
+    let mut learner = serve(&config, &dir.path().join("ckpt"), "127.0.0.1:0", &namespace("freeze"), &[] as &[&str]);
+    let backoff = ["--backoff-max-s", "0.5"];
+    let mut stays = actor(1, &learner.grpc, "grpc", &backoff);
+    let mut frozen = actor(2, &learner.grpc, "grpc", &backoff);
+    let frozen_metrics = actor_metrics(&mut frozen);
+    scrape_until(&frozen_metrics, "dvac_actor_batches_acked_total", 10.0, 2 * MINUTE);
+    frozen.signal(Signal::SIGSTOP);
+    let started = Instant::now();
+    let gone = scrape_until(&learner.metrics, "dvac_actors_gone_total", 0.0, MINUTE);
+    assert_eq!(metric(&gone, "dvac_actors_gone_total"), 1.0, "{:?}", started.elapsed());
+    assert_eq!(metric(&gone, "dvac_open_streams{kind=\"transitions\"}"), 1.0, "the frozen actor's stream was closed");
+    frozen.signal(Signal::SIGCONT);
+    // It notices, re-registers as the same run and trains on.
+    let back = scrape_until(&learner.metrics, "dvac_registrations_total{outcome=\"reconnect\"}", 0.0, MINUTE);
+    let acked = metric(&scrape(&frozen_metrics), "dvac_actor_batches_acked_total");
+    scrape_until(&frozen_metrics, "dvac_actor_batches_acked_total", acked + 5.0, MINUTE);
+    assert_eq!(metric(&back, "dvac_registrations_total{outcome=\"reconnect\"}"), 1.0);
+    let mut reports = Vec::new();
+    for a in [&mut stays, &mut frozen] {
+        a.terminate();
+        let (status, lines) = a.wait(MINUTE);
+        assert!(status.success(), "actor on SIGTERM: {status} {lines:?}");
+        reports.push(json_lines(&lines.join("\n")).pop().expect("actor summary"));
+    }
+    learner.proc.terminate();
+    let (status, lines) = learner.proc.wait(MINUTE);
+    assert!(status.success(), "learner on SIGTERM: {status} {lines:?}");
+    let summary = json_lines(&lines.join("\n")).pop().expect("learner summary");
+    let accepted: std::collections::HashMap<u64, u64> = summary["per_actor_transitions"]
+        .as_array()
+        .expect("per actor")
+        .iter()
+        .map(|p| (p[0].as_u64().expect("id"), p[1].as_u64().expect("count")))
+        .collect();
+    // Nothing acknowledged is missing: each actor's acks against what the learner took from it.
+    for r in &reports {
+        let id = r["actor_id"].as_u64().expect("id");
+        let acked = r["transitions_acked"].as_u64().expect("acked");
+        assert!(accepted.get(&id).is_some_and(|&held| held >= acked), "actor {id}: {acked} acked, {accepted:?} held");
+    }
+    assert!(reports[1]["reconnects"].as_u64() >= Some(1), "{}", reports[1]);
+}
+
+#[test]
 fn a_killed_learner_restarts_where_it_was_and_actors_reconnect_by_themselves() {
     let dir = tempfile::tempdir().expect("tmp");
     let config = dir.path().join("learner.toml");
@@ -145,6 +196,9 @@ fn a_killed_learner_restarts_where_it_was_and_actors_reconnect_by_themselves() {
     let reports = stop_all(&mut actors, &mut learner.proc);
     for report in &reports {
         assert!(report["reconnects"].as_u64().expect("reconnects") >= 3, "{report}");
+        // Every applied version was stamped by its learner: the time to acting with it.
+        let p50 = report["weights_latency_p50_ms"].as_f64().expect("weights latency");
+        assert!((0.0..60_000.0).contains(&p50) && report["weights_latency_p99_ms"].as_f64() >= Some(p50), "{report}");
     }
     let (_, last) = latest_checkpoint(&ckpt);
     assert!(last.counters["policy_version"] as f64 > version, "training went on after the last restart");

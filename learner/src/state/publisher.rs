@@ -37,7 +37,12 @@ impl Publisher {
         let mut held = self.acting();
         let version = self.version.fetch_add(1, Ordering::AcqRel) + 1;
         *held = acting;
-        self.weights.send_replace(Arc::new(PolicyWeights { version, updates, safetensors, lambda, lambda_max }));
+        let published_unix_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .ok()
+            .map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX));
+        let weights = PolicyWeights { version, updates, safetensors, lambda, lambda_max, published_unix_ms };
+        self.weights.send_replace(Arc::new(weights));
         version
     }
 

@@ -147,6 +147,11 @@ pub const STREAM_WINDOW: u32 = 8 << 20;
 /// Per-connection flow-control window, bytes.
 pub const CONNECTION_WINDOW: u32 = 16 << 20;
 
+/// How often a client pings the learner over HTTP/2, and how long it waits for the answer
+/// before it drops the connection: a learner behind a partition is noticed within twice this,
+/// not when TCP gives up (minutes).
+pub const CLIENT_KEEPALIVE: Duration = Duration::from_secs(5);
+
 /// An endpoint for the learner at `url` with the transport's settings.
 ///
 /// # Errors
@@ -154,17 +159,25 @@ pub const CONNECTION_WINDOW: u32 = 16 << 20;
 pub fn endpoint(url: &str) -> Result<Endpoint, tonic::transport::Error> {
     Ok(Endpoint::from_shared(url.to_owned())?
         .connect_timeout(Duration::from_secs(3))
+        .http2_keep_alive_interval(CLIENT_KEEPALIVE)
+        .keep_alive_timeout(CLIENT_KEEPALIVE)
+        .keep_alive_while_idle(true)
         .tcp_nodelay(true)
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW))
 }
 
-/// A server builder with the transport's settings, speaking TLS with `tls` when given.
+/// A server builder with the transport's settings, speaking TLS with `tls` when given. It pings
+/// every connection over HTTP/2 every `keepalive` and closes one whose answer takes longer
+/// than that: a peer cut off by the network (its connection half open, which TCP alone notices
+/// only after minutes) is dropped within twice `keepalive`, and its streams end with it.
 ///
 /// # Errors
 /// [`TlsError`] for unreadable, non-PEM or mismatched certificate and key.
-pub fn server(tls: Option<&ServerTls>) -> Result<tonic::transport::Server, TlsError> {
+pub fn server(tls: Option<&ServerTls>, keepalive: Duration) -> Result<tonic::transport::Server, TlsError> {
     let builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(keepalive))
+        .http2_keepalive_timeout(Some(keepalive))
         .tcp_nodelay(true)
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW);
