@@ -198,10 +198,10 @@ mod tests {
         let not_pem = dir.join("cert.pem");
         std::fs::write(&not_pem, "hello").expect("write");
         let tls = ServerTls { cert: not_pem.clone(), key: dir.join("missing.pem") };
-        let e = server(Some(&tls)).expect_err("not PEM");
+        let e = server(Some(&tls), Duration::from_secs(5)).expect_err("not PEM");
         assert!(e.to_string().contains("cert.pem") && e.to_string().contains("CERTIFICATE"), "{e}");
         std::fs::write(&not_pem, "-----BEGIN CERTIFICATE-----\nAAAA\n-----END CERTIFICATE-----\n").expect("write");
-        let e = server(Some(&tls)).expect_err("missing key");
+        let e = server(Some(&tls), Duration::from_secs(5)).expect_err("missing key");
         assert!(e.to_string().contains("missing.pem"), "{e}");
         let e = endpoint_tls("http://127.0.0.1:1", Some(&ClientTls::default())).expect_err("http with TLS");
         assert!(e.to_string().contains("https"), "{e}");
