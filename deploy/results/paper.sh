@@ -4,7 +4,8 @@
 # evaluated on fixed fresh layouts (EVAL_SEED, the same for every run) with deterministic
 # actions, EPISODES episodes per point:
 #
-#   dvac      the universal policy over a GRID_POINTS-point λ grid; the replay and the
+#   dvac      (deploy/configs/dvac.toml; on JackalNav dvac-jackal.toml) the universal policy over
+#             a GRID_POINTS-point λ grid; the replay and the
 #             latest-state searches at every budget of BUDGETS plus one inside the run's own
 #             frontier (the mean of its two ends' cost sums), each searched λ evaluated; the
 #             evaluation curve: a checkpoint every twentieth of the run at λ = 0 and λ_max,
@@ -122,7 +123,9 @@ run_config() { # task method budget seed
   local common=("run.task=\"$task\"" "run.env_steps=$steps" "eval.episodes=$EPISODES")
   [ "$task" = JackalNav ] || common+=("run.hazards=$(hazards "$task")")
   case $method in
-    dvac) base=deploy/configs/dvac.toml ;;
+    dvac) base=deploy/configs/dvac.toml
+      # JackalNav's own: the main job with a longer λ = 0 hold (the config says why).
+      [ "$task" != JackalNav ] || base=deploy/configs/dvac-jackal.toml ;;
     sac-pid) base=deploy/configs/results-sac-pid.toml ;;
     cpo | offtrc) base=deploy/configs/$method.toml ;;
   esac
