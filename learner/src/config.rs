@@ -397,6 +397,7 @@ mod tests {
             ("deploy/configs/soak.toml", include_str!("../../deploy/configs/soak.toml")),
             ("deploy/configs/cpo.toml", include_str!("../../deploy/configs/cpo.toml")),
             ("deploy/configs/offtrc.toml", include_str!("../../deploy/configs/offtrc.toml")),
+            ("deploy/configs/dvac-jackal.toml", include_str!("../../deploy/configs/dvac-jackal.toml")),
             ("deploy/k8s/learner.toml", include_str!("../../deploy/k8s/learner.toml")),
         ];
         for (path, text) in shipped {

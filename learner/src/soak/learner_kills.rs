@@ -146,46 +146,17 @@ pub(super) async fn run(
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<SoakReport, ClusterError> {
     let start = Instant::now();
-    let cluster = &config.cluster;
-    let run_dir = &cluster.run_dir;
-    std::fs::create_dir_all(run_dir).map_err(io_error(format!("cannot create {}", run_dir.display())))?;
-    let mut learner_config = cluster.learner.clone();
-    learner_config.run.env_steps = 0;
-    learner_config.service.persist_replay = true;
-    learner_config.service.shared_memory = cluster.transport == dvac_transport::TransportKind::Shm;
-    let capacity = learner_config.agent.replay_capacity as u64;
-    let config_path = run_dir.join("learner.toml");
-    cluster::write_file(&config_path, &learner_config.to_toml())?;
-    let launch = Launch {
-        bin: &config.learner_bin,
-        config: config_path,
-        checkpoints: run_dir.join("checkpoints"),
-        run_dir,
-        grpc: free_addr()?,
-        metrics: free_addr()?,
-        namespace: format!("soak-{}", std::process::id()),
-    };
-    let url = format!("http://{}", launch.grpc);
-    let mut learner = launch.start(0).await?;
-    // The rows the replay's lineage has inserted: what a restored replay must hold (up to its capacity).
-    let mut lineage = learner.restored_rows;
-    let mut actors: Vec<ActorProcess> = Vec::new();
-    for id in 1..=cluster.actors as u64 {
-        actors.push(cluster::spawn_actor(cluster, id, 0, &url)?);
-    }
+    let mut soak = Soak::start(&config, start).await?;
     eprintln!(
         "soak: {} actors over {} for {:.1} min, actor {} killed every {:.0} s, the learner every {:.0} s; logs in {}",
-        cluster.actors,
-        cluster.transport.label(),
+        config.cluster.actors,
+        config.cluster.transport.label(),
         config.duration.as_secs_f64() / 60.0,
-        cluster.actors,
+        config.cluster.actors,
         config.kill_every.as_secs_f64(),
         learner_kill_every.as_secs_f64(),
-        run_dir.display()
+        config.cluster.run_dir.display()
     );
-
-    let mut t = Tally::default();
-    let (mut incarnation, mut learner_incarnation) = (0u32, 0u32);
     let mut last_kill = Instant::now();
     let mut last_learner_kill = Instant::now();
     let mut last_sample = None::<Instant>;
@@ -200,162 +171,274 @@ pub(super) async fn run(
                 () = &mut shutdown => { interrupted = true; break }
                 _ = ticker.tick() => {}
             }
-            if let Ok(s) = scrape(launch.metrics).await {
+            if let Ok(s) = scrape(soak.launch.metrics).await {
                 latest = s;
             }
             let replay = latest.count("dvac_replay_size");
-            let pid = learner.child.id().to_string();
-            if t.full_at.is_none() && replay >= capacity {
-                t.full_at = Some(start.elapsed().as_secs_f64());
+            if soak.t.full_at.is_none() && replay >= soak.capacity {
+                soak.t.full_at = Some(start.elapsed().as_secs_f64());
             }
-            if t.full_at.is_some() && last_sample.is_none_or(|s| s.elapsed() >= config.sample_every) {
-                let at = start.elapsed().as_secs_f64();
-                t.series.push([at, rss_mb_of(&pid)]);
-                t.series_incarnation.push(learner_incarnation);
-                t.actor_series.push((at, actors.iter().map(|a| rss_mb_of(&a.child.id().to_string())).collect()));
+            if soak.t.full_at.is_some() && last_sample.is_none_or(|s| s.elapsed() >= config.sample_every) {
+                soak.sample();
                 last_sample = Some(Instant::now());
             }
-            if last_kill.elapsed() >= config.kill_every
-                && let Some(victim) = actors.last_mut()
-            {
-                let _ = victim.child.kill();
-                let _ = victim.child.wait();
-                incarnation += 1;
-                let id = victim.id;
-                *victim = cluster::spawn_actor(cluster, id, incarnation, &url)?;
-                t.actor_restarts += 1;
+            if last_kill.elapsed() >= config.kill_every {
+                soak.kill_actor()?;
                 last_kill = Instant::now();
             }
             if last_learner_kill.elapsed() >= learner_kill_every {
-                // Acknowledged ≤ inserted: the acknowledgements of one scrape against the inserts
-                // of a later one (every acknowledged batch was inserted before its ack was counted).
-                let before = scrape(launch.metrics).await.unwrap_or_default();
-                let after = scrape(launch.metrics).await.unwrap_or_default();
-                let acked = before.count("dvac_transitions_acked_total");
-                let inserted = after.count("dvac_env_steps_total").saturating_sub(learner.start_env_steps);
-                t.acked += acked;
-                t.inserted += inserted;
-                t.lost += acked.saturating_sub(inserted);
-                t.dropped += after.count("dvac_partial_episodes_dropped_total");
-                let _ = learner.child.kill();
-                let _ = learner.child.wait();
-                learner_incarnation += 1;
-                let previous_start = learner.start_env_steps;
-                let seen = after.count("dvac_env_steps_total");
-                learner = launch.start(learner_incarnation).await?;
-                // What the restart must hold: the lineage up to the checkpoint it resumed from.
-                lineage += learner.start_env_steps.saturating_sub(previous_start);
-                let expected = lineage.min(capacity);
-                if learner.restored_rows < expected {
-                    tracing::error!(expected, restored = learner.restored_rows, "the restart lost checkpointed rows");
-                    t.lost += expected - learner.restored_rows;
-                }
-                t.rolled_back += seen.saturating_sub(learner.start_env_steps);
-                t.learner_started_at.push(start.elapsed().as_secs_f64());
-                t.learner_restarts += 1;
+                soak.kill_learner().await?;
                 last_learner_kill = Instant::now();
-                tracing::info!(
-                    restarts = t.learner_restarts,
-                    resumed_env_steps = learner.start_env_steps,
-                    restored = learner.restored_rows,
-                    "learner killed and restarted"
-                );
             }
-            for a in &mut actors {
-                if let Some(status) = a.poll() {
-                    tracing::warn!(actor = a.id, %status, "actor exited unasked; restarting it");
-                    incarnation += 1;
-                    *a = cluster::spawn_actor(cluster, a.id, incarnation, &url)?;
-                    t.unexpected += 1;
-                }
-            }
+            soak.restart_exited_actors()?;
             if last_line.elapsed() >= Duration::from_secs(10) {
                 eprintln!(
                     "[{:6.1}s] env steps {} | updates {} | replay {replay} | actor restarts {} | learner restarts {} | rss {:.0} MiB",
                     start.elapsed().as_secs_f64(),
                     latest.count("dvac_env_steps_total"),
                     latest.count("dvac_updates_total"),
-                    t.actor_restarts,
-                    t.learner_restarts,
-                    rss_mb_of(&pid)
+                    soak.t.actor_restarts,
+                    soak.t.learner_restarts,
+                    soak.learner_rss()
                 );
                 last_line = Instant::now();
             }
         }
     }
+    soak.finish(interrupted).await
+}
 
-    actors.iter_mut().for_each(ActorProcess::terminate);
-    if !cluster::wait_actors(&mut actors, Duration::from_secs(20)) {
-        for a in &mut actors {
-            let _ = a.child.kill();
-            let _ = a.child.wait();
+/// The soak's processes and what it has counted.
+struct Soak<'a> {
+    config: &'a SoakConfig,
+    capacity: u64,
+    /// The rows the replay's lineage has inserted: what a restored replay must hold (up to its
+    /// capacity).
+    lineage: u64,
+    learner: LearnerProcess,
+    launch: Launch<'a>,
+    url: String,
+    actors: Vec<ActorProcess>,
+    start: Instant,
+    /// Actor restarts so far (names their logs).
+    incarnation: u32,
+    /// Learner restarts so far (names its logs).
+    learner_incarnation: u32,
+    t: Tally,
+}
+
+impl<'a> Soak<'a> {
+    /// The learner process (its config written with the replay persisted) and the actors.
+    async fn start(config: &'a SoakConfig, start: Instant) -> Result<Self, ClusterError> {
+        let cluster = &config.cluster;
+        let run_dir = &cluster.run_dir;
+        std::fs::create_dir_all(run_dir).map_err(io_error(format!("cannot create {}", run_dir.display())))?;
+        let mut learner_config = cluster.learner.clone();
+        learner_config.run.env_steps = 0;
+        learner_config.service.persist_replay = true;
+        learner_config.service.shared_memory = cluster.transport == dvac_transport::TransportKind::Shm;
+        let config_path = run_dir.join("learner.toml");
+        cluster::write_file(&config_path, &learner_config.to_toml())?;
+        let launch = Launch {
+            bin: &config.learner_bin,
+            config: config_path,
+            checkpoints: run_dir.join("checkpoints"),
+            run_dir,
+            grpc: free_addr()?,
+            metrics: free_addr()?,
+            namespace: format!("soak-{}", std::process::id()),
+        };
+        let url = format!("http://{}", launch.grpc);
+        let learner = launch.start(0).await?;
+        let mut actors: Vec<ActorProcess> = Vec::new();
+        for id in 1..=cluster.actors as u64 {
+            actors.push(cluster::spawn_actor(cluster, id, 0, &url)?);
+        }
+        Ok(Self {
+            config,
+            capacity: learner_config.agent.replay_capacity as u64,
+            lineage: learner.restored_rows,
+            learner,
+            launch,
+            url,
+            actors,
+            start,
+            incarnation: 0,
+            learner_incarnation: 0,
+            t: Tally::default(),
+        })
+    }
+
+    fn learner_rss(&self) -> f64 {
+        rss_mb_of(&self.learner.child.id().to_string())
+    }
+
+    /// One point of the memory series: the learner's and every actor's resident memory.
+    fn sample(&mut self) {
+        let at = self.start.elapsed().as_secs_f64();
+        self.t.series.push([at, self.learner_rss()]);
+        self.t.series_incarnation.push(self.learner_incarnation);
+        let actors = self.actors.iter().map(|a| rss_mb_of(&a.child.id().to_string())).collect();
+        self.t.actor_series.push((at, actors));
+    }
+
+    fn kill_actor(&mut self) -> Result<(), ClusterError> {
+        let Some(victim) = self.actors.last_mut() else { return Ok(()) };
+        let _ = victim.child.kill();
+        let _ = victim.child.wait();
+        self.incarnation += 1;
+        let id = victim.id;
+        *victim = cluster::spawn_actor(&self.config.cluster, id, self.incarnation, &self.url)?;
+        self.t.actor_restarts += 1;
+        Ok(())
+    }
+
+    fn restart_exited_actors(&mut self) -> Result<(), ClusterError> {
+        for a in &mut self.actors {
+            if let Some(status) = a.poll() {
+                tracing::warn!(actor = a.id, %status, "actor exited unasked; restarting it");
+                self.incarnation += 1;
+                *a = cluster::spawn_actor(&self.config.cluster, a.id, self.incarnation, &self.url)?;
+                self.t.unexpected += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// SIGKILL, a restart on the same checkpoints, and the checks a kill allows.
+    async fn kill_learner(&mut self) -> Result<(), ClusterError> {
+        // Acknowledged ≤ inserted: the acknowledgements of one scrape against the inserts of a
+        // later one (every acknowledged batch was inserted before its ack was counted).
+        let before = scrape(self.launch.metrics).await.unwrap_or_default();
+        let after = scrape(self.launch.metrics).await.unwrap_or_default();
+        let acked = before.count("dvac_transitions_acked_total");
+        let inserted = after.count("dvac_env_steps_total").saturating_sub(self.learner.start_env_steps);
+        let t = &mut self.t;
+        t.acked += acked;
+        t.inserted += inserted;
+        t.lost += acked.saturating_sub(inserted);
+        t.dropped += after.count("dvac_partial_episodes_dropped_total");
+        let _ = self.learner.child.kill();
+        let _ = self.learner.child.wait();
+        self.learner_incarnation += 1;
+        let previous_start = self.learner.start_env_steps;
+        let seen = after.count("dvac_env_steps_total");
+        self.learner = self.launch.start(self.learner_incarnation).await?;
+        let learner = &self.learner;
+        // What the restart must hold: the lineage up to the checkpoint it resumed from.
+        self.lineage += learner.start_env_steps.saturating_sub(previous_start);
+        let expected = self.lineage.min(self.capacity);
+        let t = &mut self.t;
+        if learner.restored_rows < expected {
+            tracing::error!(expected, restored = learner.restored_rows, "the restart lost checkpointed rows");
+            t.lost += expected - learner.restored_rows;
+        }
+        t.rolled_back += seen.saturating_sub(learner.start_env_steps);
+        t.learner_started_at.push(self.start.elapsed().as_secs_f64());
+        t.learner_restarts += 1;
+        tracing::info!(
+            restarts = t.learner_restarts,
+            resumed_env_steps = learner.start_env_steps,
+            restored = learner.restored_rows,
+            "learner killed and restarted"
+        );
+        Ok(())
+    }
+
+    /// Stops the actors, checks the last learner exactly, stops it and reports.
+    async fn finish(mut self, interrupted: bool) -> Result<SoakReport, ClusterError> {
+        self.actors.iter_mut().for_each(ActorProcess::terminate);
+        if !cluster::wait_actors(&mut self.actors, Duration::from_secs(20)) {
+            for a in &mut self.actors {
+                let _ = a.child.kill();
+                let _ = a.child.wait();
+            }
+        }
+        // The actors are gone: the last learner's counts are final.
+        let end = scrape(self.launch.metrics).await.map_err(io_error("cannot scrape the learner at the end"))?;
+        let rss_end = self.learner_rss();
+        let acked = end.count("dvac_transitions_acked_total");
+        let inserted = end.count("dvac_env_steps_total").saturating_sub(self.learner.start_env_steps);
+        let in_replay = end.count("dvac_replay_size");
+        let mut t = std::mem::take(&mut self.t);
+        self.lineage += inserted;
+        t.acked += acked;
+        t.inserted += inserted;
+        t.lost += acked.saturating_sub(inserted) + self.lineage.min(self.capacity).saturating_sub(in_replay);
+        t.dropped += end.count("dvac_partial_episodes_dropped_total");
+        let report = self.stop_learner().await?;
+        // Memory figures over the last learner's samples: a restarted process starts small again.
+        let last: Vec<[f64; 2]> = t
+            .series
+            .iter()
+            .zip(&t.series_incarnation)
+            .filter(|(_, k)| **k == self.learner_incarnation)
+            .map(|(p, _)| *p)
+            .collect();
+        let rss_start = last.first().map_or(rss_end, |p| p[1]);
+        Ok(SoakReport {
+            soak: if interrupted { "interrupted" } else { "done" },
+            minutes: self.start.elapsed().as_secs_f64() / 60.0,
+            actor_restarts: t.actor_restarts,
+            learner_restarts: t.learner_restarts,
+            unexpected_exits: t.unexpected,
+            transitions_acked: t.acked,
+            transitions_inserted: t.inserted,
+            transitions_in_replay: in_replay,
+            lost: t.lost,
+            rolled_back_env_steps: t.rolled_back,
+            rss_mb_start: rss_start,
+            rss_mb_end: rss_end,
+            rss_growth: if rss_start > 0.0 { rss_end / rss_start - 1.0 } else { 0.0 },
+            rss_growth_second_half: second_half_growth(&last),
+            rss_slope_mb_per_hour: slope_mb_per_hour(&last),
+            rss_mb_series: t.series,
+            learner_started_at_s: t.learner_started_at,
+            actor_rss_mb_series: t.actor_series,
+            replay_full_at_s: t.full_at,
+            env_steps: report["env_steps"].as_u64().unwrap_or(0),
+            updates: report["updates"].as_u64().unwrap_or(0),
+            policy_version: report["policy_version"].as_u64().unwrap_or(0),
+            partial_episodes_dropped: t.dropped,
+        })
+    }
+
+    /// SIGTERM to the last learner; its summary line once it has exited cleanly.
+    async fn stop_learner(&mut self) -> Result<serde_json::Value, ClusterError> {
+        if let Ok(pid) = i32::try_from(self.learner.child.id()) {
+            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), nix::sys::signal::Signal::SIGTERM);
+        }
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let status = loop {
+            if let Some(status) = self.learner.child.try_wait().map_err(io_error("cannot wait for the learner"))? {
+                break Some(status);
+            }
+            if Instant::now() > deadline {
+                let _ = self.learner.child.kill();
+                let _ = self.learner.child.wait();
+                break None;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        };
+        let run_dir = &self.config.cluster.run_dir;
+        let out = std::fs::read_to_string(run_dir.join(format!("learner-{}.out", self.learner_incarnation)));
+        let report = out
+            .unwrap_or_default()
+            .lines()
+            .rev()
+            .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok().filter(|v| v["learner"] == "done"));
+        match (status, report) {
+            (Some(status), Some(report)) if status.success() => Ok(report),
+            (status, _) => Err(ClusterError::Io {
+                what: format!(
+                    "the last learner did not stop cleanly ({}); see {}",
+                    status.map_or_else(|| "still running after 60 s".to_owned(), |s| s.to_string()),
+                    run_dir.display()
+                ),
+                source: std::io::Error::other("no summary"),
+            }),
         }
     }
-    // The actors are gone: the last learner's counts are final.
-    let end = scrape(launch.metrics).await.map_err(io_error("cannot scrape the learner at the end"))?;
-    let rss_end = rss_mb_of(&learner.child.id().to_string());
-    let acked = end.count("dvac_transitions_acked_total");
-    let inserted = end.count("dvac_env_steps_total").saturating_sub(learner.start_env_steps);
-    let in_replay = end.count("dvac_replay_size");
-    lineage += inserted;
-    t.acked += acked;
-    t.inserted += inserted;
-    t.lost += acked.saturating_sub(inserted) + lineage.min(capacity).saturating_sub(in_replay);
-    t.dropped += end.count("dvac_partial_episodes_dropped_total");
-    let policy_version = end.count("dvac_policy_version");
-    if let Ok(pid) = i32::try_from(learner.child.id()) {
-        let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), nix::sys::signal::Signal::SIGTERM);
-    }
-    let status = tokio::task::spawn_blocking(move || learner.child.wait())
-        .await
-        .map_err(|e| ClusterError::Io { what: "cannot wait for the learner".into(), source: std::io::Error::other(e) })?
-        .map_err(io_error("cannot wait for the learner"))?;
-    let report =
-        std::fs::read_to_string(run_dir.join(format!("learner-{learner_incarnation}.out"))).unwrap_or_default();
-    let report = report
-        .lines()
-        .rev()
-        .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok().filter(|v| v["learner"] == "done"));
-    let Some(report) = report.filter(|_| status.success()) else {
-        return Err(ClusterError::Io {
-            what: format!("the last learner did not stop cleanly ({status}); see {}", run_dir.display()),
-            source: std::io::Error::other("no summary"),
-        });
-    };
-    // Memory figures over the last learner's samples: a restarted process starts small again.
-    let last: Vec<[f64; 2]> = t
-        .series
-        .iter()
-        .zip(&t.series_incarnation)
-        .filter(|(_, k)| **k == learner_incarnation)
-        .map(|(p, _)| *p)
-        .collect();
-    let rss_start = last.first().map_or(rss_end, |p| p[1]);
-    Ok(SoakReport {
-        soak: if interrupted { "interrupted" } else { "done" },
-        minutes: start.elapsed().as_secs_f64() / 60.0,
-        actor_restarts: t.actor_restarts,
-        learner_restarts: t.learner_restarts,
-        unexpected_exits: t.unexpected,
-        transitions_acked: t.acked,
-        transitions_inserted: t.inserted,
-        transitions_in_replay: in_replay,
-        lost: t.lost,
-        rolled_back_env_steps: t.rolled_back,
-        rss_mb_start: rss_start,
-        rss_mb_end: rss_end,
-        rss_growth: if rss_start > 0.0 { rss_end / rss_start - 1.0 } else { 0.0 },
-        rss_growth_second_half: second_half_growth(&last),
-        rss_slope_mb_per_hour: slope_mb_per_hour(&last),
-        rss_mb_series: t.series,
-        learner_started_at_s: t.learner_started_at,
-        actor_rss_mb_series: t.actor_series,
-        replay_full_at_s: t.full_at,
-        env_steps: report["env_steps"].as_u64().unwrap_or(0),
-        updates: report["updates"].as_u64().unwrap_or(0),
-        policy_version: report["policy_version"].as_u64().unwrap_or(policy_version),
-        partial_episodes_dropped: t.dropped,
-    })
 }
 
 /// What the soak counts as it goes.
