@@ -277,7 +277,7 @@ def table2(runs):
         return []
     steps = sorted({r["env_steps"] for r in jackal})
     out = ["## Table II (JackalNav; the paper's figures, at 4·10⁶ env steps, in brackets)", "",
-           f"Trained on the randomised layout for {', '.join(map(str, steps))} env steps, evaluated on both "
+           f"Trained on the randomised layout for {steps[0]:,}–{steps[-1]:,} env steps, evaluated on both "
            "variants (mean ± std over seeds where there are several).", "",
            "| method | reward, sparse | reward, crowded | cost, sparse | cost, crowded |", "|---|---|---|---|---|"]
 
