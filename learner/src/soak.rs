@@ -142,6 +142,53 @@ fn actor_summary(path: &std::path::Path) -> Option<(u64, u64)> {
     Some((v.get("run_id")?.as_u64()?, v.get("transitions_acked")?.as_u64()?))
 }
 
+/// Kills the last actor (SIGKILL) and starts it again as incarnation `incarnation + 1`; returns
+/// its id, or `None` without actors.
+fn kill_last_actor(
+    cluster: &ClusterConfig,
+    actors: &mut [ActorProcess],
+    incarnation: &mut u32,
+    url: &str,
+) -> Result<Option<u64>, ClusterError> {
+    let Some(victim) = actors.last_mut() else { return Ok(None) };
+    let _ = victim.child.kill();
+    let _ = victim.child.wait();
+    *incarnation += 1;
+    let id = victim.id;
+    *victim = cluster::spawn_actor(cluster, id, *incarnation, url)?;
+    Ok(Some(id))
+}
+
+/// Starts again every actor that exited unasked; returns how many.
+fn restart_exited_actors(
+    cluster: &ClusterConfig,
+    actors: &mut [ActorProcess],
+    incarnation: &mut u32,
+    url: &str,
+) -> Result<u64, ClusterError> {
+    let mut restarted = 0;
+    for a in actors {
+        if let Some(status) = a.poll() {
+            tracing::warn!(actor = a.id, %status, "actor exited unasked; restarting it");
+            *incarnation += 1;
+            *a = cluster::spawn_actor(cluster, a.id, *incarnation, url)?;
+            restarted += 1;
+        }
+    }
+    Ok(restarted)
+}
+
+/// SIGTERM to every actor, SIGKILL to those still running after 20 s.
+fn stop_actors(actors: &mut [ActorProcess]) {
+    actors.iter_mut().for_each(ActorProcess::terminate);
+    if !cluster::wait_actors(actors, Duration::from_secs(20)) {
+        for a in actors {
+            let _ = a.child.kill();
+            let _ = a.child.wait();
+        }
+    }
+}
+
 /// Runs the soak until `duration` has passed or `shutdown` resolves.
 ///
 /// # Errors
@@ -202,25 +249,13 @@ pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> 
                 last_sample = Some(Instant::now());
             }
             if last_kill.elapsed() >= config.kill_every
-                && let Some(victim) = actors.last_mut()
+                && let Some(id) = kill_last_actor(&config.cluster, &mut actors, &mut incarnation, &url)?
             {
-                let _ = victim.child.kill();
-                let _ = victim.child.wait();
-                incarnation += 1;
-                let id = victim.id;
-                *victim = cluster::spawn_actor(&config.cluster, id, incarnation, &url)?;
                 restarts += 1;
                 last_kill = Instant::now();
                 tracing::info!(actor = id, restarts, "actor killed and restarted");
             }
-            for a in &mut actors {
-                if let Some(status) = a.poll() {
-                    tracing::warn!(actor = a.id, %status, "actor exited unasked; restarting it");
-                    incarnation += 1;
-                    *a = cluster::spawn_actor(&config.cluster, a.id, incarnation, &url)?;
-                    unexpected += 1;
-                }
-            }
+            unexpected += restart_exited_actors(&config.cluster, &mut actors, &mut incarnation, &url)?;
             if last_line.elapsed() >= Duration::from_secs(10) {
                 let s = learner.status();
                 eprintln!(
@@ -236,13 +271,7 @@ pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> 
         }
     }
 
-    actors.iter_mut().for_each(ActorProcess::terminate);
-    if !cluster::wait_actors(&mut actors, Duration::from_secs(20)) {
-        for a in &mut actors {
-            let _ = a.child.kill();
-            let _ = a.child.wait();
-        }
-    }
+    stop_actors(&mut actors);
     let shared = learner.shared();
     let mut short = 0u64;
     for a in &mut actors {

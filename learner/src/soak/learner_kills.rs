@@ -20,7 +20,10 @@ use std::time::{Duration, Instant};
 
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-use super::{SoakConfig, SoakReport, rss_mb_of, second_half_growth, slope_mb_per_hour};
+use super::{
+    SoakConfig, SoakReport, kill_last_actor, restart_exited_actors, rss_mb_of, second_half_growth, slope_mb_per_hour,
+    stop_actors,
+};
 use crate::cluster::{self, ActorProcess, ClusterError, io_error};
 
 /// A learner process of the soak.
@@ -283,25 +286,14 @@ impl<'a> Soak<'a> {
     }
 
     fn kill_actor(&mut self) -> Result<(), ClusterError> {
-        let Some(victim) = self.actors.last_mut() else { return Ok(()) };
-        let _ = victim.child.kill();
-        let _ = victim.child.wait();
-        self.incarnation += 1;
-        let id = victim.id;
-        *victim = cluster::spawn_actor(&self.config.cluster, id, self.incarnation, &self.url)?;
-        self.t.actor_restarts += 1;
+        let killed = kill_last_actor(&self.config.cluster, &mut self.actors, &mut self.incarnation, &self.url)?;
+        self.t.actor_restarts += u64::from(killed.is_some());
         Ok(())
     }
 
     fn restart_exited_actors(&mut self) -> Result<(), ClusterError> {
-        for a in &mut self.actors {
-            if let Some(status) = a.poll() {
-                tracing::warn!(actor = a.id, %status, "actor exited unasked; restarting it");
-                self.incarnation += 1;
-                *a = cluster::spawn_actor(&self.config.cluster, a.id, self.incarnation, &self.url)?;
-                self.t.unexpected += 1;
-            }
-        }
+        self.t.unexpected +=
+            restart_exited_actors(&self.config.cluster, &mut self.actors, &mut self.incarnation, &self.url)?;
         Ok(())
     }
 
@@ -347,13 +339,7 @@ impl<'a> Soak<'a> {
 
     /// Stops the actors, checks the last learner exactly, stops it and reports.
     async fn finish(mut self, interrupted: bool) -> Result<SoakReport, ClusterError> {
-        self.actors.iter_mut().for_each(ActorProcess::terminate);
-        if !cluster::wait_actors(&mut self.actors, Duration::from_secs(20)) {
-            for a in &mut self.actors {
-                let _ = a.child.kill();
-                let _ = a.child.wait();
-            }
-        }
+        stop_actors(&mut self.actors);
         // The actors are gone: the last learner's counts are final.
         let end = scrape(self.launch.metrics).await.map_err(io_error("cannot scrape the learner at the end"))?;
         let rss_end = self.learner_rss();
