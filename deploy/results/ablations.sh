@@ -58,9 +58,12 @@ declare -A ABLATIONS=(
   # The λ feature's gain (RESULTS.md section 6): the main job takes 1 + 1/λ_max; 1 is w as it is.
   [gain-4.33]="agent.lambda_feature_gain=4.3333"
   [gain-1]="agent.lambda_feature_gain=1.0"
+  # PointButton1 with the main job as it is since the gain (the `pointbutton1` runs predate it).
+  [pointbutton1-gain-4.33]='run.task="PointButton1" run.hazards=4 agent.lambda_feature_gain=4.3333'
 )
 ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-updates-0.5 cargoal1-replay-1e6
-  pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25 cargoal1 pointbutton1 gain-4.33 gain-1)
+  pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25 cargoal1 pointbutton1 gain-4.33 gain-1
+  pointbutton1-gain-4.33)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
