@@ -80,7 +80,13 @@ pub enum SerialError {
 fn save(trainer: &SerialTrainer, dir: &Path) -> Result<PathBuf, SerialError> {
     let counters = BTreeMap::from([("env_steps".to_owned(), trainer.env_steps())]);
     let states = checkpoint::states_file(trainer.replay())?;
-    Ok(checkpoint::save_with(trainer.agent(), dir, &counters, 3, &[(checkpoint::STATES_FILE, &states)])?)
+    Ok(checkpoint::save_with(
+        trainer.agent(),
+        dir,
+        &counters,
+        3,
+        &[(checkpoint::STATES_FILE, checkpoint::Extra::Bytes(&states))],
+    )?)
 }
 
 /// Trains, printing one JSON progress line per `report_every` env steps to `progress`.

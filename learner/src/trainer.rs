@@ -10,6 +10,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use dvac_agent::checkpoint::Extra;
 use dvac_agent::{Batch, Dvac, LambdaPrior, TrustAgent, TrustLearner, checkpoint};
 
 use crate::state::{Shared, TrustStore};
@@ -95,33 +96,37 @@ fn saved(shared: &Shared, written: Result<PathBuf, checkpoint::CheckpointError>,
 pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
     let service = &shared.config.service;
     // Under the replay lock: the state sample (for the λ search from the checkpoint alone) and,
-    // with persistence, the whole buffer (tens of ms per 100k rows; ingest waits for the copy).
-    // The counters too, so that the env steps a checkpoint records are the rows its replay holds.
+    // with persistence, the whole buffer written to a staged file straight from the ring (no
+    // copy in memory; ingest waits for the write to the page cache, ~0.1 s per 10⁵ rows, the
+    // sync is outside). The counters too, so that the env steps a checkpoint records are the
+    // rows its replay holds.
+    let dir = &service.checkpoint_dir;
     let (states, replay, counters) = shared.with_replay(|r| {
         let states = checkpoint::states_file(r);
-        let replay = service.persist_replay.then(|| r.to_safetensors());
+        let replay = service.persist_replay.then(|| checkpoint::stage_replay(dir, r));
         (states, replay, counters(shared))
     });
-    let states = match states {
-        Ok(bytes) => bytes,
-        Err(e) => {
+    let (states, replay) = match (states, replay.transpose()) {
+        (Ok(states), Ok(replay)) => (states, replay),
+        (states, replay) => {
             shared.metrics.checkpoint_errors.inc();
-            tracing::error!(error = %e, "state sample failed; checkpoint skipped, training goes on");
-            return None;
-        }
-    };
-    let replay = match replay.transpose() {
-        Ok(bytes) => bytes,
-        Err(e) => {
-            shared.metrics.checkpoint_errors.inc();
-            tracing::error!(error = %e, "replay snapshot failed; checkpoint skipped, training goes on");
+            if let Err(e) = &states {
+                tracing::error!(error = %e, "state sample failed; checkpoint skipped, training goes on");
+            }
+            match replay {
+                Err(e) => tracing::error!(error = %e, "replay snapshot failed; checkpoint skipped, training goes on"),
+                // The staged file is not needed without the rest.
+                Ok(Some(path)) => drop(std::fs::remove_file(path)),
+                Ok(None) => {}
+            }
             return None;
         }
     };
     let task = task_record(shared);
-    let mut extra: Vec<(&str, &[u8])> = vec![(checkpoint::STATES_FILE, &states), (checkpoint::TASK_FILE, &task)];
-    if let Some(bytes) = &replay {
-        extra.push((checkpoint::REPLAY_FILE, bytes));
+    let mut extra =
+        vec![(checkpoint::STATES_FILE, Extra::Bytes(&states)), (checkpoint::TASK_FILE, Extra::Bytes(&task))];
+    if let Some(path) = &replay {
+        extra.push((checkpoint::REPLAY_FILE, Extra::Staged(path)));
     }
     let written = checkpoint::save_with(agent, &service.checkpoint_dir, &counters, service.checkpoint_keep, &extra);
     saved(shared, written, agent.updates())
@@ -132,7 +137,7 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
 fn save_trust_checkpoint(shared: &Shared, agent: &TrustAgent) -> Option<PathBuf> {
     let service = &shared.config.service;
     let task = task_record(shared);
-    let extra: [(&str, &[u8]); 1] = [(checkpoint::TASK_FILE, &task)];
+    let extra = [(checkpoint::TASK_FILE, Extra::Bytes(&task))];
     let written =
         checkpoint::save_trust(agent, &service.checkpoint_dir, &counters(shared), service.checkpoint_keep, &extra);
     saved(shared, written, agent.updates())

@@ -25,7 +25,7 @@ fn checkpoint_with_states(root: &Path) -> PathBuf {
     let states: Vec<f32> = (0..64 * 24).map(|i| ((i % 17) as f32 - 8.0) / 8.0).collect();
     let lambdas: Vec<f32> = (0..64).map(|i| (i % 8) as f32 / 4.0).collect();
     let bytes = checkpoint::encode_states(&states, &lambdas, 24).expect("states");
-    let extra: [(&str, &[u8]); 1] = [(checkpoint::STATES_FILE, &bytes)];
+    let extra = [(checkpoint::STATES_FILE, checkpoint::Extra::Bytes(&bytes))];
     checkpoint::save_with(&agent, root, &BTreeMap::new(), 1, &extra).expect("checkpoint")
 }
 

@@ -130,6 +130,14 @@ pub enum CheckpointError {
         /// What the parser found.
         reason: String,
     },
+    /// A replay snapshot could not be written ([`stage_replay`]).
+    #[error("replay snapshot {path}: {source}")]
+    Replay {
+        /// The file being written.
+        path: PathBuf,
+        /// What failed.
+        source: crate::replay::ReplayError,
+    },
     /// One tensor is missing, of the wrong shape or type, or fails its checksum.
     #[error("tensor {name}: {reason}")]
     Tensor {
@@ -194,6 +202,38 @@ fn collect(agent: &Dvac) -> Result<Vec<Stored>, CheckpointError> {
     Ok(out)
 }
 
+/// A file stored in a checkpoint directory beside the weights ([`save_with`]).
+#[derive(Clone, Copy, Debug)]
+pub enum Extra<'a> {
+    /// These bytes, written and synced.
+    Bytes(&'a [u8]),
+    /// The file written by [`stage_replay`] (or any file in the checkpoint root), synced and
+    /// moved in by a rename: a large file need not be held in memory.
+    Staged(&'a Path),
+}
+
+/// Prefix of the files [`stage_replay`] writes in a checkpoint root (suffix: the process id).
+const STAGED_PREFIX: &str = ".tmp-stage-";
+
+/// Writes `replay`'s snapshot ([`Replay::write_safetensors`](crate::replay::Replay::write_safetensors),
+/// no copy of the buffer) to a hidden file in `root`, to be moved into the next checkpoint
+/// with [`Extra::Staged`]. The caller holds the replay still while it is written (the
+/// learner: under its replay lock, so that the snapshot and the counters agree); the sync
+/// waits for [`save_with`]. A writer that died leaves the file to the next one's pruning.
+///
+/// # Errors
+/// [`CheckpointError::Io`] when `root` is not writable; [`CheckpointError::Replay`] naming the
+/// file when the write fails part-way.
+pub fn stage_replay(root: &Path, replay: &crate::replay::Replay) -> Result<PathBuf, CheckpointError> {
+    fs::create_dir_all(root).map_err(io(root))?;
+    let path = root.join(format!("{STAGED_PREFIX}{REPLAY_FILE}-{}", std::process::id()));
+    let file = File::create(&path).map_err(io(&path))?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    replay.write_safetensors(&mut out).map_err(|source| CheckpointError::Replay { path: path.clone(), source })?;
+    out.flush().map_err(io(&path))?;
+    Ok(path)
+}
+
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     let mut file = File::create(path).map_err(io(path))?;
     file.write_all(bytes).map_err(io(path))?;
@@ -214,7 +254,7 @@ pub fn save(
     save_with(agent, root, counters, keep, &[])
 }
 
-/// [`save`] with `extra` files (plain names, e.g. [`REPLAY_FILE`]) written into the
+/// [`save`] with `extra` files (plain names, e.g. [`REPLAY_FILE`]) written or moved into the
 /// checkpoint directory before it is renamed into place, so that they are as atomic as the
 /// weights.
 ///
@@ -226,7 +266,7 @@ pub fn save_with(
     root: &Path,
     counters: &BTreeMap<String, u64>,
     keep: usize,
-    extra: &[(&str, &[u8])],
+    extra: &[(&str, Extra<'_>)],
 ) -> Result<PathBuf, CheckpointError> {
     let manifest = Manifest {
         format: FORMAT.into(),
@@ -258,7 +298,7 @@ pub fn save_trust(
     root: &Path,
     counters: &BTreeMap<String, u64>,
     keep: usize,
-    extra: &[(&str, &[u8])],
+    extra: &[(&str, Extra<'_>)],
 ) -> Result<PathBuf, CheckpointError> {
     let nets = agent.nets();
     let mut tensors = Vec::new();
@@ -333,7 +373,7 @@ fn write_checkpoint(
     tensors: Vec<Stored>,
     mut manifest: Manifest,
     keep: usize,
-    extra: &[(&str, &[u8])],
+    extra: &[(&str, Extra<'_>)],
 ) -> Result<PathBuf, CheckpointError> {
     fs::create_dir_all(root).map_err(io(root))?;
     for (file, _) in extra {
@@ -378,8 +418,15 @@ fn write_checkpoint(
         .map_err(|e| CheckpointError::Manifest { path: tmp.join(MANIFEST_FILE), reason: e.to_string() })?;
     write_synced(&tmp.join(WEIGHTS_FILE), &weights)?;
     write_synced(&tmp.join(CONFIG_FILE), manifest.config.to_toml().as_bytes())?;
-    for (file, bytes) in extra {
-        write_synced(&tmp.join(file), bytes)?;
+    for (file, content) in extra {
+        let dest = tmp.join(file);
+        match content {
+            Extra::Bytes(bytes) => write_synced(&dest, bytes)?,
+            Extra::Staged(staged) => {
+                File::open(staged).and_then(|f| f.sync_all()).map_err(io(staged))?;
+                fs::rename(staged, &dest).map_err(io(&dest))?;
+            }
+        }
     }
     write_synced(&tmp.join(MANIFEST_FILE), &manifest_json)?;
 
@@ -397,8 +444,8 @@ fn write_checkpoint(
 }
 
 /// Keeps `current` (the checkpoint just written, which LATEST names) and the `keep − 1` newest
-/// others; removes the temporary directories of writers that died mid-write (another process
-/// id: one learner per directory).
+/// others; removes the temporary directories and staged files of writers that died mid-write
+/// (another process id: one learner per directory).
 fn prune(root: &Path, current: &Path, keep: usize) -> Result<(), CheckpointError> {
     let own_suffix = format!("-{}", std::process::id());
     let mut dirs = Vec::new();
@@ -406,6 +453,9 @@ fn prune(root: &Path, current: &Path, keep: usize) -> Result<(), CheckpointError
         let path = entry.path();
         let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_owned) else { continue };
         if !path.is_dir() {
+            if name.starts_with(STAGED_PREFIX) && !name.ends_with(&own_suffix) {
+                fs::remove_file(&path).map_err(io(&path))?;
+            }
             continue;
         }
         if name.starts_with(".tmp-ckpt-") && !name.ends_with(&own_suffix) {

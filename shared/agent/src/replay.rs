@@ -328,50 +328,72 @@ impl Replay {
         }
     }
 
-    /// The held transitions oldest first, one `[len, width]` column per field.
-    fn columns_oldest_first(&self) -> [Vec<f32>; 7] {
-        let (o, a) = (self.obs_dim, self.act_dim);
-        // While filling, row 0 is the oldest; once full, `next` is.
-        let start = if self.len < self.capacity { 0 } else { self.next };
-        let rotate = |v: &[f32], w: usize| -> Vec<f32> {
-            let mut out = Vec::with_capacity(v.len());
-            out.extend_from_slice(&v[start * w..]);
-            out.extend_from_slice(&v[..start * w]);
-            out
-        };
-        [
-            rotate(&self.obs, o),
-            rotate(&self.action, a),
-            rotate(&self.reward, 1),
-            rotate(&self.cost, 1),
-            rotate(&self.next_obs, o),
-            rotate(&self.terminated, 1),
-            rotate(&self.lambda, 1),
-        ]
-    }
-
     /// The held transitions as a safetensors file (float32 columns `obs`, `action`, `reward`,
     /// `cost`, `next_obs`, `terminated`, `lambda`, oldest row first; metadata `inserted`), for the
-    /// optional replay persistence beside a checkpoint.
+    /// optional replay persistence beside a checkpoint. One copy of the buffer in memory: a
+    /// checkpoint writes the file with [`Replay::write_safetensors`] instead.
     ///
     /// # Errors
     /// [`ReplayError::Snapshot`] if the encoder fails.
     pub fn to_safetensors(&self) -> Result<Vec<u8>, ReplayError> {
-        let columns = self.columns_oldest_first();
-        let widths = [self.obs_dim, self.act_dim, 1, 1, self.obs_dim, 1, 1];
-        let bytes: Vec<Vec<u8>> = columns.iter().map(|c| c.iter().flat_map(|v| v.to_le_bytes()).collect()).collect();
-        let views = SNAPSHOT_COLUMNS
-            .iter()
-            .zip(widths)
-            .zip(&bytes)
-            .map(|((name, w), b)| {
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![self.len, w], b)
-                    .map(|v| ((*name).to_owned(), v))
-            })
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| ReplayError::Snapshot(e.to_string()))?;
-        let metadata = std::collections::HashMap::from([("inserted".to_owned(), self.inserted.to_string())]);
-        safetensors::serialize(views, Some(metadata)).map_err(|e| ReplayError::Snapshot(e.to_string()))
+        let mut bytes = Vec::with_capacity(self.snapshot_bytes());
+        self.write_safetensors(&mut bytes)?;
+        Ok(bytes)
+    }
+
+    /// The size of [`Replay::to_safetensors`]'s data, without its header.
+    fn snapshot_bytes(&self) -> usize {
+        self.len * (2 * self.obs_dim + self.act_dim + 4) * size_of::<f32>()
+    }
+
+    /// Writes [`Replay::to_safetensors`]'s file to `out` straight from the ring, 64 KiB at a
+    /// time: no copy of the buffer is made (the three that an in-memory encoding makes are,
+    /// for a 10⁶-row replay, 1.5 GB beside it at every checkpoint). Returns the bytes written.
+    ///
+    /// # Errors
+    /// [`ReplayError::Snapshot`] naming the failed write.
+    pub fn write_safetensors(&self, out: &mut impl std::io::Write) -> Result<u64, ReplayError> {
+        const CHUNK_VALUES: usize = 16 * 1024;
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let columns: [(&str, &[f32], usize); 7] = [
+            (SNAPSHOT_COLUMNS[0], &self.obs, o),
+            (SNAPSHOT_COLUMNS[1], &self.action, a),
+            (SNAPSHOT_COLUMNS[2], &self.reward, 1),
+            (SNAPSHOT_COLUMNS[3], &self.cost, 1),
+            (SNAPSHOT_COLUMNS[4], &self.next_obs, o),
+            (SNAPSHOT_COLUMNS[5], &self.terminated, 1),
+            (SNAPSHOT_COLUMNS[6], &self.lambda, 1),
+        ];
+        // The safetensors layout: the header's length (u64, little-endian), the JSON header
+        // padded with spaces to 8 bytes, then each column's bytes at its offsets.
+        let mut header = serde_json::Map::new();
+        header.insert("__metadata__".into(), serde_json::json!({ "inserted": self.inserted.to_string() }));
+        let mut offset = 0;
+        for (name, _, width) in &columns {
+            let end = offset + self.len * width * size_of::<f32>();
+            let entry =
+                serde_json::json!({ "dtype": "F32", "shape": [self.len, width], "data_offsets": [offset, end] });
+            header.insert((*name).to_owned(), entry);
+            offset = end;
+        }
+        let mut header = serde_json::to_vec(&header).map_err(|e| ReplayError::Snapshot(e.to_string()))?;
+        header.resize(header.len().next_multiple_of(8), b' ');
+        let failed = |e: std::io::Error| ReplayError::Snapshot(format!("writing the snapshot: {e}"));
+        out.write_all(&(header.len() as u64).to_le_bytes()).map_err(failed)?;
+        out.write_all(&header).map_err(failed)?;
+        // While filling, row 0 is the oldest; once full, `next` is.
+        let start = if self.len < self.capacity { 0 } else { self.next };
+        let mut chunk = Vec::with_capacity(CHUNK_VALUES * size_of::<f32>());
+        for (_, values, width) in columns {
+            for part in [&values[start * width..], &values[..start * width]] {
+                for piece in part.chunks(CHUNK_VALUES) {
+                    chunk.clear();
+                    chunk.extend(piece.iter().flat_map(|v| v.to_le_bytes()));
+                    out.write_all(&chunk).map_err(failed)?;
+                }
+            }
+        }
+        Ok((size_of::<u64>() + header.len() + offset) as u64)
     }
 
     /// A replay of `capacity` for `obs_dim`/`act_dim` filled from a snapshot of
@@ -623,6 +645,24 @@ mod tests {
     fn snapshots_round_trip_oldest_first_into_any_capacity_and_bad_ones_are_refused() {
         let replay = filled(5, 7);
         let bytes = replay.to_safetensors().expect("encode");
+        let header = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes"));
+        assert_eq!(header % 8, 0, "the header is padded to 8 bytes");
+        assert_eq!(bytes.len() as u64, 8 + header + replay.snapshot_bytes() as u64, "header and columns, nothing else");
+        assert_eq!(replay.write_safetensors(&mut Vec::new()).expect("write"), bytes.len() as u64);
+        // A write that fails part-way (a full disk) is an error that says so.
+        struct Full(usize);
+        impl std::io::Write for Full {
+            fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+                let n = b.len().min(self.0);
+                self.0 -= n;
+                if n == 0 { Err(std::io::Error::new(std::io::ErrorKind::StorageFull, "disk full")) } else { Ok(n) }
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Ok(())
+            }
+        }
+        let err = replay.write_safetensors(&mut Full(bytes.len() - 1)).expect_err("one byte short");
+        assert!(err.to_string().contains("disk full"), "{err}");
         let same = Replay::from_safetensors(&bytes, 2, 1, 5).expect("decode");
         assert_eq!((same.len(), same.inserted()), (5, 7));
         assert_eq!(same.reward, vec![2.0, 3.0, 4.0, 5.0, 6.0], "oldest first after the wrap");

@@ -257,7 +257,7 @@ fn the_universal_policy_learns_the_lambda_optimal_actions_of_the_bandit() {
 
 mod checkpoints {
     use super::*;
-    use dvac_agent::checkpoint::{self, CheckpointError};
+    use dvac_agent::checkpoint::{self, CheckpointError, Extra};
     use std::collections::BTreeMap;
 
     fn trained(seed: u64) -> (Dvac, Replay) {
@@ -398,10 +398,31 @@ mod checkpoints {
         assert_eq!(checkpoint::latest(dir.path()).expect("latest"), Some(again.clone()));
         checkpoint::load(&again).expect("keep = 1 never prunes the checkpoint LATEST names");
         agent.update(&replay).expect("update");
-        let extra = [(checkpoint::REPLAY_FILE, &b"snapshot"[..])];
+        let extra = [(checkpoint::STATES_FILE, Extra::Bytes(&b"snapshot"[..]))];
         let third = checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 1, &extra).expect("save");
-        assert_eq!(std::fs::read(third.join(checkpoint::REPLAY_FILE)).expect("extra file"), b"snapshot");
-        assert!(checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 1, &[("../x", &b""[..])]).is_err());
+        assert_eq!(std::fs::read(third.join(checkpoint::STATES_FILE)).expect("extra file"), b"snapshot");
+        let bad = [("../x", Extra::Bytes(&b""[..]))];
+        assert!(checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 1, &bad).is_err());
+        // The replay is staged beside the checkpoints straight from its ring and moved in.
+        let staged = checkpoint::stage_replay(dir.path(), &replay).expect("stage");
+        let staged_bytes = std::fs::read(&staged).expect("staged file");
+        assert_eq!(staged_bytes, replay.to_safetensors().expect("encode"), "the file is the in-memory snapshot");
+        let extra = [(checkpoint::REPLAY_FILE, Extra::Staged(&staged))];
+        agent.update(&replay).expect("update");
+        let fourth = checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 1, &extra).expect("save");
+        assert!(!staged.exists(), "moved, not copied");
+        let stored = std::fs::read(fourth.join(checkpoint::REPLAY_FILE)).expect("replay file");
+        let back =
+            Replay::from_safetensors(&stored, replay.obs_dim(), replay.act_dim(), replay.capacity()).expect("decode");
+        assert_eq!((back.len(), back.inserted()), (replay.len(), replay.inserted()));
+        // A staged file a dead writer left (another process id) is pruned by the next save.
+        let orphan = dir.path().join(".tmp-stage-replay.safetensors-1");
+        std::fs::write(&orphan, b"half").expect("orphan");
+        agent.update(&replay).expect("update");
+        checkpoint::save(&agent, dir.path(), &BTreeMap::new(), 1).expect("save");
+        assert!(!orphan.exists(), "a dead writer's staged file is removed");
+        let missing = [(checkpoint::REPLAY_FILE, Extra::Staged(&staged))];
+        assert!(checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 1, &missing).is_err(), "nothing staged");
     }
 
     #[test]
@@ -411,8 +432,14 @@ mod checkpoints {
         let states: Vec<f32> = (0..12).map(|v| v as f32 * 0.5).collect();
         let lambdas = [0.0, 0.5, dvac_agent::replay::UNKNOWN_LAMBDA, 2.0];
         let bytes = checkpoint::encode_states(&states, &lambdas, 3).expect("encode");
-        let path = checkpoint::save_with(&agent, dir.path(), &BTreeMap::new(), 2, &[(checkpoint::STATES_FILE, &bytes)])
-            .expect("save");
+        let path = checkpoint::save_with(
+            &agent,
+            dir.path(),
+            &BTreeMap::new(),
+            2,
+            &[(checkpoint::STATES_FILE, Extra::Bytes(&bytes))],
+        )
+        .expect("save");
         let loaded = checkpoint::load_states(&path, 3).expect("load");
         assert_eq!((loaded.states, loaded.rows, loaded.lambdas), (states.clone(), 4, Some(lambdas.to_vec())));
         let err = checkpoint::load_states(&path, 4).expect_err("other width");
@@ -428,7 +455,7 @@ mod checkpoints {
             &dir.path().join("old"),
             &BTreeMap::new(),
             2,
-            &[(checkpoint::STATES_FILE, &old)],
+            &[(checkpoint::STATES_FILE, Extra::Bytes(&old))],
         )
         .expect("save");
         assert_eq!(checkpoint::load_states(&old_path, 3).expect("load").lambdas, None);
