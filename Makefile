@@ -87,6 +87,7 @@ bench-envs: mujoco
 # against the measured matmul rate (JSON lines, with speedup_vs_1_thread).
 bench-learner:
 	$(CARGO) bench -p dvac-agent --bench learner
+	$(CARGO) bench -p dvac-agent --bench checkpoint
 
 # Transitions/s over shared memory and gRPC between two processes, weight-broadcast latency,
 # and local clusters (smoke run, main job; 1 and 2 learner threads) against the learner's
