@@ -72,9 +72,12 @@ pub struct SoakReport {
     pub rss_mb_end: f64,
     /// `rss_mb_end / rss_mb_start − 1`.
     pub rss_growth: f64,
-    /// The learner's resident memory from `rss_mb_start` on, every `sample_every`:
-    /// `[seconds since the soak began, MiB]`.
+    /// The learner's resting memory from `rss_mb_start` on, every `sample_every`:
+    /// `[seconds since the soak began, MiB]`, each the smallest of the readings taken several
+    /// times a second over its interval ([`Resting`]).
     pub rss_mb_series: Vec<[f64; 2]>,
+    /// The largest reading of the learner's resident memory from `rss_mb_start` on, MiB.
+    pub rss_mb_peak: f64,
     /// The last sample over the middle one, minus 1 (`None` with fewer than 3 samples). With
     /// learner kills this and the slope, `rss_mb_start` and `rss_growth` are over the last
     /// learner's samples (a restarted process starts small again).
@@ -111,6 +114,32 @@ fn rss_mb_of(pid: &str) -> f64 {
         .find_map(|l| l.strip_prefix("VmRSS:"))
         .and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok())
         .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// The resting resident memory of a process over one interval: the smallest of frequent
+/// readings. A single reading lands anywhere between an allocation and its release (mimalloc
+/// hands memory back in segments of megabytes, some time after it is freed), so the figures of
+/// a series of single readings move by several MiB from sample to sample without anything
+/// being kept; the interval's least is what the process holds on to.
+#[derive(Debug, Default)]
+struct Resting {
+    low: Option<f64>,
+    peak: f64,
+}
+
+impl Resting {
+    /// Folds in one reading (0, a process that is gone, is not a reading).
+    fn read(&mut self, mb: f64) {
+        if mb > 0.0 {
+            self.low = Some(self.low.map_or(mb, |low| low.min(mb)));
+            self.peak = self.peak.max(mb);
+        }
+    }
+
+    /// The interval's resting memory; the next interval starts empty (the peak is kept).
+    fn take(&mut self) -> Option<f64> {
+        self.low.take()
+    }
 }
 
 /// The last sample of `series` over its middle one, minus 1: growth over the second half.
@@ -220,6 +249,7 @@ pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> 
     let mut first_update_at = None::<Instant>;
     let (mut series, mut actor_series) = (Vec::<[f64; 2]>::new(), Vec::<(f64, Vec<f64>)>::new());
     let mut last_sample = None::<Instant>;
+    let mut resting = Resting::default();
     let mut last_kill = Instant::now();
     let mut interrupted = false;
     {
@@ -242,9 +272,12 @@ pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> 
             if rss_start.is_none() && first_update_at.is_some_and(|t| t.elapsed() > Duration::from_secs(60)) {
                 rss_start = Some(rss_mb());
             }
+            if rss_start.is_some() {
+                resting.read(rss_mb());
+            }
             if rss_start.is_some() && last_sample.is_none_or(|t| t.elapsed() >= config.sample_every) {
                 let at = start.elapsed().as_secs_f64();
-                series.push([at, rss_mb()]);
+                series.push([at, resting.take().unwrap_or_else(rss_mb)]);
                 actor_series.push((at, actors.iter().map(|a| rss_mb_of(&a.child.id().to_string())).collect()));
                 last_sample = Some(Instant::now());
             }
@@ -310,6 +343,7 @@ pub async fn run(mut config: SoakConfig, shutdown: impl Future<Output = ()>) -> 
         rss_mb_start: rss_start,
         rss_mb_end: rss_end,
         rss_growth: if rss_start > 0.0 { rss_end / rss_start - 1.0 } else { 0.0 },
+        rss_mb_peak: resting.peak.max(rss_end),
         rss_growth_second_half: second_half_growth(&series),
         rss_slope_mb_per_hour: slope_mb_per_hour(&series),
         rss_mb_series: series,
@@ -340,5 +374,18 @@ mod tests {
         assert_eq!(slope_mb_per_hour(&leak[..1]), None);
         assert!(rss_mb() > 0.0, "this process has a resident set");
         assert_eq!(rss_mb_of("no-such-process"), 0.0);
+    }
+
+    #[test]
+    fn an_interval_rests_at_its_least_reading_and_the_peak_is_kept() {
+        let mut r = Resting::default();
+        assert_eq!(r.take(), None, "no reading yet");
+        for mb in [60.0, 92.0, 58.5, 0.0, 61.0] {
+            r.read(mb);
+        }
+        assert_eq!(r.take(), Some(58.5), "the least reading; 0 (a process gone) is none");
+        assert_eq!(r.take(), None, "the next interval starts empty");
+        r.read(63.0);
+        assert_eq!((r.take(), r.peak), (Some(63.0), 92.0));
     }
 }

@@ -37,6 +37,8 @@ fn a_short_soak_with_actor_kills_loses_nothing_acknowledged() {
     assert!(series.len() >= 2, "{report}");
     assert!(series.iter().all(|p| p[1].as_f64().is_some_and(|mb| mb > 0.0)), "{report}");
     assert!(report["rss_slope_mb_per_hour"].is_number(), "{report}");
+    let resting_max = series.iter().filter_map(|p| p[1].as_f64()).fold(0.0, f64::max);
+    assert!(get("rss_mb_peak") >= resting_max, "a resting figure is no reading's maximum: {report}");
     let actors = report["actor_rss_mb_series"].as_array().expect("actor series");
     assert_eq!(actors.len(), series.len(), "{report}");
     assert!(actors.iter().all(|p| p[1].as_array().is_some_and(|mb| mb.len() == 2)), "{report}");

@@ -21,8 +21,8 @@ use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 use super::{
-    SoakConfig, SoakReport, kill_last_actor, restart_exited_actors, rss_mb_of, second_half_growth, slope_mb_per_hour,
-    stop_actors,
+    Resting, SoakConfig, SoakReport, kill_last_actor, restart_exited_actors, rss_mb_of, second_half_growth,
+    slope_mb_per_hour, stop_actors,
 };
 use crate::cluster::{self, ActorProcess, ClusterError, io_error};
 
@@ -181,6 +181,9 @@ pub(super) async fn run(
             if soak.t.full_at.is_none() && replay >= soak.capacity {
                 soak.t.full_at = Some(start.elapsed().as_secs_f64());
             }
+            if soak.t.full_at.is_some() {
+                soak.read_rss();
+            }
             if soak.t.full_at.is_some() && last_sample.is_none_or(|s| s.elapsed() >= config.sample_every) {
                 soak.sample();
                 last_sample = Some(Instant::now());
@@ -276,10 +279,18 @@ impl<'a> Soak<'a> {
         rss_mb_of(&self.learner.child.id().to_string())
     }
 
-    /// One point of the memory series: the learner's and every actor's resident memory.
+    /// One reading of the learner's resident memory toward the interval's resting figure.
+    fn read_rss(&mut self) {
+        let mb = self.learner_rss();
+        self.t.resting.read(mb);
+    }
+
+    /// One point of the memory series: the learner's resting memory over the interval, every
+    /// actor's resident memory now.
     fn sample(&mut self) {
         let at = self.start.elapsed().as_secs_f64();
-        self.t.series.push([at, self.learner_rss()]);
+        let mb = self.t.resting.take().unwrap_or_else(|| self.learner_rss());
+        self.t.series.push([at, mb]);
         self.t.series_incarnation.push(self.learner_incarnation);
         let actors = self.actors.iter().map(|a| rss_mb_of(&a.child.id().to_string())).collect();
         self.t.actor_series.push((at, actors));
@@ -316,6 +327,8 @@ impl<'a> Soak<'a> {
         let previous_start = self.learner.start_env_steps;
         let seen = after.count("dvac_env_steps_total");
         self.learner = self.launch.start(self.learner_incarnation).await?;
+        // The killed process's readings are not the new one's.
+        self.t.resting.take();
         let learner = &self.learner;
         // What the restart must hold: the lineage up to the checkpoint it resumed from.
         self.lineage += learner.start_env_steps.saturating_sub(previous_start);
@@ -376,6 +389,7 @@ impl<'a> Soak<'a> {
             rss_mb_start: rss_start,
             rss_mb_end: rss_end,
             rss_growth: if rss_start > 0.0 { rss_end / rss_start - 1.0 } else { 0.0 },
+            rss_mb_peak: t.resting.peak.max(rss_end),
             rss_growth_second_half: second_half_growth(&last),
             rss_slope_mb_per_hour: slope_mb_per_hour(&last),
             rss_mb_series: t.series,
@@ -439,6 +453,8 @@ struct Tally {
     rolled_back: u64,
     dropped: u64,
     full_at: Option<f64>,
+    /// The current interval's readings of the learner's memory.
+    resting: Resting,
     series: Vec<[f64; 2]>,
     series_incarnation: Vec<u32>,
     actor_series: Vec<(f64, Vec<f64>)>,
