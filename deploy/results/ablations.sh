@@ -29,7 +29,8 @@ BIN=${BIN:-target/release}
 export RUST_LOG=${RUST_LOG:-warn}
 mkdir -p "$OUT"
 
-# name: `section.key=value` settings (none: the main job as it is).
+# name: `section.key=value` settings (none: the main job as it is); a first word `@path` takes
+# that config as the base instead of the main job's.
 # (No reward-scale ablation: DVAC's reward R̂_λ = (1 − w)·scale·r − w·c weighs the cost
 # against the scaled reward, so a scale would move every λ's trade-off, not only α's.)
 declare -A ABLATIONS=(
@@ -60,16 +61,24 @@ declare -A ABLATIONS=(
   [gain-1]="agent.lambda_feature_gain=1.0"
   # PointButton1 with the main job as it is since the gain (the `pointbutton1` runs predate it).
   [pointbutton1-gain-4.33]='run.task="PointButton1" run.hazards=4 agent.lambda_feature_gain=4.3333'
+  # The smoke config run longer (its 0.25 updates per env step: a checkpoint per 10⁵ env steps).
+  [smoke]="@deploy/configs/smoke.toml service.checkpoint_every_updates=25000"
 )
 ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-updates-0.5 cargoal1-replay-1e6
   pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25 cargoal1 pointbutton1 gain-4.33 gain-1
-  pointbutton1-gain-4.33)
+  pointbutton1-gain-4.33 smoke)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
-# The main job's config with the common settings and `settings…` (deploy/results/lib.sh).
-config() { # settings…
-  toml_with deploy/configs/dvac.toml "${COMMON[@]}" "$@"
+# The main job's config (or the `@path` first given) with the common settings and `settings…`
+# (deploy/results/lib.sh).
+config() { # [@base] settings…
+  local base=deploy/configs/dvac.toml
+  if [[ ${1-} == @* ]]; then
+    base=${1#@}
+    shift
+  fi
+  toml_with "$base" "${COMMON[@]}" "$@"
 }
 # Every kept checkpoint of a run at λ = 0 and λ_max (deploy/results/lib.sh).
 curve() { # name
