@@ -4,14 +4,22 @@
 # by a veth pair; the addresses (198.18.0.0/24, from the benchmarking range 198.18.0.0/15) exist
 # only inside those namespaces, which have no route out, so no packet leaves the machine. gRPC
 # runs over TLS with a CA and a learner certificate made for the run, and the actors present a
-# bearer token. During training the actors' links get `tc netem` delay (50 ms ± 10 ms) and 1 %
-# loss each way where the kernel has netem, and one actor is cut off (its link down) for longer
-# than `service.actor_timeout_s`, then healed. Everything is created by the script and removed
-# at its end, on failure too.
+# bearer token. During training the actors' links get 50 ms ± 10 ms delay and 1 % loss each
+# way, and one actor is cut off (its link down) for longer than `service.actor_timeout_s`, then
+# healed. Everything is created by the script and removed at its end, on failure too.
 #
-# Needs root and iproute2 (and openssl for the certificates). Where namespaces cannot be made it
-# fails with one line saying so. Its last stdout line:
-#   {"rehearsal":"done","hosts":…,"tls":true,"netem":…,"partitions":…,"env_steps":…,
+# The delay and loss: `tc netem` on both ends of every actor's veth where the kernel has it
+# ("faults":"netem"). Where it has not (sch_netem is not built into every kernel; this VM's
+# lacks it), "faults":"relay+iptables": every actor reaches the learner through
+# deploy/delay_relay.py in its own namespace, which delays each direction's bytes by the same
+# 50 ± 10 ms (a stream delay: TCP's round trips on the relayed leg are not stretched), and
+# iptables' `statistic` match drops 1 % of the packets leaving and entering the actor's veth
+# (real packet loss, which TCP retransmits); the rules' counters give `measured_loss_percent`.
+#
+# Needs root and iproute2 (and openssl for the certificates; without netem, python3 and
+# iptables, which it installs from Debian's packages when missing). Where namespaces cannot be
+# made it fails with one line saying so. Its last stdout line:
+#   {"rehearsal":"done","hosts":…,"tls":true,"faults":…,"partitions":…,"env_steps":…,
 #    "transitions_acked":…,"lost":…,"reconnects":…,"weights_p50_ms":…, …}
 # `lost` (acknowledged transitions the learner did not accept from that actor) must be 0 and the
 # learner must reach its budget; the script exits 1 otherwise.
@@ -56,7 +64,10 @@ actor_ns() { echo "$tag-a$1"; }
 pids=()
 cleanup() {
   local p ns
-  for p in "${pids[@]}"; do kill -9 "$p" 2> /dev/null || true; done
+  for p in "${pids[@]}"; do
+    kill -9 "$p" 2> /dev/null || true
+    wait "$p" 2> /dev/null || true # reaped here, so that bash does not report each one Killed
+  done
   for ns in "$switch" "$learner_ns" $(for i in $(seq 1 "$ACTORS"); do actor_ns "$i"; done); do
     ip netns del "$ns" 2> /dev/null || true
   done
@@ -80,6 +91,24 @@ learner_ip=198.18.0.1
 actor_ip() { echo "198.18.0.$((10 + $1))"; }
 host "$learner_ns" 0 "$learner_ip"
 for i in $(seq 1 "$ACTORS"); do host "$(actor_ns "$i")" "$i" "$(actor_ip "$i")"; done
+
+# Which faults this kernel can inject (see the header).
+netem=false netem_why=
+if err=$(ip netns exec "$switch" tc qdisc add dev p1 root netem delay 1ms 2>&1); then
+  ip netns exec "$switch" tc qdisc del dev p1 root
+  netem=true
+else
+  netem_why=$err
+  echo "rehearsal: no netem on this kernel ($err): the delay is a relay's, the loss iptables'" >&2
+  command -v python3 > /dev/null || fail "needs python3 for the delay relay (this kernel has no netem)"
+  if ! command -v iptables-legacy > /dev/null && ! command -v iptables > /dev/null; then
+    echo "rehearsal: installing iptables (Debian's package) for the loss" >&2
+    apt_log=$(mktemp)
+    DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends iptables > "$apt_log" 2>&1 ||
+      fail "needs iptables for the loss (this kernel has no netem) and could not install it; see $apt_log"
+  fi
+fi
+IPT=$(command -v iptables-legacy || command -v iptables || true)
 
 rm -rf "$OUT"
 mkdir -p "$OUT/tls"
@@ -116,9 +145,27 @@ done
 grep -q '"listening"' "$OUT/learner.out" || fail "the learner did not start listening; see $OUT/learner.log"
 grep -q '"grpc":"https://' "$OUT/learner.out" || fail "the learner is not serving TLS"
 
+# Without netem every actor reaches the learner through a delay relay in its own namespace (on
+# its loopback; the certificate is checked against the name `learner` either way).
+relay_pids=()
+learner_url="https://$learner_ip:50051"
+if [ "$netem" = false ]; then
+  learner_url="https://127.0.0.1:50051"
+  for i in $(seq 1 "$ACTORS"); do
+    ip netns exec "$(actor_ns "$i")" python3 deploy/delay_relay.py 127.0.0.1:50051 "$learner_ip:50051" \
+      "$DELAY_MS" "$JITTER_MS" > "$OUT/relay-$i.out" 2>&1 &
+    relay_pids+=($!)
+    pids+=($!)
+  done
+  for i in $(seq 1 "$ACTORS"); do
+    for _ in $(seq 1 100); do grep -q listening "$OUT/relay-$i.out" 2> /dev/null && break; sleep 0.1; done
+    grep -q listening "$OUT/relay-$i.out" || fail "the delay relay of actor $i did not start; see $OUT/relay-$i.out"
+  done
+fi
+
 actor_pids=()
 for i in $(seq 1 "$ACTORS"); do
-  ip netns exec "$(actor_ns "$i")" "$BIN/dvac-actor" run --learner "https://$learner_ip:50051" --tls-domain learner \
+  ip netns exec "$(actor_ns "$i")" "$BIN/dvac-actor" run --learner "$learner_url" --tls-domain learner \
     --tls-ca "$OUT/tls/ca.pem" --auth-token-file "$OUT/token" --actor-id "$i" --transport grpc \
     --metrics-addr "$(actor_ip "$i"):9200" --backoff-max-s 1 > "$OUT/actor-$i.out" 2> "$OUT/actor-$i.log" &
   actor_pids+=($!)
@@ -146,18 +193,26 @@ wait_metric() { # name at-least timeout-s
 }
 wait_metric dvac_updates_total 1 180 || fail "training did not start within 180 s; see $OUT/*.log"
 
-# The faults: netem on every actor's link, both ways, where the kernel has it.
-netem=false netem_why=
-if err=$(ip netns exec "$switch" tc qdisc add dev p1 root netem delay "${DELAY_MS}ms" "${JITTER_MS}ms" loss "$LOSS%" 2>&1); then
-  netem=true
-  ip netns exec "$(actor_ns 1)" tc qdisc add dev eth0 root netem delay "${DELAY_MS}ms" "${JITTER_MS}ms" loss "$LOSS%"
-  for i in $(seq 2 "$ACTORS"); do
+# The faults on every actor's link, both ways: netem, or the relays' delay and iptables' loss.
+if [ "$netem" = true ]; then
+  faults=netem
+  for i in $(seq 1 "$ACTORS"); do
     ip netns exec "$switch" tc qdisc add dev "p$i" root netem delay "${DELAY_MS}ms" "${JITTER_MS}ms" loss "$LOSS%"
     ip netns exec "$(actor_ns "$i")" tc qdisc add dev eth0 root netem delay "${DELAY_MS}ms" "${JITTER_MS}ms" loss "$LOSS%"
   done
 else
-  netem_why=$err
-  echo "rehearsal: no netem on this kernel ($err): delay and loss are not injected, the partition is" >&2
+  faults=relay+iptables
+  probability=$(python3 -c "import sys; print(float(sys.argv[1]) / 100)" "$LOSS")
+  for i in $(seq 1 "$ACTORS"); do
+    # A counting rule, then the drop, each way on the veth (the relay's loopback leg is spared).
+    for rule in "OUTPUT -o eth0" "INPUT -i eth0"; do
+      # shellcheck disable=SC2086 # chain and interface are words
+      ip netns exec "$(actor_ns "$i")" "$IPT" -A $rule
+      # shellcheck disable=SC2086
+      ip netns exec "$(actor_ns "$i")" "$IPT" -A $rule -m statistic --mode random --probability "$probability" -j DROP
+    done
+    kill -USR1 "${relay_pids[$((i - 1))]}"
+  done
 fi
 sleep 5
 # The partition: the last actor's link goes down for PARTITION_S, then comes back.
@@ -183,13 +238,26 @@ for p in "${actor_pids[@]}"; do
   wait "$p" || true
 done
 seconds=$(($(date +%s) - start))
+# Packets the loss rules saw and dropped, over every actor's veth (netem keeps no such count).
+seen=0 dropped=0
+if [ "$netem" = false ]; then
+  for i in $(seq 1 "$ACTORS"); do
+    for chain in OUTPUT INPUT; do
+      read -r s d < <(ip netns exec "$(actor_ns "$i")" "$IPT" -L "$chain" -v -x -n |
+        awk 'NR > 2 { if ($3 == "DROP") d += $1; else s += $1 } END { print s + 0, d + 0 }')
+      seen=$((seen + s))
+      dropped=$((dropped + d))
+    done
+  done
+fi
 
-python3 - "$OUT" "$ACTORS" "$ENV_STEPS" "$netem" "$netem_why" "$partitions" "$PARTITION_S" "$TIMEOUT_S" \
-  "$partition_at" "$gone_before" "$gone_during" "$seconds" "$DELAY_MS" "$JITTER_MS" "$LOSS" << 'PY'
+python3 - "$OUT" "$ACTORS" "$ENV_STEPS" "$faults" "$netem_why" "$partitions" "$PARTITION_S" "$TIMEOUT_S" \
+  "$partition_at" "$gone_before" "$gone_during" "$seconds" "$DELAY_MS" "$JITTER_MS" "$LOSS" "$seen" "$dropped" << 'PY'
 import json, statistics, sys
 from pathlib import Path
-(out, actors, budget, netem, netem_why, partitions, partition_s, timeout_s, partition_at,
- gone_before, gone_during, seconds, delay, jitter, loss) = sys.argv[1:]
+(out, actors, budget, faults, netem_why, partitions, partition_s, timeout_s, partition_at,
+ gone_before, gone_during, seconds, delay, jitter, loss, seen, dropped) = sys.argv[1:]
+seen, dropped = int(seen), int(dropped)
 out, actors = Path(out), int(actors)
 
 def last(path, key):
@@ -206,10 +274,11 @@ reports = [last(out / f"actor-{i}.out", "actor") for i in range(1, actors + 1)]
 lost = sum(max(0, r["transitions_acked"] - accepted.get(r["actor_id"], 0)) for r in reports)
 p50s = [r["weights_latency_p50_ms"] for r in reports if r.get("weights_latency_p50_ms") is not None]
 line = {
-    "rehearsal": "done", "hosts": actors + 1, "tls": True, "netem": netem == "true",
+    "rehearsal": "done", "hosts": actors + 1, "tls": True, "faults": faults, "netem": faults == "netem",
     "netem_missing": netem_why or None,
-    "delay_ms": int(delay) if netem == "true" else None, "jitter_ms": int(jitter) if netem == "true" else None,
-    "loss_percent": float(loss) if netem == "true" else None,
+    "delay_ms": int(delay), "jitter_ms": int(jitter), "loss_percent": float(loss),
+    "packets_seen": seen if faults != "netem" else None, "packets_dropped": dropped if faults != "netem" else None,
+    "measured_loss_percent": round(100 * dropped / seen, 3) if seen else None,
     "partitions": int(partitions), "partition_s": int(partition_s), "actor_timeout_s": int(timeout_s),
     "partition_at_s": int(partition_at),
     "actors_gone_during_partition": int(float(gone_during) - float(gone_before)),
