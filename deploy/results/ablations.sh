@@ -61,12 +61,16 @@ declare -A ABLATIONS=(
   [gain-1]="agent.lambda_feature_gain=1.0"
   # PointButton1 with the main job as it is since the gain (the `pointbutton1` runs predate it).
   [pointbutton1-gain-4.33]='run.task="PointButton1" run.hazards=4 agent.lambda_feature_gain=4.3333'
+  # PointButton1's cost per step is ~10× its reward (0.2 against 0.02): the one universal critic
+  # of R̂_λ = (1 − w)·r − w·c is then mostly cost at every w > 0. Reward ×10 balances the two and
+  # relabels λ by 10 (the trade-off at λ ≈ 0.07 moves to ≈ 0.7), so λ_max 3 spans the main job's.
+  [pointbutton1-scale-10]='run.task="PointButton1" run.hazards=4 agent.reward_scale=10.0 agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333'
   # The smoke config run longer (its 0.25 updates per env step: a checkpoint per 10⁵ env steps).
   [smoke]="@deploy/configs/smoke.toml service.checkpoint_every_updates=25000"
 )
 ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-updates-0.5 cargoal1-replay-1e6
   pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25 cargoal1 pointbutton1 gain-4.33 gain-1
-  pointbutton1-gain-4.33 smoke)
+  pointbutton1-gain-4.33 smoke pointbutton1-scale-10)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
