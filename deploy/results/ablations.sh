@@ -65,12 +65,15 @@ declare -A ABLATIONS=(
   # of R̂_λ = (1 − w)·r − w·c is then mostly cost at every w > 0. Reward ×10 balances the two and
   # relabels λ by 10 (the trade-off at λ ≈ 0.07 moves to ≈ 0.7), so λ_max 3 spans the main job's.
   [pointbutton1-scale-10]='run.task="PointButton1" run.hazards=4 agent.reward_scale=10.0 agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333'
+  # The same with critics and policy twice as wide: is the collapse the [64, 64] critic's room for
+  # a Q that is mostly cost beside a small reward?
+  [pointbutton1-hidden-128]='run.task="PointButton1" run.hazards=4 agent.hidden=[128,128]'
   # The smoke config run longer (its 0.25 updates per env step: a checkpoint per 10⁵ env steps).
   [smoke]="@deploy/configs/smoke.toml service.checkpoint_every_updates=25000"
 )
 ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-updates-0.5 cargoal1-replay-1e6
   pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25 cargoal1 pointbutton1 gain-4.33 gain-1
-  pointbutton1-gain-4.33 smoke pointbutton1-scale-10)
+  pointbutton1-gain-4.33 smoke pointbutton1-scale-10 pointbutton1-hidden-128)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
