@@ -97,8 +97,9 @@ pub fn save_checkpoint(shared: &Shared, agent: &Dvac) -> Option<PathBuf> {
     let service = &shared.config.service;
     // Under the replay lock: the state sample (for the λ search from the checkpoint alone) and,
     // with persistence, the whole buffer written to a staged file straight from the ring (no
-    // copy in memory; ingest waits for the write to the page cache, ~0.1 s per 10⁵ rows, the
-    // sync is outside). The counters too, so that the env steps a checkpoint records are the
+    // copy in memory; ingest waits for the write to the page cache, 8 ms per 10⁵ rows of
+    // PointGoal1, docs/BENCHMARKS.md; the sync is outside; a staged file a failed save leaves is
+    // overwritten by the next). The counters too, so that the env steps a checkpoint records are the
     // rows its replay holds.
     let dir = &service.checkpoint_dir;
     let (states, replay, counters) = shared.with_replay(|r| {
