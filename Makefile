@@ -56,7 +56,8 @@ soak: build
 	  --transport $(TRANSPORT) --run-dir runs/soak
 
 # The multi-host rehearsal (deploy/rehearsal.sh): learner and actors in network namespaces of
-# their own, gRPC over TLS with a token, netem delay and loss, a partition; needs root.
+# their own, gRPC over TLS with a token, delay and loss (netem, or a relay and iptables where the
+# kernel lacks netem), a partition; needs root.
 rehearsal: build
 	@./deploy/rehearsal.sh
 
