@@ -11,11 +11,20 @@ use dvac_tests::{Proc, binary, json_lines};
 #[test]
 fn a_short_soak_with_actor_kills_loses_nothing_acknowledged() {
     let dir = tempfile::tempdir().expect("tmp");
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/soak.toml");
+    // The soak config with a replay a fifth as large, so that it is full within the run's first
+    // half even on a loaded machine (the shipped 50,000 rows took 40 s beside other work).
+    let config = dir.path().join("soak.toml");
+    dvac_tests::config_with(
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/soak.toml"),
+        &config,
+        &[("agent.replay_capacity", "10000")],
+    );
     let mut cmd = Command::new(binary("dvac-learner"));
-    cmd.args(["soak", "--config", config, "--minutes", "0.75", "--kill-every-s", "10", "--sample-every-s", "4"])
+    cmd.args(["soak", "--minutes", "0.75", "--kill-every-s", "10", "--sample-every-s", "4"])
+        .arg("--config")
+        .arg(&config)
         .arg("--run-dir")
-        .arg(dir.path())
+        .arg(dir.path().join("run"))
         .env("RUST_LOG", "warn");
     let mut soak = Proc::start("dvac-learner soak", cmd);
     let (status, lines) = soak.wait(Duration::from_secs(180));
@@ -32,9 +41,13 @@ fn a_short_soak_with_actor_kills_loses_nothing_acknowledged() {
     assert!(get("rss_mb_start") > 0.0 && get("rss_mb_end") > 0.0, "{report}");
     assert!(get("updates") > 0.0, "{report}");
     // The memory series, from the full replay on, every 4 s: the learner's and both actors'.
-    assert!(report["replay_full_at_s"].as_f64().is_some_and(|t| t < 40.0), "{report}");
+    let full_at = report["replay_full_at_s"].as_f64().expect("the replay filled");
     let series = report["rss_mb_series"].as_array().expect("series");
     assert!(series.len() >= 2, "{report}");
+    assert!(
+        series.iter().all(|p| p[0].as_f64().is_some_and(|t| t >= full_at)),
+        "sampled from the full replay on: {report}"
+    );
     assert!(series.iter().all(|p| p[1].as_f64().is_some_and(|mb| mb > 0.0)), "{report}");
     assert!(report["rss_slope_mb_per_hour"].is_number(), "{report}");
     let resting_max = series.iter().filter_map(|p| p[1].as_f64()).fold(0.0, f64::max);
