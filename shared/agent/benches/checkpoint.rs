@@ -15,6 +15,8 @@
 // The counting allocator below is the one unsafe piece: `GlobalAlloc` is an unsafe trait.
 #![allow(unsafe_code)]
 
+mod common;
+
 use std::alloc::{GlobalAlloc, Layout};
 use std::io::Write;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -22,6 +24,8 @@ use std::time::Instant;
 
 use dvac_agent::{Replay, Transition, checkpoint};
 use rand::{Rng, SeedableRng};
+
+use common::{median, runs};
 
 /// mimalloc, counting the bytes allocated now and the most since [`Counting::reset_peak`].
 struct Counting {
@@ -57,16 +61,6 @@ static GLOBAL: Counting = Counting { now: AtomicUsize::new(0), peak: AtomicUsize
 
 const OBS: usize = 24;
 const ACT: usize = 2;
-
-fn runs() -> usize {
-    std::env::var("DVAC_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(5).max(1)
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let mid = v.len() / 2;
-    if v.len() % 2 == 1 { v[mid] } else { 0.5 * (v[mid - 1] + v[mid]) }
-}
 
 /// A replay of `rows` random transitions that has wrapped (its oldest row is not row 0).
 fn filled(rows: usize) -> Replay {

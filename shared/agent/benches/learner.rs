@@ -18,6 +18,8 @@
 //! the update's seconds) beside `updates_per_s`.
 #![allow(missing_docs)]
 
+mod common;
+
 use std::process::Command;
 use std::time::Instant;
 
@@ -27,6 +29,8 @@ use dvac_agent::offtrc::{OffTrc, OffTrcConfig, OffTrcReplay, OffTrcRow};
 use dvac_agent::{Dvac, DvacConfig, Replay, Transition};
 use rand::{Rng, SeedableRng};
 
+use common::{median, runs};
+
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -34,16 +38,6 @@ const OBS: usize = 24;
 const ACT: usize = 2;
 /// `(hidden, batch)`: the paper-scale shape and the main job's.
 const SHAPES: [([usize; 2], usize); 2] = [([256, 256], 256), ([64, 64], 128)];
-
-fn runs() -> usize {
-    std::env::var("DVAC_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(5).max(1)
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let mid = v.len() / 2;
-    if v.len() % 2 == 1 { v[mid] } else { 0.5 * (v[mid - 1] + v[mid]) }
-}
 
 /// Child: `(updates/s, sgemm GFLOP/s, ratio)` medians over the timed runs.
 fn updates(threads: usize, hidden: [usize; 2], batch: usize) -> (f64, f64, f64) {
