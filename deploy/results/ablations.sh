@@ -68,12 +68,18 @@ declare -A ABLATIONS=(
   # The same with critics and policy twice as wide: is the collapse the [64, 64] critic's room for
   # a Q that is mostly cost beside a small reward?
   [pointbutton1-hidden-128]='run.task="PointButton1" run.hazards=4 agent.hidden=[128,128]'
+  # The decomposed critic (eq. 23 as the parameterisation): the twins learn the reward alone,
+  # the actor weighs (1 − w)·(α log π − min Q_r) + w·Q_c per row, each value at its own scale.
+  [pointbutton1-decomposed]='run.task="PointButton1" run.hazards=4 agent.critic="decomposed"'
+  [decomposed]='agent.critic="decomposed"'
+  [cargoal1-decomposed]='run.task="CarGoal1" agent.critic="decomposed"'
   # The smoke config run longer (its 0.25 updates per env step: a checkpoint per 10⁵ env steps).
   [smoke]="@deploy/configs/smoke.toml service.checkpoint_every_updates=25000"
 )
 ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-updates-0.5 cargoal1-replay-1e6
   pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25 cargoal1 pointbutton1 gain-4.33 gain-1
-  pointbutton1-gain-4.33 smoke pointbutton1-scale-10 pointbutton1-hidden-128)
+  pointbutton1-gain-4.33 smoke pointbutton1-scale-10 pointbutton1-hidden-128 pointbutton1-decomposed decomposed
+  cargoal1-decomposed)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 

@@ -170,6 +170,21 @@ pub enum AlphaMode {
     Fixed,
 }
 
+/// How DVAC's dual Q-function Q(s, a, λ) is parameterised.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticForm {
+    /// One twin network learns the Lagrangian reward R̂_λ = (1 − w)·r − w·c (eq. 28 and 30);
+    /// the actor loss reads it alone (eq. 33).
+    #[default]
+    Lagrangian,
+    /// Eq. 23 taken as the parameterisation, Q = (1 − w)·Q_r − w·Q_c: the twins learn the
+    /// reward alone (with w as an input, through the policy they evaluate), and the actor loss
+    /// weighs each row's `(1 − w)·(α log π − min Q_r) + w·Q_c` with the cost critic of eq. 29.
+    /// Each value keeps its own scale; the w = 0 slice of the twins never fits a cost.
+    Decomposed,
+}
+
 /// DVAC hyperparameters. Defaults follow the paper and SAC; unknown keys are refused.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -229,6 +244,9 @@ pub struct DvacConfig {
     /// λ_max spans w ∈ [0, λ_max/(1+λ_max)], 0.23 for λ_max = 0.3 against 0.95 for the paper's
     /// 20; `1 + 1/λ_max` stretches it to [0, 1] (docs/RESULTS.md measures it).
     pub lambda_feature_gain: f64,
+    /// How DVAC's Q(s, a, λ) is built: `lagrangian` (the default, eq. 28) or `decomposed`
+    /// (eq. 23). The baselines' critics are always the decomposed kind, at their one λ.
+    pub critic: CriticForm,
     /// The prior Λ over λ (DVAC). `sac-lag` trains at the λ of a `fixed` prior; `sac-pid`
     /// ignores it.
     pub lambda_prior: LambdaPrior,
@@ -282,6 +300,7 @@ impl Default for DvacConfig {
             log_std_min: -5.0,
             log_std_max: 2.0,
             lambda_feature_gain: 1.0,
+            critic: CriticForm::Lagrangian,
             lambda_prior: LambdaPrior::default(),
             lambda_curriculum_updates: 0,
             lambda_curriculum_start: 0,
@@ -438,6 +457,13 @@ impl DvacConfig {
         if !(self.lambda_feature_gain.is_finite() && self.lambda_feature_gain > 0.0) {
             return bad("lambda_feature_gain", format!("must be positive, got {}", self.lambda_feature_gain));
         }
+        if self.critic != CriticForm::Lagrangian && !self.algorithm.traits().universal() {
+            let reason = format!(
+                "chooses DVAC's dual Q-function; {}'s critics already learn reward and cost apart",
+                self.algorithm.name()
+            );
+            return bad("critic", reason);
+        }
         self.lambda_prior.validate().map_err(|reason| ConfigError::Value { key: "lambda_prior".into(), reason })?;
         if self.algorithm.traits().lambda == LambdaRole::Fixed
             && !matches!(self.lambda_prior, LambdaPrior::Fixed { .. })
@@ -483,6 +509,19 @@ mod tests {
         assert_eq!(config.gamma, 0.99);
         assert_eq!(config.lambda_prior, LambdaPrior::Fixed { lambda: 0.6 });
         assert_eq!(DvacConfig::from_toml(&config.to_toml()), Ok(config));
+    }
+
+    #[test]
+    fn the_critic_form_is_dvac_s_choice() {
+        let config = DvacConfig::from_toml("critic = \"decomposed\"").expect("decomposed");
+        assert_eq!(config.critic, CriticForm::Decomposed);
+        assert_eq!(DvacConfig::from_toml(&config.to_toml()), Ok(config));
+        assert_eq!(DvacConfig::default().critic, CriticForm::Lagrangian);
+        let err = DvacConfig::from_toml("critic = \"split\"").expect_err("unknown form");
+        assert!(err.to_string().contains("split"), "{err}");
+        let text = "algorithm = \"sac-pid\"\ncritic = \"decomposed\"";
+        let err = DvacConfig::from_toml(text).expect_err("baseline");
+        assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "critic"), "{err}");
     }
 
     #[test]

@@ -57,19 +57,26 @@ impl Head {
     }
 
     /// Gradient with respect to the policy output (`[B, 2A]`, into `grad_out`) of
-    /// `log_prob_weight · Σ_b log π_b − Σ_{b,j} dq_da[b, j] · a[b, j]`, the noise held fixed
+    /// `Σ_b log_prob_weight[b] · log π_b − Σ_{b,j} dq_da[b, j] · a[b, j]`, the noise held fixed
     /// (reparameterisation): with `a = tanh u`,
     /// `∂/∂u = −dq_da (1 − a²) + 2 a · log_prob_weight` (the tanh correction's derivative is
     /// `−2a`), `∂/∂μ = ∂/∂u`, `∂/∂log σ = ∂/∂u · σ ε − log_prob_weight`, and the squashing of
     /// `log σ` contributes `½ (max − min)(1 − tanh² raw)`.
-    pub(crate) fn backward(&self, dq_da: &[f32], log_prob_weight: f32, bounds: LogStdBounds, grad_out: &mut Vec<f32>) {
+    pub(crate) fn backward(
+        &self,
+        dq_da: &[f32],
+        log_prob_weight: &[f32],
+        bounds: LogStdBounds,
+        grad_out: &mut Vec<f32>,
+    ) {
         let act = self.act;
         let half_range = (0.5 * (bounds.max - bounds.min)) as f32;
         grad_out.clear();
         grad_out.resize(2 * self.action.len(), 0.0);
         let rows =
             self.action.chunks_exact(act).zip(self.std_eps.chunks_exact(act)).zip(self.tanh_raw.chunks_exact(act));
-        for ((((a, std_eps), t), dq), g) in rows.zip(dq_da.chunks_exact(act)).zip(grad_out.chunks_exact_mut(2 * act)) {
+        let rows = rows.zip(dq_da.chunks_exact(act)).zip(grad_out.chunks_exact_mut(2 * act)).zip(log_prob_weight);
+        for (((((a, std_eps), t), dq), g), &log_prob_weight) in rows {
             for j in 0..act {
                 let g_u = -dq[j] * (1.0 - a[j] * a[j]) + 2.0 * a[j] * log_prob_weight;
                 g[j] = g_u;

@@ -2,7 +2,7 @@
 #![allow(missing_docs, clippy::needless_range_loop)]
 
 use dvac_agent::serial::SerialTrainer;
-use dvac_agent::{AlphaMode, Batch, Dvac, DvacConfig, LambdaPrior, Replay, Transition};
+use dvac_agent::{AlphaMode, Batch, CriticForm, Dvac, DvacConfig, LambdaPrior, Replay, Transition};
 use dvac_core::analytic::QuadraticCostBandit;
 use dvac_core::{Env, VecEnv};
 use rand::{Rng, SeedableRng};
@@ -219,7 +219,18 @@ fn update_figures_are_finite_and_alpha_tunes_toward_the_entropy_target() {
 
 #[test]
 fn the_universal_policy_learns_the_lambda_optimal_actions_of_the_bandit() {
+    learns_the_bandit_s_lambda_optimal_actions(CriticForm::Lagrangian);
+}
+
+#[test]
+fn the_decomposed_critic_learns_the_same_lambda_optimal_actions() {
+    // Eq. 23 as the parameterisation reaches the same λ-optimal policies (Proposition 3).
+    learns_the_bandit_s_lambda_optimal_actions(CriticForm::Decomposed);
+}
+
+fn learns_the_bandit_s_lambda_optimal_actions(critic: CriticForm) {
     let config = DvacConfig {
+        critic,
         hidden: vec![64, 64],
         batch_size: 128,
         actor_lr: 1e-3,
@@ -245,7 +256,7 @@ fn the_universal_policy_learns_the_lambda_optimal_actions_of_the_bandit() {
     for (&w, &a) in grid.iter().zip(&actions) {
         if [0.5, 0.67, 0.8].contains(&w) {
             let best = QuadraticCostBandit::optimal_action(f64::from(w));
-            assert!((f64::from(a) - best).abs() < 0.1, "w {w}: action {a}, λ-optimal {best}");
+            assert!((f64::from(a) - best).abs() < 0.1, "{critic:?}, w {w}: action {a}, λ-optimal {best}");
         }
     }
     // Corollary 4.1: the cost a² of the λ-optimal policy falls as λ rises.

@@ -15,6 +15,7 @@
 use std::ops::Range;
 
 use super::{Dvac, Inputs, UpdateStats, mean};
+use crate::config::CriticForm;
 use crate::ensemble::{EnsembleData, EnsembleGrads, Pass, Scratch};
 use crate::error::AgentError;
 use crate::head::Head;
@@ -38,20 +39,37 @@ pub(crate) struct Nets {
     alpha: f32,
     gamma: f32,
     reward_scale: f32,
-    /// λ is a network input: DVAC's Lagrangian reward in the twin targets.
-    universal: bool,
+    /// The twins learn DVAC's Lagrangian reward R̂_λ (its `lagrangian` critic); otherwise the
+    /// reward alone.
+    lagrangian_twins: bool,
     /// Eq. 32's weight (DVAC's alone; 0 for the baselines).
     beta: f32,
-    /// Critic members the actor loss reads: the twins, and Q_c for the baselines.
-    actor_members: usize,
-    /// The baselines' one λ feature w = λ/(1+λ) (0 for DVAC).
-    w: f32,
+    /// How the actor loss weighs reward and cost.
+    actor_weight: ActorWeight,
+}
+
+/// The w = λ/(1+λ) with which the actor loss `(1 − w)(α log π − min Q) + w·Q_c` weighs its
+/// terms.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum ActorWeight {
+    /// DVAC's Lagrangian critic: λ lives inside the twins, the loss reads them alone (w = 0).
+    InCritic,
+    /// The baselines' one λ.
+    Fixed(f32),
+    /// DVAC's decomposed critic: each row's own drawn w.
+    PerRow,
 }
 
 impl Dvac {
     /// The passes' view of the agent as it is now.
     pub(crate) fn nets(&self) -> Nets {
         let traits = self.config.algorithm.traits();
+        let decomposed = self.config.critic == CriticForm::Decomposed;
+        let actor_weight = match (traits.universal(), decomposed) {
+            (true, false) => ActorWeight::InCritic,
+            (true, true) => ActorWeight::PerRow,
+            (false, _) => ActorWeight::Fixed(self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32)),
+        };
         Nets {
             obs_dim: self.obs_dim,
             act_dim: self.act_dim,
@@ -62,10 +80,9 @@ impl Dvac {
             alpha: self.alpha() as f32,
             gamma: self.config.gamma as f32,
             reward_scale: self.config.reward_scale as f32,
-            universal: traits.universal(),
+            lagrangian_twins: actor_weight == ActorWeight::InCritic,
             beta: if traits.conservative { self.config.conservative_weight as f32 } else { 0.0 },
-            actor_members: if traits.actor_reads_cost_critic { CRITIC_MEMBERS } else { TWINS },
-            w: self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32),
+            actor_weight,
         }
     }
 }
@@ -176,6 +193,8 @@ pub(crate) struct ActorWork {
     /// The stepped critic at `(s, a_π)`.
     q: Pass,
     pick: Vec<f32>,
+    /// Each row's weight on `log π` in the loss's gradient, `(1 − w)·α/B`.
+    log_prob_weight: Vec<f32>,
     dq_da: Vec<f32>,
     grad_head: Vec<f32>,
     pub(crate) grads: EnsembleGrads,
@@ -254,15 +273,16 @@ impl Nets {
         let Samples { head_next, x_q_next, target, q_hat, .. } = samples;
         self.target_values(x, &head_next.action, 0..TWINS, x_q_next, target)?;
         let q_next = target.output();
-        let (alpha, gamma, universal, scale) = (self.alpha, self.gamma, self.universal, self.reward_scale);
+        let (alpha, gamma, lagrangian, scale) = (self.alpha, self.gamma, self.lagrangian_twins, self.reward_scale);
         q_hat.clear();
         for r in 0..b {
             let soft_v = q_next[r].min(q_next[b + r]) - alpha * head_next.log_prob[r];
             // DVAC: the Lagrangian reward R̂_λ = (1 − w)·r − w·c (eq. 5 with w = λ/(1+λ)). The
-            // baselines' twins learn the reward alone; λ enters only their actor loss.
+            // decomposed critic's and the baselines' twins learn the reward alone; λ enters
+            // their actor loss.
             let w = x.w[r];
             let reward = scale * x.reward[r];
-            let r_hat = if universal { (1.0 - w) * reward - w * x.cost[r] } else { reward };
+            let r_hat = if lagrangian { (1.0 - w) * reward - w * x.cost[r] } else { reward };
             // `not_done` masks only true termination: truncated transitions bootstrap.
             q_hat.push(r_hat + gamma * x.not_done[r] * soft_v);
         }
@@ -336,9 +356,10 @@ impl Nets {
     /// Gradients of the actor loss with respect to the policy's parameters into `work.grads`,
     /// for the rows of `x` and their samples in `samples`, and the loss's value.
     ///
-    /// DVAC: `E[α log π − min_i Q_i(s, a_π, λ)]` (eq. 33). The baselines, at their one λ with
-    /// w = λ/(1+λ): `E[(α log π − min_i Q_r,i + λ Q_c)/(1+λ)]`
-    /// `= E[(1 − w)(α log π − min_i Q_r,i) + w Q_c]`. The critics (as they are now) enter only
+    /// DVAC's Lagrangian critic: `E[α log π − min_i Q_i(s, a_π, λ)]` (eq. 33). The baselines,
+    /// at their one λ with w = λ/(1+λ): `E[(α log π − min_i Q_r,i + λ Q_c)/(1+λ)]`
+    /// `= E[(1 − w)(α log π − min_i Q_r,i) + w Q_c]`; DVAC's decomposed critic, the same with
+    /// each row's own w (eq. 33 with Q of eq. 23). The critics (as they are now) enter only
     /// through `∂Q/∂a`, from a backward to the action columns of their input that forms no
     /// weight gradient.
     pub(crate) fn actor_gradients(
@@ -350,8 +371,13 @@ impl Nets {
     ) -> Result<f64, AgentError> {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
-        // The baselines' weights on the reward and cost terms; DVAC's λ lives inside its critic.
-        let (w, members) = (self.w, self.actor_members);
+        // The weights on the reward and cost terms; the Lagrangian critic holds λ inside.
+        let members = if self.actor_weight == ActorWeight::InCritic { TWINS } else { CRITIC_MEMBERS };
+        let w_of = |r: usize| match self.actor_weight {
+            ActorWeight::InCritic => 0.0,
+            ActorWeight::Fixed(w) => w,
+            ActorWeight::PerRow => x.w[r],
+        };
         let blocks = [(x.obs, self.obs_dim), (&samples.head.action[..], self.act_dim), (x.w, 1)];
         crate::nets::concat_rows_into(&mut work.x_q_pi, rows, &blocks);
         let data = EnsembleData::new(&self.critic.weights, &self.critic.biases)?;
@@ -361,28 +387,31 @@ impl Nets {
         // the loss is `… − Σ pick·Q`, so Q_c's `+w` weight enters as a pick of `−w/B`.
         work.pick.clear();
         work.pick.resize(members * rows, 0.0);
-        let (mut q_min, mut q_c) = (0.0f64, 0.0f64);
+        work.log_prob_weight.clear();
+        let mut loss = 0.0f64;
         for r in 0..rows {
+            let w = w_of(r);
             let first_is_min = q[r] <= q[rows + r];
-            q_min += f64::from(q[r].min(q[rows + r]));
+            let q_min = q[r].min(q[rows + r]);
             work.pick[if first_is_min { r } else { rows + r }] = (1.0 - w) * inv_b;
+            let mut row_loss = f64::from(1.0 - w) * (alpha * f64::from(samples.head.log_prob[r]) - f64::from(q_min));
             if members == CRITIC_MEMBERS {
-                q_c += f64::from(q[COST_CRITIC * rows + r]);
+                let q_c = q[COST_CRITIC * rows + r];
+                row_loss += f64::from(w * q_c);
                 work.pick[COST_CRITIC * rows + r] = -w * inv_b;
             }
+            loss += row_loss;
+            work.log_prob_weight.push((f64::from(1.0 - w) * alpha / rows as f64) as f32);
         }
         work.dq_da.resize(rows * self.act_dim, 0.0);
         let actions = self.obs_dim..self.obs_dim + self.act_dim;
         data.input_gradient(&work.q, &work.pick, actions, &mut work.scratch, &mut work.dq_da)?;
         drop(data);
 
-        let log_prob_weight = f64::from(1.0 - w) * alpha / rows as f64;
-        samples.head.backward(&work.dq_da, log_prob_weight as f32, self.bounds, &mut work.grad_head);
+        samples.head.backward(&work.dq_da, &work.log_prob_weight, self.bounds, &mut work.grad_head);
         let data = EnsembleData::new(&self.policy.weights, &self.policy.biases)?;
         data.backward(&samples.pi, x.x_pi, &work.grad_head, &mut work.scratch, &mut work.grads, false)?;
-        let n = rows.max(1) as f64;
-        let w = f64::from(w);
-        Ok((1.0 - w) * (alpha * mean(&samples.head.log_prob) - q_min / n) + w * q_c / n)
+        Ok(loss / rows.max(1) as f64)
     }
 }
 
@@ -570,6 +599,68 @@ mod tests {
         let grads = targets.all.sum_all().expect("sum").backward().expect("backward");
         for var in params(&agent.critic).into_iter().chain(params(&agent.policy)) {
             assert!(grads.get(var.as_tensor()).is_none(), "a target leaked gradient into a parameter");
+        }
+    }
+
+    #[test]
+    fn the_decomposed_critic_weighs_each_row_by_its_own_w() {
+        // Eq. 23 as the parameterisation: per row, (1 − w)(α log π − min Q_r) + w·Q_c.
+        let config = DvacConfig { critic: crate::config::CriticForm::Decomposed, ..small_agent().config.clone() };
+        let agent = Dvac::new(config, 2, 1).expect("agent");
+        let batch = small_batch();
+        let w = [0.1f32, 0.5, 0.9];
+        let eps = vec![0.4f32, -1.2, 0.8];
+        let inputs = agent.inputs(&batch, &w, eps.clone(), vec![0.2, -0.1, 0.3]).expect("inputs");
+        let (mut work, nets, rows) = (Workspace::default(), agent.nets(), inputs.rows(0..3, 2, 1));
+        nets.draw(&rows, &mut work.samples).expect("pi");
+
+        // The twins' targets are the reward's alone: those of the Lagrangian critic at w = 0.
+        let lagrangian = Dvac::new(small_agent().config.clone(), 2, 1).expect("agent");
+        let at_zero = lagrangian.inputs(&batch, &[0.0; 3], eps.clone(), vec![0.2, -0.1, 0.3]).expect("inputs");
+        let mut plain = Workspace::default();
+        lagrangian.nets().draw(&at_zero.rows(0..3, 2, 1), &mut plain.samples).expect("pi");
+        let target_q = |agent: &Dvac, x: &Inputs, work: &Workspace| -> Vec<f32> {
+            let next = concat_rows(3, &[(&batch.next_obs, 2), (&work.samples.head_next.action, 1), (&x.w, 1)]);
+            let q = plain_forward(&agent.critic_target.members(0, 2).expect("twins"), &matrix(next, 3, 4).expect("x"));
+            let (q1, q2) = (values(&member(&q, 0).expect("q1")), values(&member(&q, 1).expect("q2")));
+            q1.iter().zip(&q2).map(|(a, b)| a.min(*b)).collect()
+        };
+        let (alpha, gamma) = (agent.alpha() as f32, 0.99f32);
+        for (work, agent, x) in [(&work, &agent, &inputs), (&plain, &lagrangian, &at_zero)] {
+            let q_next = target_q(agent, x, work);
+            for r in 0..3 {
+                let soft = q_next[r] - alpha * work.samples.head_next.log_prob[r];
+                let want = batch.reward[r] + gamma * (1.0 - batch.terminated[r]) * soft;
+                assert!((work.samples.q_hat[r] - want).abs() < 1e-5, "row {r}: {} vs {want}", work.samples.q_hat[r]);
+            }
+        }
+
+        let alpha = 0.3;
+        let loss_manual = nets.actor_gradients(&rows, alpha, &work.samples, &mut work.actor).expect("manual");
+        let x_pi = matrix(inputs.x_pi.clone(), 3, 3).expect("x");
+        let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, 3, 1).expect("e"), agent.bounds())
+            .expect("sample");
+        let obs = matrix(batch.obs.clone(), 3, 2).expect("obs");
+        let w_column = matrix(w.to_vec(), 3, 1).expect("w");
+        let xq_pi = Tensor::cat(&[&obs, &pi.action, &w_column], 1).expect("cat");
+        let q = plain_forward(&agent.critic.detached(), &xq_pi);
+        let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
+        let q_c = member(&q, COST_CRITIC).expect("qc");
+        let one_minus_w = matrix(w.iter().map(|w| 1.0 - w).collect(), 3, 1).expect("1 - w");
+        let reward_part = ((&pi.log_prob * alpha).expect("a") - &q_min).expect("r");
+        let rows_loss = ((reward_part * &one_minus_w).expect("rw") + (q_c * &w_column).expect("cw")).expect("l");
+        let loss = rows_loss.mean_all().expect("mean");
+        let loss_auto = f64::from(loss.to_scalar::<f32>().expect("v"));
+        assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
+        let grads = loss.backward().expect("backward");
+        for (var, manual) in params(&agent.policy).into_iter().zip(work.actor.grads.slices()) {
+            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+        }
+        for threads in [2, 3] {
+            let (_, split) = agent.split_gradients(&inputs, alpha, threads).expect("split");
+            for (var, manual) in params(&agent.policy).into_iter().zip(split.slices()) {
+                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+            }
         }
     }
 
