@@ -628,10 +628,11 @@ mod tests {
         let (alpha, gamma) = (agent.alpha() as f32, 0.99f32);
         for (work, agent, x) in [(&work, &agent, &inputs), (&plain, &lagrangian, &at_zero)] {
             let q_next = target_q(agent, x, work);
-            for r in 0..3 {
-                let soft = q_next[r] - alpha * work.samples.head_next.log_prob[r];
-                let want = batch.reward[r] + gamma * (1.0 - batch.terminated[r]) * soft;
-                assert!((work.samples.q_hat[r] - want).abs() < 1e-5, "row {r}: {} vs {want}", work.samples.q_hat[r]);
+            let next_log_prob = &work.samples.head_next.log_prob;
+            let rows = q_next.iter().zip(next_log_prob).zip(&batch.reward).zip(&batch.terminated);
+            for ((((q, log_prob), reward), terminated), got) in rows.zip(&work.samples.q_hat) {
+                let want = reward + gamma * (1.0 - terminated) * (q - alpha * log_prob);
+                assert!((got - want).abs() < 1e-5, "{got} vs {want}");
             }
         }
 
