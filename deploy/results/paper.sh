@@ -4,7 +4,8 @@
 # evaluated on fixed fresh layouts (EVAL_SEED, the same for every run) with deterministic
 # actions, EPISODES episodes per point:
 #
-#   dvac      (deploy/configs/dvac.toml; on JackalNav dvac-jackal.toml) the universal policy over
+#   dvac      (deploy/configs/dvac.toml; on JackalNav dvac-jackal.toml, on the Button tasks
+#             dvac-button.toml) the universal policy over
 #             a GRID_POINTS-point λ grid; the replay and the
 #             latest-state searches at every budget of BUDGETS plus one inside the run's own
 #             frontier (the mean of its two ends' cost sums), each searched λ evaluated; the
@@ -124,8 +125,12 @@ run_config() { # task method budget seed
   [ "$task" = JackalNav ] || common+=("run.hazards=$(hazards "$task")")
   case $method in
     dvac) base=deploy/configs/dvac.toml
-      # JackalNav's own: the main job with a longer λ = 0 hold (the config says why).
-      [ "$task" != JackalNav ] || base=deploy/configs/dvac-jackal.toml ;;
+      # JackalNav's own: the main job with a longer λ = 0 hold; the Button tasks': the main
+      # job with the decomposed critic (each config says why).
+      case $task in
+        JackalNav) base=deploy/configs/dvac-jackal.toml ;;
+        *Button1) base=deploy/configs/dvac-button.toml ;;
+      esac ;;
     sac-pid) base=deploy/configs/results-sac-pid.toml ;;
     cpo | offtrc) base=deploy/configs/$method.toml ;;
   esac

@@ -398,6 +398,7 @@ mod tests {
             ("deploy/configs/cpo.toml", include_str!("../../deploy/configs/cpo.toml")),
             ("deploy/configs/offtrc.toml", include_str!("../../deploy/configs/offtrc.toml")),
             ("deploy/configs/dvac-jackal.toml", include_str!("../../deploy/configs/dvac-jackal.toml")),
+            ("deploy/configs/dvac-button.toml", include_str!("../../deploy/configs/dvac-button.toml")),
             ("deploy/k8s/learner.toml", include_str!("../../deploy/k8s/learner.toml")),
         ];
         for (path, text) in shipped {

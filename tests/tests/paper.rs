@@ -133,6 +133,28 @@ fn jackalnav_trains_on_its_random_layout_and_is_evaluated_on_both_variants() {
 }
 
 #[test]
+fn button_tasks_train_with_the_decomposed_critic() {
+    let out = std::env::temp_dir().join(format!("dvac-paper-button-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let done = last_line(&paper(&out, &[("TASKS", "PointButton1"), ("METHODS", "dvac")]));
+    let runs = done["runs"].as_array().expect("runs");
+    assert_eq!(runs.len(), 1, "{done}");
+    assert_eq!((runs[0]["task"].as_str(), runs[0]["hazards"].as_u64()), (Some("PointButton1"), Some(4)), "{done}");
+    assert_eq!(runs[0]["frontier"].as_array().map(Vec::len), Some(3), "{done}");
+    let config = std::fs::read_to_string(out.join("PointButton1/dvac/seed1/config.toml")).expect("config");
+    let value = |key: &str| {
+        config.lines().find_map(|l| {
+            l.split_once('=')
+                .filter(|(k, _)| k.trim() == key)
+                .and_then(|(_, v)| v.split_whitespace().next().map(str::to_owned))
+        })
+    };
+    assert_eq!(value("critic").as_deref(), Some("\"decomposed\""), "{config}");
+    assert_eq!(value("task").as_deref(), Some("\"PointButton1\""), "{config}");
+    std::fs::remove_dir_all(&out).expect("clean up");
+}
+
+#[test]
 fn make_paper_refuses_bad_input_before_it_trains() {
     let out = std::env::temp_dir().join(format!("dvac-paper-bad-{}", std::process::id()));
     for (key, value, says) in [
