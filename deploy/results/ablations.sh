@@ -73,13 +73,18 @@ declare -A ABLATIONS=(
   [pointbutton1-decomposed]='run.task="PointButton1" run.hazards=4 agent.critic="decomposed"'
   [decomposed]='agent.critic="decomposed"'
   [cargoal1-decomposed]='run.task="CarGoal1" agent.critic="decomposed"'
+  # Issue 18's range on PointButton1: with the decomposed critic λ = 0 never fits a cost, so
+  # the prior may reach further (gain 1 + 1/λ_max).
+  [pointbutton1-decomposed-lmax-2]='@deploy/configs/dvac-button.toml agent.lambda_prior.lambda_max=2.0 agent.lambda_feature_gain=1.5'
+  # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
+  [jackalnav-decomposed]='@deploy/configs/dvac-jackal.toml agent.critic="decomposed"'
   # The smoke config run longer (its 0.25 updates per env step: a checkpoint per 10⁵ env steps).
   [smoke]="@deploy/configs/smoke.toml service.checkpoint_every_updates=25000"
 )
 ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-updates-0.5 cargoal1-replay-1e6
   pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25 cargoal1 pointbutton1 gain-4.33 gain-1
   pointbutton1-gain-4.33 smoke pointbutton1-scale-10 pointbutton1-hidden-128 pointbutton1-decomposed decomposed
-  cargoal1-decomposed)
+  cargoal1-decomposed pointbutton1-decomposed-lmax-2 jackalnav-decomposed)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
