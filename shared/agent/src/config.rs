@@ -67,8 +67,9 @@ pub struct Traits {
     pub lambda: LambdaRole,
     /// The cost critic carries the conservative term of eq. 32 (DVAC's alone).
     pub conservative: bool,
-    /// The actor loss reads the cost critic, `(α log π − min Q + λ Q_c)/(1+λ)` (the baselines);
-    /// DVAC's λ acts through its Lagrangian critic instead.
+    /// The actor loss reads the cost critic at the algorithm's one λ,
+    /// `(α log π − min Q + λ Q_c)/(1+λ)` (the baselines); DVAC's λ acts through its critic
+    /// instead (the Lagrangian one, or the cost critic at each row's λ with `critic = "decomposed"`).
     pub actor_reads_cost_critic: bool,
     /// A λ search after training applies: the policy covers a range of λ.
     pub searchable: bool,

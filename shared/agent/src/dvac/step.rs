@@ -39,9 +39,6 @@ pub(crate) struct Nets {
     alpha: f32,
     gamma: f32,
     reward_scale: f32,
-    /// The twins learn DVAC's Lagrangian reward R̂_λ (its `lagrangian` critic); otherwise the
-    /// reward alone.
-    lagrangian_twins: bool,
     /// Eq. 32's weight (DVAC's alone; 0 for the baselines).
     beta: f32,
     /// How the actor loss weighs reward and cost.
@@ -64,11 +61,12 @@ impl Dvac {
     /// The passes' view of the agent as it is now.
     pub(crate) fn nets(&self) -> Nets {
         let traits = self.config.algorithm.traits();
-        let decomposed = self.config.critic == CriticForm::Decomposed;
-        let actor_weight = match (traits.universal(), decomposed) {
-            (true, false) => ActorWeight::InCritic,
-            (true, true) => ActorWeight::PerRow,
-            (false, _) => ActorWeight::Fixed(self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32)),
+        let actor_weight = if traits.actor_reads_cost_critic {
+            ActorWeight::Fixed(self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32))
+        } else if self.config.critic == CriticForm::Decomposed {
+            ActorWeight::PerRow
+        } else {
+            ActorWeight::InCritic
         };
         Nets {
             obs_dim: self.obs_dim,
@@ -80,7 +78,6 @@ impl Dvac {
             alpha: self.alpha() as f32,
             gamma: self.config.gamma as f32,
             reward_scale: self.config.reward_scale as f32,
-            lagrangian_twins: actor_weight == ActorWeight::InCritic,
             beta: if traits.conservative { self.config.conservative_weight as f32 } else { 0.0 },
             actor_weight,
         }
@@ -273,7 +270,9 @@ impl Nets {
         let Samples { head_next, x_q_next, target, q_hat, .. } = samples;
         self.target_values(x, &head_next.action, 0..TWINS, x_q_next, target)?;
         let q_next = target.output();
-        let (alpha, gamma, lagrangian, scale) = (self.alpha, self.gamma, self.lagrangian_twins, self.reward_scale);
+        let (alpha, gamma, scale) = (self.alpha, self.gamma, self.reward_scale);
+        // Only the Lagrangian critic's twins learn R̂_λ; the others learn the reward alone.
+        let lagrangian = self.actor_weight == ActorWeight::InCritic;
         q_hat.clear();
         for r in 0..b {
             let soft_v = q_next[r].min(q_next[b + r]) - alpha * head_next.log_prob[r];
@@ -499,6 +498,51 @@ mod tests {
         }
     }
 
+    /// The policy's sample at the batch's states on candle's autograd (noise `eps`, `[B, 1]`),
+    /// and the critic's members `0..members` at `(s, a_π, w)` with their weights detached.
+    fn autograd_actor_terms(
+        agent: &Dvac,
+        inputs: &Inputs,
+        batch: &Batch,
+        w: &[f32],
+        eps: Vec<f32>,
+        members: usize,
+    ) -> (crate::nets::PolicySample, Tensor) {
+        let rows = w.len();
+        let x_pi = matrix(inputs.x_pi.clone(), rows, 3).expect("x");
+        let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, rows, 1).expect("e"), agent.bounds())
+            .expect("sample");
+        let obs = matrix(batch.obs.clone(), rows, 2).expect("obs");
+        let xq_pi = Tensor::cat(&[&obs, &pi.action, &matrix(w.to_vec(), rows, 1).expect("w")], 1).expect("cat");
+        let q = plain_forward(&agent.critic.detached().members(0, members).expect("members"), &xq_pi);
+        (pi, q)
+    }
+
+    /// The autograd `loss` equals the manual one, and its policy gradients equal the manual
+    /// pass's `manual` and those of the batch split over 2 and 3 workers. Returns the gradients.
+    fn assert_policy_gradients_match(
+        agent: &Dvac,
+        inputs: &Inputs,
+        alpha: f64,
+        loss: &Tensor,
+        loss_manual: f64,
+        manual: &EnsembleGrads,
+    ) -> candle_core::backprop::GradStore {
+        let loss_auto = f64::from(loss.to_scalar::<f32>().expect("v"));
+        assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
+        let grads = loss.backward().expect("backward");
+        for (var, manual) in params(&agent.policy).into_iter().zip(manual.slices()) {
+            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+        }
+        for threads in [2, 3] {
+            let (_, split) = agent.split_gradients(inputs, alpha, threads).expect("split");
+            for (var, manual) in params(&agent.policy).into_iter().zip(split.slices()) {
+                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+            }
+        }
+        grads
+    }
+
     #[test]
     fn manual_critic_gradients_match_candle_autograd() {
         let agent = small_agent();
@@ -549,29 +593,12 @@ mod tests {
 
         // The actor loss of eq. 33 on candle's autograd, through the whole graph: policy,
         // tanh-Gaussian head, and the twin critics with their weights detached.
-        let x_pi = matrix(inputs.x_pi.clone(), 3, 3).expect("x");
-        let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, 3, 1).expect("e"), agent.bounds())
-            .expect("sample");
+        let (pi, q) = autograd_actor_terms(&agent, &inputs, &batch, &w, eps, TWINS);
         assert_close(&values(&pi.action), &work.samples.head.action, 1e-6);
         assert_close(&values(&pi.log_prob), &work.samples.head.log_prob, 1e-5);
-        let obs = matrix(batch.obs.clone(), 3, 2).expect("obs");
-        let w_column = matrix(w.to_vec(), 3, 1).expect("w");
-        let xq_pi = Tensor::cat(&[&obs, &pi.action, &w_column], 1).expect("cat");
-        let q = plain_forward(&agent.critic.detached().members(0, 2).expect("twin"), &xq_pi);
         let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
         let loss = ((pi.log_prob.mean_all().expect("m") * 0.4).expect("a") - q_min.mean_all().expect("m")).expect("l");
-        let loss_auto = f64::from(loss.to_scalar::<f32>().expect("v"));
-        assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
-        let grads = loss.backward().expect("backward");
-        for (var, manual) in params(&agent.policy).into_iter().zip(work.actor.grads.slices()) {
-            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-        }
-        for threads in [2, 3] {
-            let (_, split) = agent.split_gradients(&inputs, 0.4, threads).expect("split");
-            for (var, manual) in params(&agent.policy).into_iter().zip(split.slices()) {
-                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-            }
-        }
+        let grads = assert_policy_gradients_match(&agent, &inputs, 0.4, &loss, loss_manual, &work.actor.grads);
         // No gradient reaches the critic through the actor loss.
         for var in params(&agent.critic) {
             assert!(grads.get(var.as_tensor()).is_none(), "the actor loss sent a gradient into the critic");
@@ -638,31 +665,15 @@ mod tests {
 
         let alpha = 0.3;
         let loss_manual = nets.actor_gradients(&rows, alpha, &work.samples, &mut work.actor).expect("manual");
-        let x_pi = matrix(inputs.x_pi.clone(), 3, 3).expect("x");
-        let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, 3, 1).expect("e"), agent.bounds())
-            .expect("sample");
-        let obs = matrix(batch.obs.clone(), 3, 2).expect("obs");
-        let w_column = matrix(w.to_vec(), 3, 1).expect("w");
-        let xq_pi = Tensor::cat(&[&obs, &pi.action, &w_column], 1).expect("cat");
-        let q = plain_forward(&agent.critic.detached(), &xq_pi);
+        let (pi, q) = autograd_actor_terms(&agent, &inputs, &batch, &w, eps, CRITIC_MEMBERS);
         let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
         let q_c = member(&q, COST_CRITIC).expect("qc");
+        let w_column = matrix(w.to_vec(), 3, 1).expect("w");
         let one_minus_w = matrix(w.iter().map(|w| 1.0 - w).collect(), 3, 1).expect("1 - w");
         let reward_part = ((&pi.log_prob * alpha).expect("a") - &q_min).expect("r");
         let rows_loss = ((reward_part * &one_minus_w).expect("rw") + (q_c * &w_column).expect("cw")).expect("l");
         let loss = rows_loss.mean_all().expect("mean");
-        let loss_auto = f64::from(loss.to_scalar::<f32>().expect("v"));
-        assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
-        let grads = loss.backward().expect("backward");
-        for (var, manual) in params(&agent.policy).into_iter().zip(work.actor.grads.slices()) {
-            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-        }
-        for threads in [2, 3] {
-            let (_, split) = agent.split_gradients(&inputs, alpha, threads).expect("split");
-            for (var, manual) in params(&agent.policy).into_iter().zip(split.slices()) {
-                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-            }
-        }
+        assert_policy_gradients_match(&agent, &inputs, alpha, &loss, loss_manual, &work.actor.grads);
     }
 
     #[test]
@@ -683,12 +694,7 @@ mod tests {
         let alpha = 0.3;
         let loss_manual = nets.actor_gradients(&rows, alpha, &work.samples, &mut work.actor).expect("manual");
 
-        let x_pi = matrix(inputs.x_pi.clone(), 3, 3).expect("x");
-        let pi = sample_policy(&agent.policy.tracked(), &x_pi, &matrix(eps, 3, 1).expect("e"), agent.bounds())
-            .expect("sample");
-        let obs = matrix(batch.obs.clone(), 3, 2).expect("obs");
-        let xq_pi = Tensor::cat(&[&obs, &pi.action, &matrix(w.to_vec(), 3, 1).expect("w")], 1).expect("cat");
-        let q = plain_forward(&agent.critic.detached(), &xq_pi);
+        let (pi, q) = autograd_actor_terms(&agent, &inputs, &batch, &w, eps, CRITIC_MEMBERS);
         let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
         let q_c = member(&q, COST_CRITIC).expect("qc");
         let lambda = 1.5;
@@ -696,15 +702,6 @@ mod tests {
             .and_then(|t| t + (q_c.mean_all().expect("m") * lambda).expect("c"))
             .expect("l");
         let loss = (inner / (1.0 + lambda)).expect("scaled");
-        let loss_auto = f64::from(loss.to_scalar::<f32>().expect("v"));
-        assert!((loss_auto - loss_manual).abs() < 1e-5, "{loss_auto} vs {loss_manual}");
-        let grads = loss.backward().expect("backward");
-        for (var, manual) in params(&agent.policy).into_iter().zip(work.actor.grads.slices()) {
-            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-        }
-        let (_, split) = agent.split_gradients(&inputs, alpha, 2).expect("split");
-        for (var, manual) in params(&agent.policy).into_iter().zip(split.slices()) {
-            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-        }
+        assert_policy_gradients_match(&agent, &inputs, alpha, &loss, loss_manual, &work.actor.grads);
     }
 }
