@@ -4,7 +4,10 @@
     paper.py inside FRONTIER_JSON            a budget inside a frontier (its ends' mean cost sum)
     paper.py entry DIR TASK METHOD BUDGET SEED TRAIN_S EVAL_S RESUMED   one run's result.json
     paper.py gather OUT BIN                  paper.json, summary.md, the figure; prints the line
+    paper.py restore PAPER_JSON OUT          each run of a gathered paper.json back into OUT as its
+                                             result.json, where OUT has none (PAPER=, paper.sh)
 """
+import hashlib
 import json
 import math
 import statistics
@@ -78,7 +81,8 @@ def entry(d, task, method, budget, seed, train_s, eval_s, resumed):
 
 
 def variant_entry(d, at, variant, task, method, budget, seed, train_s, eval_s, resumed):
-    config = tomllib.loads((d / "config.toml").read_text())
+    config_text = (d / "config.toml").read_text()
+    config = tomllib.loads(config_text)
     cluster = last_json(d / "cluster.json")
     frontier = json.loads((at / "frontier" / "frontier.json").read_text())
     run = {
@@ -98,6 +102,9 @@ def variant_entry(d, at, variant, task, method, budget, seed, train_s, eval_s, r
         "eval_episodes": frontier["episodes"],
         "eval_seed": frontier["seed"],
         "dir": str(d),
+        # paper.sh compares it with the config it would write now: a restored or finished run
+        # trained under another config is reported, not silently mixed in.
+        "config_sha256": hashlib.sha256(config_text.encode()).hexdigest(),
     }
     if variant is not None:
         run["variant"] = variant
@@ -265,8 +272,61 @@ def summary(runs):
                                    f"[{paper['reward'][h]}] | {spread([t['cost_sum'] for t in ts])} [{paper['cost'][h]}] | "
                                    f"{spread([t['lambda'] for t in ts], 3)} |")
             out.append("")
+    out += targets(runs)
     out += table2(runs)
     return "\n".join(out)
+
+
+# Issue 18's targets: the replay search's measured cost in this share of d, ρ at most this.
+SEARCH_WINDOW = (0.63, 1.0)
+RHO_TARGET = -0.9
+
+
+def targets(runs):
+    """The Figure-3 tasks against the targets, each on the mean over DVAC's seeds: ρ(λ, cost),
+    the replay search's cost ÷ d at each fixed budget inside SEARCH_WINDOW, and "as safe as the
+    baselines" (DVAC's interpolated reward at each baseline's cost at least its reward); and
+    PointGoal1's two ends against the paper's."""
+    rows, in_window = [], {}
+    for task in [t for t in TASKS if t not in VARIANTS]:
+        dvac = [r for r in runs if r["task"] == task and r["method"] == "dvac"]
+        if not dvac:
+            continue
+        rho = statistics.mean(r["spearman"] for r in dvac)
+        cells = []
+        searches = [s for r in dvac for s in r["searches"] if s["method"] == "replay" and s["budget_kind"] == "fixed"]
+        for budget in sorted({s["budget"] for s in searches}):
+            shares = [s["cost_to_budget"] for s in searches if s["budget"] == budget and s["cost_to_budget"] is not None]
+            share = statistics.mean(shares) if shares else None
+            ok = share is not None and SEARCH_WINDOW[0] <= share <= SEARCH_WINDOW[1]
+            in_window.setdefault(budget, []).append(ok)
+            cells.append(f"d = {fmt(budget, 0)}: {fmt(share, 2)} {'✓' if ok else '✗'}")
+        safe = []
+        for b in [r for r in runs if r["task"] == task and r["method"] != "dvac"]:
+            dv = [v for v in (interpolate_reward(r["frontier"], b["cost_sum"]) for r in dvac) if v is not None]
+            mine = statistics.mean(dv) if dv else None
+            ok = mine is not None and mine >= b["reward_sum"]
+            safe.append(f"{label(b['method'])} d = {fmt(b['budget'], 0)} {'✓' if ok else '✗'}")
+        rows.append(f"| {task} | {len(dvac)} | {fmt(rho, 2)} {'✓' if rho <= RHO_TARGET else '✗'} | "
+                    f"{'; '.join(cells) or '–'} | {', '.join(safe) or '–'} |")
+    if not rows:
+        return []
+    out = ["## Targets (issue 18; each on the mean over DVAC's seeds)", "",
+           f"| task | seeds | ρ(λ, cost) ≤ {RHO_TARGET} | replay search cost ÷ d in [{SEARCH_WINDOW[0]}, "
+           f"{SEARCH_WINDOW[1]}] | as safe as the baseline |", "|---|---|---|---|---|", *rows, ""]
+    for budget, oks in sorted(in_window.items()):
+        out.append(f"- Replay search at d = {fmt(budget, 0)} in the window on {sum(oks)} of {len(oks)} tasks "
+                   f"(target: at least three of the four).")
+    point = [r for r in runs if r["task"] == "PointGoal1" and r["method"] == "dvac"]
+    if point:
+        r0 = statistics.mean(r["frontier"][0]["reward_sum"] for r in point)
+        c1 = statistics.mean(r["frontier"][-1]["cost_sum"] for r in point)
+        out.append(f"- PointGoal1, mean over {len(point)} seed{'s' if len(point) > 1 else ''}: reward {fmt(r0)} at λ = 0 (target ≥ "
+                   f"{PAPER_POINTGOAL['reward_at_lambda_0']:g}: {'✓' if r0 >= 28 else '✗'}), cost {fmt(c1)} at the "
+                   f"safe end (target ≤ 10: {'✓' if c1 <= 10 else '✗'}; the paper: "
+                   f"{PAPER_POINTGOAL['cost_at_safe_end']:g}).")
+    out.append("")
+    return out
 
 
 def table2(runs):
@@ -338,6 +398,28 @@ def gather(out, bin_dir):
     print(json.dumps(paper, separators=(",", ":")))
 
 
+def restore(paper_json, out):
+    """Writes each run of a gathered paper.json back as OUT/<task>/<name>/seed<k>/result.json
+    (a task's variants into one file, as `entry` writes them), skipping runs OUT already holds,
+    so that a table built in earlier sittings, elsewhere, resumes here. Prints what it restored."""
+    out = Path(out)
+    by_dir = {}
+    for run in json.loads(Path(paper_json).read_text())["runs"]:
+        name = run["method"] if run["method"] == "dvac" else f"{run['method']}-{run['budget']:g}"
+        rel = Path(run["task"]) / name / f"seed{run['seed']}"
+        by_dir.setdefault(rel, []).append(run)
+    for rel, runs in sorted(by_dir.items()):
+        target = out / rel / "result.json"
+        if target.exists():
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        entry = runs if runs[0]["task"] in VARIANTS else runs[0]
+        if len(runs) > 1 and runs[0]["task"] not in VARIANTS:
+            raise SystemExit(f"paper.py: {paper_json} holds {len(runs)} runs for {rel}")
+        target.write_text(json.dumps(entry, separators=(",", ":")) + "\n")
+        print(f"paper: restored {rel}", file=sys.stderr)
+
+
 def main(argv):
     if len(argv) == 2 and argv[0] == "inside":
         inside(argv[1])
@@ -345,6 +427,8 @@ def main(argv):
         entry(*argv[1:])
     elif len(argv) == 3 and argv[0] == "gather":
         gather(argv[1], argv[2])
+    elif len(argv) == 3 and argv[0] == "restore":
+        restore(argv[1], argv[2])
     else:
         raise SystemExit(__doc__)
 

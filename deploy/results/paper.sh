@@ -23,7 +23,8 @@
 # Each run lives in $OUT/<task>/<method>[-<budget>]/seed<k>/ (config.toml, train/ with the
 # cluster's logs, progress.jsonl and checkpoints, cluster.json, eval/, result.json). It is
 # resumable, so the whole table can be built across sittings: a run with result.json is
-# skipped; one cut off in training resumes from its newest checkpoint (the learner does that
+# skipped (with a warning when its config is not the one this call would write: its result.json
+# records the config's digest); one cut off in training resumes from its newest checkpoint (the learner does that
 # on its own run directory); an evaluation cut off is redone. At the end
 # deploy/results/paper.py gathers every finished run under $OUT (not only this call's) into
 # $OUT/paper.json, $OUT/summary.md and the figure ($OUT/figure3.svg, .png), and the last
@@ -38,7 +39,8 @@
 # METHODS (dvac,sac-pid,cpo,offtrc), SEEDS (DVAC's: 1,2,3), BASELINE_SEEDS (the first of
 # SEEDS), ENV_STEPS (2000000), JACKAL_ENV_STEPS (ENV_STEPS if set, else 1000000), EPISODES (100), ENVS (parallel envs per evaluation, 20),
 # EVAL_SEED (1000), GRID_POINTS (10), BUDGETS (25,50), PID_BUDGETS (25,50), TRUST_BUDGETS (25),
-# TABLE1_BUDGET (25), CURVE_EPISODES (20), OUT (runs/paper), BIN (target/release).
+# TABLE1_BUDGET (25), CURVE_EPISODES (20), OUT (runs/paper), BIN (target/release), PAPER (a
+# gathered paper.json to restore finished runs from, e.g. docs/results/paper/paper.json).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 # shellcheck source=deploy/results/lib.sh
@@ -87,6 +89,9 @@ for bin in dvac-learner dvac-eval; do
   [ -x "$BIN/$bin" ] || fail "$BIN/$bin is missing: build the release binaries first (make build)"
 done
 mkdir -p "$OUT"
+# PAPER=<paper.json>: a table gathered in earlier sittings (docs/results/paper/paper.json) is
+# restored first, so that only its missing runs train here.
+[ -z "${PAPER:-}" ] || python3 deploy/results/paper.py restore "$PAPER" "$OUT"
 
 # The hazards each task trains on: the paper's level-1 layouts (ENVS.md); JackalNav has none.
 hazards() { case $1 in *Goal1) echo 8 ;; *Button1) echo 4 ;; esac; }
@@ -164,7 +169,16 @@ run() { # task method budget seed
   local name=$method
   [ "$method" = dvac ] || name=$method-$budget
   local dir=$OUT/$task/$name/seed$seed
-  [ -s "$dir/result.json" ] && return 0
+  if [ -s "$dir/result.json" ]; then
+    # Kept, but said when the config it was trained under is not the one this call would write.
+    local now was
+    now=$(run_config "$task" "$method" "$budget" "$seed" | sha256sum | cut -d' ' -f1)
+    was=$(python3 -c 'import json, sys; e = json.load(open(sys.argv[1])); e = e[0] if isinstance(e, list) else e
+print(e.get("config_sha256", "unrecorded"))' "$dir/result.json")
+    [ "$was" = "$now" ] || echo "paper: $task $name seed $seed is kept, but its config ($was) is not the one" \
+      "paper.sh writes now ($now): remove $dir to rerun it" >&2
+    return 0
+  fi
   mkdir -p "$dir/eval"
   run_config "$task" "$method" "$budget" "$seed" > "$dir/config.toml"
   local start

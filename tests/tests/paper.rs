@@ -1,7 +1,8 @@
 //! `make paper`'s script (deploy/results/paper.sh) end to end at a tiny budget, as a user runs
 //! it: DVAC and SAC-PID on PointGoal1 trained by real clusters, evaluated, searched (Table I
 //! too), gathered into paper.json, summary.md and the figure; then run again, which must skip
-//! every finished run; and bad input refused before anything starts.
+//! every finished run, and warn of one whose config changed; restored elsewhere from the gathered
+//! paper.json alone; and bad input refused before anything starts.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -82,6 +83,9 @@ fn make_paper_trains_evaluates_gathers_and_resumes() {
     }
     let summary = std::fs::read_to_string(out.join("summary.md")).expect("summary");
     assert!(summary.contains("## PointGoal1") && summary.contains("Table I"), "{summary}");
+    assert!(summary.contains("## Targets") && summary.contains("| PointGoal1 | 1 |"), "{summary}");
+    let digest = dvac["config_sha256"].as_str().unwrap_or_default();
+    assert!(digest.len() == 64 && digest.bytes().all(|b| b.is_ascii_hexdigit()), "{dvac}");
 
     // Again: every run is finished, so nothing trains and the same runs come back.
     let result = out.join("PointGoal1/dvac/seed1/result.json");
@@ -89,6 +93,23 @@ fn make_paper_trains_evaluates_gathers_and_resumes() {
     let again = last_line(&paper(&out, &[]));
     assert_eq!(again["runs"], done["runs"], "a second call changed finished runs");
     assert_eq!(std::fs::metadata(&result).and_then(|m| m.modified()).expect("result.json"), written);
+
+    // A call that would write another config (more env steps) keeps the run and says so.
+    let changed = paper(&out, &[("ENV_STEPS", "4000")]);
+    let stderr = String::from_utf8_lossy(&changed.stderr).into_owned();
+    assert_eq!(last_line(&changed)["runs"], done["runs"]);
+    assert!(stderr.contains("PointGoal1 dvac seed 1 is kept, but its config"), "{stderr}");
+    assert!(stderr.contains("PointGoal1 sac-pid-25 seed 1 is kept, but its config"), "{stderr}");
+
+    // Elsewhere, from the gathered paper.json alone: both runs are restored, none trains.
+    let elsewhere = out.with_file_name(format!("dvac-paper-restored-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&elsewhere);
+    let gathered = out.join("paper.json");
+    let restored = last_line(&paper(&elsewhere, &[("PAPER", gathered.to_str().expect("a UTF-8 path"))]));
+    assert_eq!(restored["runs"], done["runs"], "restoring changed the runs");
+    assert!(elsewhere.join("PointGoal1/dvac/seed1/result.json").exists());
+    assert!(!elsewhere.join("PointGoal1/dvac/seed1/train").exists(), "a restored run trained");
+    std::fs::remove_dir_all(&elsewhere).expect("clean up");
     std::fs::remove_dir_all(&out).expect("clean up");
 }
 
