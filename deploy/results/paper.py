@@ -300,7 +300,7 @@ def targets(runs):
             share = statistics.mean(shares) if shares else None
             ok = share is not None and SEARCH_WINDOW[0] <= share <= SEARCH_WINDOW[1]
             in_window.setdefault(budget, []).append(ok)
-            cells.append(f"d = {fmt(budget, 0)}: {fmt(share, 2)} {'✓' if ok else '✗'}")
+            cells.append(f"d = {fmt(budget, 0)}: {fmt(share, 3)} {'✓' if ok else '✗'}")
         safe = []
         for b in [r for r in runs if r["task"] == task and r["method"] != "dvac"]:
             dv = [v for v in (interpolate_reward(r["frontier"], b["cost_sum"]) for r in dvac) if v is not None]
