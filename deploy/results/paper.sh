@@ -23,9 +23,10 @@
 # Each run lives in $OUT/<task>/<method>[-<budget>]/seed<k>/ (config.toml, train/ with the
 # cluster's logs, progress.jsonl and checkpoints, cluster.json, eval/, result.json). It is
 # resumable, so the whole table can be built across sittings: a run with result.json is
-# skipped (with a warning when its config is not the one this call would write: its result.json
-# records the config's digest); one cut off in training resumes from its newest checkpoint (the learner does that
-# on its own run directory); an evaluation cut off is redone. At the end
+# skipped (with a warning when its config is not the one this call would write: its
+# result.json records the config's digest); one cut off in training resumes from its newest
+# checkpoint (the learner does that on its own run directory); an evaluation cut off is
+# redone. At the end
 # deploy/results/paper.py gathers every finished run under $OUT (not only this call's) into
 # $OUT/paper.json, $OUT/summary.md and the figure ($OUT/figure3.svg, .png), and the last
 # stdout line is `{"paper":"done","runs":[…]}`.
