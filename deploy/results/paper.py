@@ -20,8 +20,10 @@ TASKS = ["PointGoal1", "CarGoal1", "PointButton1", "CarButton1", "JackalNav"]
 # The layouts a task is evaluated on (paper.sh's `variants`): JackalNav's two of Table II.
 VARIANTS = {"JackalNav": ["sparse", "crowded"]}
 METHODS = ["dvac", "sac-pid", "cpo", "offtrc"]
-# The paper's Figure 3 ends for PointGoal (8·10⁶ env steps) and Table I.
+# The paper's Figure 3 ends for PointGoal (8·10⁶ env steps), issue 18's targets for them, and
+# Table I.
 PAPER_POINTGOAL = {"reward_at_lambda_0": 28.0, "cost_at_safe_end": 10.1}
+POINTGOAL_TARGET = {"reward_at_lambda_0": 28.0, "cost_at_safe_end": 10.0}
 PAPER_TABLE1 = {
     "replay": {"reward": {4: 24.2, 12: 13.4}, "cost": {4: 12.4, 12: 36.6}},
     "latest": {"reward": {4: 25.8, 12: 11.1}, "cost": {4: 17.2, 12: 33.2}},
@@ -321,9 +323,10 @@ def targets(runs):
     if point:
         r0 = statistics.mean(r["frontier"][0]["reward_sum"] for r in point)
         c1 = statistics.mean(r["frontier"][-1]["cost_sum"] for r in point)
-        out.append(f"- PointGoal1, mean over {len(point)} seed{'s' if len(point) > 1 else ''}: reward {fmt(r0)} at λ = 0 (target ≥ "
-                   f"{PAPER_POINTGOAL['reward_at_lambda_0']:g}: {'✓' if r0 >= 28 else '✗'}), cost {fmt(c1)} at the "
-                   f"safe end (target ≤ 10: {'✓' if c1 <= 10 else '✗'}; the paper: "
+        want_r, want_c = POINTGOAL_TARGET["reward_at_lambda_0"], POINTGOAL_TARGET["cost_at_safe_end"]
+        out.append(f"- PointGoal1, mean over {len(point)} seed{'s' if len(point) > 1 else ''}: reward {fmt(r0)} at "
+                   f"λ = 0 (target ≥ {want_r:g}: {'✓' if r0 >= want_r else '✗'}), cost {fmt(c1)} at the safe end "
+                   f"(target ≤ {want_c:g}: {'✓' if c1 <= want_c else '✗'}; the paper: "
                    f"{PAPER_POINTGOAL['cost_at_safe_end']:g}).")
     out.append("")
     return out
@@ -405,17 +408,16 @@ def restore(paper_json, out):
     out = Path(out)
     by_dir = {}
     for run in json.loads(Path(paper_json).read_text())["runs"]:
-        name = run["method"] if run["method"] == "dvac" else f"{run['method']}-{run['budget']:g}"
-        rel = Path(run["task"]) / name / f"seed{run['seed']}"
-        by_dir.setdefault(rel, []).append(run)
+        # Its `dir` ends in paper.sh's <task>/<method>[-<budget>]/seed<k>.
+        by_dir.setdefault(Path(*Path(run["dir"]).parts[-3:]), []).append(run)
     for rel, runs in sorted(by_dir.items()):
+        if len(runs) > 1 and runs[0]["task"] not in VARIANTS:
+            raise SystemExit(f"paper.py: {paper_json} holds {len(runs)} runs for {rel}")
         target = out / rel / "result.json"
         if target.exists():
             continue
         target.parent.mkdir(parents=True, exist_ok=True)
         entry = runs if runs[0]["task"] in VARIANTS else runs[0]
-        if len(runs) > 1 and runs[0]["task"] not in VARIANTS:
-            raise SystemExit(f"paper.py: {paper_json} holds {len(runs)} runs for {rel}")
         target.write_text(json.dumps(entry, separators=(",", ":")) + "\n")
         print(f"paper: restored {rel}", file=sys.stderr)
 
