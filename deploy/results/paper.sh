@@ -5,8 +5,8 @@
 # actions, EPISODES episodes per point:
 #
 #   dvac      (deploy/configs/dvac.toml; on JackalNav dvac-jackal.toml, on the Button tasks
-#             dvac-button.toml) the universal policy over
-#             a GRID_POINTS-point λ grid; the replay and the
+#             dvac-button.toml; its λ = 0 hold gated on the training return, except on
+#             JackalNav) the universal policy over a GRID_POINTS-point λ grid; the replay and the
 #             latest-state searches at every budget of BUDGETS plus one inside the run's own
 #             frontier (the mean of its two ends' cost sums), each searched λ evaluated; the
 #             evaluation curve: a checkpoint every twentieth of the run at λ = 0 and λ_max,
@@ -40,7 +40,8 @@
 # METHODS (dvac,sac-pid,cpo,offtrc), SEEDS (DVAC's: 1,2,3), BASELINE_SEEDS (the first of
 # SEEDS), ENV_STEPS (2000000), JACKAL_ENV_STEPS (ENV_STEPS if set, else 1000000), EPISODES (100), ENVS (parallel envs per evaluation, 20),
 # EVAL_SEED (1000), GRID_POINTS (10), BUDGETS (25,50), PID_BUDGETS (25,50), TRUST_BUDGETS (25),
-# TABLE1_BUDGET (25), CURVE_EPISODES (20), OUT (runs/paper), BIN (target/release), PAPER (a
+# TABLE1_BUDGET (25), CURVE_EPISODES (20), GATE_RETURN (15.0) and GATE_CAP (400000: DVAC's gated
+# λ = 0 hold, below), OUT (runs/paper), BIN (target/release), PAPER (a
 # gathered paper.json to restore finished runs from, e.g. docs/results/paper/paper.json).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -62,8 +63,10 @@ PID_BUDGETS=${PID_BUDGETS:-25,50}
 TRUST_BUDGETS=${TRUST_BUDGETS:-25}
 TABLE1_BUDGET=${TABLE1_BUDGET:-25}
 CURVE_EPISODES=${CURVE_EPISODES:-20}
+GATE_RETURN=${GATE_RETURN:-15.0}
+GATE_CAP=${GATE_CAP:-400000}
 BIN=${BIN:-target/release}
-export RUST_LOG=${RUST_LOG:-warn}
+export RUST_LOG=${RUST_LOG:-warn,dvac_agent::hold=info}  # and where the λ hold ended
 
 list() { tr ',' ' ' <<< "$1"; }
 fail() { echo "paper: $*" >&2; exit 2; }
@@ -80,9 +83,10 @@ for method in $(list "$METHODS"); do
     *) fail "unknown method $method (known: dvac, sac-pid, cpo, offtrc)" ;;
   esac
 done
-for n in "$ENV_STEPS" "$JACKAL_ENV_STEPS" "$EPISODES" "$ENVS" "$EVAL_SEED" "$GRID_POINTS" $(list "$SEEDS") $(list "$BASELINE_SEEDS"); do
+for n in "$ENV_STEPS" "$JACKAL_ENV_STEPS" "$GATE_CAP" "$EPISODES" "$ENVS" "$EVAL_SEED" "$GRID_POINTS" $(list "$SEEDS") $(list "$BASELINE_SEEDS"); do
   [[ $n =~ ^[0-9]+$ ]] || fail "not a whole number: $n"
 done
+[[ $GATE_RETURN =~ ^-?[0-9]+(\.[0-9]+)?$ ]] || fail "not a return: $GATE_RETURN"
 for d in $(list "$BUDGETS") $(list "$PID_BUDGETS") $(list "$TRUST_BUDGETS") "$TABLE1_BUDGET"; do
   [[ $d =~ ^[0-9]+(\.[0-9]+)?$ ]] || fail "not a budget: $d"
 done
@@ -149,7 +153,15 @@ run_config() { # task method budget seed
     dvac)
       # A checkpoint every twentieth of the run, all kept (about 0.8 MB each): the curve.
       local every=$((steps / 20 > 1000 ? steps / 20 : 1000))
-      toml_with "$base" "${common[@]}" "agent.seed=$seed" \
+      # The λ = 0 hold gated: past its 10⁵ updates it lasts until the latest 20 training
+      # episodes earn GATE_RETURN on average, at most GATE_CAP updates. At 10⁵ updates one
+      # PointGoal1 seed still earned 6 (the others 11–26, CarGoal1 43, CarButton1 35), and once
+      # its prior opened every λ stood still for 9·10⁵ env steps (docs/RESULTS.md §10).
+      # JackalNav's own config holds longer already.
+      local gate=()
+      [ "$task" = JackalNav ] || gate=("agent.lambda_curriculum_gate_return=$GATE_RETURN" \
+        "agent.lambda_curriculum_start_max=$GATE_CAP")
+      toml_with "$base" "${common[@]}" "agent.seed=$seed" "${gate[@]}" \
         "service.checkpoint_every_updates=$every" "service.checkpoint_keep=100" ;;
     sac-pid)
       toml_with "$base" "${common[@]}" "agent.seed=$seed" "agent.cost_budget=$budget" ;;

@@ -171,15 +171,16 @@ fn publish(shared: &Shared, agent: &Dvac) {
     }
 }
 
-/// SAC-PID: folds the episode costs measured since the last call into the controller, in the
-/// order they arrived, and shows the new λ; actors get it with the next publication.
-fn feed_controller(shared: &Shared, agent: &mut Dvac) {
-    // Only SAC-PID queues costs: the others skip the lock on every update.
-    if !agent.config().algorithm.traits().controls_lambda() {
+/// Folds the episodes measured since the last call into the agent, in the order they arrived
+/// (SAC-PID's controller, a gated λ hold), and shows SAC-PID's new λ; actors get it with the
+/// next publication.
+fn feed_episodes(shared: &Shared, agent: &mut Dvac) {
+    // Only those agents queue episodes: the others skip the lock on every update.
+    if !agent.config().reads_episodes() {
         return;
     }
-    for cost in shared.take_episode_costs() {
-        match agent.observe_episode_cost(cost) {
+    for (reward, cost) in shared.take_episodes() {
+        match agent.observe_episode(reward, cost) {
             Ok(Some(lambda)) => shared.metrics.lagrange_lambda.set(lambda),
             Ok(None) => {}
             // Actors validate episode sums; a non-finite one is skipped, λ unchanged.
@@ -307,7 +308,7 @@ fn run_actor_critic(shared: &Arc<Shared>, mut agent: Dvac) -> TrainerOutcome {
     let mut error = None;
     publish(shared, &agent);
     while !shared.stopping() {
-        feed_controller(shared, &mut agent);
+        feed_episodes(shared, &mut agent);
         if !shared.may_update() {
             shared.metrics.limiter_update_waits.inc();
             shared.wait_inserted(Duration::from_millis(20));

@@ -1,6 +1,6 @@
 //! λ on the real runtime, `dvac-learner cluster` with two actor processes over shared memory:
 //! the SAC-PID baseline (`agent.algorithm = "sac-pid"`) and the evaluation of its one λ, and
-//! DVAC's λ curriculum reaching the actors.
+//! DVAC's gated λ curriculum reading the actors' episodes and reaching the actors.
 #![allow(missing_docs)]
 
 use std::collections::BTreeMap;
@@ -62,14 +62,19 @@ fn sac_pid_raises_lambda_over_budget_and_actors_act_with_it() {
 }
 
 #[test]
-fn a_lambda_curriculum_reaches_the_actors_with_the_weights() {
+fn a_gated_lambda_hold_reads_the_actors_episodes_and_its_opening_reaches_them() {
     let dir = tempfile::tempdir().expect("tmp");
-    // λ = 0 alone for the first 1,500 updates, then the whole prior (λ ≤ 20: two thirds of its
-    // draws are λ > 0.5). Actors registered during the hold got λ_max = 0 in their RunConfig:
-    // only the weights can tell them the prior has opened.
+    // λ = 0 alone for at least 1,500 updates and until 16 episodes (two rounds of the 8 envs)
+    // have come in, whatever they earned, then the whole prior (λ ≤ 20: two thirds of its
+    // draws are λ > 0.5). Without the actors' episodes reaching the agent the hold would last
+    // to its cap, past the run. Actors registered during the hold got λ_max = 0 in their
+    // RunConfig: only the weights can tell them the prior has opened.
     let overrides = [
         ("agent.lambda_curriculum_start", "1500"),
         ("agent.lambda_curriculum_updates", "1"),
+        ("agent.lambda_curriculum_gate_return", "-1e9"),
+        ("agent.lambda_curriculum_gate_episodes", "16"),
+        ("agent.lambda_curriculum_start_max", "1000000000"),
         ("agent.lambda_prior.lambda_max", "20.0"),
         ("eval.episodes", "1"),
         ("eval.grid_points", "2"),
@@ -84,13 +89,17 @@ fn a_lambda_curriculum_reaches_the_actors_with_the_weights() {
     };
     let updates = metrics.get("dvac_updates_total").copied().unwrap_or(0.0);
     assert!(updates > 3000.0, "the run went well past the hold: {updates} updates");
-    // The first round of 8 episodes started at λ = 0; later ones drew from the opened prior.
-    assert!(count(false) >= 8.0, "the hold's episodes ran at λ = 0: {metrics:?}");
+    // The first two rounds of 8 episodes started at λ = 0; later ones drew from the opened prior.
+    assert!(count(false) >= 16.0, "the hold's episodes ran at λ = 0: {metrics:?}");
     assert!(count(true) > 0.0, "episodes after the hold drew λ > 0.5 from the opened prior: {metrics:?}");
     let prior_max = metrics.get("dvac_lambda_prior_max").copied();
     assert_eq!(prior_max, Some(20.0), "the gauge shows the fully opened prior");
-    // The training log shows it opening: 0 during the hold, 20 at the end.
-    let log = std::fs::read_to_string(run_dir.join("progress.jsonl")).expect("progress.jsonl");
-    let opened: Vec<f64> = json_lines(&log).iter().filter_map(|l| l["lambda_prior_max"].as_f64()).collect();
+    // The training log shows it opening, after the start and after the 16th episode: 0 during
+    // the hold, 20 at the end.
+    let log = json_lines(&std::fs::read_to_string(run_dir.join("progress.jsonl")).expect("progress.jsonl"));
+    let opened: Vec<f64> = log.iter().filter_map(|l| l["lambda_prior_max"].as_f64()).collect();
     assert!(opened.first() == Some(&0.0) && opened.last() == Some(&20.0), "{opened:?}");
+    let first = log.iter().find(|l| l["lambda_prior_max"].as_f64().is_some_and(|m| m > 0.0)).expect("opened");
+    let (at, episodes) = (first["updates"].as_u64().unwrap_or(0), first["episodes"].as_u64().unwrap_or(0));
+    assert!(at > 1500 && episodes >= 16, "the hold ended at update {at} with {episodes} episodes in: {first}");
 }

@@ -144,6 +144,7 @@ fn jackalnav_trains_on_its_random_layout_and_is_evaluated_on_both_variants() {
     let config = std::fs::read_to_string(out.join("JackalNav/dvac/seed1/config.toml")).expect("config");
     let sets = |key: &str| config.lines().any(|l| l.split_whitespace().next() == Some(key));
     assert!(config.contains("task = \"JackalNav\"") && !sets("hazards"), "{config}");
+    assert!(!sets("lambda_curriculum_gate_return"), "JackalNav's own config holds longer: {config}");
     let summary = std::fs::read_to_string(out.join("summary.md")).expect("summary");
     for section in ["## JackalNav (sparse)", "## JackalNav (crowded)", "## Table II", "| CPO d = 25 |"] {
         assert!(summary.contains(section), "no {section} in {summary}");
@@ -172,6 +173,9 @@ fn button_tasks_train_with_the_decomposed_critic() {
     };
     assert_eq!(value("critic").as_deref(), Some("\"decomposed\""), "{config}");
     assert_eq!(value("task").as_deref(), Some("\"PointButton1\""), "{config}");
+    // DVAC's λ = 0 hold is gated on the training return, at paper.sh's bar and cap.
+    assert_eq!(value("lambda_curriculum_gate_return").as_deref(), Some("15.0"), "{config}");
+    assert_eq!(value("lambda_curriculum_start_max").as_deref(), Some("400000"), "{config}");
     std::fs::remove_dir_all(&out).expect("clean up");
 }
 
@@ -183,6 +187,8 @@ fn make_paper_refuses_bad_input_before_it_trains() {
         ("METHODS", "dvac,ppo", "unknown method ppo"),
         ("SEEDS", "1,x", "not a whole number: x"),
         ("BUDGETS", "25,-3", "not a budget: -3"),
+        ("GATE_RETURN", "high", "not a return: high"),
+        ("GATE_CAP", "4e5", "not a whole number: 4e5"),
     ] {
         let output = paper(&out, &[(key, value)]);
         let stderr = String::from_utf8_lossy(&output.stderr);

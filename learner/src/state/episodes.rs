@@ -1,5 +1,6 @@
 //! What the learner keeps of finished episodes: the recent mean for progress lines, the
-//! per-λ histograms, and SAC-PID's queue of cost sums its controller has not seen yet.
+//! per-λ histograms, and the queue of episode sums the agent has not seen yet (SAC-PID's
+//! controller reads their costs, a gated λ hold their rewards).
 
 use std::collections::VecDeque;
 use std::sync::{Mutex, MutexGuard};
@@ -68,29 +69,30 @@ impl EpisodeStats {
     }
 }
 
-/// SAC-PID's episode cost sums, oldest first, until the training loop takes them; for the
-/// algorithms whose λ no controller sets, nothing is queued.
-pub struct CostQueue {
-    queue: Option<Mutex<Vec<f64>>>,
+/// Episodes' `(reward sum, cost sum)`, oldest first, until the training loop takes them, for
+/// an agent that reads them ([`dvac_agent::DvacConfig::reads_episodes`]); for the others
+/// nothing is queued.
+pub struct EpisodeQueue {
+    queue: Option<Mutex<Vec<(f64, f64)>>>,
 }
 
-impl CostQueue {
-    /// A queue that keeps costs only when `enabled`.
+impl EpisodeQueue {
+    /// A queue that keeps sums only when `enabled`.
     pub fn new(enabled: bool) -> Self {
         Self { queue: enabled.then(Mutex::default) }
     }
 
-    /// Queues the cost sums of `episodes`.
+    /// Queues the sums of `episodes`.
     pub fn push(&self, episodes: &[Episode]) {
         if let Some(queue) = &self.queue
             && !episodes.is_empty()
         {
-            locked(queue).extend(episodes.iter().map(|e| e.cost_sum));
+            locked(queue).extend(episodes.iter().map(|e| (e.reward_sum, e.cost_sum)));
         }
     }
 
-    /// The cost sums queued since the last call, oldest first.
-    pub fn take(&self) -> Vec<f64> {
+    /// The sums queued since the last call, oldest first.
+    pub fn take(&self) -> Vec<(f64, f64)> {
         self.queue.as_ref().map(|q| std::mem::take(&mut *locked(q))).unwrap_or_default()
     }
 }
@@ -127,12 +129,12 @@ mod tests {
     }
 
     #[test]
-    fn costs_are_queued_only_for_a_controller() {
-        let on = CostQueue::new(true);
-        on.push(&[episode(0.0, 3.0), episode(0.0, 4.0)]);
-        assert_eq!(on.take(), vec![3.0, 4.0]);
+    fn episodes_are_queued_only_for_an_agent_that_reads_them() {
+        let on = EpisodeQueue::new(true);
+        on.push(&[episode(1.0, 3.0), episode(2.0, 4.0)]);
+        assert_eq!(on.take(), vec![(1.0, 3.0), (2.0, 4.0)]);
         assert!(on.take().is_empty(), "taken once");
-        let off = CostQueue::new(false);
+        let off = EpisodeQueue::new(false);
         off.push(&[episode(0.0, 3.0)]);
         assert!(off.take().is_empty());
     }

@@ -1,7 +1,7 @@
 //! The learner's shared state, in owned parts: the actor [`Registry`], the replay buffer, the
 //! samples-per-insert [`Limiter`], the weight [`Publisher`], the gRPC [`StreamSlots`], the
-//! episode statistics and SAC-PID's [`CostQueue`]. [`Shared`] holds one of each and the one
-//! ingest path every transport's batches go through.
+//! episode statistics and the [`EpisodeQueue`] of sums the agent reads. [`Shared`] holds one
+//! of each and the one ingest path every transport's batches go through.
 //!
 //! Ingest is two-phase: [`Shared::check`] refuses a batch that is malformed or not from the
 //! actor's current registration (nothing is stored), then the transport waits until
@@ -30,7 +30,7 @@ mod registry;
 mod streams;
 mod trust;
 
-pub use episodes::{CostQueue, EpisodeStats, RECENT_EPISODES, Recent};
+pub use episodes::{EpisodeQueue, EpisodeStats, RECENT_EPISODES, Recent};
 pub use limiter::{Limiter, Pacing};
 pub use publisher::Publisher;
 pub use registry::{ActorEntry, Gone, RegisterError, Registered, Registration, Registry};
@@ -88,7 +88,7 @@ pub struct Shared {
     publisher: Publisher,
     streams: Arc<StreamSlots>,
     episodes: EpisodeStats,
-    costs: CostQueue,
+    unseen: EpisodeQueue,
     /// Transitions inserted over the whole run (restored from the checkpoint).
     env_steps: AtomicU64,
     /// Episodes reported over the whole run.
@@ -148,7 +148,7 @@ impl Shared {
             publisher: Publisher::new(counters.policy_version),
             streams: Arc::new(StreamSlots::new(service.max_streams)),
             episodes: EpisodeStats::default(),
-            costs: CostQueue::new(agent.algorithm.traits().controls_lambda()),
+            unseen: EpisodeQueue::new(agent.reads_episodes()),
             env_steps: AtomicU64::new(counters.env_steps),
             episode_count: AtomicU64::new(counters.episodes),
             config,
@@ -352,7 +352,7 @@ impl Shared {
 
         let version = self.publisher.version();
         let stop = self.over_budget(env_steps);
-        self.costs.push(&view.episodes);
+        self.unseen.push(&view.episodes);
         self.episodes.record(&view.episodes, &self.metrics);
         self.limiter.add_steps(filed.fresh as u64);
         self.inserted.notify_all();
@@ -468,10 +468,11 @@ impl Shared {
         self.publisher.acting_prior()
     }
 
-    /// The episode cost sums measured since the last call, oldest first, for SAC-PID's
-    /// controller (always empty for the other algorithms).
-    pub fn take_episode_costs(&self) -> Vec<f64> {
-        self.costs.take()
+    /// The episodes' `(reward sum, cost sum)` measured since the last call, oldest first, for
+    /// an agent that reads them (SAC-PID's controller, a gated λ hold; always empty for the
+    /// others).
+    pub fn take_episodes(&self) -> Vec<(f64, f64)> {
+        self.unseen.take()
     }
 
     /// A receiver of published weights.

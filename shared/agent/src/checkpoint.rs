@@ -86,6 +86,10 @@ pub struct Manifest {
     /// The baselines' λ and SAC-PID's controller state (absent for DVAC).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub multiplier: Option<crate::Multiplier>,
+    /// Where a gated λ hold stands (absent for a fixed hold, and in checkpoints from before
+    /// the gate: those read as a fixed hold's empty state).
+    #[serde(default, skip_serializing_if = "crate::Hold::is_empty")]
+    pub hold: crate::Hold,
 }
 
 impl Manifest {
@@ -95,7 +99,7 @@ impl Manifest {
             // The trust regions' policy is the universal network with its λ input at 0.
             return Some(0.0);
         }
-        let held = self.updates < self.config.lambda_curriculum_start;
+        let held = self.hold.holds(&self.config, self.updates);
         self.multiplier.as_ref().map(|m| m.acting_lambda(held))
     }
 }
@@ -283,6 +287,7 @@ pub fn save_with(
         rng: agent.rng.clone(),
         tensors: BTreeMap::new(),
         multiplier: agent.multiplier.clone(),
+        hold: agent.hold.clone(),
     };
     write_checkpoint(root, collect(agent)?, manifest, keep, extra)
 }
@@ -328,6 +333,7 @@ pub fn save_trust(
         rng: nets.rng.clone(),
         tensors: BTreeMap::new(),
         multiplier: None,
+        hold: crate::Hold::default(),
     };
     write_checkpoint(root, tensors, manifest, keep, extra)
 }
@@ -587,6 +593,7 @@ pub fn load(dir: &Path) -> Result<(Dvac, Manifest), CheckpointError> {
         return Err(CheckpointError::Manifest { path: dir.join(MANIFEST_FILE), reason });
     }
     agent.multiplier = manifest.multiplier.clone();
+    agent.hold = manifest.hold.clone();
     Ok((agent, manifest))
 }
 

@@ -265,6 +265,19 @@ pub struct DvacConfig {
     /// same start: SAC-PID's controller stays at `pid.lambda_init`, SAC-λ trains and acts at
     /// λ = 0 before its fixed λ.
     pub lambda_curriculum_start: u64,
+    /// A gate on the hold: past `lambda_curriculum_start` updates it lasts until the mean
+    /// reward sum of the latest `lambda_curriculum_gate_episodes` training episodes (all acted
+    /// at the held λ) reaches this bar, or until `lambda_curriculum_start_max` updates,
+    /// whichever comes first; the prior then opens over `lambda_curriculum_updates` from the
+    /// update it ended at. Unset (the default): the hold ends at `lambda_curriculum_start`.
+    /// A fixed hold is not robust: on PointGoal1 one seed's λ = 0 still earned 6 at 10⁵
+    /// updates, and once the prior opened every λ stood still for 9·10⁵ more (docs/RESULTS.md).
+    pub lambda_curriculum_gate_return: Option<f64>,
+    /// Training episodes the gate's mean is taken over (20, the default).
+    pub lambda_curriculum_gate_episodes: usize,
+    /// Updates after which a gated hold ends whatever the return: at least
+    /// `lambda_curriculum_start`; set exactly when `lambda_curriculum_gate_return` is.
+    pub lambda_curriculum_start_max: u64,
     /// SAC-PID's budget d: the per-episode cost sum (undiscounted) its controller aims at.
     pub cost_budget: f64,
     /// SAC-PID's controller: gains, smoothing, initial λ and clamp.
@@ -305,6 +318,9 @@ impl Default for DvacConfig {
             lambda_prior: LambdaPrior::default(),
             lambda_curriculum_updates: 0,
             lambda_curriculum_start: 0,
+            lambda_curriculum_gate_return: None,
+            lambda_curriculum_gate_episodes: 20,
+            lambda_curriculum_start_max: 0,
             cost_budget: 25.0,
             pid: PidConfig::default(),
             seed: 0,
@@ -408,6 +424,39 @@ impl DvacConfig {
         }
     }
 
+    /// Whether the algorithm reads the training episodes' sums: SAC-PID's controller their
+    /// costs, a gated λ hold their rewards.
+    pub fn reads_episodes(&self) -> bool {
+        self.algorithm.traits().controls_lambda() || self.lambda_curriculum_gate_return.is_some()
+    }
+
+    fn validate_gate(&self) -> Result<(), ConfigError> {
+        let bad = |key: &str, reason: String| Err(ConfigError::Value { key: key.into(), reason });
+        let Some(bar) = self.lambda_curriculum_gate_return else {
+            if self.lambda_curriculum_start_max != 0 {
+                return bad(
+                    "lambda_curriculum_start_max",
+                    "caps a gated hold: set lambda_curriculum_gate_return too".into(),
+                );
+            }
+            return Ok(());
+        };
+        if !bar.is_finite() {
+            return bad("lambda_curriculum_gate_return", format!("must be finite, got {bar}"));
+        }
+        if self.lambda_curriculum_gate_episodes == 0 {
+            return bad("lambda_curriculum_gate_episodes", "must be at least 1".into());
+        }
+        if self.lambda_curriculum_start_max < self.lambda_curriculum_start.max(1) {
+            let reason = format!(
+                "a gated hold needs its cap, at least lambda_curriculum_start ({}) and at least 1, got {}",
+                self.lambda_curriculum_start, self.lambda_curriculum_start_max
+            );
+            return bad("lambda_curriculum_start_max", reason);
+        }
+        Ok(())
+    }
+
     fn validate_actor_critic(&self) -> Result<(), ConfigError> {
         let bad = |key: &str, reason: String| Err(ConfigError::Value { key: key.into(), reason });
         let unit = |key: &str, v: f64, low_open: bool| -> Result<(), ConfigError> {
@@ -475,6 +524,7 @@ impl DvacConfig {
             );
             return bad("lambda_prior", reason);
         }
+        self.validate_gate()?;
         if !(self.cost_budget.is_finite() && self.cost_budget >= 0.0) {
             return bad("cost_budget", format!("must be finite and ≥ 0, got {}", self.cost_budget));
         }

@@ -16,6 +16,7 @@ use rand_distr::StandardNormal;
 use crate::config::{AlphaMode, DvacConfig, LambdaRole};
 use crate::ensemble::EnsembleGrads;
 pub use crate::error::AgentError;
+use crate::hold::Hold;
 use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, concat_rows_into};
 #[cfg(any(test, feature = "test-hooks"))]
 use crate::nets::{mean_action, sample_policy};
@@ -191,6 +192,8 @@ pub struct Dvac {
     pub(crate) updates: u64,
     /// The baselines' one λ (`None` for DVAC).
     pub(crate) multiplier: Option<Multiplier>,
+    /// Where the λ curriculum's hold stands.
+    pub(crate) hold: Hold,
     batch: Batch,
     /// The rows of the batch being learned from, reused across updates.
     inputs: Arc<Inputs>,
@@ -256,6 +259,7 @@ impl Dvac {
             rng,
             updates: 0,
             multiplier: Multiplier::of_config(&config)?,
+            hold: Hold::default(),
             batch: Batch::default(),
             inputs: Arc::default(),
             work: Workspace::default(),
@@ -308,12 +312,27 @@ impl Dvac {
         self.updates
     }
 
-    /// The baselines' λ in use; `None` for DVAC, whose λ is an input. During the hold of
-    /// `lambda_curriculum_start` updates `sac-lag` trains and acts at λ = 0 (and `sac-pid` at its
-    /// held `lambda_init`), so a baseline can be given DVAC's λ = 0 start.
+    /// The baselines' λ in use; `None` for DVAC, whose λ is an input. During the λ
+    /// curriculum's hold ([`Dvac::hold_ended_at`]) `sac-lag` trains and acts at λ = 0 (and
+    /// `sac-pid` at its held `lambda_init`), so a baseline can be given DVAC's λ = 0 start.
     pub fn lambda(&self) -> Option<f64> {
-        let held = self.updates < self.config.lambda_curriculum_start;
+        let held = self.held();
         self.multiplier.as_ref().map(|m| m.acting_lambda(held))
+    }
+
+    /// The update the λ curriculum's hold ended at (`lambda_curriculum_start`, or later for a
+    /// gated hold); `None` while it lasts. Without a curriculum, update 0.
+    pub fn hold_ended_at(&self) -> Option<u64> {
+        self.hold.ended_at(&self.config, self.updates)
+    }
+
+    /// The hold's state, as checkpoints keep it.
+    pub fn hold(&self) -> &Hold {
+        &self.hold
+    }
+
+    fn held(&self) -> bool {
+        self.hold.holds(&self.config, self.updates)
     }
 
     /// The baselines' multiplier, with the controller's state for `sac-pid`.
@@ -321,16 +340,20 @@ impl Dvac {
         self.multiplier.as_ref()
     }
 
-    /// Folds one measured episode cost sum into SAC-PID's controller and returns the new λ;
-    /// the other algorithms ignore it and return their λ unchanged (`None` for DVAC). During
-    /// the hold of `lambda_curriculum_start` updates the controller is held too: λ stays at
-    /// `lambda_init` and the cost is not folded in, so SAC-PID gets the same λ = 0 start as a
-    /// DVAC curriculum when both are configured alike.
+    /// Folds one measured training episode into what reads it, and returns the baselines' new
+    /// λ (`None` for DVAC): its reward sum into a gated λ hold's window ([`Hold`]), its cost
+    /// sum into SAC-PID's controller; the other algorithms return their λ unchanged. During
+    /// the hold the controller is held too: λ stays at `lambda_init` and the cost is not folded
+    /// in, so SAC-PID gets the same λ = 0 start as a DVAC curriculum when both are configured
+    /// alike.
     ///
     /// # Errors
     /// [`PidError::NonFinite`] for a NaN or infinite cost; λ is unchanged then.
-    pub fn observe_episode_cost(&mut self, cost_sum: f64) -> Result<Option<f64>, PidError> {
-        let held = self.updates < self.config.lambda_curriculum_start;
+    pub fn observe_episode(&mut self, reward_sum: f64, cost_sum: f64) -> Result<Option<f64>, PidError> {
+        let held = self.held();
+        if held {
+            self.hold.observe(&self.config, reward_sum);
+        }
         if let Some(Multiplier::Pid(pid)) = &mut self.multiplier {
             if held {
                 if !cost_sum.is_finite() {
@@ -450,15 +473,17 @@ impl Dvac {
     }
 
     /// The prior λ is drawn from at this update count: the configured one, opened by the λ
-    /// curriculum. Until `lambda_curriculum_start` updates it is the prior's low end alone
-    /// (λ = 0 for `uniform-w`, λ_min for `log-uniform`); over the next
-    /// `lambda_curriculum_updates` it widens linearly ([`LambdaPrior::widened`]) to the whole
-    /// prior. Without a curriculum (both 0) it is the prior itself.
+    /// curriculum. While its hold lasts ([`Dvac::hold_ended_at`]: `lambda_curriculum_start`
+    /// updates, or longer when gated) it is the prior's low end alone (λ = 0 for `uniform-w`,
+    /// λ_min for `log-uniform`); over the next `lambda_curriculum_updates` it widens linearly
+    /// ([`LambdaPrior::widened`]) to the whole prior. Without a curriculum (both 0) it is the
+    /// prior itself.
     pub fn prior(&self) -> LambdaPrior {
-        let (start, span) = (self.config.lambda_curriculum_start, self.config.lambda_curriculum_updates);
+        let span = self.config.lambda_curriculum_updates;
         if !self.has_curriculum() {
             return self.config.lambda_prior.clone();
         }
+        let Some(start) = self.hold_ended_at() else { return self.config.lambda_prior.widened(0.0) };
         let past = self.updates.saturating_sub(start) as f64;
         self.config.lambda_prior.widened(if span == 0 { 1.0 } else { past / span as f64 })
     }
@@ -489,6 +514,8 @@ impl Dvac {
         // The helpers of a split update have let go of the last batch's rows: no copy here.
         let inputs = Arc::make_mut(&mut shared);
         let (b, a) = (batch.len(), self.act_dim);
+        // A gated hold ends between updates, on the episodes observed so far.
+        self.hold.advance(&self.config, self.updates);
         inputs.w.resize(b, 0.0);
         match self.lambda() {
             // The baselines train at their one λ.
@@ -717,10 +744,10 @@ mod tests {
             lambda_curriculum_start: 100,
             ..DvacConfig::default()
         });
-        assert_eq!(pid.observe_episode_cost(50.0), Ok(Some(0.0)), "SAC-PID's controller waits out the hold");
-        assert!(pid.observe_episode_cost(f64::NAN).is_err(), "a NaN cost is still refused");
+        assert_eq!(pid.observe_episode(0.0, 50.0), Ok(Some(0.0)), "SAC-PID's controller waits out the hold");
+        assert!(pid.observe_episode(0.0, f64::NAN).is_err(), "a NaN cost is still refused");
         pid.updates = 100;
-        let raised = pid.observe_episode_cost(50.0).expect("finite").expect("a λ");
+        let raised = pid.observe_episode(0.0, 50.0).expect("finite").expect("a λ");
         assert!(raised > 0.0, "after the hold the cost over budget raises λ: {raised}");
         let mut lag = agent_with(DvacConfig {
             algorithm: Algorithm::SacLag,
@@ -732,5 +759,56 @@ mod tests {
         lag.updates = 100;
         assert_eq!(lag.acting_prior(), Some(LambdaPrior::Fixed { lambda: 0.6 }), "then trains at its λ");
         assert_eq!(lag.lambda(), Some(0.6));
+    }
+
+    #[test]
+    fn a_gated_hold_opens_the_prior_from_the_update_its_bar_is_met_and_checkpoints_keep_it() {
+        let config = DvacConfig {
+            lambda_prior: LambdaPrior::UniformW { lambda_max: 0.3 },
+            lambda_curriculum_start: 2,
+            lambda_curriculum_updates: 4,
+            lambda_curriculum_gate_return: Some(10.0),
+            lambda_curriculum_gate_episodes: 2,
+            lambda_curriculum_start_max: 50,
+            ..DvacConfig::default()
+        };
+        let mut agent = agent_with(config);
+        let mut replay = Replay::new(2, 1, 4);
+        for i in 0..4 {
+            let (obs, next) = ([i as f32, 0.5], [0.5, i as f32]);
+            let t = crate::Transition {
+                obs: &obs,
+                action: &[0.1],
+                reward: 1.0,
+                cost: 0.5,
+                next_obs: &next,
+                terminated: false,
+                truncated: false,
+                lambda: 0.0,
+            };
+            replay.insert(&t).expect("valid");
+        }
+        agent.observe_episode(2.0, 0.0).expect("finite");
+        for _ in 0..5 {
+            agent.update(&replay).expect("update");
+        }
+        assert_eq!(agent.hold_ended_at(), None, "past lambda_curriculum_start, one episode of two");
+        assert_eq!(agent.prior().lambda_max(), 0.0, "the hold draws λ = 0 alone");
+        agent.observe_episode(4.0, 0.0).expect("finite");
+        assert_eq!(agent.hold_ended_at(), None, "2 and 4: below the bar");
+        agent.update(&replay).expect("update");
+        assert_eq!(agent.hold_ended_at(), None);
+        agent.observe_episode(17.0, 0.0).expect("finite");
+        agent.update(&replay).expect("update");
+        // 4 and 17 average 10.5: the hold ended at the update that saw it, the 7th (6 before).
+        assert_eq!((agent.hold_ended_at(), agent.updates()), (Some(6), 7));
+        let opened = w_of_lambda(agent.prior().lambda_max());
+        assert!((opened - w_of_lambda(0.3) / 4.0).abs() < 1e-12, "one update of four: {opened}");
+
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = crate::checkpoint::save(&agent, dir.path(), &std::collections::BTreeMap::new(), 1).expect("save");
+        let (loaded, manifest) = crate::checkpoint::load(&path).expect("load");
+        assert_eq!(&manifest.hold, agent.hold());
+        assert_eq!((loaded.hold_ended_at(), loaded.prior()), (Some(6), agent.prior()), "a resumed run stays open");
     }
 }

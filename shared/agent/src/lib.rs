@@ -20,6 +20,7 @@ mod ensemble;
 mod error;
 pub mod flops;
 mod head;
+pub mod hold;
 mod kernels;
 pub mod nets;
 pub mod offtrc;
@@ -39,6 +40,7 @@ pub use config::{Algorithm, AlphaMode, ConfigError, CriticForm, DvacConfig, Lamb
 pub use dvac::Targets;
 pub use dvac::{Dvac, Inputs, Multiplier, UpdateStats};
 pub use error::AgentError;
+pub use hold::Hold;
 pub use pid::{PidConfig, PidError, PidLagrangian};
 pub use policy::{ActMode, Policy, PolicyShape, WeightsError};
 pub use prior::{LambdaPrior, lambda_of_w, w_of_lambda};

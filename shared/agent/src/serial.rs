@@ -130,7 +130,9 @@ impl SerialTrainer {
                 on_episode(e);
                 // SAC-PID's one λ moves with each measured episode cost; the env's next episode
                 // acts with the new one (DVAC's was drawn by the collector).
-                if let Some(lambda) = self.agent.observe_episode_cost(e.summary.cost_sum).map_err(AgentError::from)? {
+                if let Some(lambda) =
+                    self.agent.observe_episode(e.summary.reward_sum, e.summary.cost_sum).map_err(AgentError::from)?
+                {
                     moved.push((e.summary.env_index, crate::w_of_lambda(lambda) as f32));
                 }
             }

@@ -89,7 +89,7 @@ fn baseline_checkpoints_keep_lambda_and_controller_state() {
     assert_eq!(loaded.multiplier(), agent.multiplier(), "λ, integral and EMAs come back");
     // The resumed controller goes on from the same state.
     let mut original = agent;
-    assert_eq!(loaded.observe_episode_cost(1.0).expect("cost"), original.observe_episode_cost(1.0).expect("cost"));
+    assert_eq!(loaded.observe_episode(0.0, 1.0).expect("cost"), original.observe_episode(0.0, 1.0).expect("cost"));
 
     // A DVAC checkpoint has no multiplier; a baseline's manifest without one is refused.
     let manifest_path = path.join(checkpoint::MANIFEST_FILE);
