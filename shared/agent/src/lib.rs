@@ -1,8 +1,9 @@
 //! The DVAC algorithm (paper §IV) on candle, shared by the learner and the serial trainer.
 //!
 //! This crate owns the universal policy π(a|s,λ) and critics Q(s,a,λ), Q_c(s,a,λ)
-//! ([`nets`]), the update of Algorithm 1 ([`Dvac::update`]), the λ prior Λ ([`LambdaPrior`]),
-//! the replay buffer, hyperparameters, checkpoints and a single-process trainer,
+//! ([`nets`]), the update of Algorithm 1 ([`Dvac::update`]), the λ prior Λ ([`LambdaPrior`])
+//! and its curriculum's hold ([`Hold`]), the replay buffer, hyperparameters, checkpoints and a
+//! single-process trainer,
 //! the λ search after training ([`mod@search`]), the `sac-pid` / `sac-lag` baselines on
 //! the same networks and update ([`Algorithm`], [`Multiplier`], [`pid`]), and the
 //! trust-region baselines CPO and OffTRC on the same policy network ([`cpo`], [`offtrc`], built
