@@ -253,17 +253,18 @@ fn draw_frontier<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, frontier: &F
     let mut families: Vec<(&str, usize)> = Vec::new();
     for b in &frontier.baselines {
         let family = b.label.split_whitespace().next().unwrap_or("");
-        let shape = match families.iter().position(|(f, _)| *f == family) {
+        let index = match families.iter().position(|(f, _)| *f == family) {
             Some(i) => i,
             None => {
                 families.push((family, 0));
                 families.len() - 1
             }
         };
-        let color = BASELINE_COLORS[families[shape].1 % BASELINE_COLORS.len()];
-        families[shape].1 += 1;
+        let color = BASELINE_COLORS[families[index].1 % BASELINE_COLORS.len()];
+        families[index].1 += 1;
         let at = (b.cost, b.reward);
-        match shape % 4 {
+        let seen: Vec<&str> = families.iter().map(|(f, _)| *f).collect();
+        match marker_shape(family, &seen) {
             0 => {
                 chart
                     .draw_series(std::iter::once(TriangleMarker::new(at, 8, color.filled())))
@@ -459,9 +460,35 @@ pub fn training_curves_png(log: &str, keys: &[&str]) -> Result<Vec<u8>, PlotErro
     render_png(training_size(curves.len()), |root| draw_training(root, &curves))
 }
 
+/// The algorithms whose marker shape is fixed, so that one method looks the same in every
+/// panel whatever else a panel has (the label's first word).
+const MARKED_FAMILIES: [&str; 4] = ["DVAC", "SAC-PID", "CPO", "OffTRC"];
+
+/// The marker shape (0–3: triangle, square, diamond, cross) of the algorithm `family`: fixed
+/// for [`MARKED_FAMILIES`], and for any other by its place among the others in `seen` (the
+/// families of this panel in the order they were drawn), after them.
+fn marker_shape(family: &str, seen: &[&str]) -> usize {
+    if let Some(i) = MARKED_FAMILIES.iter().position(|f| *f == family) {
+        return i;
+    }
+    let others = seen.iter().filter(|f| !MARKED_FAMILIES.contains(f));
+    (MARKED_FAMILIES.len() + others.take_while(|f| **f != family).count()) % 4
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_method_s_marker_does_not_depend_on_what_else_a_panel_has() {
+        // CPO alone and CPO after SAC-PID and OffTRC: the same shape.
+        assert_eq!(marker_shape("CPO", &["CPO"]), marker_shape("CPO", &["SAC-PID", "OffTRC", "CPO"]));
+        let fixed: Vec<usize> = MARKED_FAMILIES.iter().map(|f| marker_shape(f, &[])).collect();
+        assert_eq!(fixed, [0, 1, 2, 3], "four methods, four shapes");
+        // Others take the shapes in the order drawn, after the fixed ones.
+        assert_eq!(marker_shape("SAC-λ", &["SAC-PID", "SAC-λ"]), 0);
+        assert_eq!(marker_shape("PPO", &["SAC-λ", "CPO", "PPO"]), 1);
+    }
 
     fn point(lambda: f64, reward: f64, cost: f64) -> FrontierPoint {
         FrontierPoint { lambda, reward, cost, reward_std: 0.5, cost_std: 1.0 }
