@@ -501,7 +501,8 @@ impl Dvac {
     }
 
     fn has_curriculum(&self) -> bool {
-        self.config.lambda_curriculum_start > 0 || self.config.lambda_curriculum_updates > 0
+        let c = &self.config;
+        c.lambda_curriculum_start > 0 || c.lambda_curriculum_updates > 0 || c.lambda_curriculum_gate_return.is_some()
     }
 
     /// One update on `batch` (from [`Dvac::sample`]): draws a fresh λ per transition from

@@ -57,3 +57,20 @@ fn a_gated_hold_opens_the_prior_from_the_update_its_bar_is_met_and_checkpoints_k
     assert_eq!(&manifest.hold, agent.hold());
     assert_eq!((loaded.hold_ended_at(), loaded.prior()), (Some(6), agent.prior()), "a resumed run stays open");
 }
+
+#[test]
+fn a_gate_alone_is_a_curriculum_too() {
+    // No start and no opening span: the gate alone still holds λ = 0 until its bar is met.
+    let config = DvacConfig {
+        lambda_prior: LambdaPrior::UniformW { lambda_max: 0.3 },
+        lambda_curriculum_gate_return: Some(10.0),
+        lambda_curriculum_gate_episodes: 1,
+        lambda_curriculum_start_max: 1_000,
+        ..DvacConfig::default()
+    };
+    let mut agent = Dvac::new(config, 2, 1).expect("agent");
+    assert_eq!(agent.prior().lambda_max(), 0.0, "held");
+    assert_eq!(agent.acting_prior().map(|p| p.lambda_max()), Some(0.0), "actors are held too");
+    agent.observe_episode(12.0, 0.0).expect("finite");
+    assert_eq!(agent.hold_ended_at(), None, "the hold ends at the next update");
+}
