@@ -351,9 +351,8 @@ impl Dvac {
     /// [`PidError::NonFinite`] for a NaN or infinite cost; λ is unchanged then.
     pub fn observe_episode(&mut self, reward_sum: f64, cost_sum: f64) -> Result<Option<f64>, PidError> {
         let held = self.held();
-        if held {
-            self.hold.observe(&self.config, reward_sum);
-        }
+        // Booked only while a gated hold lasts.
+        self.hold.observe(&self.config, reward_sum);
         if let Some(Multiplier::Pid(pid)) = &mut self.multiplier {
             if held {
                 if !cost_sum.is_finite() {
