@@ -49,6 +49,31 @@ fn serial_training_writes_progress_and_a_checkpoint() {
     let lambda = search["lambda"].as_f64().expect("λ");
     assert!((0.0..=20.0).contains(&lambda), "within serial-smoke.toml's λ_max: {search}");
     assert!(search["predicted_cost_sum"].as_f64().is_some_and(f64::is_finite), "{search}");
+
+    // And the critic's calibration on two episodes: Q_c along them against the cost that
+    // followed, beside the replay search's estimate from the same state sample.
+    let out = dir.path().join("calibration");
+    let output = Command::new(binary("dvac-eval"))
+        .args(["calibration", "--lambdas", "0,2", "--episodes", "2", "--bins", "3", "--checkpoint", path])
+        .arg("--out-dir")
+        .arg(&out)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("dvac-eval starts");
+    assert!(output.status.success(), "stderr: {}", String::from_utf8_lossy(&output.stderr));
+    let report = json_lines(&String::from_utf8(output.stdout).expect("utf-8")).pop().expect("summary");
+    assert_eq!(report["calibration"], "done", "{report}");
+    assert_eq!(report["tail_steps"], 459, "γ = 0.99: {report}");
+    let rows = report["rows"].as_array().expect("rows");
+    assert_eq!(rows.len(), 2, "{report}");
+    for row in rows {
+        assert_eq!(row["states"], 2 * (1000 - 459), "{row}");
+        assert_eq!(row["bins"].as_array().map(Vec::len), Some(3), "{row}");
+        for key in ["replay_predicted_cost_sum", "predicted_cost_sum", "realized_cost_sum", "cost_sum"] {
+            assert!(row[key].as_f64().is_some_and(f64::is_finite), "{key}: {row}");
+        }
+    }
+    assert!(out.join("calibration.json").is_file());
 }
 
 #[test]

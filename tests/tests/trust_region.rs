@@ -87,7 +87,9 @@ fn cpo_learns_from_current_rollouts_only_and_resumes() {
     // Searching it for a budget is refused, with the reason, before any episode.
     let out_dir = dir.path().join("search");
     let out_dir = out_dir.to_str().expect("utf-8");
-    for args in [&["search", "--budget", "20"][..], &["frontier", "--budget", "20", "--out-dir", out_dir][..]] {
+    let searches = [&["search", "--budget", "20"][..], &["frontier", "--budget", "20", "--out-dir", out_dir][..]];
+    // Nor is there a cost critic to calibrate.
+    for args in searches.into_iter().chain([&["calibration", "--out-dir", out_dir][..]]) {
         let out = Command::new(binary("dvac-eval"))
             .args(&args[..1])
             .args(["--checkpoint", checkpoint])

@@ -566,17 +566,17 @@ fn prepare(config: &EvalConfig) -> Result<(PathBuf, CostModel, checkpoint::Manif
 
 /// What one evaluation works on: the checkpoint, its policy and cost critic, the task, and the
 /// λ values to evaluate, all checked before any env is stepped.
-struct Plan {
-    dir: PathBuf,
-    model: CostModel,
-    manifest: Manifest,
-    task: Task,
+pub(crate) struct Plan {
+    pub(crate) dir: PathBuf,
+    pub(crate) model: CostModel,
+    pub(crate) manifest: Manifest,
+    pub(crate) task: Task,
     /// Where the λ values come from (the report's `grid`).
     grid: &'static str,
-    lambdas: Vec<f64>,
+    pub(crate) lambdas: Vec<f64>,
     lambda_max: f64,
     /// Parallel envs per λ.
-    envs: usize,
+    pub(crate) envs: usize,
 }
 
 impl Plan {
@@ -668,7 +668,7 @@ pub fn run(config: &EvalConfig) -> Result<EvalReport, EvalError> {
 }
 
 /// The checkpoint loaded and every input checked, with the λ values to evaluate.
-fn plan(config: &EvalConfig) -> Result<Plan, EvalError> {
+pub(crate) fn plan(config: &EvalConfig) -> Result<Plan, EvalError> {
     let given = config.lambdas.clone().map(check_lambdas).transpose()?;
     let (dir, model, manifest, task) = prepare(config)?;
     let lambda_max = manifest.config.lambda_prior.lambda_max();

@@ -147,6 +147,42 @@ enum Command {
         #[arg(long, env = "DVAC_METRICS_ADDR")]
         metrics_addr: Option<std::net::SocketAddr>,
     },
+    /// How well the cost critic predicts the cost that follows: per λ, episodes with the
+    /// policy, Q_c at every visited state against the discounted cost that followed (binned by
+    /// Q_c), beside the replay search's estimate and the measured cost sum; writes
+    /// calibration.json to --out-dir; the last stdout line is the JSON summary.
+    Calibration {
+        /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.
+        #[arg(long, env = "DVAC_CHECKPOINT")]
+        checkpoint: PathBuf,
+        #[command(flatten)]
+        task: TaskArgs,
+        /// Comma-separated λ values (default: --grid-points values even in λ/(1+λ) over
+        /// [0, λ_max of the checkpoint's prior]; a baseline's own λ).
+        #[arg(long, env = "DVAC_LAMBDAS", allow_hyphen_values = true)]
+        lambdas: Option<String>,
+        /// Size of the default λ grid.
+        #[arg(long, env = "DVAC_GRID_POINTS", default_value_t = 3)]
+        grid_points: usize,
+        /// Episodes per λ.
+        #[arg(long, env = "DVAC_EPISODES", default_value_t = 20)]
+        episodes: usize,
+        /// Parallel envs per λ (default: one per episode).
+        #[arg(long, env = "DVAC_ENVS")]
+        envs: Option<usize>,
+        /// Seed of the episode layouts, the same for every λ.
+        #[arg(long, env = "DVAC_SEED", default_value_t = 0)]
+        seed: u64,
+        /// Equal-count bins of the visited states by Q_c.
+        #[arg(long, default_value_t = 5)]
+        bins: usize,
+        /// Directory of calibration.json.
+        #[arg(long, env = "DVAC_OUT_DIR", default_value = "runs/calibration")]
+        out_dir: PathBuf,
+        /// How episodes act: the policy's mean action, or samples from π.
+        #[arg(long, value_enum, default_value = "deterministic")]
+        actions: frontier::EvalActions,
+    },
     /// The paper's Figure 3 from `make paper`'s paper.json: one panel per task, DVAC's λ grid
     /// averaged over its seeds, its searches and the baselines as markers; writes OUT.svg and
     /// OUT.png. The last stdout line is a JSON summary.
@@ -280,6 +316,31 @@ fn try_main() -> anyhow::Result<()> {
             let points = watch::run(&config, metrics_addr, &metrics, &stop, serving).context("watch failed")?;
             let summary = serde_json::json!({"watch": "done", "points": points.len(), "out": config.out});
             println!("{summary}");
+        }
+        Command::Calibration {
+            checkpoint,
+            task,
+            lambdas,
+            grid_points,
+            episodes,
+            envs,
+            seed,
+            bins,
+            out_dir,
+            actions,
+        } => {
+            let config = EvalConfig {
+                lambdas: lambdas.as_deref().map(frontier::parse_lambdas).transpose()?,
+                grid_points,
+                episodes,
+                envs,
+                seed,
+                out_dir,
+                actions,
+                ..EvalConfig::new(checkpoint, task.task.clone(), task.options())
+            };
+            let report = dvac_eval::calibration::run(&config, bins).context("calibration failed")?;
+            println!("{}", serde_json::to_string(&report).context("summary is serialisable")?);
         }
         Command::Figure { paper, out } => {
             let runs = dvac_eval::paper::read(&paper)?;
