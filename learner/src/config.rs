@@ -24,6 +24,11 @@ pub struct RunSection {
     pub envs_per_actor: usize,
     /// Env steps of random actions each actor takes before acting with the policy.
     pub actor_warmup_steps: u64,
+    /// From this many env steps on (counted as `env_steps` is), the policy and α are frozen
+    /// and only the critics learn, so that Q_c converges to the policy the λ searches deploy
+    /// (docs/RESULTS.md §12). A finished run resumed with a larger `env_steps` and this set to
+    /// its old budget refits its critics. DVAC and the SAC baselines; `None`: never.
+    pub freeze_policy_at_env_steps: Option<u64>,
 }
 
 impl Default for RunSection {
@@ -35,6 +40,7 @@ impl Default for RunSection {
             env_steps: 0,
             envs_per_actor: 4,
             actor_warmup_steps: 0,
+            freeze_policy_at_env_steps: None,
         }
     }
 }
@@ -283,6 +289,17 @@ impl LearnerConfig {
         if run.envs_per_actor == 0 || run.envs_per_actor > 1024 {
             return Err(value_error("run.envs_per_actor", "must be in 1..=1024"));
         }
+        if let Some(at) = run.freeze_policy_at_env_steps {
+            if self.agent.algorithm.traits().trust_region() {
+                let name = self.agent.algorithm.name();
+                return Err(value_error("run.freeze_policy_at_env_steps", format!("{name} has no critics to refit")));
+            }
+            if run.env_steps > 0 && at >= run.env_steps {
+                let reason =
+                    format!("{at} is not below run.env_steps = {}: the policy would never freeze", run.env_steps);
+                return Err(value_error("run.freeze_policy_at_env_steps", reason));
+            }
+        }
         let eval = &self.eval;
         if !(eval.budget.is_finite() && eval.budget >= 0.0) {
             return Err(value_error("eval.budget", "must be a finite cost sum ≥ 0"));
@@ -451,9 +468,31 @@ mod tests {
     }
 
     #[test]
+    fn a_policy_freeze_must_come_before_the_budget_and_needs_critics() {
+        let freeze = |at: u64, budget: u64, algorithm: &str| {
+            let text = format!(
+                "[run]\nenv_steps = {budget}\nfreeze_policy_at_env_steps = {at}\n[agent]\nalgorithm = \"{algorithm}\"\n"
+            );
+            LearnerConfig::from_toml(&text).map_err(|e| e.to_string())
+        };
+        let config = freeze(1_800_000, 2_000_000, "dvac").expect("inside the budget");
+        assert_eq!(config.run.freeze_policy_at_env_steps, Some(1_800_000));
+        freeze(5, 0, "sac-pid").expect("a run until stopped may freeze at any point");
+        let late = freeze(2_000_000, 2_000_000, "dvac").expect_err("at the budget");
+        assert!(
+            late.contains("run.freeze_policy_at_env_steps: 2000000 is not below run.env_steps = 2000000"),
+            "{late}"
+        );
+        let trust = freeze(10, 100, "cpo").expect_err("no critics");
+        assert!(trust.ends_with("run.freeze_policy_at_env_steps: cpo has no critics to refit"), "{trust}");
+        assert_eq!(LearnerConfig::default().run.freeze_policy_at_env_steps, None);
+    }
+
+    #[test]
     fn toml_round_trips() {
         let mut config = LearnerConfig::default();
         config.run.env_steps = 1234;
+        config.run.freeze_policy_at_env_steps = Some(1000);
         config.agent.hidden = vec![32, 32];
         let back = LearnerConfig::from_toml(&config.to_toml()).expect("parse");
         assert_eq!(back, config);

@@ -43,6 +43,8 @@ pub struct Metrics {
     pub loss: GaugeVec,
     /// Current temperature α.
     pub alpha: Gauge,
+    /// 1 once the policy is frozen (`run.freeze_policy_at_env_steps`), else 0.
+    pub policy_frozen: Gauge,
     /// The baselines' one λ (`sac-pid`: the PI(D) controller's output; `sac-lag`: the fixed
     /// value); 0 for DVAC, whose λ is drawn per episode.
     pub lagrange_lambda: Gauge,
@@ -213,6 +215,10 @@ impl Metrics {
             ),
             loss,
             alpha: gauge("dvac_alpha", "Entropy temperature α."),
+            policy_frozen: gauge(
+                "dvac_policy_frozen",
+                "1 once the policy and α are frozen and only the critics learn (run.freeze_policy_at_env_steps), else 0.",
+            ),
             lagrange_lambda: gauge(
                 "dvac_lambda",
                 "λ of the sac-pid (PI(D) controller output) and sac-lag (fixed) baselines; 0 for DVAC.",

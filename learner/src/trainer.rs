@@ -300,6 +300,17 @@ fn run_trust_region(shared: &Arc<Shared>, mut agent: TrustAgent) -> TrainerOutco
     TrainerOutcome { updates: agent.updates(), checkpoint, error }
 }
 
+/// Freezes the policy once the run has passed `freeze_at` env steps (`run.freeze_policy_at_env_steps`).
+fn freeze_policy(shared: &Shared, agent: &mut Dvac, freeze_at: Option<u64>) {
+    let Some(at) = freeze_at else { return };
+    let env_steps = shared.counters().env_steps;
+    if !agent.policy_frozen() && env_steps >= at {
+        agent.set_policy_frozen(true);
+        shared.metrics.policy_frozen.set(1.0);
+        tracing::info!(env_steps, updates = agent.updates(), "policy frozen: from here on only the critics learn.");
+    }
+}
+
 /// DVAC's and the SAC baselines' loop.
 fn run_actor_critic(shared: &Arc<Shared>, mut agent: Dvac) -> TrainerOutcome {
     let service = shared.config.service.clone();
@@ -307,8 +318,10 @@ fn run_actor_critic(shared: &Arc<Shared>, mut agent: Dvac) -> TrainerOutcome {
     let mut last_checkpoint = None;
     let mut error = None;
     publish(shared, &agent);
+    let freeze_at = shared.config.run.freeze_policy_at_env_steps;
     while !shared.stopping() {
         feed_episodes(shared, &mut agent);
+        freeze_policy(shared, &mut agent, freeze_at);
         if !shared.may_update() {
             shared.metrics.limiter_update_waits.inc();
             shared.wait_inserted(Duration::from_millis(20));

@@ -202,6 +202,8 @@ pub struct Dvac {
     /// The worker pool of an update split across threads ([`Dvac::set_threads`]); `None`: the
     /// update runs on the calling thread.
     split: Option<Box<split::Split>>,
+    /// Whether updates leave the policy and α as they are ([`Dvac::set_policy_frozen`]).
+    policy_frozen: bool,
 }
 
 #[cfg(any(test, feature = "test-hooks"))]
@@ -264,8 +266,25 @@ impl Dvac {
             inputs: Arc::default(),
             work: Workspace::default(),
             split: None,
+            policy_frozen: false,
             config,
         })
+    }
+
+    /// Freezes (or thaws) the policy: while frozen, an update steps the twins and Q_c as ever
+    /// but neither the policy nor α. The actor's loss is still computed and reported, at the
+    /// policy as it stands. So the critics converge to one fixed policy: Q_c to the cost of
+    /// the policy the λ searches will deploy (docs/RESULTS.md §12: trained beside a moving
+    /// policy, it over-predicts the safe end twofold on PointGoal1). Not part of the config or a
+    /// checkpoint: the learner sets it from its run config (`freeze_policy_at_env_steps`), so a
+    /// resumed run may refit the critics of a finished one.
+    pub fn set_policy_frozen(&mut self, frozen: bool) {
+        self.policy_frozen = frozen;
+    }
+
+    /// Whether the policy is frozen ([`Dvac::set_policy_frozen`]).
+    pub fn policy_frozen(&self) -> bool {
+        self.policy_frozen
     }
 
     /// Runs each update on `threads` threads, the calling one and long-lived helpers (1: on the
@@ -584,13 +603,15 @@ impl Dvac {
                 // updated critic (stepped in place: `nets` holds its storage), which enters
                 // only through ∂Q/∂a with its weights held constant.
                 let actor_loss = nets.actor_gradients(&rows, alpha, &work.samples, &mut work.actor)?;
-                self.policy_step(&work.actor.grads)?;
+                if !self.policy_frozen {
+                    self.policy_step(&work.actor.grads)?;
+                }
                 (UpdateStats { actor_loss: actor_loss as f32, ..critic_stats }, mean(&work.samples.head.log_prob))
             }
         };
 
         // Temperature: descend −log α·(log π + H̄), i.e. raise α while entropy is below target.
-        if self.config.alpha_mode == AlphaMode::Auto {
+        if self.config.alpha_mode == AlphaMode::Auto && !self.policy_frozen {
             let grad = -(mean_log_prob + self.target_entropy());
             self.alpha_opt.step(&mut self.log_alpha, grad, self.config.alpha_lr);
         }

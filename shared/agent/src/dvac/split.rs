@@ -389,7 +389,7 @@ fn reduce(grads: &mut [&mut EnsembleGrads], weights: &[f32]) {
 
 impl Dvac {
     /// The update's passes on `split`'s threads: the critic's gradients and its step, then
-    /// the actor's gradients and the policy's step. Returns the figures and the batch's mean
+    /// the actor's gradients and the policy's step (none while the policy is frozen). Returns the figures and the batch's mean
     /// log-density (for α).
     pub(crate) fn update_split(
         &mut self,
@@ -402,7 +402,9 @@ impl Dvac {
         let stats = split.critic_gradients(&nets, inputs)?;
         self.critic_step(split.critic_grads())?;
         let actor_loss = split.actor_gradients(&nets, inputs, alpha)?;
-        self.policy_step(split.policy_grads())?;
+        if !self.policy_frozen() {
+            self.policy_step(split.policy_grads())?;
+        }
         Ok((UpdateStats { actor_loss: actor_loss as f32, ..stats }, split.mean_log_prob()))
     }
 }
