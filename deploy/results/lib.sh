@@ -24,12 +24,14 @@ toml_with() { # base settings…
       in_section && $1 == key && $2 == "=" { found = 1 }
       END { exit found ? 0 : 1 }
     ' "$tmp" && continue
-    if ! grep -qxF "[${key%.*}]" "$tmp"; then
+    # A section's header, maybe with a comment after it.
+    local header="^\\[${key%.*}\\][[:space:]]*(#.*)?$"
+    if ! grep -qE "$header" "$tmp"; then
       echo "toml_with: $base has no section [${key%.*}] for $kv" >&2
       rm -f "$tmp"
       return 2
     fi
-    awk -v header="[${key%.*}]" -v line="${key##*.} = ${kv#*=}" '{ print } $0 == header { print line }' \
+    awk -v header="$header" -v line="${key##*.} = ${kv#*=}" '{ print } $0 ~ header { print line }' \
       "$tmp" > "$tmp.next"
     mv "$tmp.next" "$tmp"
   done

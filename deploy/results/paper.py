@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
-"""deploy/results/paper.sh's bookkeeping, in three commands:
+"""deploy/results/paper.sh's bookkeeping, in five commands:
 
     paper.py inside FRONTIER_JSON            a budget inside a frontier (its ends' mean cost sum)
     paper.py entry DIR TASK METHOD BUDGET SEED TRAIN_S EVAL_S RESUMED   one run's result.json
+    paper.py refit AT TASK TRAINED TRAIN_S SECONDS   refit/refit.json: the searches after a
+                                             run's critics were refit to its final policy
     paper.py gather OUT BIN                  paper.json, summary.md, the figure; prints the line
     paper.py restore PAPER_JSON OUT          each run of a gathered paper.json back into OUT as its
                                              result.json, where OUT has none (PAPER=, paper.sh)
@@ -69,6 +71,46 @@ def search_row(search):
     return row
 
 
+def searches_in(at):
+    """The searches evaluated in one evaluation directory: search-* at the script's budgets,
+    inside-* at the one inside the run's own frontier."""
+    searches = []
+    for kind, pattern in (("fixed", "search-*.out"), ("inside", "inside-*.out")):
+        for out in sorted(Path(at).glob(pattern)):
+            searches.append({**search_row(last_json(out)["search"]), "budget_kind": kind})
+    return sorted(searches, key=lambda s: (s["budget"], s["method"]))
+
+
+def refit(at, task, trained, train_s, seconds):
+    """refit/refit.json: the critics refit to a finished run's final policy (paper.sh's
+    `refit`), and the searches redone with them; for a task with variants, one entry each."""
+    at = Path(at)
+    cluster = last_json(at / "cluster.json")
+    common = {
+        "trained_env_steps": int(trained),
+        "env_steps": cluster["env_steps"],
+        "updates": cluster["updates"],
+        "train_seconds": float(train_s),
+        "seconds": float(seconds),
+    }
+    variants = VARIANTS.get(task)
+    if variants is None:
+        out = {**common, "searches": searches_in(at / "eval")}
+    else:
+        out = {v: {**common, "searches": searches_in(at / "eval" / v)} for v in variants}
+    print(json.dumps(out, separators=(",", ":")))
+
+
+def with_refit(run, result_json):
+    """`run` with its refit beside its result.json attached as `refit` (when there is one)."""
+    path = Path(result_json).parent / "refit" / "refit.json"
+    if run["method"] != "dvac" or not path.is_file():
+        return run
+    refit = json.loads(path.read_text())
+    variant = run.get("variant")
+    return {**run, "refit": refit[variant] if variant is not None else refit}
+
+
 def entry(d, task, method, budget, seed, train_s, eval_s, resumed):
     """One run's result.json: its entry, or for a task with variants a list of them, one per
     variant (the same training, evaluated on each layout)."""
@@ -117,12 +159,7 @@ def variant_entry(d, at, variant, task, method, budget, seed, train_s, eval_s, r
         run["spearman"] = frontier.get("cost_lambda_spearman")
         run["lambda_max"] = frontier.get("lambda_max")
         run["frontier"] = rows
-        searches = []
-        # search-*: the script's budgets; inside-*: the one inside this run's own frontier.
-        for kind, pattern in (("fixed", "search-*.out"), ("inside", "inside-*.out")):
-            for out in sorted(at.glob(pattern)):
-                searches.append({**search_row(last_json(out)["search"]), "budget_kind": kind})
-        run["searches"] = sorted(searches, key=lambda s: (s["budget"], s["method"]))
+        run["searches"] = searches_in(at)
         run["curve"] = curve(d / "train" / "checkpoint-curve.jsonl")
         table1 = []
         for out in sorted(at.glob("table1-*.out")):
@@ -234,20 +271,11 @@ def summary(runs):
             out.append("")
             out.append("| search | budget d | measured cost ÷ d | reward | λ |")
             out.append("|---|---|---|---|---|")
-            searches = [s for r in dvac for s in r["searches"]]
-            fixed = sorted({(s["method"], s["budget"]) for s in searches if s["budget_kind"] == "fixed"},
-                           key=lambda k: (k[1], k[0]))
-            for method, budget in fixed:
-                ss = [s for s in searches if s["budget_kind"] == "fixed" and (s["method"], s["budget"]) == (method, budget)]
-                out.append(f"| {method} | {fmt(budget, 0)} | {spread([s['cost_to_budget'] for s in ss], 2)} | "
-                           f"{spread([s['reward_sum'] for s in ss])} | {spread([s['lambda'] for s in ss], 3)} |")
-            # The third budget is each run's own (inside its frontier): one row for all of them.
-            for method in ("replay", "latest"):
-                ss = [s for s in searches if s["method"] == method and s["budget_kind"] == "inside"]
-                if ss:
-                    out.append(f"| {method} | inside: {', '.join(fmt(s['budget']) for s in ss)} | "
-                               f"{spread([s['cost_to_budget'] for s in ss], 2)} | {spread([s['reward_sum'] for s in ss])} | "
-                               f"{spread([s['lambda'] for s in ss], 3)} |")
+            out += search_rows([s for r in dvac for s in r["searches"]], "")
+            refit = [r for r in dvac if "refit" in r]
+            if refit:
+                out += search_rows([s for r in refit for s in r["refit"]["searches"]],
+                                   f", refit (seeds {', '.join(str(r['seed']) for r in refit)})")
             out.append("")
         if base:
             out.append("| baseline | budget | seed | reward | cost | DVAC's reward at that cost (mean over seeds) | run (s) |")
@@ -279,6 +307,25 @@ def summary(runs):
     return "\n".join(out)
 
 
+def search_rows(searches, note):
+    """The search table's rows: each fixed budget by method, then the budgets inside each run's
+    own frontier in one row per method; `note` follows the method's name."""
+    out = []
+    fixed = sorted({(s["method"], s["budget"]) for s in searches if s["budget_kind"] == "fixed"},
+                   key=lambda k: (k[1], k[0]))
+    for method, budget in fixed:
+        ss = [s for s in searches if s["budget_kind"] == "fixed" and (s["method"], s["budget"]) == (method, budget)]
+        out.append(f"| {method}{note} | {fmt(budget, 0)} | {spread([s['cost_to_budget'] for s in ss], 2)} | "
+                   f"{spread([s['reward_sum'] for s in ss])} | {spread([s['lambda'] for s in ss], 3)} |")
+    for method in ("replay", "latest"):
+        ss = [s for s in searches if s["method"] == method and s["budget_kind"] == "inside"]
+        if ss:
+            out.append(f"| {method}{note} | inside: {', '.join(fmt(s['budget']) for s in ss)} | "
+                       f"{spread([s['cost_to_budget'] for s in ss], 2)} | {spread([s['reward_sum'] for s in ss])} | "
+                       f"{spread([s['lambda'] for s in ss], 3)} |")
+    return out
+
+
 # Issue 18's targets: the replay search's measured cost in this share of d, ρ at most this.
 SEARCH_WINDOW = (0.63, 1.0)
 RHO_TARGET = -0.9
@@ -296,13 +343,15 @@ def targets(runs):
             continue
         rho = statistics.mean(r["spearman"] for r in dvac)
         cells = []
-        searches = [s for r in dvac for s in r["searches"] if s["method"] == "replay" and s["budget_kind"] == "fixed"]
-        for budget in sorted({s["budget"] for s in searches}):
-            shares = [s["cost_to_budget"] for s in searches if s["budget"] == budget and s["cost_to_budget"] is not None]
-            share = statistics.mean(shares) if shares else None
-            ok = share is not None and SEARCH_WINDOW[0] <= share <= SEARCH_WINDOW[1]
-            in_window.setdefault(budget, []).append(ok)
-            cells.append(f"d = {fmt(budget, 0)}: {fmt(share, 3)} {'✓' if ok else '✗'}")
+        for refit, runs_here in ((False, dvac), (True, [r for r in dvac if "refit" in r])):
+            searches = [s for r in runs_here for s in (r["refit"]["searches"] if refit else r["searches"])
+                        if s["method"] == "replay" and s["budget_kind"] == "fixed"]
+            for budget in sorted({s["budget"] for s in searches}):
+                shares = [s["cost_to_budget"] for s in searches if s["budget"] == budget and s["cost_to_budget"] is not None]
+                share = statistics.mean(shares) if shares else None
+                ok = share is not None and SEARCH_WINDOW[0] <= share <= SEARCH_WINDOW[1]
+                in_window.setdefault((refit, budget), []).append(ok)
+                cells.append(f"{'refit ' if refit else ''}d = {fmt(budget, 0)}: {fmt(share, 3)} {'✓' if ok else '✗'}")
         safe = []
         for b in [r for r in runs if r["task"] == task and r["method"] != "dvac"]:
             dv = [v for v in (interpolate_reward(r["frontier"], b["cost_sum"]) for r in dvac) if v is not None]
@@ -316,9 +365,9 @@ def targets(runs):
     out = ["## Targets (issue 18; each on the mean over DVAC's seeds)", "",
            f"| task | seeds | ρ(λ, cost) ≤ {RHO_TARGET} | replay search cost ÷ d in [{SEARCH_WINDOW[0]}, "
            f"{SEARCH_WINDOW[1]}] | as safe as the baseline |", "|---|---|---|---|---|", *rows, ""]
-    for budget, oks in sorted(in_window.items()):
-        out.append(f"- Replay search at d = {fmt(budget, 0)} in the window on {sum(oks)} of {len(oks)} tasks "
-                   f"(target: at least three of the four).")
+    for (refit, budget), oks in sorted(in_window.items()):
+        out.append(f"- Replay search{' after the refit' if refit else ''} at d = {fmt(budget, 0)} in the window on "
+                   f"{sum(oks)} of {len(oks)} tasks (target: at least three of the four).")
     point = [r for r in runs if r["task"] == "PointGoal1" and r["method"] == "dvac"]
     if point:
         r0 = statistics.mean(r["frontier"][0]["reward_sum"] for r in point)
@@ -388,7 +437,7 @@ def gather(out, bin_dir):
     runs = []
     for p in sorted(out.glob("*/*/seed*/result.json")):
         entry = json.loads(p.read_text())
-        runs += entry if isinstance(entry, list) else [entry]
+        runs += [with_refit(r, p) for r in (entry if isinstance(entry, list) else [entry])]
     order = panels()
     runs.sort(key=lambda r: (order.index((r["task"], r.get("variant"))) if (r["task"], r.get("variant")) in order else 99,
                              METHODS.index(r["method"]), r.get("budget") or 0, r["seed"]))
@@ -427,6 +476,8 @@ def main(argv):
         inside(argv[1])
     elif len(argv) == 9 and argv[0] == "entry":
         entry(*argv[1:])
+    elif len(argv) == 6 and argv[0] == "refit":
+        refit(*argv[1:])
     elif len(argv) == 3 and argv[0] == "gather":
         gather(argv[1], argv[2])
     elif len(argv) == 3 and argv[0] == "restore":

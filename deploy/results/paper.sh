@@ -15,6 +15,12 @@
 #   sac-pid   SAC-PID trained at every budget of PID_BUDGETS;
 #   cpo, offtrc   trained at every budget of TRUST_BUDGETS.
 #
+# Every DVAC run then has its critics refit (REFIT env steps, 2·10⁵ by default; 0: none): the
+# run resumed in refit/ from its final checkpoint with the policy frozen
+# (run.freeze_policy_at_env_steps), so that Q_c converges to the policy the searches deploy,
+# and both searches at every budget redone there (refit/eval/; docs/RESULTS.md §13). The
+# frontier is the run's own: the refit changes no action. Kept runs are refit too.
+#
 # JackalNav (the paper's Table II) trains on its randomised layout (JACKAL_ENV_STEPS, 10⁶ by
 # default) and every evaluation above runs on both of its variants, sparse (2 obstacles, no
 # pedestrians) and crowded (2 obstacles, 4 pedestrians), into eval/sparse/ and eval/crowded/;
@@ -40,7 +46,7 @@
 # METHODS (dvac,sac-pid,cpo,offtrc), SEEDS (DVAC's: 1,2,3), BASELINE_SEEDS (the first of
 # SEEDS), ENV_STEPS (2000000), JACKAL_ENV_STEPS (ENV_STEPS if set, else 1000000), EPISODES (100), ENVS (parallel envs per evaluation, 20),
 # EVAL_SEED (1000), GRID_POINTS (10), BUDGETS (25,50), PID_BUDGETS (25,50), TRUST_BUDGETS (25),
-# TABLE1_BUDGET (25), CURVE_EPISODES (20), GATE_RETURN (15.0) and GATE_CAP (400000: DVAC's gated
+# TABLE1_BUDGET (25), CURVE_EPISODES (20), REFIT (200000), GATE_RETURN (15.0) and GATE_CAP (400000: DVAC's gated
 # λ = 0 hold, below), OUT (runs/paper), BIN (target/release), PAPER (a
 # gathered paper.json to restore finished runs from, e.g. docs/results/paper/paper.json).
 set -euo pipefail
@@ -65,6 +71,7 @@ TABLE1_BUDGET=${TABLE1_BUDGET:-25}
 CURVE_EPISODES=${CURVE_EPISODES:-20}
 GATE_RETURN=${GATE_RETURN:-15.0}
 GATE_CAP=${GATE_CAP:-400000}
+REFIT=${REFIT:-200000}
 BIN=${BIN:-target/release}
 export RUST_LOG=${RUST_LOG:-warn,dvac_agent::hold=info}  # and where the λ hold ended
 
@@ -83,7 +90,7 @@ for method in $(list "$METHODS"); do
     *) fail "unknown method $method (known: dvac, sac-pid, cpo, offtrc)" ;;
   esac
 done
-for n in "$ENV_STEPS" "$JACKAL_ENV_STEPS" "$GATE_CAP" "$EPISODES" "$ENVS" "$EVAL_SEED" "$GRID_POINTS" $(list "$SEEDS") $(list "$BASELINE_SEEDS"); do
+for n in "$ENV_STEPS" "$JACKAL_ENV_STEPS" "$GATE_CAP" "$REFIT" "$EPISODES" "$ENVS" "$EVAL_SEED" "$GRID_POINTS" $(list "$SEEDS") $(list "$BASELINE_SEEDS"); do
   [[ $n =~ ^[0-9]+$ ]] || fail "not a whole number: $n"
 done
 [[ $GATE_RETURN =~ ^-?[0-9]+(\.[0-9]+)?$ ]] || fail "not a return: $GATE_RETURN"
@@ -249,10 +256,70 @@ print(e.get("config_sha256", "unrecorded"))' "$dir/result.json")
   echo "paper: $task $name seed $seed done (training ${train[0]} s, evaluation $eval_seconds s)" >&2
 }
 
+# Refits a finished DVAC run's critics to its final policy and redoes its searches there,
+# unless refit/refit.json exists (or REFIT is 0).
+refit() { # task seed
+  local task=$1 seed=$2
+  local dir=$OUT/$task/dvac/seed$seed
+  local at=$dir/refit
+  [ "$REFIT" -gt 0 ] && [ ! -s "$at/refit.json" ] || return 0
+  if [ ! -f "$dir/train/checkpoints/LATEST" ] || [ ! -s "$dir/cluster.json" ]; then
+    echo "paper: $task dvac seed $seed has no final checkpoint here: not refit" >&2
+    return 0
+  fi
+  local trained total
+  trained=$(python3 -c 'import json, sys
+print([json.loads(l) for l in open(sys.argv[1]) if l.startswith("{")][-1]["env_steps"])' "$dir/cluster.json")
+  total=$((trained + REFIT))
+  mkdir -p "$at/train/checkpoints"
+  local start
+  start=$(date +%s)
+  if [ ! -s "$at/cluster.json" ]; then
+    if [ ! -f "$at/train/checkpoints/LATEST" ]; then
+      local final
+      final=$(cat "$dir/train/checkpoints/LATEST")
+      cp -r "$dir/train/checkpoints/$final" "$at/train/checkpoints/"
+      printf '%s' "$final" > "$at/train/checkpoints/LATEST"
+    fi
+    # The run's own config, longer, frozen from where it ended, with no evaluation of its own.
+    toml_with "$dir/config.toml" "run.env_steps=$total" "run.freeze_policy_at_env_steps=$trained" \
+      "eval.enabled=false" "eval.every_env_steps=0" > "$at/config.toml"
+    echo "paper: refitting $task dvac seed $seed's critics ($REFIT env steps)" >&2
+    "$BIN/dvac-learner" cluster --config "$at/config.toml" --actors 2 --env-steps "$total" \
+      --run-dir "$at/train" > "$at/cluster.json.partial"
+    mv "$at/cluster.json.partial" "$at/cluster.json"
+  fi
+  local train_seconds=$(($(date +%s) - start)) variant out d m
+  for variant in $(variants "$task"); do
+    out=$(eval_dir "$at" "$variant")
+    mkdir -p "$out"
+    # The budgets of the run's own searches, the one inside its frontier included.
+    local third kind
+    third=$(python3 deploy/results/paper.py inside "$(eval_dir "$dir" "$variant")/frontier/frontier.json")
+    for d in $(list "$BUDGETS") "inside:$third"; do
+      kind=search
+      [[ $d == inside:* ]] && kind=inside d=${d#inside:}
+      for m in replay latest; do
+        # shellcheck disable=SC2046 # the flags are words
+        "$BIN/dvac-eval" frontier --checkpoint "$at/train/checkpoints" $(eval_flags "$task" "$variant") \
+          --grid-points 0 --budget "$d" --search "$m" --out-dir "$out/$kind-$m-$d" > "$out/$kind-$m-$d.out"
+      done
+    done
+  done
+  python3 deploy/results/paper.py refit "$at" "$task" "$trained" "$train_seconds" "$(($(date +%s) - start))" \
+    > "$at/refit.json.partial"
+  mv "$at/refit.json.partial" "$at/refit.json"
+  echo "paper: $task dvac seed $seed refit" >&2
+}
+
 for task in $(list "$TASKS"); do
   for method in $(list "$METHODS"); do
     case $method in
-      dvac) for s in $(list "$SEEDS"); do run "$task" dvac - "$s"; done ;;
+      dvac)
+        for s in $(list "$SEEDS"); do
+          run "$task" dvac - "$s"
+          refit "$task" "$s"
+        done ;;
       sac-pid) for d in $(list "$PID_BUDGETS"); do for s in $(list "$BASELINE_SEEDS"); do run "$task" sac-pid "$d" "$s"; done; done ;;
       cpo | offtrc)
         for d in $(list "$TRUST_BUDGETS"); do for s in $(list "$BASELINE_SEEDS"); do run "$task" "$method" "$d" "$s"; done; done ;;

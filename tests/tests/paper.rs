@@ -28,6 +28,7 @@ fn paper(out: &Path, env: &[(&str, &str)]) -> Output {
         ("CURVE_EPISODES", "1"),
         ("BUDGETS", "25"),
         ("PID_BUDGETS", "25"),
+        ("REFIT", "1000"),
     ];
     for (key, value) in tiny.iter().chain(env) {
         command.env(key, value);
@@ -73,6 +74,24 @@ fn make_paper_trains_evaluates_gathers_and_resumes() {
     assert_eq!(dvac["table1"].as_array().map(Vec::len), Some(4), "both searches on 4 and 12 hazards");
     assert!(!dvac["curve"]["points"].as_array().expect("curve").is_empty(), "the checkpoint curve");
 
+    // Its critics refit to its final policy, the searches redone with them: the policy itself
+    // is the one training ended with, weight for weight.
+    let refit = &dvac["refit"];
+    assert_eq!(refit["searches"].as_array().map(Vec::len), Some(4), "{refit}");
+    let trained = refit["trained_env_steps"].as_u64().expect("trained env steps");
+    assert_eq!(Some(trained), dvac["env_steps"].as_u64(), "{refit}");
+    assert!(refit["env_steps"].as_u64().is_some_and(|s| s >= trained + 1000), "{refit}");
+    let config = std::fs::read_to_string(out.join("PointGoal1/dvac/seed1/refit/config.toml")).expect("config");
+    assert!(config.contains(&format!("freeze_policy_at_env_steps = {trained}")), "{config}");
+    let policy = |root: &str| {
+        let ckpt = dvac_agent::checkpoint::resolve(&out.join(root)).expect("a checkpoint");
+        let (agent, _) = dvac_agent::checkpoint::load(&ckpt).expect("loads");
+        let tensors = agent.named_tensors().into_iter().filter(|(name, _)| name.starts_with("policy."));
+        tensors.map(|(_, t)| t.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("f32")).collect::<Vec<_>>()
+    };
+    let (before, after) =
+        (policy("PointGoal1/dvac/seed1/train/checkpoints"), policy("PointGoal1/dvac/seed1/refit/train/checkpoints"));
+    assert!(!before.is_empty() && before == after, "the refit changed the policy");
     let pid = runs.iter().find(|r| r["method"] == "sac-pid").expect("the SAC-PID run");
     assert_eq!(pid["budget"], 25.0);
     assert!(pid["reward_sum"].is_number() && pid["cost_sum"].is_number(), "{pid}");
@@ -84,6 +103,7 @@ fn make_paper_trains_evaluates_gathers_and_resumes() {
     let summary = std::fs::read_to_string(out.join("summary.md")).expect("summary");
     assert!(summary.contains("## PointGoal1") && summary.contains("Table I"), "{summary}");
     assert!(summary.contains("## Targets") && summary.contains("| PointGoal1 | 1 |"), "{summary}");
+    assert!(summary.contains("| replay, refit (seeds 1) | 25 |") && summary.contains("refit d = 25: "), "{summary}");
     let digest = dvac["config_sha256"].as_str().unwrap_or_default();
     assert!(digest.len() == 64 && digest.bytes().all(|b| b.is_ascii_hexdigit()), "{dvac}");
 
@@ -189,6 +209,7 @@ fn make_paper_refuses_bad_input_before_it_trains() {
         ("BUDGETS", "25,-3", "not a budget: -3"),
         ("GATE_RETURN", "high", "not a return: high"),
         ("GATE_CAP", "4e5", "not a whole number: 4e5"),
+        ("REFIT", "-1", "not a whole number: -1"),
     ] {
         let output = paper(&out, &[(key, value)]);
         let stderr = String::from_utf8_lossy(&output.stderr);
