@@ -15,11 +15,12 @@
 #   sac-pid   SAC-PID trained at every budget of PID_BUDGETS;
 #   cpo, offtrc   trained at every budget of TRUST_BUDGETS.
 #
-# Every DVAC run then has its critics refit (REFIT env steps, 2·10⁵ by default; 0: none): the
-# run resumed in refit/ from its final checkpoint with the policy frozen
-# (run.freeze_policy_at_env_steps), so that Q_c converges to the policy the searches deploy,
-# and both searches at every budget redone there (refit/eval/; docs/RESULTS.md §13). The
-# frontier is the run's own: the refit changes no action. Kept runs are refit too.
+# With REFIT=N (env steps; 0, the default: none) every DVAC run then has its critics refit:
+# the run resumed in refit/ from its final checkpoint with the policy frozen
+# (run.freeze_policy_at_env_steps), so that Q_c is fit to the policy the searches deploy, and
+# both searches at every budget redone there (refit/eval/). The frontier is the run's own: the
+# refit changes no action. Kept runs are refit too. Measured at 2·10⁵ it moved the searches on
+# one PointGoal1 seed of three (docs/RESULTS.md §13), so it is off unless asked for.
 #
 # JackalNav (the paper's Table II) trains on its randomised layout (JACKAL_ENV_STEPS, 10⁶ by
 # default) and every evaluation above runs on both of its variants, sparse (2 obstacles, no
@@ -46,7 +47,7 @@
 # METHODS (dvac,sac-pid,cpo,offtrc), SEEDS (DVAC's: 1,2,3), BASELINE_SEEDS (the first of
 # SEEDS), ENV_STEPS (2000000), JACKAL_ENV_STEPS (ENV_STEPS if set, else 1000000), EPISODES (100), ENVS (parallel envs per evaluation, 20),
 # EVAL_SEED (1000), GRID_POINTS (10), BUDGETS (25,50), PID_BUDGETS (25,50), TRUST_BUDGETS (25),
-# TABLE1_BUDGET (25), CURVE_EPISODES (20), REFIT (200000), GATE_RETURN (15.0) and GATE_CAP (400000: DVAC's gated
+# TABLE1_BUDGET (25), CURVE_EPISODES (20), REFIT (0), GATE_RETURN (15.0) and GATE_CAP (400000: DVAC's gated
 # λ = 0 hold, below), OUT (runs/paper), BIN (target/release), PAPER (a
 # gathered paper.json to restore finished runs from, e.g. docs/results/paper/paper.json).
 set -euo pipefail
@@ -71,7 +72,7 @@ TABLE1_BUDGET=${TABLE1_BUDGET:-25}
 CURVE_EPISODES=${CURVE_EPISODES:-20}
 GATE_RETURN=${GATE_RETURN:-15.0}
 GATE_CAP=${GATE_CAP:-400000}
-REFIT=${REFIT:-200000}
+REFIT=${REFIT:-0}
 BIN=${BIN:-target/release}
 export RUST_LOG=${RUST_LOG:-warn,dvac_agent::hold=info}  # and where the λ hold ended
 
