@@ -25,8 +25,8 @@ pub struct RunSection {
     /// Env steps of random actions each actor takes before acting with the policy.
     pub actor_warmup_steps: u64,
     /// From this many env steps on (counted as `env_steps` is), the policy and α are frozen
-    /// and only the critics learn, so that Q_c converges to the policy the λ searches deploy
-    /// (docs/RESULTS.md §12). A finished run resumed with a larger `env_steps` and this set to
+    /// and only the critics learn, so that Q_c is fit to the policy the λ searches deploy
+    /// (docs/RESULTS.md §13). A finished run resumed with a larger `env_steps` and this set to
     /// its old budget refits its critics. DVAC and the SAC baselines; `None`: never.
     pub freeze_policy_at_env_steps: Option<u64>,
 }

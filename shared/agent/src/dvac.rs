@@ -273,11 +273,10 @@ impl Dvac {
 
     /// Freezes (or thaws) the policy: while frozen, an update steps the twins and Q_c as ever
     /// but neither the policy nor α. The actor's loss is still computed and reported, at the
-    /// policy as it stands. So the critics converge to one fixed policy: Q_c to the cost of
-    /// the policy the λ searches will deploy (docs/RESULTS.md §12: trained beside a moving
-    /// policy, it over-predicts the safe end twofold on PointGoal1). Not part of the config or a
-    /// checkpoint: the learner sets it from its run config (`freeze_policy_at_env_steps`), so a
-    /// resumed run may refit the critics of a finished one.
+    /// policy as it stands. So the critics are fit to one fixed policy, the one the λ searches
+    /// deploy (docs/RESULTS.md §13 measures what that does to them). Not part of the config or
+    /// a checkpoint: the learner sets it from its run config (`freeze_policy_at_env_steps`), so
+    /// a resumed run may refit the critics of a finished one.
     pub fn set_policy_frozen(&mut self, frozen: bool) {
         self.policy_frozen = frozen;
     }

@@ -389,8 +389,8 @@ fn reduce(grads: &mut [&mut EnsembleGrads], weights: &[f32]) {
 
 impl Dvac {
     /// The update's passes on `split`'s threads: the critic's gradients and its step, then
-    /// the actor's gradients and the policy's step (none while the policy is frozen). Returns the figures and the batch's mean
-    /// log-density (for α).
+    /// the actor's gradients and the policy's step (none while the policy is frozen). Returns
+    /// the figures and the batch's mean log-density (for α).
     pub(crate) fn update_split(
         &mut self,
         inputs: &Arc<Inputs>,
