@@ -123,7 +123,8 @@ pub struct CalibrationReport {
 /// The baselines, the training log and the budget of `config` are not used.
 ///
 /// # Errors
-/// [`EvalError::Invalid`] for bad inputs (before any episode), a checkpoint that is missing,
+/// [`EvalError::Invalid`] for bad inputs (before any episode: a horizon within the tail too),
+/// a checkpoint that is missing,
 /// unreadable, has no cost critic or does not fit the task, env or policy failures, unwritable
 /// outputs.
 pub fn run(config: &EvalConfig, bins: usize) -> Result<CalibrationReport, EvalError> {
@@ -135,11 +136,16 @@ pub fn run(config: &EvalConfig, bins: usize) -> Result<CalibrationReport, EvalEr
         let reason = format!("{} has no cost critic to calibrate", plan.manifest.config.algorithm.name());
         return Err(EvalError::Invalid { flag: "--checkpoint", reason });
     }
+    let spec = plan.task.spec();
+    let gamma = plan.manifest.config.gamma;
+    let tail = tail_steps(gamma);
+    if spec.horizon as usize <= tail {
+        let reason = format!("episodes of {} steps leave no step {tail} from their end to count", spec.horizon);
+        return Err(EvalError::Invalid { flag: "--horizon", reason });
+    }
     std::fs::create_dir_all(&config.out_dir)
         .map_err(|source| EvalError::Io { path: config.out_dir.clone(), source })?;
     let start = Instant::now();
-    let spec = plan.task.spec();
-    let gamma = plan.manifest.config.gamma;
     let conversion = BudgetConversion::new(gamma, spec.horizon, BudgetScale::Stationary)
         .map_err(|e| EvalError::Invalid { flag: "--horizon", reason: e.to_string() })?;
     // Without a state sample (a hand-made checkpoint) the replay column is left empty.
@@ -166,7 +172,7 @@ pub fn run(config: &EvalConfig, bins: usize) -> Result<CalibrationReport, EvalEr
         task: spec.task.clone(),
         horizon: spec.horizon,
         gamma,
-        tail_steps: tail_steps(gamma),
+        tail_steps: tail,
         actions: config.actions,
         seed: config.seed,
         envs: plan.envs,
@@ -197,7 +203,7 @@ fn calibrate(
     conversion: &BudgetConversion,
     sample: Option<&StateSample>,
 ) -> Result<LambdaCalibration, EvalError> {
-    let (policy, spec) = (plan.model.policy(), plan.task.spec());
+    let policy = plan.model.policy();
     let gamma = plan.manifest.config.gamma;
     let tail = tail_steps(gamma);
     let e = plan.envs.clamp(1, config.episodes.max(1));
@@ -236,10 +242,7 @@ fn calibrate(
             pairs.extend(episode.predicted.into_iter().zip(returns).take(counted));
         }
     }
-    if pairs.is_empty() {
-        let reason = format!("episodes of {} steps leave no step {tail} from their end to count", spec.horizon);
-        return Err(EvalError::Invalid { flag: "--horizon", reason });
-    }
+    // `run` refused horizons within the tail, so every episode counted a step at least.
     let (predicted_discounted, realized_discounted) = means(&pairs);
     pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
     let (n, k) = (pairs.len(), bins.min(pairs.len()));
@@ -361,6 +364,7 @@ mod tests {
         assert_eq!(message(&config(&dir.path().join("ckpt"), &out, 40), 0), "--bins: must be at least 1");
         let short = message(&config(&dir.path().join("ckpt"), &out, 7), 3);
         assert!(short.starts_with("--horizon: episodes of 7 steps leave no step"), "{short}");
+        assert!(!out.exists(), "refused before any episode or file");
         let mut c = config(&dir.path().join("ckpt"), &out, 40);
         c.lambdas = Some(vec![-1.0]);
         assert!(message(&c, 3).starts_with("--lambdas"));
