@@ -302,9 +302,10 @@ fn run_trust_region(shared: &Arc<Shared>, mut agent: TrustAgent) -> TrainerOutco
 
 /// Freezes the policy once the run has passed `freeze_at` env steps (`run.freeze_policy_at_env_steps`).
 fn freeze_policy(shared: &Shared, agent: &mut Dvac, freeze_at: Option<u64>) {
-    let Some(at) = freeze_at else { return };
+    // Once frozen it stays so: no counters read per update after that.
+    let Some(at) = freeze_at.filter(|_| !agent.policy_frozen()) else { return };
     let env_steps = shared.counters().env_steps;
-    if !agent.policy_frozen() && env_steps >= at {
+    if env_steps >= at {
         agent.set_policy_frozen(true);
         shared.metrics.policy_frozen.set(1.0);
         tracing::info!(env_steps, updates = agent.updates(), "policy frozen: from here on only the critics learn.");
