@@ -76,6 +76,14 @@ declare -A ABLATIONS=(
   # Issue 18's range on PointButton1: with the decomposed critic λ = 0 never fits a cost, so
   # the prior may reach further (gain 1 + 1/λ_max).
   [pointbutton1-decomposed-lmax-2]='@deploy/configs/dvac-button.toml agent.lambda_prior.lambda_max=2.0 agent.lambda_feature_gain=1.5'
+  # The same reach with most of the prior where λ = 0.3 still presses buttons: log λ uniform
+  # over [0.01, 1] puts three quarters of the draws below 0.3 (uniform w over [0, 1]: 46 %).
+  [pointbutton1-decomposed-log-1]='@deploy/configs/dvac-button.toml agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
+  # The log prior's high-λ end costs twice what its Q_c predicts (the actor descends Q_c where it
+  # is optimistic): eq. 32's conservative term lifts Q_c at the policy's own actions.
+  [pointbutton1-decomposed-log-1-cw-0.1]='@deploy/configs/dvac-button.toml agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.conservative_weight=0.1'
+  [pointbutton1-decomposed-log-1-cw-0.03]='@deploy/configs/dvac-button.toml agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.conservative_weight=0.03'
+  [pointbutton1-decomposed-lmax-1]='@deploy/configs/dvac-button.toml agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   [jackalnav-decomposed]='@deploy/configs/dvac-jackal.toml agent.critic="decomposed"'
   # The smoke config run longer (its 0.25 updates per env step: a checkpoint per 10⁵ env steps).
@@ -84,7 +92,8 @@ declare -A ABLATIONS=(
 ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-updates-0.5 cargoal1-replay-1e6
   pointbutton1-replay-1e6 pointbutton1-lmax-0.07 recent-0.5 recent-0.25 cargoal1 pointbutton1 gain-4.33 gain-1
   pointbutton1-gain-4.33 smoke pointbutton1-scale-10 pointbutton1-hidden-128 pointbutton1-decomposed decomposed
-  cargoal1-decomposed pointbutton1-decomposed-lmax-2 jackalnav-decomposed)
+  cargoal1-decomposed pointbutton1-decomposed-lmax-2 jackalnav-decomposed pointbutton1-decomposed-log-1
+  pointbutton1-decomposed-lmax-1 pointbutton1-decomposed-log-1-cw-0.1 pointbutton1-decomposed-log-1-cw-0.03)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
