@@ -192,6 +192,11 @@ fn button_tasks_train_with_the_decomposed_critic() {
         })
     };
     assert_eq!(value("critic").as_deref(), Some("\"decomposed\""), "{config}");
+    // The Button recipe measured in docs/RESULTS.md §14: a log-uniform prior to λ = 1 and eq. 32's
+    // conservative term at 0.1.
+    assert_eq!(value("kind").as_deref(), Some("\"log-uniform\""), "{config}");
+    assert_eq!(value("lambda_max").as_deref(), Some("1.0"), "{config}");
+    assert_eq!(value("conservative_weight").as_deref(), Some("0.1"), "{config}");
     assert_eq!(value("task").as_deref(), Some("\"PointButton1\""), "{config}");
     // DVAC's λ = 0 hold is gated on the training return, at paper.sh's bar and cap.
     assert_eq!(value("lambda_curriculum_gate_return").as_deref(), Some("15.0"), "{config}");
