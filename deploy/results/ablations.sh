@@ -87,6 +87,9 @@ declare -A ABLATIONS=(
   # at 30. Does the log prior reach further to λ = 3, and does it carry over to CarButton1?
   [pointbutton1-decomposed-log-3-cw-0.1]='@deploy/configs/dvac-button.toml agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.conservative_weight=0.1'
   [carbutton1-decomposed-log-1-cw-0.1]='@deploy/configs/dvac-button.toml run.task="CarButton1" agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.conservative_weight=0.1'
+  # The Button tasks' recipe (decomposed critic, log prior to λ = 1, β = 0.1) on PointGoal1: one
+  # config for all four tasks, if it keeps the Goal tasks' calibrated searches.
+  [pointgoal1-button-recipe]='@deploy/configs/dvac-button.toml run.task="PointGoal1" run.hazards=8'
   [pointbutton1-decomposed-lmax-1]='@deploy/configs/dvac-button.toml agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   [jackalnav-decomposed]='@deploy/configs/dvac-jackal.toml agent.critic="decomposed"'
@@ -98,7 +101,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   pointbutton1-gain-4.33 smoke pointbutton1-scale-10 pointbutton1-hidden-128 pointbutton1-decomposed decomposed
   cargoal1-decomposed pointbutton1-decomposed-lmax-2 jackalnav-decomposed pointbutton1-decomposed-log-1
   pointbutton1-decomposed-lmax-1 pointbutton1-decomposed-log-1-cw-0.1 pointbutton1-decomposed-log-1-cw-0.03
-  pointbutton1-decomposed-log-3-cw-0.1 carbutton1-decomposed-log-1-cw-0.1)
+  pointbutton1-decomposed-log-3-cw-0.1 carbutton1-decomposed-log-1-cw-0.1
+  pointgoal1-button-recipe)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
