@@ -77,7 +77,7 @@ declare -A ABLATIONS=(
   # the prior may reach further (gain 1 + 1/λ_max).
   [pointbutton1-decomposed-lmax-2]='@deploy/configs/dvac-button.toml agent.lambda_prior.lambda_max=2.0 agent.lambda_feature_gain=1.5'
   # The same reach with most of the prior where λ = 0.3 still presses buttons: log λ uniform
-  # over [0.01, 1] puts three quarters of the draws below 0.3 (uniform w over [0, 1]: 46 %).
+  # over [0.01, 1] puts three quarters of the draws below 0.3 (uniform w to λ = 1: 46 %).
   [pointbutton1-decomposed-log-1]='@deploy/configs/dvac-button.toml agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
   # The log prior's high-λ end costs twice what its Q_c predicts (the actor descends Q_c where it
   # is optimistic): eq. 32's conservative term lifts Q_c at the policy's own actions.
