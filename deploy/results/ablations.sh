@@ -33,6 +33,10 @@ mkdir -p "$OUT"
 # that config as the base instead of the main job's.
 # (No reward-scale ablation: DVAC's reward R̂_λ = (1 − w)·scale·r − w·c weighs the cost
 # against the scaled reward, so a scale would move every λ's trade-off, not only α's.)
+# dvac-button.toml before RESULTS §14 (the main job on PointButton1 with the decomposed critic),
+# and the log prior §14 measured on it (later settings of a key win).
+BUTTON='run.task="PointButton1" run.hazards=4 agent.critic="decomposed"'
+LOG_PRIOR_1='agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
 declare -A ABLATIONS=(
   [baseline]=""
   # The main job before issue 16's fix (the `baseline` runs of docs/RESULTS.md §6 were made
@@ -74,23 +78,24 @@ declare -A ABLATIONS=(
   [decomposed]='agent.critic="decomposed"'
   [cargoal1-decomposed]='run.task="CarGoal1" agent.critic="decomposed"'
   # Issue 18's range on PointButton1: with the decomposed critic λ = 0 never fits a cost, so
-  # the prior may reach further (gain 1 + 1/λ_max).
-  [pointbutton1-decomposed-lmax-2]='@deploy/configs/dvac-button.toml agent.lambda_prior.lambda_max=2.0 agent.lambda_feature_gain=1.5'
+  # the prior may reach further (gain 1 + 1/λ_max). These are spelled out on the main job, as
+  # dvac-button.toml was when they ran ($BUTTON): that file has since taken the log prior and β.
+  [pointbutton1-decomposed-lmax-2]="$BUTTON agent.lambda_prior.lambda_max=2.0 agent.lambda_feature_gain=1.5"
+  [pointbutton1-decomposed-lmax-1]="$BUTTON agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0"
   # The same reach with most of the prior where λ = 0.3 still presses buttons: log λ uniform
   # over [0.01, 1] puts three quarters of the draws below 0.3 (uniform w to λ = 1: 46 %).
-  [pointbutton1-decomposed-log-1]='@deploy/configs/dvac-button.toml agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
+  [pointbutton1-decomposed-log-1]="$BUTTON $LOG_PRIOR_1"
   # The log prior's high-λ end costs twice what its Q_c predicts (the actor descends Q_c where it
   # is optimistic): eq. 32's conservative term lifts Q_c at the policy's own actions.
-  [pointbutton1-decomposed-log-1-cw-0.1]='@deploy/configs/dvac-button.toml agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.conservative_weight=0.1'
-  [pointbutton1-decomposed-log-1-cw-0.03]='@deploy/configs/dvac-button.toml agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.conservative_weight=0.03'
+  [pointbutton1-decomposed-log-1-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1"
+  [pointbutton1-decomposed-log-1-cw-0.03]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.03"
   # Measured at 10⁶ env steps (RESULTS §14): β = 0.1 reaches cost 42 at λ 0.64–0.8 with λ = 0
   # at 30. Does the log prior reach further to λ = 3, and does it carry over to CarButton1?
-  [pointbutton1-decomposed-log-3-cw-0.1]='@deploy/configs/dvac-button.toml agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.conservative_weight=0.1'
-  [carbutton1-decomposed-log-1-cw-0.1]='@deploy/configs/dvac-button.toml run.task="CarButton1" agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.conservative_weight=0.1'
-  # The Button tasks' recipe (decomposed critic, log prior to λ = 1, β = 0.1) on PointGoal1: one
-  # config for all four tasks, if it keeps the Goal tasks' calibrated searches.
-  [pointgoal1-button-recipe]='@deploy/configs/dvac-button.toml run.task="PointGoal1" run.hazards=8'
-  [pointbutton1-decomposed-lmax-1]='@deploy/configs/dvac-button.toml agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
+  [pointbutton1-decomposed-log-3-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.conservative_weight=0.1"
+  [carbutton1-decomposed-log-1-cw-0.1]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1"
+  # The Button tasks' recipe (today's dvac-button.toml) on PointGoal1: one config for all four
+  # tasks, if it keeps the Goal tasks' calibrated searches.
+  [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   [jackalnav-decomposed]='@deploy/configs/dvac-jackal.toml agent.critic="decomposed"'
   # The smoke config run longer (its 0.25 updates per env step: a checkpoint per 10⁵ env steps).
