@@ -49,7 +49,10 @@
 # EVAL_SEED (1000), GRID_POINTS (10), BUDGETS (25,50), PID_BUDGETS (25,50), TRUST_BUDGETS (25),
 # TABLE1_BUDGET (25), CURVE_EPISODES (20), REFIT (0), GATE_RETURN (15.0) and GATE_CAP (400000: DVAC's gated
 # λ = 0 hold, below), OUT (runs/paper), BIN (target/release), PAPER (a
-# gathered paper.json to restore finished runs from, e.g. docs/results/paper/paper.json).
+# gathered paper.json to restore finished runs from, e.g. docs/results/paper/paper.json),
+# DVAC_SETTINGS (space-separated `section.key=value` settings laid over every DVAC run's config
+# last, for a variant of the table in its own OUT, e.g.
+# `DVAC_SETTINGS=agent.cost_critics=2 OUT=runs/paper-pair`; none by default).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 # shellcheck source=deploy/results/lib.sh
@@ -73,6 +76,7 @@ CURVE_EPISODES=${CURVE_EPISODES:-20}
 GATE_RETURN=${GATE_RETURN:-15.0}
 GATE_CAP=${GATE_CAP:-400000}
 REFIT=${REFIT:-0}
+DVAC_SETTINGS=${DVAC_SETTINGS:-}
 BIN=${BIN:-target/release}
 export RUST_LOG=${RUST_LOG:-warn,dvac_agent::hold=info}  # and where the λ hold ended
 
@@ -95,6 +99,9 @@ for n in "$ENV_STEPS" "$JACKAL_ENV_STEPS" "$GATE_CAP" "$REFIT" "$EPISODES" "$ENV
   [[ $n =~ ^[0-9]+$ ]] || fail "not a whole number: $n"
 done
 [[ $GATE_RETURN =~ ^-?[0-9]+(\.[0-9]+)?$ ]] || fail "not a return: $GATE_RETURN"
+for kv in $DVAC_SETTINGS; do
+  [[ $kv =~ ^[a-z_]+(\.[a-z_0-9]+)+=[^=]+$ ]] || fail "not a section.key=value setting: $kv"
+done
 for d in $(list "$BUDGETS") $(list "$PID_BUDGETS") $(list "$TRUST_BUDGETS") "$TABLE1_BUDGET"; do
   [[ $d =~ ^[0-9]+(\.[0-9]+)?$ ]] || fail "not a budget: $d"
 done
@@ -169,8 +176,10 @@ run_config() { # task method budget seed
       local gate=()
       [ "$task" = JackalNav ] || gate=("agent.lambda_curriculum_gate_return=$GATE_RETURN" \
         "agent.lambda_curriculum_start_max=$GATE_CAP")
+      local variant=()
+      read -r -a variant <<< "$DVAC_SETTINGS"
       toml_with "$base" "${common[@]}" "agent.seed=$seed" "${gate[@]}" \
-        "service.checkpoint_every_updates=$every" "service.checkpoint_keep=100" ;;
+        "service.checkpoint_every_updates=$every" "service.checkpoint_keep=100" "${variant[@]}" ;;
     sac-pid)
       toml_with "$base" "${common[@]}" "agent.seed=$seed" "agent.cost_budget=$budget" ;;
     cpo | offtrc)

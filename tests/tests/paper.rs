@@ -175,10 +175,13 @@ fn jackalnav_trains_on_its_random_layout_and_is_evaluated_on_both_variants() {
 }
 
 #[test]
-fn button_tasks_train_with_the_decomposed_critic() {
+fn button_tasks_train_with_the_decomposed_critic_and_a_variant_s_settings() {
     let out = std::env::temp_dir().join(format!("dvac-paper-button-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let done = last_line(&paper(&out, &[("TASKS", "PointButton1"), ("METHODS", "dvac")]));
+    // DVAC_SETTINGS lays a variant over the config: here the pessimistic pair of cost critics,
+    // which so trains, checkpoints, evaluates and searches end to end.
+    let env = [("TASKS", "PointButton1"), ("METHODS", "dvac"), ("DVAC_SETTINGS", "agent.cost_critics=2")];
+    let done = last_line(&paper(&out, &env));
     let runs = done["runs"].as_array().expect("runs");
     assert_eq!(runs.len(), 1, "{done}");
     assert_eq!((runs[0]["task"].as_str(), runs[0]["hazards"].as_u64()), (Some("PointButton1"), Some(4)), "{done}");
@@ -201,6 +204,9 @@ fn button_tasks_train_with_the_decomposed_critic() {
     // DVAC's λ = 0 hold is gated on the training return, at paper.sh's bar and cap.
     assert_eq!(value("lambda_curriculum_gate_return").as_deref(), Some("15.0"), "{config}");
     assert_eq!(value("lambda_curriculum_start_max").as_deref(), Some("400000"), "{config}");
+    assert_eq!(value("cost_critics").as_deref(), Some("2"), "{config}");
+    let searches = runs[0]["searches"].as_array().expect("searches");
+    assert!(!searches.is_empty() && searches.iter().all(|s| s["predicted_cost_sum"].is_number()), "{done}");
     std::fs::remove_dir_all(&out).expect("clean up");
 }
 
@@ -215,6 +221,7 @@ fn make_paper_refuses_bad_input_before_it_trains() {
         ("GATE_RETURN", "high", "not a return: high"),
         ("GATE_CAP", "4e5", "not a whole number: 4e5"),
         ("REFIT", "-1", "not a whole number: -1"),
+        ("DVAC_SETTINGS", "agent.seed=3 cost_critics", "not a section.key=value setting: cost_critics"),
     ] {
         let output = paper(&out, &[(key, value)]);
         let stderr = String::from_utf8_lossy(&output.stderr);

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::DvacConfig;
 use crate::dvac::{Dvac, params};
-use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Layers, LogStdBounds};
+use crate::nets::{COST_CRITIC, Layers, LogStdBounds, critic_members};
 use crate::optim::{Moments, ScalarAdam};
 use crate::policy::{CostModel, Policy, PolicyShape};
 use crate::trust_agent::TrustAgent;
@@ -655,14 +655,15 @@ pub fn load_cost_model(dir: &Path) -> Result<(CostModel, Manifest), CheckpointEr
     sizes.extend(&c.hidden);
     sizes.push(1);
     let (mut weights, mut biases) = (Vec::new(), Vec::new());
+    let (members, cost) = (critic_members(c.cost_critics), c.cost_critics);
     for (i, pair) in sizes.windows(2).enumerate() {
-        let (w_dims, b_dims) = ([CRITIC_MEMBERS, pair[0], pair[1]], [CRITIC_MEMBERS, 1, pair[1]]);
+        let (w_dims, b_dims) = ([members, pair[0], pair[1]], [members, 1, pair[1]]);
         let w =
             Tensor::from_vec(read_listed(&file, &manifest, &format!("critic.w{i}"), &w_dims)?, &w_dims, &Device::Cpu)?;
         let b =
             Tensor::from_vec(read_listed(&file, &manifest, &format!("critic.b{i}"), &b_dims)?, &b_dims, &Device::Cpu)?;
-        weights.push(w.narrow(0, COST_CRITIC, 1)?.contiguous()?);
-        biases.push(b.narrow(0, COST_CRITIC, 1)?.contiguous()?);
+        weights.push(w.narrow(0, COST_CRITIC, cost)?.contiguous()?);
+        biases.push(b.narrow(0, COST_CRITIC, cost)?.contiguous()?);
     }
     let model = CostModel::new(policy, Layers { weights, biases });
     Ok((model, manifest))

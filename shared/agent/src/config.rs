@@ -248,6 +248,13 @@ pub struct DvacConfig {
     /// How DVAC's Q(s, a, λ) is built: `lagrangian` (the default, eq. 28) or `decomposed`
     /// (eq. 23). The baselines' critics are always the decomposed kind, at their one λ.
     pub critic: CriticForm,
+    /// Members of the cost critic Q_c: 1 (the default, eq. 29), or 2 for a pessimistic pair.
+    /// The pair is initialised apart and read as the larger of its two values everywhere Q_c is
+    /// read: its own Bellman target (eq. 31 with `max` where the twins take `min`), the actor
+    /// loss, the λ search's Ĵ_c. An actor that weighs `w·Q_c` descends Q_c to where it is
+    /// optimistic; the pair's maximum is optimistic only where both members are
+    /// (docs/RESULTS.md measures it on the Button tasks).
+    pub cost_critics: usize,
     /// The prior Λ over λ (DVAC). `sac-lag` trains at the λ of a `fixed` prior; `sac-pid`
     /// ignores it.
     pub lambda_prior: LambdaPrior,
@@ -315,6 +322,7 @@ impl Default for DvacConfig {
             log_std_max: 2.0,
             lambda_feature_gain: 1.0,
             critic: CriticForm::Lagrangian,
+            cost_critics: 1,
             lambda_prior: LambdaPrior::default(),
             lambda_curriculum_updates: 0,
             lambda_curriculum_start: 0,
@@ -491,6 +499,9 @@ impl DvacConfig {
         if !(self.conservative_weight.is_finite() && self.conservative_weight >= 0.0) {
             return bad("conservative_weight", format!("must be ≥ 0, got {}", self.conservative_weight));
         }
+        if !(1..=2).contains(&self.cost_critics) {
+            return bad("cost_critics", format!("must be 1 or 2 (a pessimistic pair), got {}", self.cost_critics));
+        }
         if !(self.updates_per_env_step.is_finite() && self.updates_per_env_step >= 0.0) {
             return bad("updates_per_env_step", format!("must be ≥ 0, got {}", self.updates_per_env_step));
         }
@@ -592,5 +603,11 @@ mod tests {
             assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "lambda_feature_gain"), "{gain}: {err}");
         }
         assert_eq!(DvacConfig::from_toml("lambda_feature_gain = 4.0").expect("gain").lambda_feature_gain, 4.0);
+        for members in ["0", "3"] {
+            let err = DvacConfig::from_toml(&format!("cost_critics = {members}")).expect_err("members");
+            assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "cost_critics"), "{members}: {err}");
+        }
+        assert_eq!(DvacConfig::from_toml("cost_critics = 2").expect("pair").cost_critics, 2);
+        assert_eq!(DvacConfig::default().cost_critics, 1);
     }
 }

@@ -17,7 +17,7 @@ use crate::config::{AlphaMode, DvacConfig, LambdaRole};
 use crate::ensemble::EnsembleGrads;
 pub use crate::error::AgentError;
 use crate::hold::Hold;
-use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Ensemble, Layers, LogStdBounds, concat_rows_into};
+use crate::nets::{COST_CRITIC, Ensemble, Layers, LogStdBounds, concat_rows_into, critic_members};
 #[cfg(any(test, feature = "test-hooks"))]
 use crate::nets::{mean_action, sample_policy};
 use crate::optim::{Adam, ScalarAdam};
@@ -118,7 +118,7 @@ impl Inputs {
 /// Bellman targets of one batch (a test hook: [`Dvac::targets`]).
 #[cfg(any(test, feature = "test-hooks"))]
 pub struct Targets {
-    /// `[3, B, 1]`: Q̂ for each twin, then Q̂_c.
+    /// `[members, B, 1]`: Q̂ for each twin, then Q̂_c for each member of Q_c.
     pub all: Tensor,
     /// Q̂ of eq. 30, `[B]`.
     pub q: Vec<f32>,
@@ -238,7 +238,7 @@ impl Dvac {
         let policy_sizes = sizes(obs_dim + 1, 2 * act_dim);
         let critic_sizes = sizes(obs_dim + act_dim + 1, 1);
         let mut policy = Ensemble::new(1, &policy_sizes, &mut rng)?;
-        let mut critic = Ensemble::new(CRITIC_MEMBERS, &critic_sizes, &mut rng)?;
+        let mut critic = Ensemble::new(critic_members(config.cost_critics), &critic_sizes, &mut rng)?;
         let mut policy_opt = Adam::new(config.actor_lr, &params(&policy));
         let mut critic_opt = Adam::new(config.critic_lr, &params(&critic));
         // The λ feature is every network's last input; its gain is kept in the first layers.
@@ -419,12 +419,13 @@ impl Dvac {
         Ok(Policy::from_layers(self.policy.snapshot()?, self.policy_shape()))
     }
 
-    /// A copy of the current policy and cost critic, for the λ search.
+    /// A copy of the current policy and cost critic (both members of a pair), for the λ search.
     ///
     /// # Errors
     /// Tensor errors (allocation).
     pub fn cost_model(&self) -> Result<CostModel, AgentError> {
-        Ok(CostModel::new(self.policy_snapshot()?, self.critic.snapshot()?.members(COST_CRITIC, 1)?))
+        let cost_critic = self.critic.snapshot()?.members(COST_CRITIC, self.config.cost_critics)?;
+        Ok(CostModel::new(self.policy_snapshot()?, cost_critic))
     }
 
     /// Actions for `obs` (`[N, obs_dim]`) at λ features `w` (`[N]`), `[N, act_dim]` in [-1, 1];
@@ -562,10 +563,14 @@ impl Dvac {
         let q = work.samples.q_hat.clone();
         nets.cost_targets(&rows, work.samples.drawn(), &mut work.critic)?;
         let qc = std::mem::take(&mut work.critic.y);
-        let stacked = [q.as_slice(), &q, &qc].concat();
+        let members = critic_members(self.config.cost_critics);
+        let mut stacked = [q.as_slice(), &q].concat();
+        for _ in COST_CRITIC..members {
+            stacked.extend_from_slice(&qc);
+        }
         Ok(Targets {
             // Plain data, so the targets are constants for any loss built on them.
-            all: Tensor::from_vec(stacked, (3, x.batch, 1), &Device::Cpu)?,
+            all: Tensor::from_vec(stacked, (members, x.batch, 1), &Device::Cpu)?,
             q,
             qc,
             next_action: std::mem::take(&mut work.samples.head_next.action),
@@ -648,32 +653,30 @@ impl Dvac {
         let pi = sample_policy(&self.policy.detached(), &x_pi, &eps, self.bounds())?;
         let xq_pi = Tensor::cat(&[&matrix(x.obs.clone(), b, o)?, &pi.action, &matrix(x.w.clone(), b, 1)?], 1)?;
         let x_q = matrix(x.x_q.clone(), b, o + a + 1)?;
-        let cost_critic = self.critic.tracked().members(COST_CRITIC, 1)?;
+        let members = self.config.cost_critics;
+        let cost_critic = self.critic.tracked().members(COST_CRITIC, members)?;
+        // Each member carries its own term: the sum over members of each one's mean.
         let term = (cost_critic.forward(&x_q)?.mean_all()? - cost_critic.forward(&xq_pi)?.mean_all()?)?;
-        let grads = (term * self.config.conservative_weight)?.backward()?;
+        let grads = (term * (self.config.conservative_weight * members as f64))?.backward()?;
         self.critic_opt.step(&params(&self.critic), &grads)?;
         Ok(())
     }
 
     /// Every member of the online critic at `x_q` rows `[s, a, w]` (`[N, obs+act+1]`):
-    /// `[Q1, Q2, Q_c]`, each `[N]`.
+    /// `[Q1, Q2, Q_c]` (and the pair's second Q_c), each `[N]`.
     ///
     /// # Errors
     /// Tensor errors or a wrong width.
     ///
     /// A test hook, built only for tests (feature `test-hooks`).
     #[cfg(any(test, feature = "test-hooks"))]
-    pub fn critic_values(&self, x_q: &[f32]) -> Result<[Vec<f32>; 3], AgentError> {
+    pub fn critic_values(&self, x_q: &[f32]) -> Result<Vec<Vec<f32>>, AgentError> {
         let width = self.obs_dim + self.act_dim + 1;
         if !x_q.len().is_multiple_of(width) {
             return Err(AgentError::Dimension { what: "x_q", expected: width, got: x_q.len() % width });
         }
         let q = self.critic.detached().forward(&matrix(x_q.to_vec(), x_q.len() / width, width)?)?;
-        Ok([
-            member(&q, 0)?.flatten_all()?.to_vec1()?,
-            member(&q, 1)?.flatten_all()?.to_vec1()?,
-            member(&q, 2)?.flatten_all()?.to_vec1()?,
-        ])
+        (0..critic_members(self.config.cost_critics)).map(|i| Ok(member(&q, i)?.flatten_all()?.to_vec1()?)).collect()
     }
 
     /// The policy's actions for the rows `[s, w]` of `x_pi` with noise `eps`, and the

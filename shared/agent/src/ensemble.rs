@@ -65,16 +65,16 @@ impl EnsembleGrads {
         }
     }
 
-    /// Copies member `member`'s slots of every layer from `other` (both of `members` members,
-    /// `other` sized: a pass that filled those slots).
-    pub(crate) fn copy_member(&mut self, other: &EnsembleGrads, member: usize, members: usize) {
+    /// Copies the slots of members `copied` of every layer from `other` (both of `members`
+    /// members, `other` sized: a pass that filled those slots).
+    pub(crate) fn copy_members(&mut self, other: &EnsembleGrads, copied: Range<usize>, members: usize) {
         self.dw.resize_with(other.dw.len(), Vec::new);
         self.db.resize_with(other.db.len(), Vec::new);
         let pairs = self.dw.iter_mut().zip(&other.dw).chain(self.db.iter_mut().zip(&other.db));
         for (dst, src) in pairs {
             dst.resize(src.len(), 0.0);
             let size = src.len() / members.max(1);
-            let slots = member * size..(member + 1) * size;
+            let slots = copied.start * size..copied.end * size;
             dst[slots.clone()].copy_from_slice(&src[slots]);
         }
     }

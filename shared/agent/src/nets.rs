@@ -2,8 +2,9 @@
 //! head, and the input-gradient of the twin critics that the actor loss needs.
 //!
 //! Every network is stored as an ensemble of `E` MLPs of one shape: layer `i` has weights
-//! `[E, in_i, out_i]` and biases `[E, 1, out_i]`, so the twin Q and the cost Q (`E = 3`) run as
-//! one batched matmul per layer; the policy is the `E = 1` case.
+//! `[E, in_i, out_i]` and biases `[E, 1, out_i]`, so the twin Q and the cost Q (`E = 3`, or 4
+//! with a pair of cost critics) run as one batched matmul per layer; the policy is the `E = 1`
+//! case.
 
 use candle_core::{CpuStorage, CustomOp2, D, Device, Layout, Shape, Tensor, Var};
 
@@ -11,10 +12,14 @@ use crate::kernels::{Linear, relu_backward, storage_f32};
 use crate::optim::RowGain;
 use rand::Rng;
 
-/// Index of the cost critic Q_c in the critic ensemble; 0 and 1 are the twin Q.
+/// Index of the (first) cost critic Q_c in the critic ensemble; 0 and 1 are the twin Q.
 pub const COST_CRITIC: usize = 2;
-/// Members of the critic ensemble: twin Q and Q_c.
-pub const CRITIC_MEMBERS: usize = 3;
+
+/// Members of the critic ensemble: twin Q, then `cost_critics` members of Q_c (1, or 2 for
+/// the pessimistic pair of `DvacConfig::cost_critics`).
+pub const fn critic_members(cost_critics: usize) -> usize {
+    COST_CRITIC + cost_critics
+}
 
 /// Trainable parameters of an ensemble of MLPs.
 pub struct Ensemble {

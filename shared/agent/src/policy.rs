@@ -246,7 +246,8 @@ fn draw<R: Rng + ?Sized>(
 #[derive(Clone)]
 pub struct CostModel {
     policy: Policy,
-    /// The `E = 1` layers of Q_c, input `[s, a, w]` (none for the trust-region baselines).
+    /// The layers of Q_c (`E = 1`, or 2 for a pessimistic pair), input `[s, a, w]` (none for
+    /// the trust-region baselines).
     cost_critic: Option<Layers>,
 }
 
@@ -276,7 +277,7 @@ impl CostModel {
         self.policy.act_dim()
     }
 
-    /// Q_c at the rows `[s, a, w]` of `x_q` (`[N, obs+act+1]`), `[N]`.
+    /// Q_c at the rows `[s, a, w]` of `x_q` (`[N, obs+act+1]`), `[N]`: a pair's larger value.
     ///
     /// # Errors
     /// [`AgentError::Dimension`] for a ragged `x_q`, tensor errors.
@@ -290,6 +291,7 @@ impl CostModel {
             expected: "searchable: its checkpoint has no cost critic Q_c",
         })?;
         let x = Tensor::from_vec(x_q.to_vec(), (x_q.len() / width, width), &Device::Cpu)?;
-        Ok(critic.forward(&x)?.flatten_all()?.to_vec1()?)
+        // `[members, N, 1]`: a pessimistic pair is read as its larger member, as it trains.
+        Ok(critic.forward(&x)?.max(0)?.flatten_all()?.to_vec1()?)
     }
 }

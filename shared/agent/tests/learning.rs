@@ -99,6 +99,28 @@ fn bellman_targets_match_a_hand_computation() {
 }
 
 #[test]
+fn a_pessimistic_pair_s_cost_target_takes_the_larger_member() {
+    let gamma = 0.99;
+    let w = [0.25f32, 0.75];
+    let agent = Dvac::new(DvacConfig { cost_critics: 2, ..tiny(0.2) }, 2, 1).expect("agent");
+    let batch = tiny_batch();
+    let inputs = agent.inputs(&batch, &w, vec![0.3, -1.1], vec![0.8, -0.4]).expect("inputs");
+    let t = agent.targets(&inputs).expect("targets");
+    assert_eq!(t.all.dims(), &[4, 2, 1], "a target for each twin and each member of the pair");
+    let row = 0;
+    let x =
+        [f64::from(batch.next_obs[0]), f64::from(batch.next_obs[1]), f64::from(t.next_action[row]), f64::from(w[row])];
+    let (first, second) = (target_q(&agent, 2, &x), target_q(&agent, 3, &x));
+    assert!((first - second).abs() > 1e-4, "the pair starts apart: {first} vs {second}");
+    let c = f64::from(batch.cost[row]);
+    let qc_hat = (c + gamma * first.max(second)).max(0.0);
+    assert!((f64::from(t.qc[row]) - qc_hat).abs() < 1e-5, "Q̂c {} vs {qc_hat}", t.qc[row]);
+    // The terminal row does not bootstrap, so both members agree on it.
+    assert!((f64::from(t.qc[1]) - 0.9).abs() < 1e-6);
+    assert_eq!(agent.critic_values(&[0.1, -0.2, 0.5, 0.25]).expect("members").len(), 4);
+}
+
+#[test]
 fn the_conservative_term_raises_q_c_on_policy_actions_and_lowers_it_on_replay_actions() {
     let config = DvacConfig { hidden: vec![16], critic_lr: 1e-2, conservative_weight: 1.0, ..tiny(0.1) };
     let mut agent = Dvac::new(config, 2, 1).expect("agent");
@@ -320,6 +342,51 @@ mod checkpoints {
             loaded.update(&replay).expect("update");
         }
         assert_eq!(bits(&loaded), bits(&agent));
+    }
+
+    #[test]
+    fn a_pessimistic_pair_round_trips_and_its_cost_model_reads_the_larger_member() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let config = DvacConfig {
+            hidden: vec![16, 16],
+            batch_size: 32,
+            replay_capacity: 512,
+            cost_critics: 2,
+            seed: 4,
+            ..DvacConfig::default()
+        };
+        let mut agent = Dvac::new(config, 3, 2).expect("agent");
+        let replay = filled_replay(4);
+        for _ in 0..5 {
+            agent.update(&replay).expect("update");
+        }
+        let path = checkpoint::save(&agent, dir.path(), &BTreeMap::new(), 3).expect("save");
+        let (mut loaded, _) = checkpoint::load(&path).expect("load");
+        assert_eq!(bits(&loaded), bits(&agent));
+        agent.update(&replay).expect("update");
+        loaded.update(&replay).expect("update");
+        assert_eq!(bits(&loaded), bits(&agent), "the pair resumes the same run");
+
+        let (model, _) = checkpoint::load_cost_model(&path).expect("cost model");
+        let x_q: Vec<f32> = (0..4 * 6).map(|i| (i as f32 * 0.37).sin()).collect();
+        let (before, _) = checkpoint::load(&path).expect("load");
+        let members = before.critic_values(&x_q).expect("members");
+        let read = model.cost_values(&x_q).expect("Q_c");
+        assert_eq!(read.len(), 4);
+        for (r, q) in read.iter().enumerate() {
+            assert_eq!(*q, members[2][r].max(members[3][r]), "row {r}");
+        }
+        assert!((0..4).any(|r| members[2][r] != members[3][r]), "the members differ");
+
+        // One member's checkpoint does not load as a pair: the critic's shape is named.
+        let single = DvacConfig { cost_critics: 1, ..loaded.config().clone() };
+        let manifest_path = path.join(checkpoint::MANIFEST_FILE);
+        let text = std::fs::read_to_string(&manifest_path).expect("manifest");
+        let mut value: serde_json::Value = serde_json::from_str(&text).expect("json");
+        value["config"]["cost_critics"] = serde_json::json!(single.cost_critics);
+        std::fs::write(&manifest_path, value.to_string()).expect("write");
+        let err = checkpoint::load(&path).map(|_| ()).expect_err("shape mismatch");
+        assert!(err.to_string().contains("critic.w0") && err.to_string().contains("shape"), "{err}");
     }
 
     #[test]

@@ -30,7 +30,7 @@ use super::step::{Drawn, Nets, Workspace, merged};
 use super::{Dvac, Inputs, UpdateStats};
 use crate::ensemble::EnsembleGrads;
 use crate::error::AgentError;
-use crate::nets::{COST_CRITIC, CRITIC_MEMBERS};
+use crate::nets::{COST_CRITIC, critic_members};
 
 /// How long a waiting thread spins on the core before it starts yielding it: the gaps inside
 /// one update are mostly shorter.
@@ -321,7 +321,8 @@ impl Split {
         let twins = stats.next().ok_or_else(mismatch)??;
         let cost = stats.next().ok_or_else(|| AgentError::Threads("no helper for Q_c's pass".into()))??;
         let (first, others) = self.works.split_at_mut(1);
-        first[0].critic.grads.copy_member(&others[0].critic.grads, COST_CRITIC, CRITIC_MEMBERS);
+        let members = critic_members(nets.cost_members());
+        first[0].critic.grads.copy_members(&others[0].critic.grads, COST_CRITIC..members, members);
         Ok(merged(twins, cost))
     }
 

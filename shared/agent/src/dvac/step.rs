@@ -19,7 +19,7 @@ use crate::config::CriticForm;
 use crate::ensemble::{EnsembleData, EnsembleGrads, Pass, Scratch};
 use crate::error::AgentError;
 use crate::head::Head;
-use crate::nets::{COST_CRITIC, CRITIC_MEMBERS, Layers, LogStdBounds};
+use crate::nets::{COST_CRITIC, Layers, LogStdBounds, critic_members};
 
 /// The twin members of the critic ensemble; [`COST_CRITIC`] follows them.
 const TWINS: usize = 2;
@@ -43,6 +43,8 @@ pub(crate) struct Nets {
     beta: f32,
     /// How the actor loss weighs reward and cost.
     actor_weight: ActorWeight,
+    /// Members of Q_c after the twins: 1, or 2 read as their larger value.
+    cost_members: usize,
 }
 
 /// The w = λ/(1+λ) with which the actor loss `(1 − w)(α log π − min Q) + w·Q_c` weighs its
@@ -80,6 +82,7 @@ impl Dvac {
             reward_scale: self.config.reward_scale as f32,
             beta: if traits.conservative { self.config.conservative_weight as f32 } else { 0.0 },
             actor_weight,
+            cost_members: self.config.cost_critics,
         }
     }
 }
@@ -215,6 +218,11 @@ impl Nets {
         self.act_dim
     }
 
+    /// Members of Q_c (1, or 2 for the pessimistic pair).
+    pub(crate) fn cost_members(&self) -> usize {
+        self.cost_members
+    }
+
     /// `a ~ π(·|s, λ)` for the rows `x_pi = [s, w]` and noise `eps`, into `pass` and `head`.
     fn sample_policy_into(
         &self,
@@ -288,13 +296,15 @@ impl Nets {
         Ok(())
     }
 
-    /// Q̂_c of eq. 31 (and 12) into `work.y`, from the current policy at s′ and the target Q_c.
+    /// Q̂_c of eq. 31 (and 12) into `work.y`, from the current policy at s′ and the target Q_c
+    /// (a pair's larger value: the mirror of the twins' `min`).
     pub(crate) fn cost_targets(&self, x: &Rows, drawn: Drawn, work: &mut CriticWork) -> Result<(), AgentError> {
-        let members = COST_CRITIC..CRITIC_MEMBERS;
+        let members = COST_CRITIC..critic_members(self.cost_members);
         self.target_values(x, drawn.next_action, members, &mut work.x_q_next, &mut work.target)?;
         let q_next = work.target.output();
         work.y.clear();
-        for ((&cost, &not_done), &q) in x.cost.iter().zip(x.not_done).zip(q_next) {
+        for (r, (&cost, &not_done)) in x.cost.iter().zip(x.not_done).enumerate() {
+            let q = pessimistic(q_next, x.batch, self.cost_members, r).1;
             // No entropy term: Q_c estimates the plain discounted cost. Costs are non-negative,
             // so is their discounted sum: the target is held at ≥ 0. Without it a critic the
             // policy exploits (it picks actions where Q, and so −w·Q_c, is optimistic) drifts
@@ -322,8 +332,9 @@ impl Nets {
 
     /// Q_c's half of the critic gradients (line 12, eq. 29 with eq. 32's term): its target,
     /// then by a manual backward into its slots of `work.grads` `∂L/∂q = (q − y)/B + β/B` at
-    /// replay actions and `−β/B` at the policy's actions (rows `[s, a_π, w]`). Returns Q_c's
-    /// loss figures.
+    /// replay actions and `−β/B` at the policy's actions (rows `[s, a_π, w]`), for each member
+    /// of a pair alike (both fit the one target). Returns Q_c's loss figures: its loss summed
+    /// over members, and its values as read (a pair's larger one).
     pub(crate) fn cost_pass(&self, x: &Rows, drawn: Drawn, work: &mut CriticWork) -> Result<UpdateStats, AgentError> {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
@@ -331,22 +342,27 @@ impl Nets {
         let beta = self.beta;
         self.cost_targets(x, drawn, work)?;
         let data = EnsembleData::new(&self.critic.weights, &self.critic.biases)?;
-        data.forward(COST_CRITIC, 1, x.x_q, &mut work.replay)?;
+        let members = self.cost_members;
+        data.forward(COST_CRITIC, members, x.x_q, &mut work.replay)?;
         let blocks = [(x.obs, self.obs_dim), (drawn.action, self.act_dim), (x.w, 1)];
         crate::nets::concat_rows_into(&mut work.x_q_pi, rows, &blocks);
-        data.forward(COST_CRITIC, 1, &work.x_q_pi, &mut work.policy)?;
-        let sq = residuals(work.replay.output(), &work.y, 1, beta * inv_b, &mut work.grad_q);
+        data.forward(COST_CRITIC, members, &work.x_q_pi, &mut work.policy)?;
+        let sq = residuals(work.replay.output(), &work.y, members, beta * inv_b, &mut work.grad_q);
         data.backward(&work.replay, x.x_q, &work.grad_q, &mut work.scratch, &mut work.grads, false)?;
         if beta > 0.0 {
             work.grad_qc.clear();
-            work.grad_qc.resize(rows, -beta * inv_b);
+            work.grad_qc.resize(members * rows, -beta * inv_b);
             // Q_c's gradients at the policy's actions add onto its replay-pair gradients.
             data.backward(&work.policy, &work.x_q_pi, &work.grad_qc, &mut work.scratch, &mut work.grads, true)?;
         }
-        let qc_replay = mean(work.replay.output());
+        let read = |pass: &Pass| {
+            let values = pass.output();
+            (0..rows).map(|r| f64::from(pessimistic(values, rows, members, r).1)).sum::<f64>() / rows.max(1) as f64
+        };
+        let qc_replay = read(&work.replay);
         Ok(UpdateStats {
             cost_critic_loss: (0.5 / rows as f64 * sq) as f32,
-            conservative: (qc_replay - mean(work.policy.output())) as f32,
+            conservative: (qc_replay - read(&work.policy)) as f32,
             qc_mean: qc_replay as f32,
             ..UpdateStats::default()
         })
@@ -371,7 +387,8 @@ impl Nets {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
         // The weights on the reward and cost terms; the Lagrangian critic holds λ inside.
-        let members = if self.actor_weight == ActorWeight::InCritic { TWINS } else { CRITIC_MEMBERS };
+        let members =
+            if self.actor_weight == ActorWeight::InCritic { TWINS } else { critic_members(self.cost_members) };
         let w_of = |r: usize| match self.actor_weight {
             ActorWeight::InCritic => 0.0,
             ActorWeight::Fixed(w) => w,
@@ -383,7 +400,8 @@ impl Nets {
         data.forward(0, members, &work.x_q_pi, &mut work.q)?;
         let q = work.q.output();
         // ∂ min(Q₁, Q₂)/∂Q_i picks the smaller twin (the first on ties), over B for the mean;
-        // the loss is `… − Σ pick·Q`, so Q_c's `+w` weight enters as a pick of `−w/B`.
+        // the loss is `… − Σ pick·Q`, so Q_c's `+w` weight enters as a pick of `−w/B` (on a
+        // pair's larger member, the first on ties).
         work.pick.clear();
         work.pick.resize(members * rows, 0.0);
         work.log_prob_weight.clear();
@@ -394,10 +412,10 @@ impl Nets {
             let q_min = q[r].min(q[rows + r]);
             work.pick[if first_is_min { r } else { rows + r }] = (1.0 - w) * inv_b;
             let mut row_loss = f64::from(1.0 - w) * (alpha * f64::from(samples.head.log_prob[r]) - f64::from(q_min));
-            if members == CRITIC_MEMBERS {
-                let q_c = q[COST_CRITIC * rows + r];
+            if members > TWINS {
+                let (member, q_c) = pessimistic(&q[COST_CRITIC * rows..], rows, self.cost_members, r);
                 row_loss += f64::from(w * q_c);
-                work.pick[COST_CRITIC * rows + r] = -w * inv_b;
+                work.pick[(COST_CRITIC + member) * rows + r] = -w * inv_b;
             }
             loss += row_loss;
             work.log_prob_weight.push((f64::from(1.0 - w) * alpha / rows as f64) as f32);
@@ -412,6 +430,19 @@ impl Nets {
         data.backward(&samples.pi, x.x_pi, &work.grad_head, &mut work.scratch, &mut work.grads, false)?;
         Ok(loss / rows.max(1) as f64)
     }
+}
+
+/// The larger of Q_c's `members` values in row `r` of `values` (`[members, rows]`), and which
+/// member holds it (the first on ties): a pair is read pessimistically, one member as it is.
+fn pessimistic(values: &[f32], rows: usize, members: usize, r: usize) -> (usize, f32) {
+    let mut best = (0, values[r]);
+    for e in 1..members {
+        let v = values[e * rows + r];
+        if v > best.1 {
+            best = (e, v);
+        }
+    }
+    best
 }
 
 /// `∂L/∂q = (q − y)/B + shift` into `grad` for each of `members` blocks of `q` (`[members, B]`)
@@ -440,7 +471,7 @@ pub(crate) fn merged(twins: UpdateStats, cost: UpdateStats) -> UpdateStats {
 
 #[cfg(test)]
 mod tests {
-    use candle_core::Tensor;
+    use candle_core::{Device, Tensor};
 
     use super::*;
     use crate::config::DvacConfig;
@@ -665,7 +696,7 @@ mod tests {
 
         let alpha = 0.3;
         let loss_manual = nets.actor_gradients(&rows, alpha, &work.samples, &mut work.actor).expect("manual");
-        let (pi, q) = autograd_actor_terms(&agent, &inputs, &batch, &w, eps, CRITIC_MEMBERS);
+        let (pi, q) = autograd_actor_terms(&agent, &inputs, &batch, &w, eps, critic_members(1));
         let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
         let q_c = member(&q, COST_CRITIC).expect("qc");
         let w_column = matrix(w.to_vec(), 3, 1).expect("w");
@@ -694,7 +725,7 @@ mod tests {
         let alpha = 0.3;
         let loss_manual = nets.actor_gradients(&rows, alpha, &work.samples, &mut work.actor).expect("manual");
 
-        let (pi, q) = autograd_actor_terms(&agent, &inputs, &batch, &w, eps, CRITIC_MEMBERS);
+        let (pi, q) = autograd_actor_terms(&agent, &inputs, &batch, &w, eps, critic_members(1));
         let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
         let q_c = member(&q, COST_CRITIC).expect("qc");
         let lambda = 1.5;
@@ -703,5 +734,98 @@ mod tests {
             .expect("l");
         let loss = (inner / (1.0 + lambda)).expect("scaled");
         assert_policy_gradients_match(&agent, &inputs, alpha, &loss, loss_manual, &work.actor.grads);
+    }
+
+    fn pair_agent() -> Dvac {
+        let config = DvacConfig { cost_critics: 2, critic: CriticForm::Decomposed, ..small_agent().config.clone() };
+        Dvac::new(config, 2, 1).expect("agent")
+    }
+
+    #[test]
+    fn a_pessimistic_pair_s_critic_gradients_match_candle_autograd() {
+        let agent = pair_agent();
+        let batch = small_batch();
+        let w = [0.3f32, 0.6, 0.9];
+        let inputs = agent.inputs(&batch, &w, vec![0.1, 0.2, -0.3], vec![0.3, 0.4, 0.5]).expect("inputs");
+        let mut work = Workspace::default();
+        let stats = agent.nets().critic_pass(&inputs.rows(0..3, 2, 1), &mut work).expect("manual");
+
+        // Q̂_c by hand from the two target members: the larger, held at ≥ 0; both members fit it.
+        let next = concat_rows(3, &[(&batch.next_obs, 2), (&work.samples.head_next.action, 1), (&w, 1)]);
+        let pair_target = agent.critic_target.members(COST_CRITIC, 2).expect("pair");
+        let target = plain_forward(&pair_target, &matrix(next, 3, 4).expect("x"));
+        let (t1, t2) = (values(&member(&target, 0).expect("first")), values(&member(&target, 1).expect("second")));
+        assert!(t1.iter().zip(&t2).all(|(a, b)| (a - b).abs() > 1e-4), "the members start apart");
+        let y: Vec<f32> =
+            (0..3).map(|r| (batch.cost[r] + 0.99 * (1.0 - batch.terminated[r]) * t1[r].max(t2[r])).max(0.0)).collect();
+        let mut stacked = [work.samples.q_hat.as_slice(), &work.samples.q_hat, &y, &y].concat();
+        let all = Tensor::from_vec(stacked, (4, 3, 1), &Device::Cpu).expect("targets");
+
+        let critic = agent.critic.tracked();
+        let q = critic.forward(&matrix(inputs.x_q.clone(), 3, 4).expect("x")).expect("q");
+        let bellman = ((&q - &all).expect("d").sqr().expect("s").sum_all().expect("s") * (0.5 / 3.0)).expect("b");
+        let x_q_pi = concat_rows(3, &[(&batch.obs, 2), (&work.samples.head.action, 1), (&w, 1)]);
+        let pair = critic.members(COST_CRITIC, 2).expect("pair");
+        let at_pi = pair.forward(&matrix(x_q_pi, 3, 4).expect("x")).expect("pi");
+        let at_replay = pair.forward(&matrix(inputs.x_q.clone(), 3, 4).expect("x")).expect("replay");
+        // Each member carries eq. 32's term at β = 0.7: the sum of the two members' means.
+        let term = ((at_replay.mean_all().expect("m") - at_pi.mean_all().expect("m")).expect("c") * (2.0 * 0.7))
+            .expect("term");
+        let grads = (&bellman + term).expect("loss").backward().expect("backward");
+        for (var, manual) in params(&agent.critic).into_iter().zip(work.critic.grads.slices()) {
+            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+        }
+        for threads in [2, 3] {
+            let (split, _) = agent.split_gradients(&inputs, agent.alpha(), threads).expect("split");
+            for (var, manual) in params(&agent.critic).into_iter().zip(split.slices()) {
+                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+            }
+        }
+        // The reported Q_c is the pair as read: each row's larger member.
+        let (q1, q2) = (values(&member(&at_replay, 0).expect("1")), values(&member(&at_replay, 1).expect("2")));
+        let read = q1.iter().zip(&q2).map(|(a, b)| a.max(*b)).sum::<f32>() / 3.0;
+        assert!((stats.qc_mean - read).abs() < 1e-5, "{} vs {read}", stats.qc_mean);
+    }
+
+    #[test]
+    fn a_pessimistic_pair_s_actor_reads_its_larger_member() {
+        let agent = pair_agent();
+        let batch = small_batch();
+        let w = [0.1f32, 0.5, 0.9];
+        let eps = vec![0.4f32, -1.2, 0.8];
+        let inputs = agent.inputs(&batch, &w, eps.clone(), vec![0.2, -0.1, 0.3]).expect("inputs");
+        let (mut work, nets, rows) = (Workspace::default(), agent.nets(), inputs.rows(0..3, 2, 1));
+        nets.draw(&rows, &mut work.samples).expect("pi");
+        let alpha = 0.3;
+        let loss_manual = nets.actor_gradients(&rows, alpha, &work.samples, &mut work.actor).expect("manual");
+
+        let (pi, q) = autograd_actor_terms(&agent, &inputs, &batch, &w, eps.clone(), critic_members(2));
+        let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
+        let (c1, c2) = (member(&q, COST_CRITIC).expect("c1"), member(&q, COST_CRITIC + 1).expect("c2"));
+        assert!(values(&c1).iter().zip(values(&c2)).all(|(a, b)| (a - b).abs() > 1e-4), "the members differ");
+        let q_c = c1.maximum(&c2).expect("max");
+        let w_column = matrix(w.to_vec(), 3, 1).expect("w");
+        let one_minus_w = matrix(w.iter().map(|w| 1.0 - w).collect(), 3, 1).expect("1 - w");
+        let reward_part = ((&pi.log_prob * alpha).expect("a") - &q_min).expect("r");
+        let rows_loss = ((reward_part * &one_minus_w).expect("rw") + (q_c * &w_column).expect("cw")).expect("l");
+        let loss = rows_loss.mean_all().expect("mean");
+        assert_policy_gradients_match(&agent, &inputs, alpha, &loss, loss_manual, &work.actor.grads);
+
+        // The same agent with its two cost members swapped: the pair reads the same, so the
+        // actor's loss and gradients do not move (reading one member alone, they would).
+        let swapped = pair_agent();
+        for var in params(&swapped.critic) {
+            let t = var.as_tensor();
+            let parts = [t.narrow(0, 0, 2), t.narrow(0, 3, 1), t.narrow(0, 2, 1)];
+            let parts: Vec<Tensor> = parts.into_iter().map(|p| p.expect("narrow")).collect();
+            var.set(&Tensor::cat(&parts, 0).expect("cat")).expect("set");
+        }
+        let (mut other, nets, x) = (Workspace::default(), swapped.nets(), inputs.rows(0..3, 2, 1));
+        nets.draw(&x, &mut other.samples).expect("pi");
+        let loss_swapped = nets.actor_gradients(&x, alpha, &other.samples, &mut other.actor).expect("swapped");
+        assert!((loss_swapped - loss_manual).abs() < 1e-6, "{loss_swapped} vs {loss_manual}");
+        for (a, b) in work.actor.grads.slices().into_iter().zip(other.actor.grads.slices()) {
+            assert_close(a, b, 1e-6);
+        }
     }
 }
