@@ -9,8 +9,10 @@ pub fn mlp_macs(sizes: &[usize]) -> u64 {
 }
 
 /// FLOPs (2 per multiply-accumulate) of the matmuls in one [`crate::Dvac::update`] with batch
-/// `batch`, as the implementation runs them. A backward forms weight gradients (`F`) and input
-/// gradients (`F` less the first layer, whose input is always data: `F − L₁`):
+/// `batch`, as the implementation runs them with one cost critic (the default; a pessimistic
+/// pair, `cost_critics = 2`, adds a member to Q_c's passes and to the actor's). A backward
+/// forms weight gradients (`F`) and input gradients (`F` less the first layer, whose input is
+/// always data: `F − L₁`):
 ///
 /// | pass | per sample |
 /// |---|---|
