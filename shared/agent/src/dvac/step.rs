@@ -758,7 +758,7 @@ mod tests {
         assert!(t1.iter().zip(&t2).all(|(a, b)| (a - b).abs() > 1e-4), "the members start apart");
         let y: Vec<f32> =
             (0..3).map(|r| (batch.cost[r] + 0.99 * (1.0 - batch.terminated[r]) * t1[r].max(t2[r])).max(0.0)).collect();
-        let mut stacked = [work.samples.q_hat.as_slice(), &work.samples.q_hat, &y, &y].concat();
+        let stacked = [work.samples.q_hat.as_slice(), &work.samples.q_hat, &y, &y].concat();
         let all = Tensor::from_vec(stacked, (4, 3, 1), &Device::Cpu).expect("targets");
 
         let critic = agent.critic.tracked();
