@@ -95,6 +95,10 @@ declare -A ABLATIONS=(
   [carbutton1-decomposed-log-1-cw-0.1]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1"
   # The Button tasks' recipe (today's dvac-button.toml) on PointGoal1: one config for all four
   # tasks, if it keeps the Goal tasks' calibrated searches.
+  # The pessimistic pair of cost critics (agent.cost_critics, RESULTS §15) on the log prior,
+  # without and with eq. 32's term: does the pair do the term's job?
+  [pointbutton1-decomposed-log-1-pair]="$BUTTON $LOG_PRIOR_1 agent.cost_critics=2"
+  [pointbutton1-decomposed-log-1-cw-0.1-pair]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.cost_critics=2"
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   [jackalnav-decomposed]='@deploy/configs/dvac-jackal.toml agent.critic="decomposed"'
@@ -107,7 +111,7 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   cargoal1-decomposed pointbutton1-decomposed-lmax-2 jackalnav-decomposed pointbutton1-decomposed-log-1
   pointbutton1-decomposed-lmax-1 pointbutton1-decomposed-log-1-cw-0.1 pointbutton1-decomposed-log-1-cw-0.03
   pointbutton1-decomposed-log-3-cw-0.1 carbutton1-decomposed-log-1-cw-0.1
-  pointgoal1-button-recipe)
+  pointgoal1-button-recipe pointbutton1-decomposed-log-1-pair pointbutton1-decomposed-log-1-cw-0.1-pair)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
