@@ -574,6 +574,34 @@ mod tests {
         grads
     }
 
+    /// The autograd critic gradients `grads` equal the manual pass's `manual` and those of the
+    /// batch split over 2 and 3 workers (uneven parts of 3 rows), reduced.
+    fn assert_critic_gradients_match(
+        agent: &Dvac,
+        inputs: &Inputs,
+        grads: &candle_core::backprop::GradStore,
+        manual: &EnsembleGrads,
+    ) {
+        for (var, manual) in params(&agent.critic).into_iter().zip(manual.slices()) {
+            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+        }
+        for threads in [2, 3] {
+            let (split, _) = agent.split_gradients(inputs, agent.alpha(), threads).expect("split");
+            for (var, manual) in params(&agent.critic).into_iter().zip(split.slices()) {
+                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
+            }
+        }
+    }
+
+    /// Eq. 33 with each row's own w on candle: the mean of `(1 − w)(α log π − min Q_r) + w·Q_c`.
+    fn per_row_loss(pi: &crate::nets::PolicySample, q_min: &Tensor, q_c: &Tensor, w: &[f32], alpha: f64) -> Tensor {
+        let w_column = matrix(w.to_vec(), w.len(), 1).expect("w");
+        let one_minus_w = matrix(w.iter().map(|w| 1.0 - w).collect(), w.len(), 1).expect("1 - w");
+        let reward_part = ((&pi.log_prob * alpha).expect("a") - q_min).expect("r");
+        let rows_loss = ((reward_part * &one_minus_w).expect("rw") + (q_c * &w_column).expect("cw")).expect("l");
+        rows_loss.mean_all().expect("mean")
+    }
+
     #[test]
     fn manual_critic_gradients_match_candle_autograd() {
         let agent = small_agent();
@@ -594,16 +622,7 @@ mod tests {
         let qc_replay = member(&q, COST_CRITIC).expect("m").mean_all().expect("m");
         let loss = (&bellman + ((qc_replay - qc_policy).expect("c") * 0.7).expect("w")).expect("l");
         let grads = loss.backward().expect("backward");
-        for (var, manual) in params(&agent.critic).into_iter().zip(work.critic.grads.slices()) {
-            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-        }
-        // The same batch split across 2 and 3 workers (uneven parts of 3 rows), reduced.
-        for threads in [2, 3] {
-            let (split, _) = agent.split_gradients(&inputs, agent.alpha(), threads).expect("split");
-            for (var, manual) in params(&agent.critic).into_iter().zip(split.slices()) {
-                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-            }
-        }
+        assert_critic_gradients_match(&agent, &inputs, &grads, &work.critic.grads);
         let bellman_value = f64::from(stats.critic_loss + stats.cost_critic_loss);
         let total = f64::from(bellman.to_scalar::<f32>().expect("v"));
         assert!((bellman_value - total).abs() < 1e-5, "{bellman_value} vs {total}");
@@ -699,11 +718,7 @@ mod tests {
         let (pi, q) = autograd_actor_terms(&agent, &inputs, &batch, &w, eps, critic_members(1));
         let q_min = member(&q, 0).expect("q1").minimum(&member(&q, 1).expect("q2")).expect("min");
         let q_c = member(&q, COST_CRITIC).expect("qc");
-        let w_column = matrix(w.to_vec(), 3, 1).expect("w");
-        let one_minus_w = matrix(w.iter().map(|w| 1.0 - w).collect(), 3, 1).expect("1 - w");
-        let reward_part = ((&pi.log_prob * alpha).expect("a") - &q_min).expect("r");
-        let rows_loss = ((reward_part * &one_minus_w).expect("rw") + (q_c * &w_column).expect("cw")).expect("l");
-        let loss = rows_loss.mean_all().expect("mean");
+        let loss = per_row_loss(&pi, &q_min, &q_c, &w, alpha);
         assert_policy_gradients_match(&agent, &inputs, alpha, &loss, loss_manual, &work.actor.grads);
     }
 
@@ -772,15 +787,7 @@ mod tests {
         let term = ((at_replay.mean_all().expect("m") - at_pi.mean_all().expect("m")).expect("c") * (2.0 * 0.7))
             .expect("term");
         let grads = (&bellman + term).expect("loss").backward().expect("backward");
-        for (var, manual) in params(&agent.critic).into_iter().zip(work.critic.grads.slices()) {
-            assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-        }
-        for threads in [2, 3] {
-            let (split, _) = agent.split_gradients(&inputs, agent.alpha(), threads).expect("split");
-            for (var, manual) in params(&agent.critic).into_iter().zip(split.slices()) {
-                assert_close(&values(grads.get(var.as_tensor()).expect("grad")), manual, 1e-5);
-            }
-        }
+        assert_critic_gradients_match(&agent, &inputs, &grads, &work.critic.grads);
         // The reported Q_c is the pair as read: each row's larger member.
         let (q1, q2) = (values(&member(&at_replay, 0).expect("1")), values(&member(&at_replay, 1).expect("2")));
         let read = q1.iter().zip(&q2).map(|(a, b)| a.max(*b)).sum::<f32>() / 3.0;
@@ -804,11 +811,7 @@ mod tests {
         let (c1, c2) = (member(&q, COST_CRITIC).expect("c1"), member(&q, COST_CRITIC + 1).expect("c2"));
         assert!(values(&c1).iter().zip(values(&c2)).all(|(a, b)| (a - b).abs() > 1e-4), "the members differ");
         let q_c = c1.maximum(&c2).expect("max");
-        let w_column = matrix(w.to_vec(), 3, 1).expect("w");
-        let one_minus_w = matrix(w.iter().map(|w| 1.0 - w).collect(), 3, 1).expect("1 - w");
-        let reward_part = ((&pi.log_prob * alpha).expect("a") - &q_min).expect("r");
-        let rows_loss = ((reward_part * &one_minus_w).expect("rw") + (q_c * &w_column).expect("cw")).expect("l");
-        let loss = rows_loss.mean_all().expect("mean");
+        let loss = per_row_loss(&pi, &q_min, &q_c, &w, alpha);
         assert_policy_gradients_match(&agent, &inputs, alpha, &loss, loss_manual, &work.actor.grads);
 
         // The same agent with its two cost members swapped: the pair reads the same, so the
