@@ -99,6 +99,10 @@ declare -A ABLATIONS=(
   # without and with eq. 32's term: does the pair do the term's job?
   [pointbutton1-decomposed-log-1-pair]="$BUTTON $LOG_PRIOR_1 agent.cost_critics=2"
   [pointbutton1-decomposed-log-1-cw-0.1-pair]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.cost_critics=2"
+  # The pair with each member on its own target (agent.cost_pair_target="own"): the max is read
+  # only by the actor and the search, so no over-estimate compounds through the bootstrap.
+  [pointbutton1-decomposed-log-1-pair-own]="$BUTTON $LOG_PRIOR_1 agent.cost_critics=2 agent.cost_pair_target=\"own\""
+  [pointbutton1-decomposed-log-1-cw-0.1-pair-own]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.cost_critics=2 agent.cost_pair_target=\"own\""
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   [jackalnav-decomposed]='@deploy/configs/dvac-jackal.toml agent.critic="decomposed"'
@@ -111,7 +115,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   cargoal1-decomposed pointbutton1-decomposed-lmax-2 jackalnav-decomposed pointbutton1-decomposed-log-1
   pointbutton1-decomposed-lmax-1 pointbutton1-decomposed-log-1-cw-0.1 pointbutton1-decomposed-log-1-cw-0.03
   pointbutton1-decomposed-log-3-cw-0.1 carbutton1-decomposed-log-1-cw-0.1
-  pointgoal1-button-recipe pointbutton1-decomposed-log-1-pair pointbutton1-decomposed-log-1-cw-0.1-pair)
+  pointgoal1-button-recipe pointbutton1-decomposed-log-1-pair pointbutton1-decomposed-log-1-cw-0.1-pair
+  pointbutton1-decomposed-log-1-pair-own pointbutton1-decomposed-log-1-cw-0.1-pair-own)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 

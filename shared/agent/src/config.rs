@@ -186,6 +186,20 @@ pub enum CriticForm {
     Decomposed,
 }
 
+/// What each member of a pair of cost critics (`cost_critics = 2`) bootstraps on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CostPairTarget {
+    /// Both members fit one target, c + γ·max of the two target members: the mirror of the
+    /// twins' `min`. Each member bootstraps on the larger, so an over-estimate compounds
+    /// (docs/RESULTS.md §15 measures it).
+    #[default]
+    Max,
+    /// Each member fits its own target, c + γ·its own target member, as two independent
+    /// critics; only their readers (the actor loss, the λ search) take the larger value.
+    Own,
+}
+
 /// DVAC hyperparameters. Defaults follow the paper and SAC; unknown keys are refused.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -250,11 +264,15 @@ pub struct DvacConfig {
     pub critic: CriticForm,
     /// Members of the cost critic Q_c: 1 (the default, eq. 29), or 2 for a pessimistic pair.
     /// The pair is initialised apart and read as the larger of its two values everywhere Q_c is
-    /// read: its own Bellman target (eq. 31 with `max` where the twins take `min`), the actor
+    /// read: its own Bellman target (eq. 31 with `max` where the twins take `min`; or each
+    /// member its own, `cost_pair_target`), the actor
     /// loss, the λ search's Ĵ_c. An actor that weighs `w·Q_c` descends Q_c to where it is
     /// optimistic; the pair's maximum is optimistic only where both members are
     /// (docs/RESULTS.md measures it on the Button tasks).
     pub cost_critics: usize,
+    /// A pair's Bellman targets: `max` (the default, one shared target) or `own` (each member
+    /// its own). Only a pair has a choice: with one cost critic it must be `max`.
+    pub cost_pair_target: CostPairTarget,
     /// The prior Λ over λ (DVAC). `sac-lag` trains at the λ of a `fixed` prior; `sac-pid`
     /// ignores it.
     pub lambda_prior: LambdaPrior,
@@ -323,6 +341,7 @@ impl Default for DvacConfig {
             lambda_feature_gain: 1.0,
             critic: CriticForm::Lagrangian,
             cost_critics: 1,
+            cost_pair_target: CostPairTarget::Max,
             lambda_prior: LambdaPrior::default(),
             lambda_curriculum_updates: 0,
             lambda_curriculum_start: 0,
@@ -502,6 +521,9 @@ impl DvacConfig {
         if !(1..=2).contains(&self.cost_critics) {
             return bad("cost_critics", format!("must be 1 or 2 (a pessimistic pair), got {}", self.cost_critics));
         }
+        if self.cost_critics == 1 && self.cost_pair_target != CostPairTarget::Max {
+            return bad("cost_pair_target", "names a pair's targets: it needs cost_critics = 2".into());
+        }
         if !(self.updates_per_env_step.is_finite() && self.updates_per_env_step >= 0.0) {
             return bad("updates_per_env_step", format!("must be ≥ 0, got {}", self.updates_per_env_step));
         }
@@ -609,5 +631,13 @@ mod tests {
         }
         assert_eq!(DvacConfig::from_toml("cost_critics = 2").expect("pair").cost_critics, 2);
         assert_eq!(DvacConfig::default().cost_critics, 1);
+        let err = DvacConfig::from_toml("cost_pair_target = \"own\"").expect_err("own without a pair");
+        assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "cost_pair_target"), "{err}");
+        let err = DvacConfig::from_toml("cost_critics = 2\ncost_pair_target = \"mean\"").expect_err("unknown");
+        assert!(err.to_string().contains("mean"), "{err}");
+        let own = DvacConfig::from_toml("cost_critics = 2\ncost_pair_target = \"own\"").expect("own");
+        assert_eq!(own.cost_pair_target, CostPairTarget::Own);
+        assert_eq!(DvacConfig::from_toml(&own.to_toml()), Ok(own));
+        assert_eq!(DvacConfig::default().cost_pair_target, CostPairTarget::Max);
     }
 }

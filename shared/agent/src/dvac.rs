@@ -122,7 +122,7 @@ pub struct Targets {
     pub all: Tensor,
     /// Q̂ of eq. 30, `[B]`.
     pub q: Vec<f32>,
-    /// Q̂_c of eq. 31, `[B]`.
+    /// Q̂_c of eq. 31, `[B]` (a pair on its own targets: `[members, B]`, each member's own).
     pub qc: Vec<f32>,
     /// The next actions `a′ ~ π(·|s′,λ)` used, `[B, A]`.
     pub next_action: Vec<f32>,
@@ -565,7 +565,12 @@ impl Dvac {
         let qc = std::mem::take(&mut work.critic.y);
         let members = critic_members(self.config.cost_critics);
         let mut stacked = [q.as_slice(), &q].concat();
-        for _ in COST_CRITIC..members {
+        if qc.len() == x.batch {
+            for _ in COST_CRITIC..members {
+                stacked.extend_from_slice(&qc);
+            }
+        } else {
+            // A pair on its own targets: one per member already.
             stacked.extend_from_slice(&qc);
         }
         Ok(Targets {

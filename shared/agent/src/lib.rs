@@ -36,7 +36,9 @@ pub mod trust;
 pub mod trust_agent;
 mod values;
 
-pub use config::{Algorithm, AlphaMode, ConfigError, CriticForm, DvacConfig, LambdaRole, Learning, Pace, Traits};
+pub use config::{
+    Algorithm, AlphaMode, ConfigError, CostPairTarget, CriticForm, DvacConfig, LambdaRole, Learning, Pace, Traits,
+};
 #[cfg(any(test, feature = "test-hooks"))]
 pub use dvac::Targets;
 pub use dvac::{Dvac, Inputs, Multiplier, UpdateStats};

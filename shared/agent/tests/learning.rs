@@ -2,7 +2,7 @@
 #![allow(missing_docs, clippy::needless_range_loop)]
 
 use dvac_agent::serial::SerialTrainer;
-use dvac_agent::{AlphaMode, Batch, CriticForm, Dvac, DvacConfig, LambdaPrior, Replay, Transition};
+use dvac_agent::{AlphaMode, Batch, CostPairTarget, CriticForm, Dvac, DvacConfig, LambdaPrior, Replay, Transition};
 use dvac_core::analytic::QuadraticCostBandit;
 use dvac_core::{Env, VecEnv};
 use rand::{Rng, SeedableRng};
@@ -118,6 +118,34 @@ fn a_pessimistic_pair_s_cost_target_takes_the_larger_member() {
     // The terminal row does not bootstrap, so both members agree on it.
     assert!((f64::from(t.qc[1]) - 0.9).abs() < 1e-6);
     assert_eq!(agent.critic_values(&[0.1, -0.2, 0.5, 0.25]).expect("members").len(), 4);
+}
+
+#[test]
+fn a_pair_on_its_own_targets_bootstraps_each_member_on_its_own_target_member() {
+    let gamma = 0.99;
+    let w = [0.25f32, 0.75];
+    let config = DvacConfig { cost_critics: 2, cost_pair_target: CostPairTarget::Own, ..tiny(0.2) };
+    let agent = Dvac::new(config, 2, 1).expect("agent");
+    let batch = tiny_batch();
+    let inputs = agent.inputs(&batch, &w, vec![0.3, -1.1], vec![0.8, -0.4]).expect("inputs");
+    let t = agent.targets(&inputs).expect("targets");
+    assert_eq!(t.all.dims(), &[4, 2, 1]);
+    assert_eq!(t.qc.len(), 4, "one target per member and row");
+    let row = 0;
+    let x =
+        [f64::from(batch.next_obs[0]), f64::from(batch.next_obs[1]), f64::from(t.next_action[row]), f64::from(w[row])];
+    let (first, second) = (target_q(&agent, 2, &x), target_q(&agent, 3, &x));
+    assert!((first - second).abs() > 1e-4, "the pair starts apart: {first} vs {second}");
+    let c = f64::from(batch.cost[row]);
+    for (member, q) in [first, second].into_iter().enumerate() {
+        let own = (c + gamma * q).max(0.0);
+        let got = f64::from(t.qc[member * 2 + row]);
+        assert!((got - own).abs() < 1e-5, "member {member}: Q̂c {got} vs its own {own}");
+    }
+    let all = t.all.flatten_all().expect("flat").to_vec1::<f32>().expect("targets");
+    assert_eq!(&all[4..], &t.qc[..], "the stacked targets carry each member's own");
+    // The terminal row does not bootstrap, so both members agree on it.
+    assert!((f64::from(t.qc[1]) - 0.9).abs() < 1e-6 && (f64::from(t.qc[3]) - 0.9).abs() < 1e-6);
 }
 
 #[test]

@@ -15,7 +15,7 @@
 use std::ops::Range;
 
 use super::{Dvac, Inputs, UpdateStats, mean};
-use crate::config::CriticForm;
+use crate::config::{CostPairTarget, CriticForm};
 use crate::ensemble::{EnsembleData, EnsembleGrads, Pass, Scratch};
 use crate::error::AgentError;
 use crate::head::Head;
@@ -45,6 +45,8 @@ pub(crate) struct Nets {
     actor_weight: ActorWeight,
     /// Members of Q_c after the twins: 1, or 2 read as their larger value.
     cost_members: usize,
+    /// A pair's members each fit their own target (`CostPairTarget::Own`), not one shared.
+    cost_own_targets: bool,
 }
 
 /// The w = λ/(1+λ) with which the actor loss `(1 − w)(α log π − min Q) + w·Q_c` weighs its
@@ -83,6 +85,7 @@ impl Dvac {
             beta: if traits.conservative { self.config.conservative_weight as f32 } else { 0.0 },
             actor_weight,
             cost_members: self.config.cost_critics,
+            cost_own_targets: self.config.cost_pair_target == CostPairTarget::Own,
         }
     }
 }
@@ -296,20 +299,26 @@ impl Nets {
         Ok(())
     }
 
-    /// Q̂_c of eq. 31 (and 12) into `work.y`, from the current policy at s′ and the target Q_c
-    /// (a pair's larger value: the mirror of the twins' `min`).
+    /// Q̂_c of eq. 31 (and 12) into `work.y`, from the current policy at s′ and the target Q_c:
+    /// one target `[B]` (a pair's larger value: the mirror of the twins' `min`), or for a pair
+    /// on its own targets one per member, `[members, B]`, each from its own target member.
     pub(crate) fn cost_targets(&self, x: &Rows, drawn: Drawn, work: &mut CriticWork) -> Result<(), AgentError> {
         let members = COST_CRITIC..critic_members(self.cost_members);
         self.target_values(x, drawn.next_action, members, &mut work.x_q_next, &mut work.target)?;
         let q_next = work.target.output();
+        let rows = x.batch;
+        // No entropy term: Q_c estimates the plain discounted cost. Costs are non-negative, so
+        // is their discounted sum: the target is held at ≥ 0. Without it a critic the policy
+        // exploits (it picks actions where Q, and so −w·Q_c, is optimistic) drifts below any
+        // possible cost; measured: Q_c ≈ −4 on replay pairs.
+        let target = |r: usize, q: f32| (x.cost[r] + self.gamma * x.not_done[r] * q).max(0.0);
         work.y.clear();
-        for (r, (&cost, &not_done)) in x.cost.iter().zip(x.not_done).enumerate() {
-            let q = pessimistic(q_next, x.batch, self.cost_members, r).1;
-            // No entropy term: Q_c estimates the plain discounted cost. Costs are non-negative,
-            // so is their discounted sum: the target is held at ≥ 0. Without it a critic the
-            // policy exploits (it picks actions where Q, and so −w·Q_c, is optimistic) drifts
-            // below any possible cost; measured: Q_c ≈ −4 on replay pairs.
-            work.y.push((cost + self.gamma * not_done * q).max(0.0));
+        if self.cost_own_targets {
+            for e in 0..self.cost_members {
+                work.y.extend((0..rows).map(|r| target(r, q_next[e * rows + r])));
+            }
+        } else {
+            work.y.extend((0..rows).map(|r| target(r, pessimistic(q_next, rows, self.cost_members, r).1)));
         }
         Ok(())
     }
@@ -320,7 +329,7 @@ impl Nets {
     pub(crate) fn twin_pass(&self, x: &Rows, drawn: Drawn, work: &mut CriticWork) -> Result<UpdateStats, AgentError> {
         let data = EnsembleData::new(&self.critic.weights, &self.critic.biases)?;
         data.forward(0, TWINS, x.x_q, &mut work.replay)?;
-        let sq = residuals(work.replay.output(), drawn.q_hat, TWINS, 0.0, &mut work.grad_q);
+        let sq = residuals(work.replay.output(), drawn.q_hat, x.batch, TWINS, 0.0, &mut work.grad_q);
         data.backward(&work.replay, x.x_q, &work.grad_q, &mut work.scratch, &mut work.grads, false)?;
         let half_over_b = 0.5 / x.batch as f64;
         Ok(UpdateStats {
@@ -333,7 +342,7 @@ impl Nets {
     /// Q_c's half of the critic gradients (line 12, eq. 29 with eq. 32's term): its target,
     /// then by a manual backward into its slots of `work.grads` `∂L/∂q = (q − y)/B + β/B` at
     /// replay actions and `−β/B` at the policy's actions (rows `[s, a_π, w]`), for each member
-    /// of a pair alike (both fit the one target). Returns Q_c's loss figures: its loss summed
+    /// of a pair alike (against the one target, or each its own). Returns Q_c's loss figures: its loss summed
     /// over members, and its values as read (a pair's larger one).
     pub(crate) fn cost_pass(&self, x: &Rows, drawn: Drawn, work: &mut CriticWork) -> Result<UpdateStats, AgentError> {
         let rows = x.batch;
@@ -347,7 +356,7 @@ impl Nets {
         let blocks = [(x.obs, self.obs_dim), (drawn.action, self.act_dim), (x.w, 1)];
         crate::nets::concat_rows_into(&mut work.x_q_pi, rows, &blocks);
         data.forward(COST_CRITIC, members, &work.x_q_pi, &mut work.policy)?;
-        let sq = residuals(work.replay.output(), &work.y, members, beta * inv_b, &mut work.grad_q);
+        let sq = residuals(work.replay.output(), &work.y, rows, members, beta * inv_b, &mut work.grad_q);
         data.backward(&work.replay, x.x_q, &work.grad_q, &mut work.scratch, &mut work.grads, false)?;
         if beta > 0.0 {
             work.grad_qc.clear();
@@ -446,14 +455,16 @@ fn pessimistic(values: &[f32], rows: usize, members: usize, r: usize) -> (usize,
 }
 
 /// `∂L/∂q = (q − y)/B + shift` into `grad` for each of `members` blocks of `q` (`[members, B]`)
-/// against the one target `y` (`[B]`); returns `Σ (q − y)²` over them.
-fn residuals(q: &[f32], y: &[f32], members: usize, shift: f32, grad: &mut Vec<f32>) -> f64 {
-    let rows = y.len();
+/// against one target `y` for all (`[B]`) or each block's own (`[members, B]`); returns
+/// `Σ (q − y)²` over them.
+fn residuals(q: &[f32], y: &[f32], rows: usize, members: usize, shift: f32, grad: &mut Vec<f32>) -> f64 {
     let inv_b = 1.0 / rows as f32;
+    let own = y.len() == members * rows && members > 1;
     grad.clear();
     let mut total = 0.0f64;
     for e in 0..members {
         let mut sq = 0.0f64;
+        let y = if own { &y[e * rows..(e + 1) * rows] } else { &y[..rows] };
         for (qv, yv) in q[e * rows..(e + 1) * rows].iter().zip(y) {
             let d = qv - yv;
             sq += f64::from(d * d);
@@ -751,29 +762,46 @@ mod tests {
         assert_policy_gradients_match(&agent, &inputs, alpha, &loss, loss_manual, &work.actor.grads);
     }
 
-    fn pair_agent() -> Dvac {
-        let config = DvacConfig { cost_critics: 2, critic: CriticForm::Decomposed, ..small_agent().config.clone() };
+    fn pair_agent(cost_pair_target: CostPairTarget) -> Dvac {
+        let config = DvacConfig {
+            cost_critics: 2,
+            cost_pair_target,
+            critic: CriticForm::Decomposed,
+            ..small_agent().config.clone()
+        };
         Dvac::new(config, 2, 1).expect("agent")
     }
 
     #[test]
     fn a_pessimistic_pair_s_critic_gradients_match_candle_autograd() {
-        let agent = pair_agent();
+        for target in [CostPairTarget::Max, CostPairTarget::Own] {
+            pair_critic_gradients_match_candle_autograd(target);
+        }
+    }
+
+    fn pair_critic_gradients_match_candle_autograd(cost_pair_target: CostPairTarget) {
+        let agent = pair_agent(cost_pair_target);
         let batch = small_batch();
         let w = [0.3f32, 0.6, 0.9];
         let inputs = agent.inputs(&batch, &w, vec![0.1, 0.2, -0.3], vec![0.3, 0.4, 0.5]).expect("inputs");
         let mut work = Workspace::default();
         let stats = agent.nets().critic_pass(&inputs.rows(0..3, 2, 1), &mut work).expect("manual");
 
-        // Q̂_c by hand from the two target members: the larger, held at ≥ 0; both members fit it.
+        // Q̂_c by hand from the two target members: the larger, held at ≥ 0, which both members
+        // fit; or on their own targets each member's own.
         let next = concat_rows(3, &[(&batch.next_obs, 2), (&work.samples.head_next.action, 1), (&w, 1)]);
         let pair_target = agent.critic_target.members(COST_CRITIC, 2).expect("pair");
         let target = plain_forward(&pair_target, &matrix(next, 3, 4).expect("x"));
         let (t1, t2) = (values(&member(&target, 0).expect("first")), values(&member(&target, 1).expect("second")));
         assert!(t1.iter().zip(&t2).all(|(a, b)| (a - b).abs() > 1e-4), "the members start apart");
-        let y: Vec<f32> =
-            (0..3).map(|r| (batch.cost[r] + 0.99 * (1.0 - batch.terminated[r]) * t1[r].max(t2[r])).max(0.0)).collect();
-        let stacked = [work.samples.q_hat.as_slice(), &work.samples.q_hat, &y, &y].concat();
+        let y = |q: &dyn Fn(usize) -> f32| -> Vec<f32> {
+            (0..3).map(|r| (batch.cost[r] + 0.99 * (1.0 - batch.terminated[r]) * q(r)).max(0.0)).collect()
+        };
+        let (y1, y2) = match cost_pair_target {
+            CostPairTarget::Max => (y(&|r| t1[r].max(t2[r])), y(&|r| t1[r].max(t2[r]))),
+            CostPairTarget::Own => (y(&|r| t1[r]), y(&|r| t2[r])),
+        };
+        let stacked = [work.samples.q_hat.as_slice(), &work.samples.q_hat, &y1, &y2].concat();
         let all = Tensor::from_vec(stacked, (4, 3, 1), &Device::Cpu).expect("targets");
 
         let critic = agent.critic.tracked();
@@ -796,7 +824,7 @@ mod tests {
 
     #[test]
     fn a_pessimistic_pair_s_actor_reads_its_larger_member() {
-        let agent = pair_agent();
+        let agent = pair_agent(CostPairTarget::Max);
         let batch = small_batch();
         let w = [0.1f32, 0.5, 0.9];
         let eps = vec![0.4f32, -1.2, 0.8];
@@ -816,7 +844,7 @@ mod tests {
 
         // The same agent with its two cost members swapped: the pair reads the same, so the
         // actor's loss and gradients do not move (reading one member alone, they would).
-        let swapped = pair_agent();
+        let swapped = pair_agent(CostPairTarget::Max);
         for var in params(&swapped.critic) {
             let t = var.as_tensor();
             let parts = [t.narrow(0, 0, 2), t.narrow(0, 3, 1), t.narrow(0, 2, 1)];
