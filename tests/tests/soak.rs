@@ -61,11 +61,13 @@ fn a_short_soak_with_actor_kills_loses_nothing_acknowledged() {
 fn a_soak_that_kills_the_learner_too_restarts_it_on_its_checkpoints_and_loses_nothing() {
     let dir = tempfile::tempdir().expect("tmp");
     let config = dir.path().join("soak.toml");
-    // Frequent checkpoints, so that each learner writes some before it is killed.
+    // Frequent checkpoints, so that each learner writes some before it is killed; a replay that
+    // fills in well under the minute even on a loaded machine (the memory series starts there:
+    // soak.toml's 50,000 rows took longer than the minute with a training run on both cores).
     dvac_tests::config_with(
         concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/configs/soak.toml"),
         &config,
-        &[("checkpoint_every_updates", "500")],
+        &[("checkpoint_every_updates", "500"), ("agent.replay_capacity", "20000")],
     );
     let mut cmd = Command::new(binary("dvac-learner"));
     cmd.args(["soak", "--config"])
