@@ -265,10 +265,9 @@ pub struct DvacConfig {
     /// Members of the cost critic Q_c: 1 (the default, eq. 29), or 2 for a pessimistic pair.
     /// The pair is initialised apart and read as the larger of its two values everywhere Q_c is
     /// read: its own Bellman target (eq. 31 with `max` where the twins take `min`; or each
-    /// member its own, `cost_pair_target`), the actor
-    /// loss, the λ search's Ĵ_c. An actor that weighs `w·Q_c` descends Q_c to where it is
-    /// optimistic; the pair's maximum is optimistic only where both members are
-    /// (docs/RESULTS.md measures it on the Button tasks).
+    /// member its own, `cost_pair_target`), the actor loss, the λ search's Ĵ_c. An actor that
+    /// weighs `w·Q_c` descends Q_c to where it is optimistic; the pair's maximum is optimistic
+    /// only where both members are (docs/RESULTS.md measures it on the Button tasks).
     pub cost_critics: usize,
     /// A pair's Bellman targets: `max` (the default, one shared target) or `own` (each member
     /// its own). Only a pair has a choice: with one cost critic it must be `max`.

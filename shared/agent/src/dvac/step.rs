@@ -342,8 +342,8 @@ impl Nets {
     /// Q_c's half of the critic gradients (line 12, eq. 29 with eq. 32's term): its target,
     /// then by a manual backward into its slots of `work.grads` `∂L/∂q = (q − y)/B + β/B` at
     /// replay actions and `−β/B` at the policy's actions (rows `[s, a_π, w]`), for each member
-    /// of a pair alike (against the one target, or each its own). Returns Q_c's loss figures: its loss summed
-    /// over members, and its values as read (a pair's larger one).
+    /// of a pair alike (against the one target, or each its own). Returns Q_c's loss figures:
+    /// its loss summed over members, and its values as read (a pair's larger one).
     pub(crate) fn cost_pass(&self, x: &Rows, drawn: Drawn, work: &mut CriticWork) -> Result<UpdateStats, AgentError> {
         let rows = x.batch;
         let inv_b = 1.0 / rows as f32;
