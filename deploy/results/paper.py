@@ -278,12 +278,12 @@ def summary(runs):
                                    f", refit (seeds {', '.join(str(r['seed']) for r in refit)})")
             out.append("")
         if base:
-            out.append("| baseline | budget | seed | reward | cost | DVAC's reward at that cost (mean over seeds) | run (s) |")
+            out.append("| baseline | budget | seed | reward | cost | DVAC's reward at that cost (mean over the seeds whose frontier reaches it) | run (s) |")
             out.append("|---|---|---|---|---|---|---|")
             for b in sorted(base, key=lambda r: (METHODS.index(r["method"]), r["budget"], r["seed"])):
                 dv = [interpolate_reward(r["frontier"], b["cost_sum"]) for r in dvac]
                 dv = [v for v in dv if v is not None]
-                at = fmt(statistics.mean(dv)) if dv else "–"
+                at = f"{fmt(statistics.mean(dv))} ({len(dv)} of {len(dvac)})" if dv else "–"
                 out.append(f"| {b['method']} | {fmt(b['budget'], 0)} | {b['seed']} | {fmt(b['reward_sum'])} | "
                            f"{fmt(b['cost_sum'])} | {at} | {fmt(b['seconds'], 0)} |")
             out.append("")
