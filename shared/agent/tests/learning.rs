@@ -2,7 +2,9 @@
 #![allow(missing_docs, clippy::needless_range_loop)]
 
 use dvac_agent::serial::SerialTrainer;
-use dvac_agent::{AlphaMode, Batch, CostPairTarget, CriticForm, Dvac, DvacConfig, LambdaPrior, Replay, Transition};
+use dvac_agent::{
+    AlphaMode, Batch, CostPairTarget, CriticForm, Dvac, DvacConfig, LambdaPrior, Replay, Targets, Transition,
+};
 use dvac_core::analytic::QuadraticCostBandit;
 use dvac_core::{Env, VecEnv};
 use rand::{Rng, SeedableRng};
@@ -98,21 +100,28 @@ fn bellman_targets_match_a_hand_computation() {
     assert_ne!(low.q[0], high.q[0]);
 }
 
-#[test]
-fn a_pessimistic_pair_s_cost_target_takes_the_larger_member() {
-    let gamma = 0.99;
+/// A pair of cost critics on `cost_pair_target`, its Bellman targets for the tiny batch, and
+/// its two target members' values at row 0's `[s′, a′, w]` (checked to differ).
+fn pair_targets(cost_pair_target: CostPairTarget) -> (Dvac, Targets, [f64; 2]) {
     let w = [0.25f32, 0.75];
-    let agent = Dvac::new(DvacConfig { cost_critics: 2, ..tiny(0.2) }, 2, 1).expect("agent");
+    let config = DvacConfig { cost_critics: 2, cost_pair_target, ..tiny(0.2) };
+    let agent = Dvac::new(config, 2, 1).expect("agent");
     let batch = tiny_batch();
     let inputs = agent.inputs(&batch, &w, vec![0.3, -1.1], vec![0.8, -0.4]).expect("inputs");
     let t = agent.targets(&inputs).expect("targets");
     assert_eq!(t.all.dims(), &[4, 2, 1], "a target for each twin and each member of the pair");
-    let row = 0;
-    let x =
-        [f64::from(batch.next_obs[0]), f64::from(batch.next_obs[1]), f64::from(t.next_action[row]), f64::from(w[row])];
+    let x = [f64::from(batch.next_obs[0]), f64::from(batch.next_obs[1]), f64::from(t.next_action[0]), f64::from(w[0])];
     let (first, second) = (target_q(&agent, 2, &x), target_q(&agent, 3, &x));
     assert!((first - second).abs() > 1e-4, "the pair starts apart: {first} vs {second}");
-    let c = f64::from(batch.cost[row]);
+    (agent, t, [first, second])
+}
+
+#[test]
+fn a_pessimistic_pair_s_cost_target_takes_the_larger_member() {
+    let gamma = 0.99;
+    let (agent, t, [first, second]) = pair_targets(CostPairTarget::Max);
+    let row = 0;
+    let c = f64::from(tiny_batch().cost[row]);
     let qc_hat = (c + gamma * first.max(second)).max(0.0);
     assert!((f64::from(t.qc[row]) - qc_hat).abs() < 1e-5, "Q̂c {} vs {qc_hat}", t.qc[row]);
     // The terminal row does not bootstrap, so both members agree on it.
@@ -123,21 +132,11 @@ fn a_pessimistic_pair_s_cost_target_takes_the_larger_member() {
 #[test]
 fn a_pair_on_its_own_targets_bootstraps_each_member_on_its_own_target_member() {
     let gamma = 0.99;
-    let w = [0.25f32, 0.75];
-    let config = DvacConfig { cost_critics: 2, cost_pair_target: CostPairTarget::Own, ..tiny(0.2) };
-    let agent = Dvac::new(config, 2, 1).expect("agent");
-    let batch = tiny_batch();
-    let inputs = agent.inputs(&batch, &w, vec![0.3, -1.1], vec![0.8, -0.4]).expect("inputs");
-    let t = agent.targets(&inputs).expect("targets");
-    assert_eq!(t.all.dims(), &[4, 2, 1]);
+    let (_, t, members) = pair_targets(CostPairTarget::Own);
     assert_eq!(t.qc.len(), 4, "one target per member and row");
     let row = 0;
-    let x =
-        [f64::from(batch.next_obs[0]), f64::from(batch.next_obs[1]), f64::from(t.next_action[row]), f64::from(w[row])];
-    let (first, second) = (target_q(&agent, 2, &x), target_q(&agent, 3, &x));
-    assert!((first - second).abs() > 1e-4, "the pair starts apart: {first} vs {second}");
-    let c = f64::from(batch.cost[row]);
-    for (member, q) in [first, second].into_iter().enumerate() {
+    let c = f64::from(tiny_batch().cost[row]);
+    for (member, q) in members.into_iter().enumerate() {
         let own = (c + gamma * q).max(0.0);
         let got = f64::from(t.qc[member * 2 + row]);
         assert!((got - own).abs() < 1e-5, "member {member}: Q̂c {got} vs its own {own}");
