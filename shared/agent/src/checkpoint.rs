@@ -620,8 +620,8 @@ fn read_listed(
     Ok(view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
 }
 
-/// The policy and the cost critic of the checkpoint in `dir`, and its manifest: what
-/// evaluation and the λ search need, without building the learner (its twin critics, targets
+/// The policy, the twins and the cost critic of the checkpoint in `dir`, and its manifest: what
+/// evaluation, calibration and the λ search need, without building the learner (its targets
 /// and optimiser moments stay on disk). Every tensor read is checked as [`load`] checks it.
 ///
 /// # Errors
@@ -654,7 +654,8 @@ pub fn load_cost_model(dir: &Path) -> Result<(CostModel, Manifest), CheckpointEr
     let mut sizes = vec![manifest.obs_dim + manifest.act_dim + 1];
     sizes.extend(&c.hidden);
     sizes.push(1);
-    let (mut weights, mut biases) = (Vec::new(), Vec::new());
+    let (mut twins, mut cost_critic) =
+        (Layers { weights: vec![], biases: vec![] }, Layers { weights: vec![], biases: vec![] });
     let (members, cost) = (critic_members(c.cost_critics), c.cost_critics);
     for (i, pair) in sizes.windows(2).enumerate() {
         let (w_dims, b_dims) = ([members, pair[0], pair[1]], [members, 1, pair[1]]);
@@ -662,10 +663,12 @@ pub fn load_cost_model(dir: &Path) -> Result<(CostModel, Manifest), CheckpointEr
             Tensor::from_vec(read_listed(&file, &manifest, &format!("critic.w{i}"), &w_dims)?, &w_dims, &Device::Cpu)?;
         let b =
             Tensor::from_vec(read_listed(&file, &manifest, &format!("critic.b{i}"), &b_dims)?, &b_dims, &Device::Cpu)?;
-        weights.push(w.narrow(0, COST_CRITIC, cost)?.contiguous()?);
-        biases.push(b.narrow(0, COST_CRITIC, cost)?.contiguous()?);
+        for (layers, (start, len)) in [(&mut twins, (0, COST_CRITIC)), (&mut cost_critic, (COST_CRITIC, cost))] {
+            layers.weights.push(w.narrow(0, start, len)?.contiguous()?);
+            layers.biases.push(b.narrow(0, start, len)?.contiguous()?);
+        }
     }
-    let model = CostModel::new(policy, Layers { weights, biases });
+    let model = CostModel::new(policy, twins, cost_critic);
     Ok((model, manifest))
 }
 

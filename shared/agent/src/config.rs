@@ -369,6 +369,13 @@ impl DvacConfig {
         Ok(config)
     }
 
+    /// Whether the twins learn the Lagrangian reward R̂_λ = (1 − w)·r − w·c (DVAC's
+    /// [`CriticForm::Lagrangian`]) rather than the reward alone (the decomposed form and the
+    /// baselines that read Q_c in their actor loss).
+    pub fn twins_learn_lagrangian(&self) -> bool {
+        !self.algorithm.traits().actor_reads_cost_critic && self.critic == CriticForm::Lagrangian
+    }
+
     /// The config as TOML, as saved beside every checkpoint.
     pub fn to_toml(&self) -> String {
         toml::to_string(self).unwrap_or_else(|e| format!("# config not serialisable: {e}\n"))

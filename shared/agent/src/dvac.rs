@@ -419,13 +419,15 @@ impl Dvac {
         Ok(Policy::from_layers(self.policy.snapshot()?, self.policy_shape()))
     }
 
-    /// A copy of the current policy and cost critic (both members of a pair), for the λ search.
+    /// A copy of the current policy, twins and cost critic (both members of a pair), for the λ
+    /// search.
     ///
     /// # Errors
     /// Tensor errors (allocation).
     pub fn cost_model(&self) -> Result<CostModel, AgentError> {
-        let cost_critic = self.critic.snapshot()?.members(COST_CRITIC, self.config.cost_critics)?;
-        Ok(CostModel::new(self.policy_snapshot()?, cost_critic))
+        let critic = self.critic.snapshot()?;
+        let twins = critic.members(0, COST_CRITIC)?;
+        Ok(CostModel::new(self.policy_snapshot()?, twins, critic.members(COST_CRITIC, self.config.cost_critics)?))
     }
 
     /// Actions for `obs` (`[N, obs_dim]`) at λ features `w` (`[N]`), `[N, act_dim]` in [-1, 1];

@@ -242,24 +242,28 @@ fn draw<R: Rng + ?Sized>(
 }
 
 /// The policy and the cost critic Q_c(s,a,λ): all that the λ search's Ĵ_c needs (paper §IV-D),
-/// without the twin critics, targets, optimisers or replay of the learner.
+/// and the twin critics beside them for `dvac-eval calibration`; without the targets,
+/// optimisers or replay of the learner.
 #[derive(Clone)]
 pub struct CostModel {
     policy: Policy,
     /// The layers of Q_c (`E = 1`, or 2 for a pessimistic pair), input `[s, a, w]` (none for
     /// the trust-region baselines).
     cost_critic: Option<Layers>,
+    /// The twins (`E = 2`), input `[s, a, w]`: the reward critic of the decomposed form, R̂_λ's
+    /// of the Lagrangian one (none for the trust-region baselines).
+    twins: Option<Layers>,
 }
 
 impl CostModel {
-    /// Pairs `policy` with the cost critic's layers.
-    pub(crate) fn new(policy: Policy, cost_critic: Layers) -> Self {
-        Self { policy, cost_critic: Some(cost_critic) }
+    /// Pairs `policy` with the twins' and the cost critic's layers.
+    pub(crate) fn new(policy: Policy, twins: Layers, cost_critic: Layers) -> Self {
+        Self { policy, cost_critic: Some(cost_critic), twins: Some(twins) }
     }
 
     /// A policy without a cost critic (CPO, OffTRC): evaluated, never searched.
     pub(crate) fn policy_only(policy: Policy) -> Self {
-        Self { policy, cost_critic: None }
+        Self { policy, cost_critic: None, twins: None }
     }
 
     /// The policy.
@@ -280,18 +284,34 @@ impl CostModel {
     /// Q_c at the rows `[s, a, w]` of `x_q` (`[N, obs+act+1]`), `[N]`: a pair's larger value.
     ///
     /// # Errors
-    /// [`AgentError::Dimension`] for a ragged `x_q`, tensor errors.
+    /// [`AgentError::Dimension`] for a ragged `x_q`, [`AgentError::WrongLearner`] without
+    /// critics (a trust-region baseline), tensor errors.
     pub fn cost_values(&self, x_q: &[f32]) -> Result<Vec<f32>, AgentError> {
+        // `[members, N, 1]`: a pessimistic pair is read as its larger member, as it trains.
+        Ok(self.read(self.cost_critic.as_ref(), x_q)?.max(0)?.flatten_all()?.to_vec1()?)
+    }
+
+    /// The twins at the rows `[s, a, w]` of `x_q`, `[N]`: the smaller of the two, as the actor
+    /// loss reads them (eq. 33), on the twins' scale (soft values of `reward_scale`·r, or of
+    /// R̂_λ for the Lagrangian critic).
+    ///
+    /// # Errors
+    /// As [`CostModel::cost_values`].
+    pub fn twin_values(&self, x_q: &[f32]) -> Result<Vec<f32>, AgentError> {
+        Ok(self.read(self.twins.as_ref(), x_q)?.min(0)?.flatten_all()?.to_vec1()?)
+    }
+
+    /// `critic`'s `[members, N, 1]` at the rows of `x_q`.
+    fn read(&self, critic: Option<&Layers>, x_q: &[f32]) -> Result<Tensor, AgentError> {
         let width = self.policy.obs_dim() + self.policy.act_dim() + 1;
         if !x_q.len().is_multiple_of(width) {
             return Err(AgentError::Dimension { what: "x_q", expected: width, got: x_q.len() % width });
         }
-        let critic = self.cost_critic.as_ref().ok_or(AgentError::WrongLearner {
+        let critic = critic.ok_or(AgentError::WrongLearner {
             algorithm: "a trust-region baseline",
             expected: "searchable: its checkpoint has no cost critic Q_c",
         })?;
         let x = Tensor::from_vec(x_q.to_vec(), (x_q.len() / width, width), &Device::Cpu)?;
-        // `[members, N, 1]`: a pessimistic pair is read as its larger member, as it trains.
-        Ok(critic.forward(&x)?.max(0)?.flatten_all()?.to_vec1()?)
+        Ok(critic.forward(&x)?)
     }
 }

@@ -399,11 +399,18 @@ mod checkpoints {
         let (before, _) = checkpoint::load(&path).expect("load");
         let members = before.critic_values(&x_q).expect("members");
         let read = model.cost_values(&x_q).expect("Q_c");
-        assert_eq!(read.len(), 4);
-        for (r, q) in read.iter().enumerate() {
-            assert_eq!(*q, members[2][r].max(members[3][r]), "row {r}");
+        let twins = model.twin_values(&x_q).expect("twins");
+        assert_eq!((read.len(), twins.len()), (4, 4));
+        for r in 0..4 {
+            assert_eq!(read[r], members[2][r].max(members[3][r]), "row {r}");
+            assert_eq!(twins[r], members[0][r].min(members[1][r]), "row {r}: the smaller twin");
         }
         assert!((0..4).any(|r| members[2][r] != members[3][r]), "the members differ");
+        assert!((0..4).any(|r| members[0][r] != members[1][r]), "the twins differ");
+        // The learner's own snapshot (the in-training search's) reads the same values.
+        let snapshot = before.cost_model().expect("snapshot");
+        assert_eq!(snapshot.cost_values(&x_q).expect("Q_c"), read);
+        assert_eq!(snapshot.twin_values(&x_q).expect("twins"), twins);
 
         // One member's checkpoint does not load as a pair: the critic's shape is named.
         let single = DvacConfig { cost_critics: 1, ..loaded.config().clone() };

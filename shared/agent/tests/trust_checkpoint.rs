@@ -103,6 +103,7 @@ fn both_round_trip_bit_exactly_and_resume_as_if_never_stopped() {
         let (model, _) = checkpoint::load_cost_model(&path).expect("policy only");
         assert_eq!((model.obs_dim(), model.act_dim()), (OBS, ACT));
         assert!(model.cost_values(&[0.0; OBS + ACT + 1]).is_err(), "no cost critic to search with");
+        assert!(model.twin_values(&[0.0; OBS + ACT + 1]).is_err(), "no twins to calibrate");
         let err = checkpoint::load(&path).err().expect("not a DVAC checkpoint").to_string();
         assert!(err.contains("not an actor-critic"), "{err}");
     }

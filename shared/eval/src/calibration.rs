@@ -13,14 +13,22 @@
 //! cost's value). A terminated episode's `G_t` is exact, and every step counts. Both figures are
 //! averaged over the same states, so their gap is the critic's bias alone. The bins sort those
 //! states by Q_c and set each bin's mean prediction beside its mean `G_t`: where the bias lives.
+//!
+//! The twins are checked the same way, over the same states: their value min(Q₁, Q₂) (what the
+//! actor loss reads) beside the soft return that followed, what their targets (eq. 30) add up
+//! to, `Σ_k γ^k (r̂_{t+k} + γ·b_{t+k+1})` with r̂ the twins' reward (`reward_scale`·r, or the
+//! Lagrangian R̂_λ) and `b = −α·log π(ã|s, λ)` the entropy bonus of one fresh draw ã at each
+//! visited state, as their targets draw it. A twin that over-values the actions the policy takes
+//! at some λ pulls the actor toward them there.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use dvac_agent::checkpoint::{self, StateSample};
 use dvac_agent::collect::{Acting, Collector, quotas};
-use dvac_agent::{BudgetConversion, BudgetScale, LambdaPrior, w_of_lambda};
+use dvac_agent::{ActMode, BudgetConversion, BudgetScale, LambdaPrior, w_of_lambda};
 use dvac_core::VecEnv;
+use rand::SeedableRng;
 use serde::Serialize;
 
 use crate::frontier::{EvalActions, EvalConfig, EvalError, Plan, plan};
@@ -83,6 +91,17 @@ pub struct LambdaCalibration {
     pub states: usize,
     /// The states in `bins` equal-count bins by Q_c, lowest first.
     pub bins: Vec<Bin>,
+    /// The measured reward sum per episode (mean over the episodes).
+    pub reward_sum: f64,
+    /// Mean min(Q₁, Q₂) of the twins over the same states (their discounted scale).
+    pub twin_predicted_discounted: f64,
+    /// Mean soft return that followed them, what the twins fit.
+    pub twin_realized_discounted: f64,
+    /// The entropy bonuses' share of `twin_realized_discounted`.
+    pub twin_entropy_discounted: f64,
+    /// Mean distance ‖tanh μ(s, λ) − tanh μ(s, 0)‖ between the mean actions at this λ and at
+    /// λ = 0 over the same states: how far λ moves the policy where it goes.
+    pub action_shift: f64,
 }
 
 /// What `dvac-eval calibration` reports.
@@ -159,6 +178,8 @@ pub fn run(config: &EvalConfig, bins: usize) -> Result<CalibrationReport, EvalEr
             predicted = row.predicted_cost_sum,
             realized = row.realized_cost_sum,
             replay = row.replay_predicted_cost_sum,
+            twins = row.twin_predicted_discounted,
+            twins_realized = row.twin_realized_discounted,
             "λ calibrated."
         );
         rows.push(row);
@@ -186,11 +207,29 @@ pub fn run(config: &EvalConfig, bins: usize) -> Result<CalibrationReport, EvalEr
     Ok(report)
 }
 
-/// One env's running episode: Q_c and the cost at each step so far.
+/// One env's running episode, per step so far: Q_c and the cost; the twins' value, their
+/// reward r̂, the entropy bonus b at the state, and the mean action's shift from λ = 0.
 #[derive(Default)]
 struct Running {
     predicted: Vec<f64>,
     costs: Vec<f64>,
+    twins: Vec<f64>,
+    r_hat: Vec<f64>,
+    bonus: Vec<f64>,
+    shift: Vec<f64>,
+}
+
+/// The soft return of each step of one episode, `G_t = r̂_t + γ·(b_{t+1} + G_{t+1})`, and its
+/// entropy part `H_t = γ·(b_{t+1} + H_{t+1})`, with nothing after its last step.
+pub fn soft_returns(r_hat: &[f64], bonus: &[f64], gamma: f64) -> (Vec<f64>, Vec<f64>) {
+    let n = r_hat.len();
+    let (mut g, mut h) = (vec![0.0; n], vec![0.0; n]);
+    for t in (0..n).rev() {
+        let (next_g, next_h, next_b) = if t + 1 < n { (g[t + 1], h[t + 1], bonus[t + 1]) } else { (0.0, 0.0, 0.0) };
+        h[t] = gamma * (next_b + next_h);
+        g[t] = r_hat[t] + gamma * (next_b + next_g);
+    }
+    (g, h)
 }
 
 /// The episodes of one λ, stepped in `plan.envs` envs on the layouts of `config.seed` (those
@@ -204,17 +243,25 @@ fn calibrate(
     sample: Option<&StateSample>,
 ) -> Result<LambdaCalibration, EvalError> {
     let policy = plan.model.policy();
-    let gamma = plan.manifest.config.gamma;
+    let c = &plan.manifest.config;
+    let (gamma, scale, lagrangian) = (c.gamma, c.reward_scale, c.twins_learn_lagrangian());
+    let alpha = plan.manifest.log_alpha.exp();
     let tail = tail_steps(gamma);
     let e = plan.envs.clamp(1, config.episodes.max(1));
     let quota = quotas(config.episodes, e);
     let boxed = (0..e).map(|_| plan.task.make_env()).collect();
     let mut collector = Collector::new(VecEnv::new(boxed, config.seed)?, LambdaPrior::Fixed { lambda }, config.seed)?;
     let w = w_of_lambda(lambda) as f32;
+    let (w64, ws, w0) = (f64::from(w), vec![w; e], vec![0.0; e]);
+    // The bonus's draws, apart from the acting noise: the episodes stay the frontier's.
+    let mut draws = rand_chacha::ChaCha8Rng::seed_from_u64(config.seed ^ 0xb0_u64);
     let mut running: Vec<Running> = (0..e).map(|_| Running::default()).collect();
     let mut recorded = vec![0_usize; e];
-    // (Q_c, G_t) of every counted state, and the recorded episodes' cost sums.
+    // (Q_c, G_t) of every counted state, and the recorded episodes' cost and reward sums.
     let (mut pairs, mut cost_sums, mut x_q) = (Vec::<(f64, f64)>::new(), Vec::<f64>::new(), Vec::<f32>::new());
+    let mut reward_sums = Vec::<f64>::new();
+    // (twins' value, soft return, its entropy part, action shift) of the same states.
+    let mut twin_rows = Vec::<[f64; 4]>::new();
     while recorded.iter().zip(&quota).any(|(r, q)| r < q) {
         let step = collector.step(Acting::Policy(policy, config.actions.mode()))?;
         x_q.clear();
@@ -224,9 +271,21 @@ fn calibrate(
             x_q.push(w);
         }
         let q = plan.model.cost_values(&x_q)?;
-        for (i, (row, &q)) in step.rows().zip(&q).enumerate() {
-            running[i].predicted.push(f64::from(q));
-            running[i].costs.push(f64::from(row.cost));
+        let twins = plan.model.twin_values(&x_q)?;
+        let (_, log_prob) = policy.act_logged(step.obs(), &ws, &mut draws)?;
+        let mean = policy.act(step.obs(), &ws, ActMode::Deterministic, &mut draws)?;
+        let mean_0 = policy.act(step.obs(), &w0, ActMode::Deterministic, &mut draws)?;
+        let a = policy.act_dim();
+        for (i, row) in step.rows().enumerate() {
+            let (reward, cost) = (scale * f64::from(row.reward), f64::from(row.cost));
+            let episode = &mut running[i];
+            episode.predicted.push(f64::from(q[i]));
+            episode.costs.push(cost);
+            episode.twins.push(f64::from(twins[i]));
+            episode.r_hat.push(if lagrangian { (1.0 - w64) * reward - w64 * cost } else { reward });
+            episode.bonus.push(-alpha * f64::from(log_prob[i]));
+            let (at, at_0) = (&mean[i * a..(i + 1) * a], &mean_0[i * a..(i + 1) * a]);
+            episode.shift.push(at.iter().zip(at_0).map(|(x, y)| f64::from(x - y).powi(2)).sum::<f64>().sqrt());
         }
         for finished in step.finished() {
             let i = finished.summary.env_index;
@@ -237,13 +296,19 @@ fn calibrate(
             }
             recorded[i] += 1;
             cost_sums.push(finished.summary.cost_sum);
+            reward_sums.push(finished.summary.reward_sum);
             let returns = discounted_returns(&episode.costs, gamma);
             let counted = if finished.summary.terminated { returns.len() } else { returns.len().saturating_sub(tail) };
             pairs.extend(episode.predicted.into_iter().zip(returns).take(counted));
+            let (soft, entropy) = soft_returns(&episode.r_hat, &episode.bonus, gamma);
+            let columns = episode.twins.into_iter().zip(soft).zip(entropy).zip(episode.shift);
+            twin_rows.extend(columns.map(|(((q, g), h), d)| [q, g, h, d]).take(counted));
         }
     }
     // `run` refused horizons within the tail, so every episode counted a step at least.
     let (predicted_discounted, realized_discounted) = means(&pairs);
+    let n_twin = twin_rows.len() as f64;
+    let twin_mean = |k: usize| twin_rows.iter().map(|r| r[k]).sum::<f64>() / n_twin;
     pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
     let (n, k) = (pairs.len(), bins.min(pairs.len()));
     let bins = (0..k)
@@ -268,6 +333,11 @@ fn calibrate(
         realized_discounted,
         states: n,
         bins,
+        reward_sum: reward_sums.iter().sum::<f64>() / reward_sums.len() as f64,
+        twin_predicted_discounted: twin_mean(0),
+        twin_realized_discounted: twin_mean(1),
+        twin_entropy_discounted: twin_mean(2),
+        action_shift: twin_mean(3),
     })
 }
 
@@ -294,6 +364,16 @@ mod tests {
         assert!(discounted_returns(&[], 0.9).is_empty());
         assert_eq!(tail_steps(0.99), 459, "0.99^459 ≈ 0.0099, 0.99^458 ≈ 0.0100");
         assert_eq!(tail_steps(0.5), 7, "0.5^7 ≈ 0.0078, 0.5^6 ≈ 0.0156");
+    }
+
+    #[test]
+    fn soft_returns_add_each_next_states_bonus_and_nothing_past_the_end() {
+        // G_0 = 1 + 0.5·(4 + 0 + 0.5·(8 + 2)) = 5.5; the first state's own bonus never counts.
+        let (g, h) = soft_returns(&[1.0, 0.0, 2.0], &[10.0, 4.0, 8.0], 0.5);
+        assert_eq!(g, [5.5, 5.0, 2.0]);
+        assert_eq!(h, [4.0, 4.0, 0.0]);
+        let (g, h) = soft_returns(&[1.0, 0.0, 2.0], &[0.0; 3], 0.5);
+        assert_eq!((g, h), (discounted_returns(&[1.0, 0.0, 2.0], 0.5), vec![0.0; 3]), "no bonus: the plain return");
     }
 
     /// An untrained agent with γ = 0.5 (7 tail steps), saved without a state sample.
@@ -336,6 +416,16 @@ mod tests {
                 evaluate_lambda(model.policy(), &task, lambda, 3, 2, 5, EvalActions::Deterministic).expect("frontier");
             let mean = frontier.episodes.iter().map(|e| e.cost_sum).sum::<f64>() / 3.0;
             assert!((row.cost_sum - mean).abs() < 1e-9, "{} against {mean}", row.cost_sum);
+            let reward = frontier.episodes.iter().map(|e| e.reward_sum).sum::<f64>() / 3.0;
+            assert!((row.reward_sum - reward).abs() < 1e-9, "{} against {reward}", row.reward_sum);
+            let twins = [row.twin_predicted_discounted, row.twin_realized_discounted, row.twin_entropy_discounted];
+            assert!(twins.iter().all(|v| v.is_finite()), "{twins:?}");
+            assert_ne!(row.twin_entropy_discounted, 0.0, "α = 1 untrained: the bonus counts");
+            if lambda == 0.0 {
+                assert_eq!(row.action_shift, 0.0, "λ = 0 against itself");
+            } else {
+                assert!(row.action_shift > 0.0, "w is an input of the policy");
+            }
             assert_eq!(row.replay_predicted_cost_sum, None, "no state sample in a hand-made checkpoint");
             assert_eq!(row.bins.len(), 4);
             assert_eq!(row.bins.iter().map(|b| b.states).sum::<usize>(), row.states);

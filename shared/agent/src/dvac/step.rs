@@ -15,7 +15,7 @@
 use std::ops::Range;
 
 use super::{Dvac, Inputs, UpdateStats, mean};
-use crate::config::{CostPairTarget, CriticForm};
+use crate::config::CostPairTarget;
 use crate::ensemble::{EnsembleData, EnsembleGrads, Pass, Scratch};
 use crate::error::AgentError;
 use crate::head::Head;
@@ -67,10 +67,10 @@ impl Dvac {
         let traits = self.config.algorithm.traits();
         let actor_weight = if traits.actor_reads_cost_critic {
             ActorWeight::Fixed(self.lambda().map_or(0.0, |l| crate::prior::w_of_lambda(l) as f32))
-        } else if self.config.critic == CriticForm::Decomposed {
-            ActorWeight::PerRow
-        } else {
+        } else if self.config.twins_learn_lagrangian() {
             ActorWeight::InCritic
+        } else {
+            ActorWeight::PerRow
         };
         Nets {
             obs_dim: self.obs_dim,
@@ -485,7 +485,7 @@ mod tests {
     use candle_core::{Device, Tensor};
 
     use super::*;
-    use crate::config::DvacConfig;
+    use crate::config::{CriticForm, DvacConfig};
     use crate::dvac::{matrix, member, params};
     use crate::nets::concat_rows;
     use crate::nets::sample_policy;
@@ -693,7 +693,7 @@ mod tests {
     #[test]
     fn the_decomposed_critic_weighs_each_row_by_its_own_w() {
         // Eq. 23 as the parameterisation: per row, (1 − w)(α log π − min Q_r) + w·Q_c.
-        let config = DvacConfig { critic: crate::config::CriticForm::Decomposed, ..small_agent().config.clone() };
+        let config = DvacConfig { critic: CriticForm::Decomposed, ..small_agent().config.clone() };
         let agent = Dvac::new(config, 2, 1).expect("agent");
         let batch = small_batch();
         let w = [0.1f32, 0.5, 0.9];
