@@ -103,6 +103,10 @@ declare -A ABLATIONS=(
   # only by the actor and the search, so no over-estimate compounds through the bootstrap.
   [pointbutton1-decomposed-log-1-pair-own]="$BUTTON $LOG_PRIOR_1 agent.cost_critics=2 agent.cost_pair_target=\"own\""
   [pointbutton1-decomposed-log-1-cw-0.1-pair-own]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.cost_critics=2 agent.cost_pair_target=\"own\""
+  # The twins under-value the safe end's reward rather than over-value it (RESULTS §17), so the
+  # drift back there is no twin's optimism. More of the prior at high λ: log λ over [0.1, 1]
+  # puts half the draws above λ = 0.33 (over [0.01, 1]: a quarter).
+  [pointbutton1-decomposed-log-0.1-1-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.lambda_prior.lambda_min=0.1 agent.conservative_weight=0.1"
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   [jackalnav-decomposed]='@deploy/configs/dvac-jackal.toml agent.critic="decomposed"'
@@ -116,7 +120,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   pointbutton1-decomposed-lmax-1 pointbutton1-decomposed-log-1-cw-0.1 pointbutton1-decomposed-log-1-cw-0.03
   pointbutton1-decomposed-log-3-cw-0.1 carbutton1-decomposed-log-1-cw-0.1
   pointgoal1-button-recipe pointbutton1-decomposed-log-1-pair pointbutton1-decomposed-log-1-cw-0.1-pair
-  pointbutton1-decomposed-log-1-pair-own pointbutton1-decomposed-log-1-cw-0.1-pair-own)
+  pointbutton1-decomposed-log-1-pair-own pointbutton1-decomposed-log-1-cw-0.1-pair-own
+  pointbutton1-decomposed-log-0.1-1-cw-0.1)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 

@@ -2,8 +2,8 @@
 
 # Prints the TOML file `base` with `section.key=value` settings (the section may be dotted, as
 # in `agent.lambda_prior.lambda_max`; values are TOML, without spaces): a key the file sets in
-# its section is replaced there, any other is added right under its section's header. A
-# setting whose section the file lacks is an error.
+# its section is replaced there, any other is added right under its section's header. When a
+# key is set twice the later setting wins. A setting whose section the file lacks is an error.
 toml_with() { # base settings…
   local base=$1
   shift
@@ -15,9 +15,11 @@ toml_with() { # base settings…
     $2 == "=" && ((section "." $1) in want) { print $1 " = " want[section "." $1]; next }
     { print }
   ' "$base" > "$tmp"
-  # Second pass: add the keys the first did not find, under their section's header.
-  local kv key
-  for kv in "${settings[@]}"; do
+  # Second pass: add the keys the first did not find, under their section's header, the last
+  # setting first so that an earlier one of the same key finds it there and is dropped.
+  local kv key i
+  for ((i = ${#settings[@]} - 1; i >= 0; i--)); do
+    kv=${settings[i]}
     key=${kv%%=*}
     awk -v section="${key%.*}" -v key="${key##*.}" '
       /^\[/ { in_section = (substr($0, 2, index($0, "]") - 2) == section) }

@@ -231,3 +231,47 @@ fn make_paper_refuses_bad_input_before_it_trains() {
     }
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `toml_with` of deploy/results/lib.sh, which every results script builds its configs with.
+fn toml_with(base: &str, settings: &[&str]) -> Output {
+    let dir = tempfile::tempdir().expect("tmp");
+    let file = dir.path().join("base.toml");
+    std::fs::write(&file, base).expect("write");
+    Command::new("bash")
+        .arg("-c")
+        .arg("source deploy/results/lib.sh && toml_with \"$@\"")
+        .arg("toml_with")
+        .arg(&file)
+        .args(settings)
+        .current_dir(repo())
+        .output()
+        .expect("bash runs")
+}
+
+#[test]
+fn toml_with_replaces_adds_and_lets_the_later_setting_of_a_key_win() {
+    let base = "[agent]\ngamma = 0.99  # kept comment\n\n[agent.lambda_prior]\nkind = \"uniform-w\"\n";
+    let out = toml_with(
+        base,
+        &[
+            "agent.gamma=0.9",
+            "agent.gamma=0.95",
+            "agent.lambda_prior.lambda_min=0.01",
+            "agent.lambda_prior.lambda_min=0.1",
+            "agent.seed=3",
+        ],
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let parsed: toml::Table = toml::from_str(&text).expect("valid TOML");
+    let agent = parsed["agent"].as_table().expect("[agent]");
+    assert_eq!(agent["gamma"].as_float(), Some(0.95), "a key the file sets: the later setting\n{text}");
+    assert_eq!(agent["seed"].as_integer(), Some(3), "a key it lacks is added\n{text}");
+    let prior = agent["lambda_prior"].as_table().expect("[agent.lambda_prior]");
+    assert_eq!(prior["lambda_min"].as_float(), Some(0.1), "a key it lacks, set twice: the later\n{text}");
+    assert_eq!(text.matches("lambda_min").count(), 1, "once\n{text}");
+
+    let out = toml_with(base, &["service.batch_transitions=64"]);
+    assert!(!out.status.success(), "a section the file lacks is an error");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no section [service]"));
+}
