@@ -1,4 +1,4 @@
-//! `dvac-eval calibration`: how well the cost critic predicts the cost that follows.
+//! `dvac-eval calibration`: how well the critics predict what follows.
 //!
 //! The λ searches (§IV-D) trust Ĵ_c, the mean of Q_c(s, π(s, λ), λ) over some states. When a
 //! searched λ misses its budget, the miss has two possible sources: Q_c is wrong at the states

@@ -149,7 +149,8 @@ enum Command {
     },
     /// How well the cost critic predicts the cost that follows: per λ, episodes with the
     /// policy, Q_c at every visited state against the discounted cost that followed (binned by
-    /// Q_c), beside the replay search's estimate and the measured cost sum; writes
+    /// Q_c), beside the replay search's estimate and the measured cost sum; the twins against
+    /// the soft return that followed, and how far λ moves the mean action; writes
     /// calibration.json to --out-dir; the last stdout line is the JSON summary.
     Calibration {
         /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.
