@@ -51,10 +51,14 @@ fn last_line(output: &Output) -> serde_json::Value {
 fn make_paper_trains_evaluates_gathers_and_resumes() {
     let out = std::env::temp_dir().join(format!("dvac-paper-test-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
+    // What a start that failed before its first checkpoint leaves: the run is trained afresh,
+    // and not recorded as resumed.
+    std::fs::create_dir_all(out.join("PointGoal1/sac-pid-25/seed1/train/checkpoints")).expect("mkdir");
     let done = last_line(&paper(&out, &[]));
     assert_eq!(done["paper"], "done");
     let runs = done["runs"].as_array().expect("runs");
     assert_eq!(runs.len(), 2, "{done}");
+    assert!(runs.iter().all(|r| r["resumed"] == false), "no run had a checkpoint to resume: {done}");
 
     let dvac = runs.iter().find(|r| r["method"] == "dvac").expect("the DVAC run");
     assert_eq!((dvac["task"].as_str(), dvac["seed"].as_u64()), (Some("PointGoal1"), Some(1)));
