@@ -109,7 +109,8 @@ declare -A ABLATIONS=(
   [pointbutton1-decomposed-log-0.1-1-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.lambda_prior.lambda_min=0.1 agent.conservative_weight=0.1"
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
-  [jackalnav-decomposed]='@deploy/configs/dvac-jackal.toml agent.critic="decomposed"'
+  # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
+  [jackalnav-decomposed]='@docs/results/ablations/jackalnav-decomposed-1e6.toml'
   # The smoke config run longer (its 0.25 updates per env step: a checkpoint per 10⁵ env steps).
   [smoke]="@deploy/configs/smoke.toml service.checkpoint_every_updates=25000"
 )

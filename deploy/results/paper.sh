@@ -150,8 +150,8 @@ run_config() { # task method budget seed
   [ "$task" = JackalNav ] || common+=("run.hazards=$(hazards "$task")")
   case $method in
     dvac) base=deploy/configs/dvac.toml
-      # JackalNav's own: the main job with a longer λ = 0 hold; the Button tasks': the main
-      # job with the decomposed critic (each config says why).
+      # JackalNav's own: the Button recipe with a longer λ = 0 hold and λ_max = 0.2; the
+      # Button tasks': the main job with the decomposed critic (each config says why).
       case $task in
         JackalNav) base=deploy/configs/dvac-jackal.toml ;;
         *Button1) base=deploy/configs/dvac-button.toml ;;

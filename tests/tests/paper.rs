@@ -169,6 +169,18 @@ fn jackalnav_trains_on_its_random_layout_and_is_evaluated_on_both_variants() {
     let sets = |key: &str| config.lines().any(|l| l.split_whitespace().next() == Some(key));
     assert!(config.contains("task = \"JackalNav\"") && !sets("hazards"), "{config}");
     assert!(!sets("lambda_curriculum_gate_return"), "JackalNav's own config holds longer: {config}");
+    // The recipe measured in docs/RESULTS.md §17: the Button tasks' (decomposed critic, a
+    // log-uniform prior, eq. 32 at 0.1) with λ_max = 0.2 and the gain to match.
+    for (key, want) in [
+        ("critic", "\"decomposed\""),
+        ("kind", "\"log-uniform\""),
+        ("lambda_min", "0.01"),
+        ("lambda_max", "0.2"),
+        ("lambda_feature_gain", "6.0"),
+        ("conservative_weight", "0.1"),
+    ] {
+        assert_eq!(config_value(&config, key).as_deref(), Some(want), "{key}: {config}");
+    }
     let summary = std::fs::read_to_string(out.join("summary.md")).expect("summary");
     for section in ["## JackalNav (sparse)", "## JackalNav (crowded)", "## Table II", "| CPO d = 25 |"] {
         assert!(summary.contains(section), "no {section} in {summary}");
@@ -176,6 +188,15 @@ fn jackalnav_trains_on_its_random_layout_and_is_evaluated_on_both_variants() {
     let svg = std::fs::read_to_string(out.join("figure3.svg")).expect("figure");
     assert!(svg.contains("JackalNav (sparse)") && svg.contains("JackalNav (crowded)"), "a panel per variant");
     std::fs::remove_dir_all(&out).expect("clean up");
+}
+
+/// The value a run's `config.toml` gives `key` (the first line setting it), as written.
+fn config_value(config: &str, key: &str) -> Option<String> {
+    config.lines().find_map(|l| {
+        l.split_once('=')
+            .filter(|(k, _)| k.trim() == key)
+            .and_then(|(_, v)| v.split_whitespace().next().map(str::to_owned))
+    })
 }
 
 #[test]
@@ -191,13 +212,7 @@ fn button_tasks_train_with_the_decomposed_critic_and_a_variant_s_settings() {
     assert_eq!((runs[0]["task"].as_str(), runs[0]["hazards"].as_u64()), (Some("PointButton1"), Some(4)), "{done}");
     assert_eq!(runs[0]["frontier"].as_array().map(Vec::len), Some(3), "{done}");
     let config = std::fs::read_to_string(out.join("PointButton1/dvac/seed1/config.toml")).expect("config");
-    let value = |key: &str| {
-        config.lines().find_map(|l| {
-            l.split_once('=')
-                .filter(|(k, _)| k.trim() == key)
-                .and_then(|(_, v)| v.split_whitespace().next().map(str::to_owned))
-        })
-    };
+    let value = |key: &str| config_value(&config, key);
     assert_eq!(value("critic").as_deref(), Some("\"decomposed\""), "{config}");
     // The Button recipe measured in docs/RESULTS.md §14: a log-uniform prior to λ = 1 and eq. 32's
     // conservative term at 0.1.
