@@ -107,6 +107,12 @@ declare -A ABLATIONS=(
   # drift back there is no twin's optimism. More of the prior at high λ: log λ over [0.1, 1]
   # puts half the draws above λ = 0.33 (over [0.01, 1]: a quarter).
   [pointbutton1-decomposed-log-0.1-1-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.lambda_prior.lambda_min=0.1 agent.conservative_weight=0.1"
+  # The safe end drifts because the actor fails its own objective there (RESULTS §17), and
+  # log λ over [0.01, 1] gives λ ≥ 0.33 a quarter of the updates' draws. Updates drawn from
+  # uniform w over [0, 0.5] give it half, while the actors keep exploring mostly at small λ
+  # (where uniform w to λ = 1 for both made λ = 0 stand still, §14): is it the data or the
+  # updates that trap λ = 0?
+  [pointbutton1-decomposed-log-1-cw-0.1-update-uniform-w]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.update_lambda_prior.kind=\"uniform-w\" agent.update_lambda_prior.lambda_max=1.0"
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -122,7 +128,7 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   pointbutton1-decomposed-log-3-cw-0.1 carbutton1-decomposed-log-1-cw-0.1
   pointgoal1-button-recipe pointbutton1-decomposed-log-1-pair pointbutton1-decomposed-log-1-cw-0.1-pair
   pointbutton1-decomposed-log-1-pair-own pointbutton1-decomposed-log-1-cw-0.1-pair-own
-  pointbutton1-decomposed-log-0.1-1-cw-0.1)
+  pointbutton1-decomposed-log-0.1-1-cw-0.1 pointbutton1-decomposed-log-1-cw-0.1-update-uniform-w)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 

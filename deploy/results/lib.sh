@@ -3,7 +3,8 @@
 # Prints the TOML file `base` with `section.key=value` settings (the section may be dotted, as
 # in `agent.lambda_prior.lambda_max`; values are TOML, without spaces): a key the file sets in
 # its section is replaced there, any other is added right under its section's header. When a
-# key is set twice the later setting wins. A setting whose section the file lacks is an error.
+# key is set twice the later setting wins. A setting whose section the file lacks is an error,
+# unless that section is a table inside one the file has: it is then added at the file's end.
 toml_with() { # base settings…
   local base=$1
   shift
@@ -27,11 +28,18 @@ toml_with() { # base settings…
       END { exit found ? 0 : 1 }
     ' "$tmp" && continue
     # A section's header, maybe with a comment after it.
-    local header="^\\[${key%.*}\\][[:space:]]*(#.*)?$"
+    local section=${key%.*}
+    local header="^\\[${section}\\][[:space:]]*(#.*)?$"
     if ! grep -qE "$header" "$tmp"; then
-      echo "toml_with: $base has no section [${key%.*}] for $kv" >&2
-      rm -f "$tmp"
-      return 2
+      # A table inside a section the file has (e.g. [agent.update_lambda_prior]) is added at
+      # its end; a missing top-level section is a typo.
+      local parent="^\\[${section%.*}\\][[:space:]]*(#.*)?$"
+      if [[ $section != *.* ]] || ! grep -qE "$parent" "$tmp"; then
+        echo "toml_with: $base has no section [$section] for $kv" >&2
+        rm -f "$tmp"
+        return 2
+      fi
+      printf '\n[%s]\n' "$section" >> "$tmp"
     fi
     awk -v header="$header" -v line="${key##*.} = ${kv#*=}" '{ print } $0 ~ header { print line }' \
       "$tmp" > "$tmp.next"

@@ -278,6 +278,8 @@ fn toml_with_replaces_adds_and_lets_the_later_setting_of_a_key_win() {
             "agent.lambda_prior.lambda_min=0.01",
             "agent.lambda_prior.lambda_min=0.1",
             "agent.seed=3",
+            "agent.update_lambda_prior.kind=\"uniform-w\"",
+            "agent.update_lambda_prior.lambda_max=1.0",
         ],
     );
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -289,8 +291,14 @@ fn toml_with_replaces_adds_and_lets_the_later_setting_of_a_key_win() {
     let prior = agent["lambda_prior"].as_table().expect("[agent.lambda_prior]");
     assert_eq!(prior["lambda_min"].as_float(), Some(0.1), "a key it lacks, set twice: the later\n{text}");
     assert_eq!(text.matches("lambda_min").count(), 1, "once\n{text}");
+    let update = agent["update_lambda_prior"].as_table().expect("a table inside [agent] is added");
+    assert_eq!((update["kind"].as_str(), update["lambda_max"].as_float()), (Some("uniform-w"), Some(1.0)), "{text}");
+    assert_eq!(text.matches("[agent.update_lambda_prior]").count(), 1, "one header\n{text}");
 
     let out = toml_with(base, &["service.batch_transitions=64"]);
     assert!(!out.status.success(), "a section the file lacks is an error");
     assert!(String::from_utf8_lossy(&out.stderr).contains("no section [service]"));
+    let out = toml_with(base, &["agent.pid.gains.kp=1.0"]);
+    assert!(!out.status.success(), "a table inside one the file lacks is an error");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no section [agent.pid.gains]"));
 }

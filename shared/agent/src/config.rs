@@ -275,6 +275,14 @@ pub struct DvacConfig {
     /// The prior Λ over λ (DVAC). `sac-lag` trains at the λ of a `fixed` prior; `sac-pid`
     /// ignores it.
     pub lambda_prior: LambdaPrior,
+    /// The prior each update draws its sampled transitions' λ from (eq. 28–29), where it differs
+    /// from the actors' `lambda_prior` (DVAC only). Unset (the default): `lambda_prior` for both.
+    /// DVAC is off-policy, so the λ the actors explore with and the λ the universal networks are
+    /// trained at can be weighted apart: e.g. actors mostly at small λ, where the robot still
+    /// moves and reaches goals, and updates weighted to the safe end. Same λ_max as
+    /// `lambda_prior` (the search range and the λ feature's gain refer to it); not `fixed`. The
+    /// λ curriculum opens it as it opens `lambda_prior`, each by its own kind's rule.
+    pub update_lambda_prior: Option<LambdaPrior>,
     /// A λ curriculum (DVAC): after `lambda_curriculum_start` updates at λ = 0 alone, the
     /// prior opens linearly over this many updates to its full range
     /// ([`LambdaPrior::widened`]), for the learner's per-transition draws and, through the
@@ -342,6 +350,7 @@ impl Default for DvacConfig {
             cost_critics: 1,
             cost_pair_target: CostPairTarget::Max,
             lambda_prior: LambdaPrior::default(),
+            update_lambda_prior: None,
             lambda_curriculum_updates: 0,
             lambda_curriculum_start: 0,
             lambda_curriculum_gate_return: None,
@@ -463,6 +472,25 @@ impl DvacConfig {
         self.algorithm.traits().controls_lambda() || self.lambda_curriculum_gate_return.is_some()
     }
 
+    fn validate_update_prior(&self) -> Result<(), ConfigError> {
+        let Some(prior) = &self.update_lambda_prior else { return Ok(()) };
+        let bad = |reason: String| Err(ConfigError::Value { key: "update_lambda_prior".into(), reason });
+        if !self.algorithm.traits().universal() {
+            return bad(format!("weights a universal policy's updates; {} trains one λ", self.algorithm.name()));
+        }
+        prior.validate().map_err(|reason| ConfigError::Value { key: "update_lambda_prior".into(), reason })?;
+        if matches!(prior, LambdaPrior::Fixed { .. }) {
+            return bad("must span λ: a fixed λ would train the universal policy at one λ alone".into());
+        }
+        let (theirs, ours) = (prior.lambda_max(), self.lambda_prior.lambda_max());
+        if theirs != ours {
+            return bad(format!(
+                "its lambda_max ({theirs}) must be lambda_prior's ({ours}): the search range and the λ feature's gain refer to it"
+            ));
+        }
+        Ok(())
+    }
+
     fn validate_gate(&self) -> Result<(), ConfigError> {
         let bad = |key: &str, reason: String| Err(ConfigError::Value { key: key.into(), reason });
         let Some(bar) = self.lambda_curriculum_gate_return else {
@@ -563,6 +591,7 @@ impl DvacConfig {
             );
             return bad("lambda_prior", reason);
         }
+        self.validate_update_prior()?;
         self.validate_gate()?;
         if !(self.cost_budget.is_finite() && self.cost_budget >= 0.0) {
             return bad("cost_budget", format!("must be finite and ≥ 0, got {}", self.cost_budget));
@@ -645,5 +674,27 @@ mod tests {
         assert_eq!(own.cost_pair_target, CostPairTarget::Own);
         assert_eq!(DvacConfig::from_toml(&own.to_toml()), Ok(own));
         assert_eq!(DvacConfig::default().cost_pair_target, CostPairTarget::Max);
+    }
+
+    #[test]
+    fn an_update_prior_spans_the_actors_range_and_only_dvac_has_one() {
+        let acting = "[lambda_prior]\nkind = \"log-uniform\"\nlambda_min = 0.01\nlambda_max = 1.0\n";
+        let text = format!("{acting}[update_lambda_prior]\nkind = \"uniform-w\"\nlambda_max = 1.0\n");
+        let config = DvacConfig::from_toml(&text).expect("an update prior");
+        assert_eq!(config.update_lambda_prior, Some(LambdaPrior::UniformW { lambda_max: 1.0 }));
+        assert_eq!(DvacConfig::from_toml(&config.to_toml()), Ok(config), "it round-trips");
+        assert_eq!(DvacConfig::default().update_lambda_prior, None);
+        for (update, says) in [
+            ("kind = \"uniform-w\"\nlambda_max = 2.0", "lambda_max (2) must be lambda_prior's (1)"),
+            ("kind = \"fixed\"\nlambda = 1.0", "must span λ"),
+            ("kind = \"log-uniform\"\nlambda_min = 0.0\nlambda_max = 1.0", "lambda_min"),
+            ("kind = \"uniform-w\"\nlambda_max = 1.0\nbogus = 1", "bogus"),
+        ] {
+            let err = DvacConfig::from_toml(&format!("{acting}[update_lambda_prior]\n{update}\n")).expect_err(update);
+            assert!(err.to_string().contains(says), "{update}: {err}");
+        }
+        let pid = "algorithm = \"sac-pid\"\n[update_lambda_prior]\nkind = \"uniform-w\"\nlambda_max = 20.0\n";
+        let err = DvacConfig::from_toml(pid).expect_err("a baseline");
+        assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "update_lambda_prior"), "{err}");
     }
 }

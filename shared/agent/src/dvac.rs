@@ -492,20 +492,32 @@ impl Dvac {
         Ok(())
     }
 
-    /// The prior λ is drawn from at this update count: the configured one, opened by the λ
-    /// curriculum. While its hold lasts ([`Dvac::hold_ended_at`]: `lambda_curriculum_start`
+    /// The prior the actors' episodes draw λ from at this update count (and the updates too,
+    /// unless `update_lambda_prior` is set): the configured one, opened by the λ curriculum. While its hold lasts ([`Dvac::hold_ended_at`]: `lambda_curriculum_start`
     /// updates, or longer when gated) it is the prior's low end alone (λ = 0 for `uniform-w`,
     /// λ_min for `log-uniform`); over the next `lambda_curriculum_updates` it widens linearly
     /// ([`LambdaPrior::widened`]) to the whole prior. Without a curriculum (both 0) it is the
     /// prior itself.
     pub fn prior(&self) -> LambdaPrior {
+        self.opened(&self.config.lambda_prior)
+    }
+
+    /// The prior this update count's updates draw each sampled transition's λ from: the
+    /// configured `update_lambda_prior` (else `lambda_prior`), opened by the λ curriculum as
+    /// [`Dvac::prior`] is.
+    pub fn update_prior(&self) -> LambdaPrior {
+        self.opened(self.config.update_lambda_prior.as_ref().unwrap_or(&self.config.lambda_prior))
+    }
+
+    /// `prior` as far as the λ curriculum has opened it at this update count.
+    fn opened(&self, prior: &LambdaPrior) -> LambdaPrior {
         let span = self.config.lambda_curriculum_updates;
         if !self.has_curriculum() {
-            return self.config.lambda_prior.clone();
+            return prior.clone();
         }
-        let Some(start) = self.hold_ended_at() else { return self.config.lambda_prior.widened(0.0) };
+        let Some(start) = self.hold_ended_at() else { return prior.widened(0.0) };
         let past = self.updates.saturating_sub(start) as f64;
-        self.config.lambda_prior.widened(if span == 0 { 1.0 } else { past / span as f64 })
+        prior.widened(if span == 0 { 1.0 } else { past / span as f64 })
     }
 
     /// What actors act with where it can differ from the configured prior: the baselines' one
@@ -526,7 +538,7 @@ impl Dvac {
     }
 
     /// One update on `batch` (from [`Dvac::sample`]): draws a fresh λ per transition from
-    /// [`Dvac::prior`] (eq. 28–29) and the policy noise, then applies Algorithm 1 lines 10–16.
+    /// [`Dvac::update_prior`] (eq. 28–29) and the policy noise, then applies Algorithm 1 lines 10–16.
     ///
     /// # Errors
     /// [`AgentError::Dimension`] for a batch of the wrong shape, or tensor errors.
@@ -541,7 +553,7 @@ impl Dvac {
         match self.lambda() {
             // The baselines train at their one λ.
             Some(lambda) => inputs.w.fill(w_of_lambda(lambda) as f32),
-            None => self.prior().fill_w(&mut self.rng, &mut inputs.w),
+            None => self.update_prior().fill_w(&mut self.rng, &mut inputs.w),
         }
         Self::fill_normal(&mut self.rng, &mut inputs.eps, b * a);
         Self::fill_normal(&mut self.rng, &mut inputs.eps_next, b * a);
@@ -741,6 +753,54 @@ mod tests {
     }
 
     #[test]
+    fn updates_draw_from_their_own_prior_and_actors_from_theirs() {
+        let acting = LambdaPrior::LogUniform { lambda_min: 0.01, lambda_max: 1.0 };
+        let training = LambdaPrior::UniformW { lambda_max: 1.0 };
+        let config = DvacConfig {
+            lambda_prior: acting.clone(),
+            update_lambda_prior: Some(training.clone()),
+            lambda_curriculum_start: 100,
+            lambda_curriculum_updates: 50,
+            ..DvacConfig::default()
+        };
+        let mut agent = agent_with(config);
+        // The hold: each prior's low end alone.
+        assert_eq!(agent.update_prior(), LambdaPrior::UniformW { lambda_max: 0.0 });
+        assert_eq!(agent.acting_prior(), Some(LambdaPrior::LogUniform { lambda_min: 0.01, lambda_max: 0.01 }));
+        agent.updates = 125;
+        assert_eq!(agent.update_prior(), training.widened(0.5), "opened as the actors' prior is");
+        assert_eq!(agent.acting_prior(), Some(acting.widened(0.5)), "the actors keep theirs");
+        agent.updates = 150;
+        assert_eq!((agent.update_prior(), agent.acting_prior()), (training, Some(acting)));
+
+        // An update's λ comes from the update prior: half of uniform w on [0, 0.5] lies past
+        // λ = 1/3 (w = 0.25), against 24 % of log λ on [0.01, 1].
+        let mut replay = crate::Replay::new(2, 1, 64);
+        for i in 0..64 {
+            let obs = [i as f32 * 0.01, 0.0];
+            let t = crate::replay::Transition {
+                obs: &obs,
+                action: &[0.1],
+                reward: 0.5,
+                cost: 0.1,
+                next_obs: &obs,
+                terminated: false,
+                truncated: false,
+                lambda: 0.0,
+            };
+            replay.insert(&t).expect("valid");
+        }
+        let mut high = 0;
+        for _ in 0..200 {
+            agent.update(&replay).expect("update");
+            high += agent.inputs.w.iter().filter(|&&w| w > 0.25).count();
+            assert!(agent.inputs.w.iter().all(|&w| (0.0..=0.5).contains(&w)), "{:?}", agent.inputs.w);
+        }
+        let share = high as f64 / (200.0 * agent.inputs.w.len() as f64);
+        assert!((share - 0.5).abs() < 0.08, "the updates' share past λ = 1/3: {share}");
+    }
+
+    #[test]
     fn the_curriculum_holds_lambda_at_zero_then_opens_the_prior() {
         let full = LambdaPrior::UniformW { lambda_max: 0.3 };
         let config = DvacConfig {
@@ -764,6 +824,7 @@ mod tests {
         let mut batch_w = vec![1.0f32; 64];
         agent.prior().fill_w(&mut rng, &mut batch_w);
         assert!(batch_w.iter().all(|&w| w == 0.0), "the hold draws λ = 0 only: {batch_w:?}");
+        assert_eq!(agent.update_prior(), agent.prior(), "unset, the updates draw from the actors' prior");
 
         // Without a curriculum DVAC's actors use the configured prior; the baselines their λ.
         let plain = agent_with(DvacConfig { lambda_prior: full.clone(), ..DvacConfig::default() });
