@@ -49,6 +49,16 @@ toml_with() { # base settings…
   rm -f "$tmp"
 }
 
+# Whether a run restarted on the checkpoint root `checkpoints` resumes its training: `LATEST`
+# names a checkpoint past update 0. A start that failed before its first checkpoint leaves no
+# `LATEST`; one whose actors never came up (so no update ran) leaves its shutdown's checkpoint at
+# update 0, and resuming from that is a fresh start.
+resumes_training() { # checkpoints
+  local latest
+  latest=$(cat "$1/LATEST" 2> /dev/null) || return 1
+  [[ $latest =~ ^ckpt-0*[1-9][0-9]*$ ]]
+}
+
 # A TOML file without the keys `section.key…` (the lines that set them).
 toml_drop() { # file section.key…
   local file=$1

@@ -213,10 +213,9 @@ print(e.get("config_sha256", "unrecorded"))' "$dir/result.json")
   run_config "$task" "$method" "$budget" "$seed" > "$dir/config.toml"
   local start
   if [ ! -s "$dir/cluster.json" ]; then
-    # Resumed only from a checkpoint: a start that failed before its first leaves the directory
-    # without one, and the learner starts that run afresh.
+    # Resumed only from a checkpoint past update 0 (deploy/results/lib.sh).
     local resumed=0
-    [ -s "$dir/train/checkpoints/LATEST" ] && resumed=1
+    resumes_training "$dir/train/checkpoints" && resumed=1
     echo "paper: training $task $name seed $seed ($(env_steps "$task") env steps)" >&2
     start=$(date +%s)
     "$BIN/dvac-learner" cluster --config "$dir/config.toml" --actors 2 --env-steps "$(env_steps "$task")" \

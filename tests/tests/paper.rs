@@ -302,3 +302,31 @@ fn toml_with_replaces_adds_and_lets_the_later_setting_of_a_key_win() {
     assert!(!out.status.success(), "a table inside one the file lacks is an error");
     assert!(String::from_utf8_lossy(&out.stderr).contains("no section [agent.pid.gains]"));
 }
+
+#[test]
+fn a_run_resumes_training_only_from_a_checkpoint_past_update_zero() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let resumes = |latest: Option<&str>| {
+        let pointer = dir.path().join("LATEST");
+        match latest {
+            Some(text) => std::fs::write(&pointer, text).expect("write"),
+            None => {
+                let _ = std::fs::remove_file(&pointer);
+            }
+        }
+        Command::new("bash")
+            .arg("-c")
+            .arg("source deploy/results/lib.sh && resumes_training \"$1\"")
+            .arg("resumes_training")
+            .arg(dir.path())
+            .current_dir(repo())
+            .status()
+            .expect("bash runs")
+            .success()
+    };
+    assert!(!resumes(None), "no LATEST: a start that failed before its first checkpoint");
+    assert!(!resumes(Some("ckpt-000000000000")), "the shutdown's checkpoint of a start that never updated");
+    assert!(resumes(Some("ckpt-000000005000")), "a checkpoint past update 0");
+    assert!(resumes(Some("ckpt-000001998448\n")), "LATEST as the learner writes it");
+    assert!(!resumes(Some("")), "an empty LATEST");
+}
