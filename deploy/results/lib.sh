@@ -52,11 +52,12 @@ toml_with() { # base settings…
 # Whether a run restarted on the checkpoint root `checkpoints` resumes its training: `LATEST`
 # names a checkpoint past update 0. A start that failed before its first checkpoint leaves no
 # `LATEST`; one whose actors never came up (so no update ran) leaves its shutdown's checkpoint at
-# update 0, and resuming from that is a fresh start.
+# update 0, and resuming from that is a fresh start. (A second checkpoint at one update count is
+# named `ckpt-<updates>-<n>`.)
 resumes_training() { # checkpoints
   local latest
   latest=$(cat "$1/LATEST" 2> /dev/null) || return 1
-  [[ $latest =~ ^ckpt-0*[1-9][0-9]*$ ]]
+  [[ $latest =~ ^ckpt-0*[1-9][0-9]*(-[0-9]+)?$ ]]
 }
 
 # A TOML file without the keys `section.key…` (the lines that set them).

@@ -8,6 +8,7 @@
     paper.py gather OUT BIN                  paper.json, summary.md, the figure; prints the line
     paper.py restore PAPER_JSON OUT          each run of a gathered paper.json back into OUT as its
                                              result.json, where OUT has none (PAPER=, paper.sh)
+    paper.py settings-digest CONFIG          the digest of a config's settings (below)
 """
 import hashlib
 import json
@@ -46,6 +47,13 @@ def last_json(path):
     if not lines:
         raise SystemExit(f"paper.py: no JSON line in {path}")
     return json.loads(lines[-1])
+
+
+def settings_sha256(config_text):
+    """The digest of a config's settings: its parsed TOML, keys sorted. Comments, blank lines and
+    key order do not enter, so a run stays current when a shipped config's comments change."""
+    settings = tomllib.loads(config_text)
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def inside(frontier_json):
@@ -149,6 +157,7 @@ def variant_entry(d, at, variant, task, method, budget, seed, train_s, eval_s, r
         # paper.sh compares it with the config it would write now: a restored or finished run
         # trained under another config is reported, not silently mixed in.
         "config_sha256": hashlib.sha256(config_text.encode()).hexdigest(),
+        "settings_sha256": settings_sha256(config_text),
     }
     if variant is not None:
         run["variant"] = variant
@@ -482,6 +491,8 @@ def main(argv):
         gather(argv[1], argv[2])
     elif len(argv) == 3 and argv[0] == "restore":
         restore(argv[1], argv[2])
+    elif len(argv) == 2 and argv[0] == "settings-digest":
+        print(settings_sha256(Path(argv[1]).read_text()))
     else:
         raise SystemExit(__doc__)
 

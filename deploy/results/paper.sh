@@ -30,8 +30,8 @@
 # Each run lives in $OUT/<task>/<method>[-<budget>]/seed<k>/ (config.toml, train/ with the
 # cluster's logs, progress.jsonl and checkpoints, cluster.json, eval/, result.json). It is
 # resumable, so the whole table can be built across sittings: a run with result.json is
-# skipped (with a warning when its config is not the one this call would write: its
-# result.json records the config's digest); one cut off in training resumes from its newest
+# skipped (with a warning when its settings are not the ones this call would write, comments
+# and key order aside: its config.toml, or the digest its result.json records); one cut off in training resumes from its newest
 # checkpoint (the learner does that on its own run directory); an evaluation cut off is
 # redone. At the end
 # deploy/results/paper.py gathers every finished run under $OUT (not only this call's) into
@@ -200,11 +200,26 @@ run() { # task method budget seed
   [ "$method" = dvac ] || name=$method-$budget
   local dir=$OUT/$task/$name/seed$seed
   if [ -s "$dir/result.json" ]; then
-    # Kept, but said when the config it was trained under is not the one this call would write.
-    local now was
-    now=$(run_config "$task" "$method" "$budget" "$seed" | sha256sum | cut -d' ' -f1)
-    was=$(python3 -c 'import json, sys; e = json.load(open(sys.argv[1])); e = e[0] if isinstance(e, list) else e
-print(e.get("config_sha256", "unrecorded"))' "$dir/result.json")
+    # Kept, but said when the settings it was trained under are not the ones this call would
+    # write (comments and key order aside): from its config.toml, or, for a run restored from a
+    # paper.json, its recorded digest (settings_sha256; the text's config_sha256 before it).
+    local now was wanted
+    wanted=$(mktemp)
+    run_config "$task" "$method" "$budget" "$seed" > "$wanted"
+    if [ -f "$dir/config.toml" ]; then
+      now=$(python3 deploy/results/paper.py settings-digest "$wanted")
+      was=$(python3 deploy/results/paper.py settings-digest "$dir/config.toml")
+    else
+      was=$(python3 -c 'import json, sys; e = json.load(open(sys.argv[1])); e = e[0] if isinstance(e, list) else e
+print(e.get("settings_sha256", "text:" + e.get("config_sha256", "unrecorded")))' "$dir/result.json")
+      if [[ $was == text:* ]]; then
+        was=${was#text:}
+        now=$(sha256sum < "$wanted" | cut -d' ' -f1)
+      else
+        now=$(python3 deploy/results/paper.py settings-digest "$wanted")
+      fi
+    fi
+    rm -f "$wanted"
     [ "$was" = "$now" ] || echo "paper: $task $name seed $seed is kept, but its config ($was) is not the one" \
       "paper.sh writes now ($now): remove $dir to rerun it" >&2
     return 0

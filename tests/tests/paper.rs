@@ -327,6 +327,30 @@ fn a_run_resumes_training_only_from_a_checkpoint_past_update_zero() {
     assert!(!resumes(None), "no LATEST: a start that failed before its first checkpoint");
     assert!(!resumes(Some("ckpt-000000000000")), "the shutdown's checkpoint of a start that never updated");
     assert!(resumes(Some("ckpt-000000005000")), "a checkpoint past update 0");
-    assert!(resumes(Some("ckpt-000001998448\n")), "LATEST as the learner writes it");
+    assert!(resumes(Some("ckpt-000001998448\n")), "a trailing newline");
+    assert!(resumes(Some("ckpt-000000005000-1")), "a second checkpoint at the same update count");
+    assert!(!resumes(Some("ckpt-000000000000-1")), "still update 0");
     assert!(!resumes(Some("")), "an empty LATEST");
+}
+
+#[test]
+fn a_config_s_settings_digest_ignores_comments_and_key_order_but_not_values() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let digest = |name: &str, text: &str| {
+        let file = dir.path().join(name);
+        std::fs::write(&file, text).expect("write");
+        let out = Command::new("python3")
+            .args(["deploy/results/paper.py", "settings-digest"])
+            .arg(&file)
+            .current_dir(repo())
+            .output()
+            .expect("python3 runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).trim().to_owned()
+    };
+    let base = digest("a.toml", "[run]\ntask = \"JackalNav\"  # why\n[agent]\ngamma = 0.9\nseed = 1\n");
+    assert_eq!(base.len(), 64, "{base}");
+    let reworded = digest("b.toml", "# a new header\n[agent]\nseed = 1\ngamma = 0.9\n\n[run]\ntask = \"JackalNav\"\n");
+    assert_eq!(reworded, base, "comments, blank lines and key order");
+    assert_ne!(digest("c.toml", "[run]\ntask = \"JackalNav\"\n[agent]\ngamma = 0.95\nseed = 1\n"), base, "a value");
 }

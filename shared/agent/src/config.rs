@@ -478,7 +478,9 @@ impl DvacConfig {
         if !self.algorithm.traits().universal() {
             return bad(format!("weights a universal policy's updates; {} trains one λ", self.algorithm.name()));
         }
-        prior.validate().map_err(|reason| ConfigError::Value { key: "update_lambda_prior".into(), reason })?;
+        prior
+            .validate_as("update_lambda_prior")
+            .map_err(|reason| ConfigError::Value { key: "update_lambda_prior".into(), reason })?;
         if matches!(prior, LambdaPrior::Fixed { .. }) {
             return bad("must span λ: a fixed λ would train the universal policy at one λ alone".into());
         }
@@ -687,7 +689,7 @@ mod tests {
         for (update, says) in [
             ("kind = \"uniform-w\"\nlambda_max = 2.0", "lambda_max (2) must be lambda_prior's (1)"),
             ("kind = \"fixed\"\nlambda = 1.0", "must span λ"),
-            ("kind = \"log-uniform\"\nlambda_min = 0.0\nlambda_max = 1.0", "lambda_min"),
+            ("kind = \"log-uniform\"\nlambda_min = 0.0\nlambda_max = 1.0", "update_lambda_prior.lambda_min must be in"),
             ("kind = \"uniform-w\"\nlambda_max = 1.0\nbogus = 1", "bogus"),
         ] {
             let err = DvacConfig::from_toml(&format!("{acting}[update_lambda_prior]\n{update}\n")).expect_err(update);

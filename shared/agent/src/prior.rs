@@ -47,13 +47,21 @@ impl LambdaPrior {
     /// Checks the prior's parameters.
     ///
     /// # Errors
-    /// A message naming the offending field.
+    /// A message naming the offending field, as `lambda_prior.<field>`.
     pub fn validate(&self) -> Result<(), String> {
+        self.validate_as("lambda_prior")
+    }
+
+    /// [`LambdaPrior::validate`] for a prior configured under `key` (e.g. `update_lambda_prior`).
+    ///
+    /// # Errors
+    /// A message naming the offending field, as `<key>.<field>`.
+    pub fn validate_as(&self, key: &str) -> Result<(), String> {
         let finite_nonneg = |name: &str, v: f64| {
             if v.is_finite() && v >= 0.0 {
                 Ok(())
             } else {
-                Err(format!("lambda_prior.{name} must be finite and ≥ 0, got {v}"))
+                Err(format!("{key}.{name} must be finite and ≥ 0, got {v}"))
             }
         };
         match *self {
@@ -62,7 +70,7 @@ impl LambdaPrior {
             LambdaPrior::LogUniform { lambda_min, lambda_max } => {
                 finite_nonneg("lambda_max", lambda_max)?;
                 if !(lambda_min.is_finite() && lambda_min > 0.0 && lambda_min <= lambda_max) {
-                    return Err(format!("lambda_prior.lambda_min must be in (0, lambda_max], got {lambda_min}"));
+                    return Err(format!("{key}.lambda_min must be in (0, lambda_max], got {lambda_min}"));
                 }
                 Ok(())
             }
