@@ -9,6 +9,8 @@
     paper.py restore PAPER_JSON OUT          each run of a gathered paper.json back into OUT as its
                                              result.json, where OUT has none (PAPER=, paper.sh)
     paper.py settings-digest CONFIG          the digest of a config's settings (below)
+    paper.py kept-digests DIR CONFIG         a kept run's digest and CONFIG's, the same way: its
+                                             config.toml's settings, else its result.json's
 """
 import hashlib
 import json
@@ -54,6 +56,21 @@ def settings_sha256(config_text):
     key order do not enter, so a run stays current when a shipped config's comments change."""
     settings = tomllib.loads(config_text)
     return hashlib.sha256(json.dumps(settings, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def kept_digests(d, wanted):
+    """What paper.sh compares for a kept run in `d` against the config it would write now
+    (`wanted`): both settings digests, from the run's config.toml or, for a run restored from a
+    paper.json, its recorded settings_sha256; an entry older than that digest by its text's."""
+    text = Path(wanted).read_text()
+    config = Path(d) / "config.toml"
+    if config.exists():
+        return settings_sha256(config.read_text()), settings_sha256(text)
+    recorded = json.loads((Path(d) / "result.json").read_text())
+    recorded = recorded[0] if isinstance(recorded, list) else recorded
+    if "settings_sha256" in recorded:
+        return recorded["settings_sha256"], settings_sha256(text)
+    return recorded.get("config_sha256", "unrecorded"), hashlib.sha256(text.encode()).hexdigest()
 
 
 def inside(frontier_json):
@@ -493,6 +510,8 @@ def main(argv):
         restore(argv[1], argv[2])
     elif len(argv) == 2 and argv[0] == "settings-digest":
         print(settings_sha256(Path(argv[1]).read_text()))
+    elif len(argv) == 3 and argv[0] == "kept-digests":
+        print(*kept_digests(argv[1], argv[2]))
     else:
         raise SystemExit(__doc__)
 

@@ -31,9 +31,9 @@
 # cluster's logs, progress.jsonl and checkpoints, cluster.json, eval/, result.json). It is
 # resumable, so the whole table can be built across sittings: a run with result.json is
 # skipped (with a warning when its settings are not the ones this call would write, comments
-# and key order aside: its config.toml, or the digest its result.json records); one cut off in training resumes from its newest
-# checkpoint (the learner does that on its own run directory); an evaluation cut off is
-# redone. At the end
+# and key order aside: its config.toml, or the digest its result.json records); one cut off
+# in training resumes from its newest checkpoint (the learner does that on its own run
+# directory); an evaluation cut off is redone. At the end
 # deploy/results/paper.py gathers every finished run under $OUT (not only this call's) into
 # $OUT/paper.json, $OUT/summary.md and the figure ($OUT/figure3.svg, .png), and the last
 # stdout line is `{"paper":"done","runs":[…]}`.
@@ -201,25 +201,13 @@ run() { # task method budget seed
   local dir=$OUT/$task/$name/seed$seed
   if [ -s "$dir/result.json" ]; then
     # Kept, but said when the settings it was trained under are not the ones this call would
-    # write (comments and key order aside): from its config.toml, or, for a run restored from a
-    # paper.json, its recorded digest (settings_sha256; the text's config_sha256 before it).
-    local now was wanted
+    # write, comments and key order aside (paper.py kept-digests).
+    local now was wanted digests
     wanted=$(mktemp)
     run_config "$task" "$method" "$budget" "$seed" > "$wanted"
-    if [ -f "$dir/config.toml" ]; then
-      now=$(python3 deploy/results/paper.py settings-digest "$wanted")
-      was=$(python3 deploy/results/paper.py settings-digest "$dir/config.toml")
-    else
-      was=$(python3 -c 'import json, sys; e = json.load(open(sys.argv[1])); e = e[0] if isinstance(e, list) else e
-print(e.get("settings_sha256", "text:" + e.get("config_sha256", "unrecorded")))' "$dir/result.json")
-      if [[ $was == text:* ]]; then
-        was=${was#text:}
-        now=$(sha256sum < "$wanted" | cut -d' ' -f1)
-      else
-        now=$(python3 deploy/results/paper.py settings-digest "$wanted")
-      fi
-    fi
+    digests=$(python3 deploy/results/paper.py kept-digests "$dir" "$wanted")
     rm -f "$wanted"
+    read -r was now <<< "$digests"
     [ "$was" = "$now" ] || echo "paper: $task $name seed $seed is kept, but its config ($was) is not the one" \
       "paper.sh writes now ($now): remove $dir to rerun it" >&2
     return 0

@@ -493,8 +493,9 @@ impl Dvac {
     }
 
     /// The prior the actors' episodes draw λ from at this update count (and the updates too,
-    /// unless `update_lambda_prior` is set): the configured one, opened by the λ curriculum. While its hold lasts ([`Dvac::hold_ended_at`]: `lambda_curriculum_start`
-    /// updates, or longer when gated) it is the prior's low end alone (λ = 0 for `uniform-w`,
+    /// unless `update_lambda_prior` is set): the configured one, opened by the λ curriculum.
+    /// While its hold lasts ([`Dvac::hold_ended_at`]: `lambda_curriculum_start` updates, or
+    /// longer when gated) it is the prior's low end alone (λ = 0 for `uniform-w`,
     /// λ_min for `log-uniform`); over the next `lambda_curriculum_updates` it widens linearly
     /// ([`LambdaPrior::widened`]) to the whole prior. Without a curriculum (both 0) it is the
     /// prior itself.
@@ -538,7 +539,8 @@ impl Dvac {
     }
 
     /// One update on `batch` (from [`Dvac::sample`]): draws a fresh λ per transition from
-    /// [`Dvac::update_prior`] (eq. 28–29) and the policy noise, then applies Algorithm 1 lines 10–16.
+    /// [`Dvac::update_prior`] (eq. 28–29) and the policy noise, then applies Algorithm 1
+    /// lines 10–16.
     ///
     /// # Errors
     /// [`AgentError::Dimension`] for a batch of the wrong shape, or tensor errors.
