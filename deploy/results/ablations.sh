@@ -113,6 +113,12 @@ declare -A ABLATIONS=(
   # (where uniform w to λ = 1 for both made λ = 0 stand still, §14): is it the data or the
   # updates that trap λ = 0?
   [pointbutton1-decomposed-log-1-cw-0.1-update-uniform-w]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.update_lambda_prior.kind=\"uniform-w\" agent.update_lambda_prior.lambda_max=1.0"
+  # It was the episodes acted at high λ that trapped λ = 0 (RESULTS §18). Each update row at the
+  # λ it was acted with (agent.update_lambda_acted = 1): λ = 0 then learns from its own episodes
+  # only, so the actors can explore the safe end more. The recipe's log prior, and uniform w to
+  # λ = 1 (54 % of the episodes above λ = 0.3, where the shared data made every λ stand still).
+  [pointbutton1-decomposed-log-1-cw-0.1-acted]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.update_lambda_acted=1.0"
+  [pointbutton1-decomposed-lmax-1-cw-0.1-acted]="$BUTTON agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.conservative_weight=0.1 agent.update_lambda_acted=1.0"
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -128,7 +134,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   pointbutton1-decomposed-log-3-cw-0.1 carbutton1-decomposed-log-1-cw-0.1
   pointgoal1-button-recipe pointbutton1-decomposed-log-1-pair pointbutton1-decomposed-log-1-cw-0.1-pair
   pointbutton1-decomposed-log-1-pair-own pointbutton1-decomposed-log-1-cw-0.1-pair-own
-  pointbutton1-decomposed-log-0.1-1-cw-0.1 pointbutton1-decomposed-log-1-cw-0.1-update-uniform-w)
+  pointbutton1-decomposed-log-0.1-1-cw-0.1 pointbutton1-decomposed-log-1-cw-0.1-update-uniform-w
+  pointbutton1-decomposed-log-1-cw-0.1-acted pointbutton1-decomposed-lmax-1-cw-0.1-acted)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 

@@ -283,6 +283,13 @@ pub struct DvacConfig {
     /// `lambda_prior` (the search range and the λ feature's gain refer to it); not `fixed`. The
     /// λ curriculum opens it as it opens `lambda_prior`, each by its own kind's rule.
     pub update_lambda_prior: Option<LambdaPrior>,
+    /// The share of each update's sampled transitions (DVAC only) trained at the λ they were
+    /// acted with, kept in the replay, in place of a fresh draw from the update prior: each row
+    /// is paired with probability `update_lambda_acted`, rows of unknown λ never. 0 (the
+    /// default): every row draws (eq. 28–29), with the random stream of no pairing at all. At 1
+    /// each λ learns from its own episodes' states, so the actors can explore the safe end
+    /// without filling λ = 0's updates with a robot that stands still (docs/RESULTS.md §19).
+    pub update_lambda_acted: f64,
     /// A λ curriculum (DVAC): after `lambda_curriculum_start` updates at λ = 0 alone, the
     /// prior opens linearly over this many updates to its full range
     /// ([`LambdaPrior::widened`]), for the learner's per-transition draws and, through the
@@ -351,6 +358,7 @@ impl Default for DvacConfig {
             cost_pair_target: CostPairTarget::Max,
             lambda_prior: LambdaPrior::default(),
             update_lambda_prior: None,
+            update_lambda_acted: 0.0,
             lambda_curriculum_updates: 0,
             lambda_curriculum_start: 0,
             lambda_curriculum_gate_return: None,
@@ -473,6 +481,17 @@ impl DvacConfig {
     }
 
     fn validate_update_prior(&self) -> Result<(), ConfigError> {
+        let acted = self.update_lambda_acted;
+        let bad_acted = |reason: String| Err(ConfigError::Value { key: "update_lambda_acted".into(), reason });
+        if !(acted.is_finite() && (0.0..=1.0).contains(&acted)) {
+            return bad_acted(format!("must be in [0, 1], got {acted}"));
+        }
+        if acted > 0.0 && !self.algorithm.traits().universal() {
+            return bad_acted(format!(
+                "pairs a universal policy's updates with λ; {} trains one λ",
+                self.algorithm.name()
+            ));
+        }
         let Some(prior) = &self.update_lambda_prior else { return Ok(()) };
         let bad = |reason: String| Err(ConfigError::Value { key: "update_lambda_prior".into(), reason });
         if !self.algorithm.traits().universal() {
@@ -695,6 +714,15 @@ mod tests {
             let err = DvacConfig::from_toml(&format!("{acting}[update_lambda_prior]\n{update}\n")).expect_err(update);
             assert!(err.to_string().contains(says), "{update}: {err}");
         }
+        for bad in ["-0.1", "1.5", "nan"] {
+            let err = DvacConfig::from_toml(&format!("update_lambda_acted = {bad}\n")).expect_err(bad);
+            assert!(err.to_string().contains("update_lambda_acted") && err.to_string().contains("[0, 1]"), "{err}");
+        }
+        let paired = DvacConfig::from_toml("update_lambda_acted = 0.5\n").expect("a share");
+        assert_eq!((paired.update_lambda_acted, DvacConfig::default().update_lambda_acted), (0.5, 0.0));
+        let err =
+            DvacConfig::from_toml("algorithm = \"sac-pid\"\nupdate_lambda_acted = 1.0\n").expect_err("a baseline");
+        assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "update_lambda_acted"), "{err}");
         let pid = "algorithm = \"sac-pid\"\n[update_lambda_prior]\nkind = \"uniform-w\"\nlambda_max = 20.0\n";
         let err = DvacConfig::from_toml(pid).expect_err("a baseline");
         assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "update_lambda_prior"), "{err}");

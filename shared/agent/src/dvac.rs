@@ -555,13 +555,31 @@ impl Dvac {
         match self.lambda() {
             // The baselines train at their one λ.
             Some(lambda) => inputs.w.fill(w_of_lambda(lambda) as f32),
-            None => self.update_prior().fill_w(&mut self.rng, &mut inputs.w),
+            None => {
+                self.update_prior().fill_w(&mut self.rng, &mut inputs.w);
+                Self::pair_acted(&mut self.rng, self.config.update_lambda_acted, batch, &mut inputs.w);
+            }
         }
         Self::fill_normal(&mut self.rng, &mut inputs.eps, b * a);
         Self::fill_normal(&mut self.rng, &mut inputs.eps_next, b * a);
         let result = inputs.fill(batch, self.obs_dim, a).and_then(|()| self.update_with(&shared));
         self.inputs = shared;
         result
+    }
+
+    /// Replaces each row's drawn `w` with the one of the λ it was acted with, with probability
+    /// `share` (`update_lambda_acted`); rows of unknown λ keep their draw. At 0 it draws nothing,
+    /// so the random stream is that of an agent without the key.
+    fn pair_acted<R: Rng + ?Sized>(rng: &mut R, share: f64, batch: &Batch, w: &mut [f32]) {
+        if share <= 0.0 {
+            return;
+        }
+        for (slot, &lambda) in w.iter_mut().zip(&batch.lambda) {
+            // The draw comes first, so a row's pairing does not depend on its λ being known.
+            if rng.random::<f64>() < share && lambda >= 0.0 {
+                *slot = w_of_lambda(f64::from(lambda)) as f32;
+            }
+        }
     }
 
     /// Bellman targets (eq. 11–12, 30–31), computed without gradients from the current policy
@@ -800,6 +818,49 @@ mod tests {
         }
         let share = high as f64 / (200.0 * agent.inputs.w.len() as f64);
         assert!((share - 0.5).abs() < 0.08, "the updates' share past λ = 1/3: {share}");
+    }
+
+    #[test]
+    fn updates_pair_rows_with_their_acting_lambda_at_the_configured_share() {
+        // Even rows acted at λ = 0.6 (w = 0.375), odd ones of unknown λ (an old snapshot's).
+        let mut replay = crate::Replay::new(2, 1, 64);
+        for i in 0..64 {
+            let obs = [i as f32 * 0.01, 0.0];
+            let lambda = if i % 2 == 0 { 0.6 } else { crate::replay::UNKNOWN_LAMBDA };
+            let t = crate::replay::Transition {
+                obs: &obs,
+                action: &[0.1],
+                reward: 0.5,
+                cost: 0.1,
+                next_obs: &obs,
+                terminated: false,
+                truncated: false,
+                lambda,
+            };
+            replay.insert(&t).expect("valid");
+        }
+        let acted = w_of_lambda(0.6) as f32;
+        for share in [0.0, 0.5, 1.0] {
+            let prior = LambdaPrior::UniformW { lambda_max: 1.0 };
+            let config = DvacConfig { lambda_prior: prior, update_lambda_acted: share, ..DvacConfig::default() };
+            let mut agent = agent_with(config);
+            let (mut known, mut paired, mut unknown_at_acted) = (0, 0, 0);
+            for _ in 0..1000 {
+                agent.update(&replay).expect("update");
+                for (&w, &lambda) in agent.inputs.w.iter().zip(&agent.batch.lambda) {
+                    assert!((0.0..=0.5).contains(&w), "{share}: w {w} outside the prior and the acted λ");
+                    if lambda >= 0.0 {
+                        known += 1;
+                        paired += usize::from(w == acted);
+                    } else {
+                        unknown_at_acted += usize::from(w == acted);
+                    }
+                }
+            }
+            let got = paired as f64 / known as f64;
+            assert!((got - share).abs() < 0.06, "share {share}: {got} of the known rows at their acting λ");
+            assert_eq!(unknown_at_acted, 0, "{share}: a row of unknown λ keeps its draw");
+        }
     }
 
     #[test]

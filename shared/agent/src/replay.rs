@@ -1,6 +1,7 @@
 //! Uniform-sampling ring replay of `(s, a, r, c, s′, terminated)`. The λ each transition was
-//! acted with is kept beside it for the λ search's state sample (states visited near a λ), never
-//! for updates: the learner draws a fresh λ per sampled transition.
+//! acted with is kept beside it: for the λ search's state sample (states visited near a λ), and
+//! in every sampled batch, where DVAC's `update_lambda_acted` may pair a transition with it in
+//! place of a fresh draw from the prior.
 
 use rand::Rng;
 
@@ -43,6 +44,9 @@ pub struct Batch {
     pub next_obs: Vec<f32>,
     /// `[B]`, 1 for terminal transitions.
     pub terminated: Vec<f32>,
+    /// `[B]`: the λ each transition was acted with ([`UNKNOWN_LAMBDA`] where not known). A
+    /// batch built by hand may leave it empty: every row then counts as unknown.
+    pub lambda: Vec<f32>,
 }
 
 impl Batch {
@@ -286,6 +290,7 @@ impl Replay {
         batch.cost.resize(size, 0.0);
         batch.next_obs.resize(size * o, 0.0);
         batch.terminated.resize(size, 0.0);
+        batch.lambda.resize(size, 0.0);
         for row in 0..size {
             let i = rng.random_range(0..self.len);
             batch.obs[row * o..(row + 1) * o].copy_from_slice(&self.obs[i * o..(i + 1) * o]);
@@ -294,6 +299,7 @@ impl Replay {
             batch.cost[row] = self.cost[i];
             batch.next_obs[row * o..(row + 1) * o].copy_from_slice(&self.next_obs[i * o..(i + 1) * o]);
             batch.terminated[row] = self.terminated[i];
+            batch.lambda[row] = self.lambda[i];
         }
     }
 
@@ -325,6 +331,7 @@ impl Replay {
             batch.cost[row] = self.cost[i];
             batch.next_obs[row * o..(row + 1) * o].copy_from_slice(&self.next_obs[i * o..(i + 1) * o]);
             batch.terminated[row] = self.terminated[i];
+            batch.lambda[row] = self.lambda[i];
         }
     }
 
@@ -531,6 +538,7 @@ mod tests {
             assert_eq!(batch.obs[2 * row], r, "fields of one row stay together");
             assert_eq!(batch.next_obs[2 * row], r + 1.0);
             assert_eq!(batch.terminated[row], if r == 4.0 { 1.0 } else { 0.0 });
+            assert_eq!(batch.lambda[row], r / 10.0, "the acting λ travels with its row");
         }
     }
 
@@ -553,6 +561,7 @@ mod tests {
             for row in 0..400 {
                 let r = batch.reward[row];
                 assert_eq!((batch.obs[2 * row], batch.next_obs[2 * row]), (r, r + 1.0), "rows stay whole");
+                assert_eq!(batch.lambda[row], r / 10.0, "the acting λ travels with its row");
             }
         }
     }

@@ -28,6 +28,7 @@ fn tiny_batch() -> Batch {
         cost: vec![0.2, 0.9],
         next_obs: vec![0.15, -0.1, 0.35, 0.45],
         terminated: vec![0.0, 1.0],
+        lambda: Vec::new(),
     }
 }
 

@@ -455,6 +455,7 @@ mod tests {
             cost: vec![0.0, 1.0, 0.4, 0.0, 1.0],
             next_obs: (0..10).map(|i| 0.3 - 0.05 * i as f32).collect(),
             terminated: vec![0.0, 1.0, 0.0, 0.0, 0.0],
+            lambda: Vec::new(),
         };
         let w = [0.1f32, 0.3, 0.5, 0.7, 0.9];
         let inputs =

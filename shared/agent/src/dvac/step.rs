@@ -511,6 +511,7 @@ mod tests {
             cost: vec![0.0, 1.0, 0.4],
             next_obs: vec![0.2, 0.1, 0.4, 0.3, -0.2, 0.5],
             terminated: vec![0.0, 1.0, 0.0],
+            lambda: Vec::new(),
         }
     }
 
@@ -677,6 +678,7 @@ mod tests {
             cost: vec![0.0, 1.0],
             next_obs: vec![0.2, 0.1, 0.4, 0.3],
             terminated: vec![0.0, 0.0],
+            lambda: Vec::new(),
         };
         let inputs = agent.inputs(&batch, &[0.3, 0.6], vec![0.1, 0.2], vec![0.3, 0.4]).expect("inputs");
         // Move the target away from the online critic so a leak would show in the gradients.
