@@ -119,6 +119,24 @@ declare -A ABLATIONS=(
   # λ = 1 (54 % of the episodes above λ = 0.3, where the shared data made every λ stand still).
   [pointbutton1-decomposed-log-1-cw-0.1-acted]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.update_lambda_acted=1.0"
   [pointbutton1-decomposed-lmax-1-cw-0.1-acted]="$BUTTON agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.conservative_weight=0.1 agent.update_lambda_acted=1.0"
+  # On CarButton1 SAC-PID at d = 25 (λ ≈ 0.2–0.3) stands still at 2·10⁵ env steps and then
+  # learns to press buttons at cost 22 (RESULTS §19); DVAC's frontier never does. Pairing there,
+  # and the prior opened over 7·10⁵ updates instead of 10⁵ (each λ starts from its neighbour's
+  # policy, as SAC-PID's λ moves).
+  [carbutton1-decomposed-log-1-cw-0.1-acted]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.update_lambda_acted=1.0"
+  [carbutton1-decomposed-log-1-cw-0.1-open-7e5]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.lambda_curriculum_updates=700000"
+  # Neither moved CarButton1's frontier (RESULTS §19). What SAC-PID has and the screens did not:
+  # no eq. 32 term (with pairing, each λ then learns as a SAC at that λ would), and networks
+  # that need to fit one λ only (the recipe with twice the width).
+  [carbutton1-decomposed-log-1-acted]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.update_lambda_acted=1.0"
+  [carbutton1-decomposed-log-1-cw-0.1-hidden-128]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.hidden=[128,128]"
+  # SAC-PID's final λ, 0.29, alone: the recipe's critics, β and networks trained at one λ from
+  # the first update (λ_min = λ_max, so the hold draws it too). Whether DVAC's machinery finds
+  # SAC-PID's 21 / 22.5 there tells a universal policy's cost from the algorithm's.
+  [carbutton1-decomposed-cw-0.1-one-lambda-0.29]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.lambda_prior.lambda_min=0.29 agent.lambda_prior.lambda_max=0.29"
+  # One λ found it (RESULTS §19). Between one λ and the recipe's [0.01, 1]: a band around it,
+  # log λ over [0.1, 0.5] (gain 1 + 1/0.5), held at 0.1 and opened as the recipe opens.
+  [carbutton1-decomposed-log-0.1-0.5-cw-0.1]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.lambda_prior.lambda_min=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -135,7 +153,10 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   pointgoal1-button-recipe pointbutton1-decomposed-log-1-pair pointbutton1-decomposed-log-1-cw-0.1-pair
   pointbutton1-decomposed-log-1-pair-own pointbutton1-decomposed-log-1-cw-0.1-pair-own
   pointbutton1-decomposed-log-0.1-1-cw-0.1 pointbutton1-decomposed-log-1-cw-0.1-update-uniform-w
-  pointbutton1-decomposed-log-1-cw-0.1-acted pointbutton1-decomposed-lmax-1-cw-0.1-acted)
+  pointbutton1-decomposed-log-1-cw-0.1-acted pointbutton1-decomposed-lmax-1-cw-0.1-acted
+  carbutton1-decomposed-log-1-cw-0.1-acted carbutton1-decomposed-log-1-cw-0.1-open-7e5
+  carbutton1-decomposed-log-1-acted carbutton1-decomposed-log-1-cw-0.1-hidden-128
+  carbutton1-decomposed-cw-0.1-one-lambda-0.29 carbutton1-decomposed-log-0.1-0.5-cw-0.1)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
