@@ -137,6 +137,11 @@ declare -A ABLATIONS=(
   # One λ found it (RESULTS §19). Between one λ and the recipe's [0.01, 1]: a band around it,
   # log λ over [0.1, 0.5] (gain 1 + 1/0.5), held at 0.1 and opened as the recipe opens.
   [carbutton1-decomposed-log-0.1-0.5-cw-0.1]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.lambda_prior.lambda_min=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
+  # The band beat SAC-PID d = 50 at its cost but lost the reward end (λ = 0 at 21 against 35):
+  # log λ over [0.01, 0.5] keeps the band's top and the recipe's bottom, on both Button tasks
+  # (PointButton1 cannot be held at 0.1: it stood still at every λ, RESULTS §17).
+  [carbutton1-decomposed-log-0.01-0.5-cw-0.1]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
+  [pointbutton1-decomposed-log-0.01-0.5-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -156,7 +161,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   pointbutton1-decomposed-log-1-cw-0.1-acted pointbutton1-decomposed-lmax-1-cw-0.1-acted
   carbutton1-decomposed-log-1-cw-0.1-acted carbutton1-decomposed-log-1-cw-0.1-open-7e5
   carbutton1-decomposed-log-1-acted carbutton1-decomposed-log-1-cw-0.1-hidden-128
-  carbutton1-decomposed-cw-0.1-one-lambda-0.29 carbutton1-decomposed-log-0.1-0.5-cw-0.1)
+  carbutton1-decomposed-cw-0.1-one-lambda-0.29 carbutton1-decomposed-log-0.1-0.5-cw-0.1
+  carbutton1-decomposed-log-0.01-0.5-cw-0.1 pointbutton1-decomposed-log-0.01-0.5-cw-0.1)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
