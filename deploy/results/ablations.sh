@@ -37,6 +37,8 @@ mkdir -p "$OUT"
 # and the log prior §14 measured on it (later settings of a key win).
 BUTTON='run.task="PointButton1" run.hazards=4 agent.critic="decomposed"'
 LOG_PRIOR_1='agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
+# The Button recipe (dvac-button.toml since §14: the log prior and eq. 32's term at 0.1) on CarButton1.
+CB1_RECIPE="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1"
 declare -A ABLATIONS=(
   [baseline]=""
   # The main job before issue 16's fix (the `baseline` runs of docs/RESULTS.md §6 were made
@@ -92,7 +94,7 @@ declare -A ABLATIONS=(
   # Measured at 10⁶ env steps (RESULTS §14): β = 0.1 reaches cost 42 at λ 0.64–0.8 with λ = 0
   # at 30. Does the log prior reach further to λ = 3, and does it carry over to CarButton1?
   [pointbutton1-decomposed-log-3-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.conservative_weight=0.1"
-  [carbutton1-decomposed-log-1-cw-0.1]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1"
+  [carbutton1-decomposed-log-1-cw-0.1]="$CB1_RECIPE"
   # The Button tasks' recipe (today's dvac-button.toml) on PointGoal1: one config for all four
   # tasks, if it keeps the Goal tasks' calibrated searches.
   # The pessimistic pair of cost critics (agent.cost_critics, RESULTS §15) on the log prior,
@@ -123,25 +125,26 @@ declare -A ABLATIONS=(
   # learns to press buttons at cost 22 (RESULTS §19); DVAC's frontier never does. Pairing there,
   # and the prior opened over 7·10⁵ updates instead of 10⁵ (each λ starts from its neighbour's
   # policy, as SAC-PID's λ moves).
-  [carbutton1-decomposed-log-1-cw-0.1-acted]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.update_lambda_acted=1.0"
-  [carbutton1-decomposed-log-1-cw-0.1-open-7e5]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.lambda_curriculum_updates=700000"
+  [carbutton1-decomposed-log-1-cw-0.1-acted]="$CB1_RECIPE agent.update_lambda_acted=1.0"
+  [carbutton1-decomposed-log-1-cw-0.1-open-7e5]="$CB1_RECIPE agent.lambda_curriculum_updates=700000"
   # Neither moved CarButton1's frontier (RESULTS §19). What SAC-PID has and the screens did not:
   # no eq. 32 term (with pairing, each λ then learns as a SAC at that λ would), and networks
   # that need to fit one λ only (the recipe with twice the width).
   [carbutton1-decomposed-log-1-acted]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.update_lambda_acted=1.0"
-  [carbutton1-decomposed-log-1-cw-0.1-hidden-128]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.hidden=[128,128]"
+  [carbutton1-decomposed-log-1-cw-0.1-hidden-128]="$CB1_RECIPE agent.hidden=[128,128]"
   # SAC-PID's final λ, 0.29, alone: the recipe's critics, β and networks trained at one λ from
   # the first update (λ_min = λ_max, so the hold draws it too). Whether DVAC's machinery finds
   # SAC-PID's 21 / 22.5 there tells a universal policy's cost from the algorithm's.
-  [carbutton1-decomposed-cw-0.1-one-lambda-0.29]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.lambda_prior.lambda_min=0.29 agent.lambda_prior.lambda_max=0.29"
+  [carbutton1-decomposed-cw-0.1-one-lambda-0.29]="$CB1_RECIPE agent.lambda_prior.lambda_min=0.29 agent.lambda_prior.lambda_max=0.29"
   # One λ found it (RESULTS §19). Between one λ and the recipe's [0.01, 1]: a band around it,
   # log λ over [0.1, 0.5] (gain 1 + 1/0.5), held at 0.1 and opened as the recipe opens.
-  [carbutton1-decomposed-log-0.1-0.5-cw-0.1]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.lambda_prior.lambda_min=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
+  [carbutton1-decomposed-log-0.1-0.5-cw-0.1]="$CB1_RECIPE agent.lambda_prior.lambda_min=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
   # The band beat SAC-PID d = 50 at its cost but lost the reward end (λ = 0 at 21 against 35):
   # log λ over [0.01, 0.5] keeps the band's top and the recipe's bottom, on both Button tasks
   # (PointButton1 cannot be held at 0.1: it stood still at every λ, RESULTS §17).
-  [carbutton1-decomposed-log-0.01-0.5-cw-0.1]="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
+  [carbutton1-decomposed-log-0.01-0.5-cw-0.1]="$CB1_RECIPE agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
   [pointbutton1-decomposed-log-0.01-0.5-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
+  # Neither kept the band's safe end: by 10⁶ env steps λ = 0.5 costs 156–179 (RESULTS §19).
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
