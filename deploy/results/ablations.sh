@@ -39,6 +39,8 @@ BUTTON='run.task="PointButton1" run.hazards=4 agent.critic="decomposed"'
 LOG_PRIOR_1='agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
 # The Button recipe (dvac-button.toml since §14: the log prior and eq. 32's term at 0.1) on CarButton1.
 CB1_RECIPE="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1"
+# Log λ over the band [0.1, 0.5] (gain 1 + 1/0.5), held at λ = 0.01 and a fifth of the draws there.
+BAND_HELD='agent.lambda_prior.lambda_min=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0 agent.lambda_prior.hold_lambda=0.01 agent.lambda_prior.hold_share=0.2'
 declare -A ABLATIONS=(
   [baseline]=""
   # The main job before issue 16's fix (the `baseline` runs of docs/RESULTS.md §6 were made
@@ -145,6 +147,17 @@ declare -A ABLATIONS=(
   [carbutton1-decomposed-log-0.01-0.5-cw-0.1]="$CB1_RECIPE agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
   [pointbutton1-decomposed-log-0.01-0.5-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
   # Neither kept the band's safe end: by 10⁶ env steps λ = 0.5 costs 156–179 (RESULTS §19).
+  # The 41 % of episodes below λ = 0.05 pulled the band's λs back. Either the band's λs train
+  # on the band's episodes alone (each row at its acting λ), or fewer episodes go below 0.05
+  # (log λ from 0.03: 18 % of them).
+  [carbutton1-decomposed-log-0.01-0.5-cw-0.1-acted]="$CB1_RECIPE agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0 agent.update_lambda_acted=1.0"
+  [carbutton1-decomposed-log-0.03-0.5-cw-0.1]="$CB1_RECIPE agent.lambda_prior.lambda_min=0.03 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
+  # Or the band with a fifth of its episodes (and update rows) at λ = 0.01, where it is also
+  # held for the first 10⁵ updates (`hold_lambda`, `hold_share`): the reward end kept at a
+  # share half that of [0.01, 0.5]'s 41 % below 0.05, and PointButton1's band held where it
+  # learns to press (at 0.1 it stood still, RESULTS §17).
+  [carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1]="$CB1_RECIPE $BAND_HELD"
+  [pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 $BAND_HELD"
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -165,7 +178,9 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   carbutton1-decomposed-log-1-cw-0.1-acted carbutton1-decomposed-log-1-cw-0.1-open-7e5
   carbutton1-decomposed-log-1-acted carbutton1-decomposed-log-1-cw-0.1-hidden-128
   carbutton1-decomposed-cw-0.1-one-lambda-0.29 carbutton1-decomposed-log-0.1-0.5-cw-0.1
-  carbutton1-decomposed-log-0.01-0.5-cw-0.1 pointbutton1-decomposed-log-0.01-0.5-cw-0.1)
+  carbutton1-decomposed-log-0.01-0.5-cw-0.1 pointbutton1-decomposed-log-0.01-0.5-cw-0.1
+  carbutton1-decomposed-log-0.01-0.5-cw-0.1-acted carbutton1-decomposed-log-0.03-0.5-cw-0.1
+  carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1 pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 

@@ -602,7 +602,9 @@ impl DvacConfig {
             );
             return bad("critic", reason);
         }
-        self.lambda_prior.validate().map_err(|reason| ConfigError::Value { key: "lambda_prior".into(), reason })?;
+        self.lambda_prior
+            .validate_as("lambda_prior")
+            .map_err(|reason| ConfigError::Value { key: "lambda_prior".into(), reason })?;
         if self.algorithm.traits().lambda == LambdaRole::Fixed
             && !matches!(self.lambda_prior, LambdaPrior::Fixed { .. })
         {
@@ -695,6 +697,32 @@ mod tests {
         assert_eq!(own.cost_pair_target, CostPairTarget::Own);
         assert_eq!(DvacConfig::from_toml(&own.to_toml()), Ok(own));
         assert_eq!(DvacConfig::default().cost_pair_target, CostPairTarget::Max);
+    }
+
+    #[test]
+    fn a_log_prior_takes_a_hold_lambda_and_share_and_refuses_them_out_of_range() {
+        let band = "[lambda_prior]\nkind = \"log-uniform\"\nlambda_min = 0.1\nlambda_max = 0.5\n";
+        let config = DvacConfig::from_toml(&format!("{band}hold_lambda = 0.01\nhold_share = 0.2\n")).expect("a band");
+        assert_eq!(
+            config.lambda_prior,
+            LambdaPrior::LogUniform { lambda_min: 0.1, lambda_max: 0.5, hold_lambda: Some(0.01), hold_share: 0.2 }
+        );
+        assert_eq!(DvacConfig::from_toml(&config.to_toml()), Ok(config), "it round-trips");
+        let plain = DvacConfig::from_toml(band).expect("no hold keys");
+        assert_eq!(plain.lambda_prior, LambdaPrior::log_uniform(0.1, 0.5));
+        assert!(!plain.to_toml().contains("hold_"), "unset keys stay out of a written config");
+        for (keys, says) in [
+            ("hold_lambda = 0.2", "lambda_prior.hold_lambda must be in [0, lambda_min (0.1)]"),
+            ("hold_share = 1.0", "lambda_prior.hold_share must be in [0, 1)"),
+            ("hold_lambda = 0.01\nlambda_max = 0.01", "lambda_prior.lambda_min"),
+        ] {
+            let text = format!("[lambda_prior]\nkind = \"log-uniform\"\nlambda_min = 0.1\n{keys}\n");
+            let text = if keys.contains("lambda_max") { text } else { format!("{text}lambda_max = 0.5\n") };
+            let err = DvacConfig::from_toml(&text).expect_err(keys);
+            assert!(err.to_string().contains(says), "{keys}: {err}");
+        }
+        let uniform = "[lambda_prior]\nkind = \"uniform-w\"\nlambda_max = 1.0\nhold_share = 0.2\n";
+        assert!(DvacConfig::from_toml(uniform).expect_err("not a uniform-w key").to_string().contains("hold_share"));
     }
 
     #[test]

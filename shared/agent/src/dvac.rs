@@ -773,8 +773,29 @@ mod tests {
     }
 
     #[test]
+    fn a_band_is_held_at_its_hold_lambda_then_opens_from_its_lambda_min() {
+        let band =
+            LambdaPrior::LogUniform { lambda_min: 0.1, lambda_max: 0.5, hold_lambda: Some(0.01), hold_share: 0.2 };
+        let config = DvacConfig {
+            lambda_prior: band.clone(),
+            lambda_curriculum_start: 100,
+            lambda_curriculum_updates: 50,
+            ..DvacConfig::default()
+        };
+        let mut agent = agent_with(config);
+        let hold = agent.acting_prior().expect("a curriculum publishes its prior");
+        assert_eq!(hold.lambda_max(), 0.01, "the hold publishes its λ");
+        assert_eq!(agent.update_prior(), hold, "and the updates draw it too");
+        agent.updates = 101;
+        let LambdaPrior::LogUniform { lambda_min, lambda_max, .. } = agent.update_prior() else { panic!("kind kept") };
+        assert!(lambda_min == 0.1 && (0.1..0.11).contains(&lambda_max), "opening from λ_min: {lambda_max}");
+        agent.updates = 150;
+        assert_eq!((agent.update_prior(), agent.acting_prior()), (band.clone(), Some(band)));
+    }
+
+    #[test]
     fn updates_draw_from_their_own_prior_and_actors_from_theirs() {
-        let acting = LambdaPrior::LogUniform { lambda_min: 0.01, lambda_max: 1.0 };
+        let acting = LambdaPrior::log_uniform(0.01, 1.0);
         let training = LambdaPrior::UniformW { lambda_max: 1.0 };
         let config = DvacConfig {
             lambda_prior: acting.clone(),
@@ -786,7 +807,7 @@ mod tests {
         let mut agent = agent_with(config);
         // The hold: each prior's low end alone.
         assert_eq!(agent.update_prior(), LambdaPrior::UniformW { lambda_max: 0.0 });
-        assert_eq!(agent.acting_prior(), Some(LambdaPrior::LogUniform { lambda_min: 0.01, lambda_max: 0.01 }));
+        assert_eq!(agent.acting_prior(), Some(LambdaPrior::log_uniform(0.01, 0.01)));
         agent.updates = 125;
         assert_eq!(agent.update_prior(), training.widened(0.5), "opened as the actors' prior is");
         assert_eq!(agent.acting_prior(), Some(acting.widened(0.5)), "the actors keep theirs");

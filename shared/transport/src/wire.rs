@@ -37,9 +37,14 @@ pub fn prior_to_wire(prior: &LambdaPrior) -> WirePrior {
         LambdaPrior::UniformW { lambda_max } => {
             WirePrior { kind: PriorKind::UniformW.into(), lambda_max, ..WirePrior::default() }
         }
-        LambdaPrior::LogUniform { lambda_min, lambda_max } => {
-            WirePrior { kind: PriorKind::LogUniform.into(), lambda_max, lambda_min, ..WirePrior::default() }
-        }
+        LambdaPrior::LogUniform { lambda_min, lambda_max, hold_lambda, hold_share } => WirePrior {
+            kind: PriorKind::LogUniform.into(),
+            lambda_max,
+            lambda_min,
+            hold_lambda,
+            hold_share,
+            ..WirePrior::default()
+        },
         LambdaPrior::Fixed { lambda } => WirePrior { kind: PriorKind::Fixed.into(), lambda, ..WirePrior::default() },
     }
 }
@@ -52,9 +57,12 @@ pub fn prior_to_wire(prior: &LambdaPrior) -> WirePrior {
 pub fn prior_from_wire(wire: &WirePrior) -> Result<LambdaPrior, PriorError> {
     let prior = match PriorKind::try_from(wire.kind) {
         Ok(PriorKind::UniformW) => LambdaPrior::UniformW { lambda_max: wire.lambda_max },
-        Ok(PriorKind::LogUniform) => {
-            LambdaPrior::LogUniform { lambda_min: wire.lambda_min, lambda_max: wire.lambda_max }
-        }
+        Ok(PriorKind::LogUniform) => LambdaPrior::LogUniform {
+            lambda_min: wire.lambda_min,
+            lambda_max: wire.lambda_max,
+            hold_lambda: wire.hold_lambda,
+            hold_share: wire.hold_share,
+        },
         Ok(PriorKind::Fixed) => LambdaPrior::Fixed { lambda: wire.lambda },
         Ok(PriorKind::Unspecified) | Err(_) => return Err(PriorError::Kind(wire.kind)),
     };
@@ -95,9 +103,12 @@ pub fn prior_from_weights(
 mod tests {
     use super::*;
 
-    const PRIORS: [LambdaPrior; 3] = [
+    const BAND: LambdaPrior =
+        LambdaPrior::LogUniform { lambda_min: 0.1, lambda_max: 0.5, hold_lambda: Some(0.01), hold_share: 0.2 };
+    const PRIORS: [LambdaPrior; 4] = [
         LambdaPrior::UniformW { lambda_max: 20.0 },
-        LambdaPrior::LogUniform { lambda_min: 0.01, lambda_max: 5.0 },
+        LambdaPrior::log_uniform(0.01, 5.0),
+        BAND,
         LambdaPrior::Fixed { lambda: 0.6 },
     ];
 
@@ -118,6 +129,9 @@ mod tests {
         let inverted =
             WirePrior { kind: PriorKind::LogUniform.into(), lambda_min: 2.0, lambda_max: 1.0, ..WirePrior::default() };
         assert!(matches!(prior_from_wire(&inverted), Err(PriorError::Invalid(_))));
+        let shared_out = WirePrior { hold_share: 1.5, ..prior_to_wire(&BAND) };
+        let refused = prior_from_wire(&shared_out).expect_err("a share of 1.5");
+        assert!(refused.to_string().contains("lambda_prior.hold_share"), "{refused}");
     }
 
     #[test]
@@ -130,6 +144,13 @@ mod tests {
             assert_eq!(prior_from_weights(lambda, lambda_max, &current), Ok(acting.cloned()), "{acting:?}");
         }
         assert_eq!(prior_to_weights(Some(&curriculum)), (None, Some(0.15)));
+        // A band's hold travels as its hold λ, below the band: an actor applies it to the prior
+        // it has, so it holds there, and opens the band from the hold once its end is published.
+        let hold = BAND.widened(0.0);
+        assert_eq!(prior_to_weights(Some(&hold)), (None, Some(0.01)));
+        assert_eq!(prior_from_weights(None, Some(0.01), &BAND), Ok(Some(hold.clone())));
+        assert_eq!(prior_from_weights(None, Some(0.5), &hold), Ok(Some(BAND)));
+        assert_eq!(prior_from_wire(&prior_to_wire(&hold)), Ok(hold), "the hold's form is a valid run config");
         assert!(matches!(prior_from_weights(None, Some(f64::NAN), &current), Err(PriorError::Invalid(_))));
     }
 }
