@@ -158,6 +158,10 @@ declare -A ABLATIONS=(
   # learns to press (at 0.1 it stood still, RESULTS §17).
   [carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1]="$CB1_RECIPE $BAND_HELD"
   [pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 $BAND_HELD"
+  # The held band keeps CarButton1's λ = 0 at 36 (RESULTS §20). Its band's λs on the band's
+  # episodes alone (pairing), or half the share at the hold.
+  [carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1-acted]="$CB1_RECIPE $BAND_HELD agent.update_lambda_acted=1.0"
+  [carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.1-cw-0.1]="$CB1_RECIPE $BAND_HELD agent.lambda_prior.hold_share=0.1"
   [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -180,7 +184,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   carbutton1-decomposed-cw-0.1-one-lambda-0.29 carbutton1-decomposed-log-0.1-0.5-cw-0.1
   carbutton1-decomposed-log-0.01-0.5-cw-0.1 pointbutton1-decomposed-log-0.01-0.5-cw-0.1
   carbutton1-decomposed-log-0.01-0.5-cw-0.1-acted carbutton1-decomposed-log-0.03-0.5-cw-0.1
-  carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1 pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1)
+  carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1 pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1
+  carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1-acted carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.1-cw-0.1)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
