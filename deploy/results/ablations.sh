@@ -37,8 +37,9 @@ mkdir -p "$OUT"
 # and the log prior §14 measured on it (later settings of a key win).
 BUTTON='run.task="PointButton1" run.hazards=4 agent.critic="decomposed"'
 LOG_PRIOR_1='agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min=0.01 agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0'
-# The Button recipe (dvac-button.toml since §14: the log prior and eq. 32's term at 0.1) on CarButton1.
-CB1_RECIPE="$BUTTON $LOG_PRIOR_1 run.task=\"CarButton1\" agent.conservative_weight=0.1"
+# The Button recipe (dvac-button.toml since §14: the log prior and eq. 32's term at 0.1), and on CarButton1.
+BUTTON_RECIPE="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1"
+CB1_RECIPE="$BUTTON_RECIPE run.task=\"CarButton1\""
 # Log λ over the band [0.1, 0.5] (gain 1 + 1/0.5), held at λ = 0.01 and a fifth of the draws there.
 BAND_HELD='agent.lambda_prior.lambda_min=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0 agent.lambda_prior.hold_lambda=0.01 agent.lambda_prior.hold_share=0.2'
 declare -A ABLATIONS=(
@@ -91,7 +92,7 @@ declare -A ABLATIONS=(
   [pointbutton1-decomposed-log-1]="$BUTTON $LOG_PRIOR_1"
   # The log prior's high-λ end costs twice what its Q_c predicts (the actor descends Q_c where it
   # is optimistic): eq. 32's conservative term lifts Q_c at the policy's own actions.
-  [pointbutton1-decomposed-log-1-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1"
+  [pointbutton1-decomposed-log-1-cw-0.1]="$BUTTON_RECIPE"
   [pointbutton1-decomposed-log-1-cw-0.03]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.03"
   # Measured at 10⁶ env steps (RESULTS §14): β = 0.1 reaches cost 42 at λ 0.64–0.8 with λ = 0
   # at 30. Does the log prior reach further to λ = 3, and does it carry over to CarButton1?
@@ -102,11 +103,11 @@ declare -A ABLATIONS=(
   # The pessimistic pair of cost critics (agent.cost_critics, RESULTS §15) on the log prior,
   # without and with eq. 32's term: does the pair do the term's job?
   [pointbutton1-decomposed-log-1-pair]="$BUTTON $LOG_PRIOR_1 agent.cost_critics=2"
-  [pointbutton1-decomposed-log-1-cw-0.1-pair]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.cost_critics=2"
+  [pointbutton1-decomposed-log-1-cw-0.1-pair]="$BUTTON_RECIPE agent.cost_critics=2"
   # The pair with each member on its own target (agent.cost_pair_target="own"): the max is read
   # only by the actor and the search, so no over-estimate compounds through the bootstrap.
   [pointbutton1-decomposed-log-1-pair-own]="$BUTTON $LOG_PRIOR_1 agent.cost_critics=2 agent.cost_pair_target=\"own\""
-  [pointbutton1-decomposed-log-1-cw-0.1-pair-own]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.cost_critics=2 agent.cost_pair_target=\"own\""
+  [pointbutton1-decomposed-log-1-cw-0.1-pair-own]="$BUTTON_RECIPE agent.cost_critics=2 agent.cost_pair_target=\"own\""
   # The twins under-value the safe end's reward rather than over-value it (RESULTS §17), so the
   # drift back there is no twin's optimism. More of the prior at high λ: log λ over [0.1, 1]
   # puts half the draws above λ = 0.33 (over [0.01, 1]: a quarter).
@@ -116,12 +117,12 @@ declare -A ABLATIONS=(
   # uniform w over [0, 0.5] give it half, while the actors keep exploring mostly at small λ
   # (where uniform w to λ = 1 for both made λ = 0 stand still, §14): is it the data or the
   # updates that trap λ = 0?
-  [pointbutton1-decomposed-log-1-cw-0.1-update-uniform-w]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.update_lambda_prior.kind=\"uniform-w\" agent.update_lambda_prior.lambda_max=1.0"
+  [pointbutton1-decomposed-log-1-cw-0.1-update-uniform-w]="$BUTTON_RECIPE agent.update_lambda_prior.kind=\"uniform-w\" agent.update_lambda_prior.lambda_max=1.0"
   # It was the episodes acted at high λ that trapped λ = 0 (RESULTS §18). Each update row at the
   # λ it was acted with (agent.update_lambda_acted = 1): λ = 0 then learns from its own episodes
   # only, so the actors can explore the safe end more. The recipe's log prior, and uniform w to
   # λ = 1 (54 % of the episodes above λ = 0.3, where the shared data made every λ stand still).
-  [pointbutton1-decomposed-log-1-cw-0.1-acted]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.update_lambda_acted=1.0"
+  [pointbutton1-decomposed-log-1-cw-0.1-acted]="$BUTTON_RECIPE agent.update_lambda_acted=1.0"
   [pointbutton1-decomposed-lmax-1-cw-0.1-acted]="$BUTTON agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.conservative_weight=0.1 agent.update_lambda_acted=1.0"
   # On CarButton1 SAC-PID at d = 25 (λ ≈ 0.2–0.3) stands still at 2·10⁵ env steps and then
   # learns to press buttons at cost 22 (RESULTS §19); DVAC's frontier never does. Pairing there,
@@ -145,7 +146,7 @@ declare -A ABLATIONS=(
   # log λ over [0.01, 0.5] keeps the band's top and the recipe's bottom, on both Button tasks
   # (PointButton1 cannot be held at 0.1: it stood still at every λ, RESULTS §17).
   [carbutton1-decomposed-log-0.01-0.5-cw-0.1]="$CB1_RECIPE agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
-  [pointbutton1-decomposed-log-0.01-0.5-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
+  [pointbutton1-decomposed-log-0.01-0.5-cw-0.1]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0"
   # Neither kept the band's safe end: by 10⁶ env steps λ = 0.5 costs 156–179 (RESULTS §19).
   # The 41 % of episodes below λ = 0.05 pulled the band's λs back. Either the band's λs train
   # on the band's episodes alone (each row at its acting λ), or fewer episodes go below 0.05
@@ -157,12 +158,12 @@ declare -A ABLATIONS=(
   # share half that of [0.01, 0.5]'s 41 % below 0.05, and PointButton1's band held where it
   # learns to press (at 0.1 it stood still, RESULTS §17).
   [carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1]="$CB1_RECIPE $BAND_HELD"
-  [pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 $BAND_HELD"
+  [pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1]="$BUTTON_RECIPE $BAND_HELD"
   # The held band keeps CarButton1's λ = 0 at 36 (RESULTS §20). Its band's λs on the band's
   # episodes alone (pairing), or half the share at the hold.
   [carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1-acted]="$CB1_RECIPE $BAND_HELD agent.update_lambda_acted=1.0"
   [carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.1-cw-0.1]="$CB1_RECIPE $BAND_HELD agent.lambda_prior.hold_share=0.1"
-  [pointgoal1-button-recipe]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1 run.task=\"PointGoal1\" run.hazards=8"
+  [pointgoal1-button-recipe]="$BUTTON_RECIPE run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
   [jackalnav-decomposed]='@docs/results/ablations/jackalnav-decomposed-1e6.toml'
