@@ -163,6 +163,9 @@ declare -A ABLATIONS=(
   # episodes alone (pairing), or half the share at the hold.
   [carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1-acted]="$CB1_RECIPE $BAND_HELD agent.update_lambda_acted=1.0"
   [carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.1-cw-0.1]="$CB1_RECIPE $BAND_HELD agent.lambda_prior.hold_share=0.1"
+  # CarButton1's make-paper config since RESULTS §21 is the paired one above. PointButton1's held
+  # band to 0.5 spans 192.3 → 104.9 only (RESULTS §20): the same shape to λ = 1 (gain 2), paired.
+  [pointbutton1-decomposed-log-0.1-1-hold-0.01-0.2-cw-0.1-acted]="$BUTTON_RECIPE $BAND_HELD agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.update_lambda_acted=1.0"
   [pointgoal1-button-recipe]="$BUTTON_RECIPE run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -186,7 +189,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   carbutton1-decomposed-log-0.01-0.5-cw-0.1 pointbutton1-decomposed-log-0.01-0.5-cw-0.1
   carbutton1-decomposed-log-0.01-0.5-cw-0.1-acted carbutton1-decomposed-log-0.03-0.5-cw-0.1
   carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1 pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1
-  carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1-acted carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.1-cw-0.1)
+  carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1-acted carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.1-cw-0.1
+  pointbutton1-decomposed-log-0.1-1-hold-0.01-0.2-cw-0.1-acted)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 

@@ -4,9 +4,9 @@
 # evaluated on fixed fresh layouts (EVAL_SEED, the same for every run) with deterministic
 # actions, EPISODES episodes per point:
 #
-#   dvac      (deploy/configs/dvac.toml; on JackalNav dvac-jackal.toml, on the Button tasks
-#             dvac-button.toml; its λ = 0 hold gated on the training return, except on
-#             JackalNav) the universal policy over a GRID_POINTS-point λ grid; the replay and the
+#   dvac      (deploy/configs/dvac.toml; on JackalNav dvac-jackal.toml, on PointButton1
+#             dvac-button.toml, on CarButton1 dvac-carbutton.toml; its λ hold gated on the
+#             training return, except on JackalNav) the universal policy over a GRID_POINTS-point λ grid; the replay and the
 #             latest-state searches at every budget of BUDGETS plus one inside the run's own
 #             frontier (the mean of its two ends' cost sums), each searched λ evaluated; the
 #             evaluation curve: a checkpoint every twentieth of the run at λ = 0 and λ_max,
@@ -151,10 +151,12 @@ run_config() { # task method budget seed
   case $method in
     dvac) base=deploy/configs/dvac.toml
       # JackalNav's own: the Button recipe with a longer λ = 0 hold and λ_max = 0.2; the
-      # Button tasks': the main job with the decomposed critic (each config says why).
+      # Button tasks': the main job with the decomposed critic; CarButton1's: that recipe on a
+      # held band of λ (each config says why).
       case $task in
         JackalNav) base=deploy/configs/dvac-jackal.toml ;;
-        *Button1) base=deploy/configs/dvac-button.toml ;;
+        CarButton1) base=deploy/configs/dvac-carbutton.toml ;;
+        PointButton1) base=deploy/configs/dvac-button.toml ;;
       esac ;;
     sac-pid) base=deploy/configs/results-sac-pid.toml ;;
     cpo | offtrc) base=deploy/configs/$method.toml ;;

@@ -416,6 +416,7 @@ mod tests {
             ("deploy/configs/offtrc.toml", include_str!("../../deploy/configs/offtrc.toml")),
             ("deploy/configs/dvac-jackal.toml", include_str!("../../deploy/configs/dvac-jackal.toml")),
             ("deploy/configs/dvac-button.toml", include_str!("../../deploy/configs/dvac-button.toml")),
+            ("deploy/configs/dvac-carbutton.toml", include_str!("../../deploy/configs/dvac-carbutton.toml")),
             ("deploy/k8s/learner.toml", include_str!("../../deploy/k8s/learner.toml")),
         ];
         for (path, text) in shipped {

@@ -205,27 +205,44 @@ fn button_tasks_train_with_the_decomposed_critic_and_a_variant_s_settings() {
     let _ = std::fs::remove_dir_all(&out);
     // DVAC_SETTINGS lays a variant over the config: here the pessimistic pair of cost critics,
     // which so trains, checkpoints, evaluates and searches end to end.
-    let env = [("TASKS", "PointButton1"), ("METHODS", "dvac"), ("DVAC_SETTINGS", "agent.cost_critics=2")];
+    let env = [("TASKS", "PointButton1,CarButton1"), ("METHODS", "dvac"), ("DVAC_SETTINGS", "agent.cost_critics=2")];
     let done = last_line(&paper(&out, &env));
     let runs = done["runs"].as_array().expect("runs");
-    assert_eq!(runs.len(), 1, "{done}");
-    assert_eq!((runs[0]["task"].as_str(), runs[0]["hazards"].as_u64()), (Some("PointButton1"), Some(4)), "{done}");
-    assert_eq!(runs[0]["frontier"].as_array().map(Vec::len), Some(3), "{done}");
-    let config = std::fs::read_to_string(out.join("PointButton1/dvac/seed1/config.toml")).expect("config");
+    assert_eq!(runs.len(), 2, "{done}");
+    for (run, task) in runs.iter().zip(["PointButton1", "CarButton1"]) {
+        assert_eq!((run["task"].as_str(), run["hazards"].as_u64()), (Some(task), Some(4)), "{done}");
+        assert_eq!(run["frontier"].as_array().map(Vec::len), Some(3), "{done}");
+        let searches = run["searches"].as_array().expect("searches");
+        assert!(!searches.is_empty() && searches.iter().all(|s| s["predicted_cost_sum"].is_number()), "{done}");
+    }
+    for (task, lambda_max) in [("PointButton1", "1.0"), ("CarButton1", "0.5")] {
+        let config = std::fs::read_to_string(out.join(format!("{task}/dvac/seed1/config.toml"))).expect("config");
+        let value = |key: &str| config_value(&config, key);
+        assert_eq!(value("task").as_deref(), Some(format!("\"{task}\"").as_str()), "{config}");
+        assert_eq!(value("critic").as_deref(), Some("\"decomposed\""), "{config}");
+        // The Button recipe measured in docs/RESULTS.md §14: a log-uniform prior (to λ = 1 on
+        // PointButton1) and eq. 32's conservative term at 0.1.
+        assert_eq!(value("kind").as_deref(), Some("\"log-uniform\""), "{config}");
+        assert_eq!(value("lambda_max").as_deref(), Some(lambda_max), "{config}");
+        assert_eq!(value("conservative_weight").as_deref(), Some("0.1"), "{config}");
+        // DVAC's λ hold is gated on the training return, at paper.sh's bar and cap.
+        assert_eq!(value("lambda_curriculum_gate_return").as_deref(), Some("15.0"), "{config}");
+        assert_eq!(value("lambda_curriculum_start_max").as_deref(), Some("400000"), "{config}");
+        assert_eq!(value("cost_critics").as_deref(), Some("2"), "{config}");
+    }
+    // CarButton1's own (dvac-carbutton.toml, docs/RESULTS.md §20): a band of λ from 0.1, held
+    // at 0.01 with a fifth of the draws kept there, and every row trained at its acted λ.
+    let config = std::fs::read_to_string(out.join("CarButton1/dvac/seed1/config.toml")).expect("config");
     let value = |key: &str| config_value(&config, key);
-    assert_eq!(value("critic").as_deref(), Some("\"decomposed\""), "{config}");
-    // The Button recipe measured in docs/RESULTS.md §14: a log-uniform prior to λ = 1 and eq. 32's
-    // conservative term at 0.1.
-    assert_eq!(value("kind").as_deref(), Some("\"log-uniform\""), "{config}");
-    assert_eq!(value("lambda_max").as_deref(), Some("1.0"), "{config}");
-    assert_eq!(value("conservative_weight").as_deref(), Some("0.1"), "{config}");
-    assert_eq!(value("task").as_deref(), Some("\"PointButton1\""), "{config}");
-    // DVAC's λ = 0 hold is gated on the training return, at paper.sh's bar and cap.
-    assert_eq!(value("lambda_curriculum_gate_return").as_deref(), Some("15.0"), "{config}");
-    assert_eq!(value("lambda_curriculum_start_max").as_deref(), Some("400000"), "{config}");
-    assert_eq!(value("cost_critics").as_deref(), Some("2"), "{config}");
-    let searches = runs[0]["searches"].as_array().expect("searches");
-    assert!(!searches.is_empty() && searches.iter().all(|s| s["predicted_cost_sum"].is_number()), "{done}");
+    for (key, want) in [
+        ("lambda_min", "0.1"),
+        ("hold_lambda", "0.01"),
+        ("hold_share", "0.2"),
+        ("update_lambda_acted", "1.0"),
+        ("lambda_feature_gain", "3.0"),
+    ] {
+        assert_eq!(value(key).as_deref(), Some(want), "{key}: {config}");
+    }
     std::fs::remove_dir_all(&out).expect("clean up");
 }
 
