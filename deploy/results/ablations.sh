@@ -166,6 +166,10 @@ declare -A ABLATIONS=(
   # CarButton1's make-paper config since RESULTS §21 is the paired one above. PointButton1's held
   # band to 0.5 spans 192.3 → 104.9 only (RESULTS §20): the same shape to λ = 1 (gain 2), paired.
   [pointbutton1-decomposed-log-0.1-1-hold-0.01-0.2-cw-0.1-acted]="$BUTTON_RECIPE $BAND_HELD agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.update_lambda_acted=1.0"
+  # It stands still past λ 0.29 at cost 61–81 (RESULTS §21). Log λ to 3 reached cost 32 but
+  # lost λ = 0 (20.2, §14): the same paired, and paired with a fifth of the draws at 0.01.
+  [pointbutton1-decomposed-log-3-cw-0.1-acted]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=1.0"
+  [pointbutton1-decomposed-log-3-share-0.2-cw-0.1-acted]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=1.0 agent.lambda_prior.hold_share=0.2"
   [pointgoal1-button-recipe]="$BUTTON_RECIPE run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -190,7 +194,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   carbutton1-decomposed-log-0.01-0.5-cw-0.1-acted carbutton1-decomposed-log-0.03-0.5-cw-0.1
   carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1 pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1
   carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1-acted carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.1-cw-0.1
-  pointbutton1-decomposed-log-0.1-1-hold-0.01-0.2-cw-0.1-acted)
+  pointbutton1-decomposed-log-0.1-1-hold-0.01-0.2-cw-0.1-acted pointbutton1-decomposed-log-3-cw-0.1-acted
+  pointbutton1-decomposed-log-3-share-0.2-cw-0.1-acted)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
