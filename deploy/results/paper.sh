@@ -6,12 +6,13 @@
 #
 #   dvac      (deploy/configs/dvac.toml; on JackalNav dvac-jackal.toml, on PointButton1
 #             dvac-button.toml, on CarButton1 dvac-carbutton.toml; its λ hold gated on the
-#             training return, except on JackalNav) the universal policy over a GRID_POINTS-point λ grid; the replay and the
-#             latest-state searches at every budget of BUDGETS plus one inside the run's own
-#             frontier (the mean of its two ends' cost sums), each searched λ evaluated; the
-#             evaluation curve: a checkpoint every twentieth of the run at λ = 0 and λ_max,
-#             CURVE_EPISODES episodes each (deploy/results/lib.sh); on PointGoal1 also
-#             Table I: both searches at TABLE1_BUDGET on 4 and 12 hazards;
+#             training return, except on JackalNav) the universal policy over a
+#             GRID_POINTS-point λ grid; the replay and the latest-state searches at every
+#             budget of BUDGETS plus one inside the run's own frontier (the mean of its two
+#             ends' cost sums), each searched λ evaluated; the evaluation curve: a
+#             checkpoint every twentieth of the run at λ = 0 and λ_max, CURVE_EPISODES
+#             episodes each (deploy/results/lib.sh); on PointGoal1 also Table I: both
+#             searches at TABLE1_BUDGET on 4 and 12 hazards;
 #   sac-pid   SAC-PID trained at every budget of PID_BUDGETS;
 #   cpo, offtrc   trained at every budget of TRUST_BUDGETS.
 #
@@ -150,9 +151,9 @@ run_config() { # task method budget seed
   [ "$task" = JackalNav ] || common+=("run.hazards=$(hazards "$task")")
   case $method in
     dvac) base=deploy/configs/dvac.toml
-      # JackalNav's own: the Button recipe with a longer λ = 0 hold and λ_max = 0.2; the
-      # Button tasks': the main job with the decomposed critic; CarButton1's: that recipe on a
-      # held band of λ (each config says why).
+      # JackalNav's own: the Button recipe with a longer λ = 0 hold and λ_max = 0.2;
+      # PointButton1's: the main job with the decomposed critic; CarButton1's: that recipe on
+      # a held band of λ (each config says why).
       case $task in
         JackalNav) base=deploy/configs/dvac-jackal.toml ;;
         CarButton1) base=deploy/configs/dvac-carbutton.toml ;;

@@ -215,7 +215,16 @@ fn button_tasks_train_with_the_decomposed_critic_and_a_variant_s_settings() {
         let searches = run["searches"].as_array().expect("searches");
         assert!(!searches.is_empty() && searches.iter().all(|s| s["predicted_cost_sum"].is_number()), "{done}");
     }
-    for (task, lambda_max) in [("PointButton1", "1.0"), ("CarButton1", "0.5")] {
+    // CarButton1's own (dvac-carbutton.toml, docs/RESULTS.md §20): a band of λ from 0.1, held
+    // at 0.01 with a fifth of the draws kept there, and every row trained at its acted λ.
+    let car_button: &[(&str, &str)] = &[
+        ("lambda_min", "0.1"),
+        ("hold_lambda", "0.01"),
+        ("hold_share", "0.2"),
+        ("update_lambda_acted", "1.0"),
+        ("lambda_feature_gain", "3.0"),
+    ];
+    for (task, lambda_max, own) in [("PointButton1", "1.0", &[][..]), ("CarButton1", "0.5", car_button)] {
         let config = std::fs::read_to_string(out.join(format!("{task}/dvac/seed1/config.toml"))).expect("config");
         let value = |key: &str| config_value(&config, key);
         assert_eq!(value("task").as_deref(), Some(format!("\"{task}\"").as_str()), "{config}");
@@ -229,19 +238,9 @@ fn button_tasks_train_with_the_decomposed_critic_and_a_variant_s_settings() {
         assert_eq!(value("lambda_curriculum_gate_return").as_deref(), Some("15.0"), "{config}");
         assert_eq!(value("lambda_curriculum_start_max").as_deref(), Some("400000"), "{config}");
         assert_eq!(value("cost_critics").as_deref(), Some("2"), "{config}");
-    }
-    // CarButton1's own (dvac-carbutton.toml, docs/RESULTS.md §20): a band of λ from 0.1, held
-    // at 0.01 with a fifth of the draws kept there, and every row trained at its acted λ.
-    let config = std::fs::read_to_string(out.join("CarButton1/dvac/seed1/config.toml")).expect("config");
-    let value = |key: &str| config_value(&config, key);
-    for (key, want) in [
-        ("lambda_min", "0.1"),
-        ("hold_lambda", "0.01"),
-        ("hold_share", "0.2"),
-        ("update_lambda_acted", "1.0"),
-        ("lambda_feature_gain", "3.0"),
-    ] {
-        assert_eq!(value(key).as_deref(), Some(want), "{key}: {config}");
+        for (key, want) in own {
+            assert_eq!(value(key).as_deref(), Some(*want), "{task} {key}: {config}");
+        }
     }
     std::fs::remove_dir_all(&out).expect("clean up");
 }
