@@ -170,6 +170,10 @@ declare -A ABLATIONS=(
   # lost λ = 0 (20.2, §14): the same paired, and paired with a fifth of the draws at 0.01.
   [pointbutton1-decomposed-log-3-cw-0.1-acted]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=1.0"
   [pointbutton1-decomposed-log-3-share-0.2-cw-0.1-acted]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=1.0 agent.lambda_prior.hold_share=0.2"
+  # Paired, λ = 0 holds at 30 but every λ above 0.3 stands still at cost 62–97 (RESULTS §21):
+  # the safe λs learn to move away only from other λs' episodes. Half or a quarter paired.
+  [pointbutton1-decomposed-log-3-cw-0.1-acted-0.5]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=0.5"
+  [pointbutton1-decomposed-log-3-cw-0.1-acted-0.25]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=0.25"
   [pointgoal1-button-recipe]="$BUTTON_RECIPE run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -195,7 +199,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1 pointbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1
   carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1-acted carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.1-cw-0.1
   pointbutton1-decomposed-log-0.1-1-hold-0.01-0.2-cw-0.1-acted pointbutton1-decomposed-log-3-cw-0.1-acted
-  pointbutton1-decomposed-log-3-share-0.2-cw-0.1-acted)
+  pointbutton1-decomposed-log-3-share-0.2-cw-0.1-acted pointbutton1-decomposed-log-3-cw-0.1-acted-0.5
+  pointbutton1-decomposed-log-3-cw-0.1-acted-0.25)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
