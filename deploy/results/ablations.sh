@@ -40,6 +40,8 @@ LOG_PRIOR_1='agent.lambda_prior.kind="log-uniform" agent.lambda_prior.lambda_min
 # The Button recipe (dvac-button.toml since §14: the log prior and eq. 32's term at 0.1), and on CarButton1.
 BUTTON_RECIPE="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.1"
 CB1_RECIPE="$BUTTON_RECIPE run.task=\"CarButton1\""
+# The Button recipe with log λ to 3 (gain 1 + 1/3; RESULTS §14, §21).
+LOG3_RECIPE="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333"
 # Log λ over the band [0.1, 0.5] (gain 1 + 1/0.5), held at λ = 0.01 and a fifth of the draws there.
 BAND_HELD='agent.lambda_prior.lambda_min=0.1 agent.lambda_prior.lambda_max=0.5 agent.lambda_feature_gain=3.0 agent.lambda_prior.hold_lambda=0.01 agent.lambda_prior.hold_share=0.2'
 declare -A ABLATIONS=(
@@ -96,7 +98,7 @@ declare -A ABLATIONS=(
   [pointbutton1-decomposed-log-1-cw-0.03]="$BUTTON $LOG_PRIOR_1 agent.conservative_weight=0.03"
   # Measured at 10⁶ env steps (RESULTS §14): β = 0.1 reaches cost 42 at λ 0.64–0.8 with λ = 0
   # at 30. Does the log prior reach further to λ = 3, and does it carry over to CarButton1?
-  [pointbutton1-decomposed-log-3-cw-0.1]="$BUTTON $LOG_PRIOR_1 agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.conservative_weight=0.1"
+  [pointbutton1-decomposed-log-3-cw-0.1]="$LOG3_RECIPE"
   [carbutton1-decomposed-log-1-cw-0.1]="$CB1_RECIPE"
   # The Button tasks' recipe (today's dvac-button.toml) on PointGoal1: one config for all four
   # tasks, if it keeps the Goal tasks' calibrated searches.
@@ -168,12 +170,12 @@ declare -A ABLATIONS=(
   [pointbutton1-decomposed-log-0.1-1-hold-0.01-0.2-cw-0.1-acted]="$BUTTON_RECIPE $BAND_HELD agent.lambda_prior.lambda_max=1.0 agent.lambda_feature_gain=2.0 agent.update_lambda_acted=1.0"
   # It stands still past λ 0.29 at cost 61–81 (RESULTS §21). Log λ to 3 reached cost 32 but
   # lost λ = 0 (20.2, §14): the same paired, and paired with a fifth of the draws at 0.01.
-  [pointbutton1-decomposed-log-3-cw-0.1-acted]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=1.0"
-  [pointbutton1-decomposed-log-3-share-0.2-cw-0.1-acted]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=1.0 agent.lambda_prior.hold_share=0.2"
+  [pointbutton1-decomposed-log-3-cw-0.1-acted]="$LOG3_RECIPE agent.update_lambda_acted=1.0"
+  [pointbutton1-decomposed-log-3-share-0.2-cw-0.1-acted]="$LOG3_RECIPE agent.update_lambda_acted=1.0 agent.lambda_prior.hold_share=0.2"
   # Paired, λ = 0 holds at 30 but every λ above 0.3 stands still at cost 62–97 (RESULTS §21):
   # the safe λs learn to move away only from other λs' episodes. Half or a quarter paired.
-  [pointbutton1-decomposed-log-3-cw-0.1-acted-0.5]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=0.5"
-  [pointbutton1-decomposed-log-3-cw-0.1-acted-0.25]="$BUTTON_RECIPE agent.lambda_prior.lambda_max=3.0 agent.lambda_feature_gain=1.3333 agent.update_lambda_acted=0.25"
+  [pointbutton1-decomposed-log-3-cw-0.1-acted-0.5]="$LOG3_RECIPE agent.update_lambda_acted=0.5"
+  [pointbutton1-decomposed-log-3-cw-0.1-acted-0.25]="$LOG3_RECIPE agent.update_lambda_acted=0.25"
   [pointgoal1-button-recipe]="$BUTTON_RECIPE run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
