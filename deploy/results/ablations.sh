@@ -176,6 +176,11 @@ declare -A ABLATIONS=(
   # the safe λs learn to move away only from other λs' episodes. Half or a quarter paired.
   [pointbutton1-decomposed-log-3-cw-0.1-acted-0.5]="$LOG3_RECIPE agent.update_lambda_acted=0.5"
   [pointbutton1-decomposed-log-3-cw-0.1-acted-0.25]="$LOG3_RECIPE agent.update_lambda_acted=0.25"
+  # Half paired keeps λ = 0 (30.3) with the safe end at 47 (RESULTS §21). Split by λ instead
+  # (`update_lambda_split`): the λs below the split train on their own end's episodes only,
+  # those above on every episode.
+  [pointbutton1-decomposed-log-3-cw-0.1-split-0.1]="$LOG3_RECIPE agent.update_lambda_split=0.1"
+  [pointbutton1-decomposed-log-3-cw-0.1-split-0.3]="$LOG3_RECIPE agent.update_lambda_split=0.3"
   [pointgoal1-button-recipe]="$BUTTON_RECIPE run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -202,7 +207,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.2-cw-0.1-acted carbutton1-decomposed-log-0.1-0.5-hold-0.01-0.1-cw-0.1
   pointbutton1-decomposed-log-0.1-1-hold-0.01-0.2-cw-0.1-acted pointbutton1-decomposed-log-3-cw-0.1-acted
   pointbutton1-decomposed-log-3-share-0.2-cw-0.1-acted pointbutton1-decomposed-log-3-cw-0.1-acted-0.5
-  pointbutton1-decomposed-log-3-cw-0.1-acted-0.25)
+  pointbutton1-decomposed-log-3-cw-0.1-acted-0.25 pointbutton1-decomposed-log-3-cw-0.1-split-0.1
+  pointbutton1-decomposed-log-3-cw-0.1-split-0.3)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 

@@ -290,6 +290,15 @@ pub struct DvacConfig {
     /// each λ learns from its own episodes' states, so the actors can explore the safe end
     /// without filling λ = 0's updates with a robot that stands still (docs/RESULTS.md §19).
     pub update_lambda_acted: f64,
+    /// A λ (DVAC only) that keeps the updates below it apart from the episodes acted above it:
+    /// a row acted at a λ above `update_lambda_split` whose draw falls below it trains at the λ
+    /// it was acted with instead; rows acted below it, and rows of unknown λ, keep any draw.
+    /// The reward end then learns only from its own end's states (where the robot moves) while
+    /// the safe end learns from every episode (how to move out of the way from states its own
+    /// episodes rarely reach). Unset (the default): no split. Applies to the rows
+    /// `update_lambda_acted` leaves drawn, so it needs that share below 1, and must lie inside
+    /// the prior's range (docs/RESULTS.md §22).
+    pub update_lambda_split: Option<f64>,
     /// A λ curriculum (DVAC): after `lambda_curriculum_start` updates at λ = 0 alone, the
     /// prior opens linearly over this many updates to its full range
     /// ([`LambdaPrior::widened`]), for the learner's per-transition draws and, through the
@@ -359,6 +368,7 @@ impl Default for DvacConfig {
             lambda_prior: LambdaPrior::default(),
             update_lambda_prior: None,
             update_lambda_acted: 0.0,
+            update_lambda_split: None,
             lambda_curriculum_updates: 0,
             lambda_curriculum_start: 0,
             lambda_curriculum_gate_return: None,
@@ -492,6 +502,7 @@ impl DvacConfig {
                 self.algorithm.name()
             ));
         }
+        self.validate_split()?;
         let Some(prior) = &self.update_lambda_prior else { return Ok(()) };
         let bad = |reason: String| Err(ConfigError::Value { key: "update_lambda_prior".into(), reason });
         if !self.algorithm.traits().universal() {
@@ -508,6 +519,29 @@ impl DvacConfig {
             return bad(format!(
                 "its lambda_max ({theirs}) must be lambda_prior's ({ours}): the search range and the λ feature's gain refer to it"
             ));
+        }
+        Ok(())
+    }
+
+    fn validate_split(&self) -> Result<(), ConfigError> {
+        let Some(split) = self.update_lambda_split else { return Ok(()) };
+        let bad = |reason: String| Err(ConfigError::Value { key: "update_lambda_split".into(), reason });
+        if !self.algorithm.traits().universal() {
+            return bad(format!("splits a universal policy's updates by λ; {} trains one λ", self.algorithm.name()));
+        }
+        let prior = self.update_lambda_prior.as_ref().unwrap_or(&self.lambda_prior);
+        let (low, high) = match prior {
+            // A held λ below the band is a λ of its own to split from the band.
+            LambdaPrior::LogUniform { lambda_min, lambda_max, hold_lambda, .. } => {
+                (hold_lambda.map_or(*lambda_min, |hold| hold.min(*lambda_min)), *lambda_max)
+            }
+            other => (0.0, other.lambda_max()),
+        };
+        if !(split.is_finite() && split > low && split < high) {
+            return bad(format!("must lie inside the update prior's range ({low}, {high}), got {split}"));
+        }
+        if self.update_lambda_acted >= 1.0 {
+            return bad("has no rows to split: update_lambda_acted = 1 pairs every row with its own λ".into());
         }
         Ok(())
     }
@@ -751,6 +785,21 @@ mod tests {
         let err =
             DvacConfig::from_toml("algorithm = \"sac-pid\"\nupdate_lambda_acted = 1.0\n").expect_err("a baseline");
         assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "update_lambda_acted"), "{err}");
+        let log = "[lambda_prior]\nkind = \"log-uniform\"\nlambda_min = 0.01\nlambda_max = 3.0\n";
+        let split = DvacConfig::from_toml(&format!("update_lambda_split = 0.1\n{log}")).expect("a split");
+        assert_eq!((split.update_lambda_split, DvacConfig::default().update_lambda_split), (Some(0.1), None));
+        for (keys, says) in [
+            (format!("update_lambda_split = 0.005\n{log}"), "inside the update prior's range (0.01, 3)"),
+            (format!("update_lambda_split = 3.0\n{log}"), "inside the update prior's range (0.01, 3)"),
+            ("update_lambda_split = 0.0\n".to_string(), "inside the update prior's range (0, 20)"),
+            ("update_lambda_split = inf\n".to_string(), "got inf"),
+            ("update_lambda_split = 0.3\nupdate_lambda_acted = 1.0\n".to_string(), "no rows to split"),
+            ("algorithm = \"sac-pid\"\nupdate_lambda_split = 0.3\n".to_string(), "trains one λ"),
+        ] {
+            let err = DvacConfig::from_toml(&keys).expect_err(&keys);
+            assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "update_lambda_split"), "{keys}: {err}");
+            assert!(err.to_string().contains(says), "{keys}: {err}");
+        }
         let pid = "algorithm = \"sac-pid\"\n[update_lambda_prior]\nkind = \"uniform-w\"\nlambda_max = 20.0\n";
         let err = DvacConfig::from_toml(pid).expect_err("a baseline");
         assert!(matches!(err, ConfigError::Value { ref key, .. } if key == "update_lambda_prior"), "{err}");

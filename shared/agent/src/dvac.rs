@@ -557,7 +557,8 @@ impl Dvac {
             Some(lambda) => inputs.w.fill(w_of_lambda(lambda) as f32),
             None => {
                 self.update_prior().fill_w(&mut self.rng, &mut inputs.w);
-                Self::pair_acted(&mut self.rng, self.config.update_lambda_acted, batch, &mut inputs.w);
+                let c = &self.config;
+                Self::pair_acted(&mut self.rng, c.update_lambda_acted, c.update_lambda_split, batch, &mut inputs.w);
             }
         }
         Self::fill_normal(&mut self.rng, &mut inputs.eps, b * a);
@@ -568,16 +569,25 @@ impl Dvac {
     }
 
     /// Replaces each row's drawn `w` with the one of the λ it was acted with, with probability
-    /// `share` (`update_lambda_acted`); rows of unknown λ keep their draw. At 0 it draws nothing,
-    /// so the random stream is that of an agent without the key.
-    fn pair_acted<R: Rng + ?Sized>(rng: &mut R, share: f64, batch: &Batch, w: &mut [f32]) {
-        if share <= 0.0 {
+    /// `share` (`update_lambda_acted`), and, past a `split` λ (`update_lambda_split`), wherever
+    /// a row acted above it drew below it; rows of unknown λ keep their draw. At share 0 it draws
+    /// nothing, so the random stream is that of an agent without the keys.
+    fn pair_acted<R: Rng + ?Sized>(rng: &mut R, share: f64, split: Option<f64>, batch: &Batch, w: &mut [f32]) {
+        if share <= 0.0 && split.is_none() {
             return;
         }
+        // w = λ/(1+λ) is increasing in λ, so the split compares in w.
+        let split_w = split.map(|lambda| w_of_lambda(lambda) as f32);
         for (slot, &lambda) in w.iter_mut().zip(&batch.lambda) {
             // The draw comes first, so a row's pairing does not depend on its λ being known.
-            if rng.random::<f64>() < share && lambda >= 0.0 {
-                *slot = w_of_lambda(f64::from(lambda)) as f32;
+            let paired = share > 0.0 && rng.random::<f64>() < share;
+            if lambda < 0.0 {
+                continue;
+            }
+            let own = w_of_lambda(f64::from(lambda)) as f32;
+            let split_off = split_w.is_some_and(|at| own > at && *slot < at);
+            if paired || split_off {
+                *slot = own;
             }
         }
     }
@@ -881,6 +891,57 @@ mod tests {
             let got = paired as f64 / known as f64;
             assert!((got - share).abs() < 0.06, "share {share}: {got} of the known rows at their acting λ");
             assert_eq!(unknown_at_acted, 0, "{share}: a row of unknown λ keeps its draw");
+        }
+    }
+
+    #[test]
+    fn a_split_keeps_the_lambdas_below_it_off_the_episodes_acted_above_it() {
+        // A quarter of the rows acted at λ = 0.6, a quarter at 0.05, half of unknown λ.
+        let mut replay = crate::Replay::new(2, 1, 64);
+        for i in 0..64 {
+            let obs = [i as f32 * 0.01, 0.0];
+            let lambda = match i % 4 {
+                0 => 0.6,
+                2 => 0.05,
+                _ => crate::replay::UNKNOWN_LAMBDA,
+            };
+            let t = crate::replay::Transition {
+                obs: &obs,
+                action: &[0.1],
+                reward: 0.5,
+                cost: 0.1,
+                next_obs: &obs,
+                terminated: false,
+                truncated: false,
+                lambda,
+            };
+            replay.insert(&t).expect("valid");
+        }
+        let (high, split) = (w_of_lambda(0.6) as f32, w_of_lambda(0.3) as f32);
+        let config = DvacConfig {
+            lambda_prior: LambdaPrior::UniformW { lambda_max: 1.0 },
+            update_lambda_split: Some(0.3),
+            ..DvacConfig::default()
+        };
+        let mut agent = agent_with(config);
+        // Per kind of row: how many, how many trained below the split, how many at λ = 0.6.
+        let mut counts = [[0usize; 3]; 3];
+        for _ in 0..1000 {
+            agent.update(&replay).expect("update");
+            for (&w, &lambda) in agent.inputs.w.iter().zip(&agent.batch.lambda) {
+                let kind = if lambda > 0.3 { 0 } else if lambda >= 0.0 { 1 } else { 2 };
+                counts[kind][0] += 1;
+                counts[kind][1] += usize::from(w < split);
+                counts[kind][2] += usize::from(w == high);
+            }
+        }
+        let share = |kind: usize, column: usize| counts[kind][column] as f64 / counts[kind][0] as f64;
+        // The draw falls below the split with probability w(0.3) / w(1) = 0.46.
+        let below = f64::from(split) / 0.5;
+        assert_eq!(counts[0][1], 0, "a row acted above the split trained below it");
+        assert!((share(0, 2) - below).abs() < 0.05, "{}: rows acted above at their own λ", share(0, 2));
+        for kind in [1, 2] {
+            assert!((share(kind, 1) - below).abs() < 0.05, "kind {kind}: {} below the split", share(kind, 1));
         }
     }
 
