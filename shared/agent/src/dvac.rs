@@ -929,7 +929,8 @@ mod tests {
         for _ in 0..1000 {
             agent.update(&replay).expect("update");
             for (&w, &lambda) in agent.inputs.w.iter().zip(&agent.batch.lambda) {
-                let kind = if lambda > 0.3 { 0 } else if lambda >= 0.0 { 1 } else { 2 };
+                // 0: acted above the split, 1: below it, 2: unknown.
+                let kind = usize::from(lambda <= 0.3) + usize::from(lambda < 0.0);
                 counts[kind][0] += 1;
                 counts[kind][1] += usize::from(w < split);
                 counts[kind][2] += usize::from(w == high);
