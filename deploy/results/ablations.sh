@@ -181,6 +181,10 @@ declare -A ABLATIONS=(
   # those above on every episode.
   [pointbutton1-decomposed-log-3-cw-0.1-split-0.1]="$LOG3_RECIPE agent.update_lambda_split=0.1"
   [pointbutton1-decomposed-log-3-cw-0.1-split-0.3]="$LOG3_RECIPE agent.update_lambda_split=0.3"
+  # Every sharing of episodes sits on one trade (RESULTS §22): unpaired, the safe end reaches
+  # cost 33–36 and λ = 0 falls to 18–20. Unpaired with a share of the draws kept at λ_min.
+  [pointbutton1-decomposed-log-3-share-0.2-cw-0.1]="$LOG3_RECIPE agent.lambda_prior.hold_share=0.2"
+  [pointbutton1-decomposed-log-3-share-0.4-cw-0.1]="$LOG3_RECIPE agent.lambda_prior.hold_share=0.4"
   [pointgoal1-button-recipe]="$BUTTON_RECIPE run.task=\"PointGoal1\" run.hazards=8"
   # JackalNav stood still at every λ once the prior opened, as PointButton1 did (RESULTS §9).
   # Its config as it ran (section 14): dvac-jackal.toml has since become the λ_max = 0.2 recipe.
@@ -208,7 +212,8 @@ ORDER=(replay-1e6 target-entropy-0 updates-0.5 baseline replay-1e5 replay-1e6-up
   pointbutton1-decomposed-log-0.1-1-hold-0.01-0.2-cw-0.1-acted pointbutton1-decomposed-log-3-cw-0.1-acted
   pointbutton1-decomposed-log-3-share-0.2-cw-0.1-acted pointbutton1-decomposed-log-3-cw-0.1-acted-0.5
   pointbutton1-decomposed-log-3-cw-0.1-acted-0.25 pointbutton1-decomposed-log-3-cw-0.1-split-0.1
-  pointbutton1-decomposed-log-3-cw-0.1-split-0.3)
+  pointbutton1-decomposed-log-3-cw-0.1-split-0.3 pointbutton1-decomposed-log-3-share-0.2-cw-0.1
+  pointbutton1-decomposed-log-3-share-0.4-cw-0.1)
 # Every run: the seed, and a checkpoint per 100,000 updates, all kept (about 0.8 MB each).
 COMMON=("agent.seed=$SEED" "service.checkpoint_every_updates=100000" "service.checkpoint_keep=100")
 
