@@ -851,13 +851,12 @@ mod tests {
         assert!((share - 0.5).abs() < 0.08, "the updates' share past λ = 1/3: {share}");
     }
 
-    #[test]
-    fn updates_pair_rows_with_their_acting_lambda_at_the_configured_share() {
-        // Even rows acted at λ = 0.6 (w = 0.375), odd ones of unknown λ (an old snapshot's).
+    /// 64 transitions (obs 2, act 1), row `i` acted at `lambda_of(i)`.
+    fn replay_acted_at(lambda_of: impl Fn(usize) -> f32) -> crate::Replay {
         let mut replay = crate::Replay::new(2, 1, 64);
         for i in 0..64 {
             let obs = [i as f32 * 0.01, 0.0];
-            let lambda = if i % 2 == 0 { 0.6 } else { crate::replay::UNKNOWN_LAMBDA };
+            let lambda = lambda_of(i);
             let t = crate::replay::Transition {
                 obs: &obs,
                 action: &[0.1],
@@ -870,6 +869,13 @@ mod tests {
             };
             replay.insert(&t).expect("valid");
         }
+        replay
+    }
+
+    #[test]
+    fn updates_pair_rows_with_their_acting_lambda_at_the_configured_share() {
+        // Even rows acted at λ = 0.6 (w = 0.375), odd ones of unknown λ (an old snapshot's).
+        let replay = replay_acted_at(|i| if i % 2 == 0 { 0.6 } else { crate::replay::UNKNOWN_LAMBDA });
         let acted = w_of_lambda(0.6) as f32;
         for share in [0.0, 0.5, 1.0] {
             let prior = LambdaPrior::UniformW { lambda_max: 1.0 };
@@ -897,26 +903,11 @@ mod tests {
     #[test]
     fn a_split_keeps_the_lambdas_below_it_off_the_episodes_acted_above_it() {
         // A quarter of the rows acted at λ = 0.6, a quarter at 0.05, half of unknown λ.
-        let mut replay = crate::Replay::new(2, 1, 64);
-        for i in 0..64 {
-            let obs = [i as f32 * 0.01, 0.0];
-            let lambda = match i % 4 {
-                0 => 0.6,
-                2 => 0.05,
-                _ => crate::replay::UNKNOWN_LAMBDA,
-            };
-            let t = crate::replay::Transition {
-                obs: &obs,
-                action: &[0.1],
-                reward: 0.5,
-                cost: 0.1,
-                next_obs: &obs,
-                terminated: false,
-                truncated: false,
-                lambda,
-            };
-            replay.insert(&t).expect("valid");
-        }
+        let replay = replay_acted_at(|i| match i % 4 {
+            0 => 0.6,
+            2 => 0.05,
+            _ => crate::replay::UNKNOWN_LAMBDA,
+        });
         let (high, split) = (w_of_lambda(0.6) as f32, w_of_lambda(0.3) as f32);
         let config = DvacConfig {
             lambda_prior: LambdaPrior::UniformW { lambda_max: 1.0 },
