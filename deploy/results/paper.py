@@ -33,6 +33,13 @@ PAPER_TABLE1 = {
     "replay": {"reward": {4: 24.2, 12: 13.4}, "cost": {4: 12.4, 12: 36.6}},
     "latest": {"reward": {4: 25.8, 12: 11.1}, "cost": {4: 17.2, 12: 33.2}},
 }
+# DVAC's λ searches (paper.sh's SEARCHES), and the paper's method each compares with:
+# replay-all is eq. 27 over every stored state, as the paper states its replay method; replay
+# averages the states acted nearest each λ.
+SEARCH_METHODS = ["replay", "replay-all", "latest"]
+PAPER_METHOD = {"replay": "replay", "replay-all": "replay", "latest": "latest"}
+# The searches whose cost ÷ d issue 18's window judges.
+WINDOW_METHODS = ["replay", "replay-all"]
 # Table II (Jackal, simulation, 4·10⁶ env steps): (reward, cost) on the sparse and crowded variants.
 PAPER_TABLE2 = {
     "sac-pid": {"sparse": (24.5, 19.8), "crowded": (22.3, 83.8)},
@@ -319,11 +326,11 @@ def summary(runs):
             out.append("")
             out.append("| search | hazards | budget | reward | cost | λ |")
             out.append("|---|---|---|---|---|---|")
-            for method in ("replay", "latest"):
+            for method in SEARCH_METHODS:
                 for h in (4, 12):
                     ts = [t for _, t in table1 if t["method"] == method and t["hazards"] == h]
                     if ts:
-                        paper = PAPER_TABLE1[method]
+                        paper = PAPER_TABLE1[PAPER_METHOD[method]]
                         out.append(f"| {method} | {h} | {fmt(ts[0]['budget'], 0)} | {spread([t['reward_sum'] for t in ts])} "
                                    f"[{paper['reward'][h]}] | {spread([t['cost_sum'] for t in ts])} [{paper['cost'][h]}] | "
                                    f"{spread([t['lambda'] for t in ts], 3)} |")
@@ -343,7 +350,7 @@ def search_rows(searches, note):
         ss = [s for s in searches if s["budget_kind"] == "fixed" and (s["method"], s["budget"]) == (method, budget)]
         out.append(f"| {method}{note} | {fmt(budget, 0)} | {spread([s['cost_to_budget'] for s in ss], 2)} | "
                    f"{spread([s['reward_sum'] for s in ss])} | {spread([s['lambda'] for s in ss], 3)} |")
-    for method in ("replay", "latest"):
+    for method in SEARCH_METHODS:
         ss = [s for s in searches if s["method"] == method and s["budget_kind"] == "inside"]
         if ss:
             out.append(f"| {method}{note} | inside: {', '.join(fmt(s['budget']) for s in ss)} | "
@@ -369,15 +376,20 @@ def targets(runs):
             continue
         rho = statistics.mean(r["spearman"] for r in dvac)
         cells = []
-        for refit, runs_here in ((False, dvac), (True, [r for r in dvac if "refit" in r])):
-            searches = [s for r in runs_here for s in (r["refit"]["searches"] if refit else r["searches"])
-                        if s["method"] == "replay" and s["budget_kind"] == "fixed"]
-            for budget in sorted({s["budget"] for s in searches}):
-                shares = [s["cost_to_budget"] for s in searches if s["budget"] == budget and s["cost_to_budget"] is not None]
-                share = statistics.mean(shares) if shares else None
-                ok = share is not None and SEARCH_WINDOW[0] <= share <= SEARCH_WINDOW[1]
-                in_window.setdefault((refit, budget), []).append(ok)
-                cells.append(f"{'refit ' if refit else ''}d = {fmt(budget, 0)}: {fmt(share, 3)} {'✓' if ok else '✗'}")
+        for method in WINDOW_METHODS:
+            for refit, runs_here in ((False, dvac), (True, [r for r in dvac if "refit" in r])):
+                searches = [s for r in runs_here for s in (r["refit"]["searches"] if refit else r["searches"])
+                            if s["method"] == method and s["budget_kind"] == "fixed"]
+                for budget in sorted({s["budget"] for s in searches}):
+                    shares = [s["cost_to_budget"] for s in searches
+                              if s["budget"] == budget and s["cost_to_budget"] is not None]
+                    share = statistics.mean(shares) if shares else None
+                    ok = share is not None and SEARCH_WINDOW[0] <= share <= SEARCH_WINDOW[1]
+                    # Seeds the mean covers: a method added later may lack a task's older runs.
+                    seeds = "" if len(shares) == len(runs_here) else f" ({len(shares)} of {len(runs_here)} seeds)"
+                    in_window.setdefault((method, refit, budget), []).append(ok)
+                    cells.append(f"{method}{', refit' if refit else ''} d = {fmt(budget, 0)}: "
+                                 f"{fmt(share, 3)}{seeds} {'✓' if ok else '✗'}")
         safe = []
         for b in [r for r in runs if r["task"] == task and r["method"] != "dvac"]:
             dv = [v for v in (interpolate_reward(r["frontier"], b["cost_sum"]) for r in dvac) if v is not None]
@@ -389,10 +401,10 @@ def targets(runs):
     if not rows:
         return []
     out = ["## Targets (issue 18; each on the mean over DVAC's seeds)", "",
-           f"| task | seeds | ρ(λ, cost) ≤ {RHO_TARGET} | replay search cost ÷ d in [{SEARCH_WINDOW[0]}, "
+           f"| task | seeds | ρ(λ, cost) ≤ {RHO_TARGET} | replay searches' cost ÷ d in [{SEARCH_WINDOW[0]}, "
            f"{SEARCH_WINDOW[1]}] | as safe as the baseline |", "|---|---|---|---|---|", *rows, ""]
-    for (refit, budget), oks in sorted(in_window.items()):
-        out.append(f"- Replay search{' after the refit' if refit else ''} at d = {fmt(budget, 0)} in the window on "
+    for (method, refit, budget), oks in sorted(in_window.items(), key=lambda kv: (WINDOW_METHODS.index(kv[0][0]), kv[0][1:])):
+        out.append(f"- Search {method}{' after the refit' if refit else ''} at d = {fmt(budget, 0)} in the window on "
                    f"{sum(oks)} of {len(oks)} tasks (target: at least three of the four).")
     point = [r for r in runs if r["task"] == "PointGoal1" and r["method"] == "dvac"]
     if point:
@@ -438,11 +450,13 @@ def table2(runs):
                 out.append(f"| {label(method)} d = {fmt(budget, 0)} | {cells(rows, PAPER_TABLE2.get(method))} |")
             continue
         fixed = sorted({s["budget"] for r in mine for s in r["searches"] if s["budget_kind"] == "fixed"})
-        for search in ("replay", "latest"):
+        for search in SEARCH_METHODS:
             for budget in fixed[:1]:
                 rows = {v: [(s["reward_sum"], s["cost_sum"]) for r in mine if r["variant"] == v for s in r["searches"]
                             if s["method"] == search and s["budget"] == budget and s["budget_kind"] == "fixed"]
                         for v in ("sparse", "crowded")}
+                if not any(rows.values()):
+                    continue
                 out.append(f"| DVAC, {search} search d = {fmt(budget, 0)} | {cells(rows, PAPER_TABLE2['dvac'])} |")
         rows = {v: [(r["frontier"][0]["reward_sum"], r["frontier"][0]["cost_sum"]) for r in mine if r["variant"] == v]
                 for v in ("sparse", "crowded")}

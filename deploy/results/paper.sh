@@ -7,19 +7,21 @@
 #   dvac      (deploy/configs/dvac.toml; on JackalNav dvac-jackal.toml, on PointButton1
 #             dvac-button.toml, on CarButton1 dvac-carbutton.toml; its λ hold gated on the
 #             training return, except on JackalNav) the universal policy over a
-#             GRID_POINTS-point λ grid; the replay and the latest-state searches at every
+#             GRID_POINTS-point λ grid; every search of SEARCHES (replay: Ĵ_c over the
+#             checkpoint's states acted nearest each λ; replay-all: over all of them, eq. 27
+#             as the paper states it; latest: the latest states while acting) at every
 #             budget of BUDGETS plus one inside the run's own frontier (the mean of its two
 #             ends' cost sums), each searched λ evaluated; the evaluation curve: a
 #             checkpoint every twentieth of the run at λ = 0 and λ_max, CURVE_EPISODES
-#             episodes each (deploy/results/lib.sh); on PointGoal1 also Table I: both
-#             searches at TABLE1_BUDGET on 4 and 12 hazards;
+#             episodes each (deploy/results/lib.sh); on PointGoal1 also Table I: every
+#             search at TABLE1_BUDGET on 4 and 12 hazards;
 #   sac-pid   SAC-PID trained at every budget of PID_BUDGETS;
 #   cpo, offtrc   trained at every budget of TRUST_BUDGETS.
 #
 # With REFIT=N (env steps; 0, the default: none) every DVAC run then has its critics refit:
 # the run resumed in refit/ from its final checkpoint with the policy frozen
 # (run.freeze_policy_at_env_steps), so that Q_c is fit to the policy the searches deploy, and
-# both searches at every budget redone there (refit/eval/). The frontier is the run's own: the
+# every search at every budget redone there (refit/eval/). The frontier is the run's own: the
 # refit changes no action. Kept runs are refit too. Measured at 2·10⁵ it moved the searches on
 # one PointGoal1 seed of three (docs/RESULTS.md §13), so it is off unless asked for.
 #
@@ -47,7 +49,7 @@
 # JackalNav),
 # METHODS (dvac,sac-pid,cpo,offtrc), SEEDS (DVAC's: 1,2,3), BASELINE_SEEDS (the first of
 # SEEDS), ENV_STEPS (2000000), JACKAL_ENV_STEPS (ENV_STEPS if set, else 1000000), EPISODES (100), ENVS (parallel envs per evaluation, 20),
-# EVAL_SEED (1000), GRID_POINTS (10), BUDGETS (25,50), PID_BUDGETS (25,50), TRUST_BUDGETS (25),
+# EVAL_SEED (1000), GRID_POINTS (10), SEARCHES (replay,replay-all,latest), BUDGETS (25,50), PID_BUDGETS (25,50), TRUST_BUDGETS (25),
 # TABLE1_BUDGET (25), CURVE_EPISODES (20), REFIT (0), GATE_RETURN (15.0) and GATE_CAP (400000: DVAC's gated
 # λ = 0 hold, below), OUT (runs/paper), BIN (target/release), PAPER (a
 # gathered paper.json to restore finished runs from, e.g. docs/results/paper/paper.json),
@@ -69,6 +71,7 @@ EPISODES=${EPISODES:-100}
 ENVS=${ENVS:-20}
 EVAL_SEED=${EVAL_SEED:-1000}
 GRID_POINTS=${GRID_POINTS:-10}
+SEARCHES=${SEARCHES:-replay,replay-all,latest}
 BUDGETS=${BUDGETS:-25,50}
 PID_BUDGETS=${PID_BUDGETS:-25,50}
 TRUST_BUDGETS=${TRUST_BUDGETS:-25}
@@ -94,6 +97,12 @@ for method in $(list "$METHODS"); do
   case $method in
     dvac | sac-pid | cpo | offtrc) ;;
     *) fail "unknown method $method (known: dvac, sac-pid, cpo, offtrc)" ;;
+  esac
+done
+for m in $(list "$SEARCHES"); do
+  case $m in
+    replay | replay-all | latest) ;;
+    *) fail "unknown search $m (known: replay, replay-all, latest)" ;;
   esac
 done
 for n in "$ENV_STEPS" "$JACKAL_ENV_STEPS" "$GATE_CAP" "$REFIT" "$EPISODES" "$ENVS" "$EVAL_SEED" "$GRID_POINTS" $(list "$SEEDS") $(list "$BASELINE_SEEDS"); do
@@ -243,7 +252,7 @@ run() { # task method budget seed
       for d in $(list "$BUDGETS") "inside:$third"; do
         local kind=search
         [[ $d == inside:* ]] && kind=inside d=${d#inside:}
-        for m in replay latest; do
+        for m in $(list "$SEARCHES"); do
           "$BIN/dvac-eval" frontier --checkpoint "$ckpt" $(eval_flags "$task" "$variant") --grid-points 0 \
             --budget "$d" --search "$m" --out-dir "$at/$kind-$m-$d" > "$at/$kind-$m-$d.out"
         done
@@ -257,7 +266,7 @@ run() { # task method budget seed
     checkpoint_curve "$dir/train" "$task" "$(hazards "$task")" "$CURVE_EPISODES"
     if [ "$task" = PointGoal1 ]; then
       for h in 4 12; do
-        for m in replay latest; do
+        for m in $(list "$SEARCHES"); do
           "$BIN/dvac-eval" frontier --checkpoint "$ckpt" --task "$task" --hazards "$h" --episodes "$EPISODES" \
             --envs "$ENVS" --seed "$EVAL_SEED" --grid-points 0 --budget "$TABLE1_BUDGET" --search "$m" \
             --out-dir "$dir/eval/table1-$h-$m" > "$dir/eval/table1-$h-$m.out"
@@ -316,7 +325,7 @@ print([json.loads(l) for l in open(sys.argv[1]) if l.startswith("{")][-1]["env_s
     for d in $(list "$BUDGETS") "inside:$third"; do
       kind=search
       [[ $d == inside:* ]] && kind=inside d=${d#inside:}
-      for m in replay latest; do
+      for m in $(list "$SEARCHES"); do
         # shellcheck disable=SC2046 # the flags are words
         "$BIN/dvac-eval" frontier --checkpoint "$at/train/checkpoints" $(eval_flags "$task" "$variant") \
           --grid-points 0 --budget "$d" --search "$m" --out-dir "$out/$kind-$m-$d" > "$out/$kind-$m-$d.out"

@@ -740,8 +740,9 @@ fn evaluate_grid(plan: &Plan, config: &EvalConfig) -> Result<(Vec<LambdaEval>, V
 fn search_budget(plan: &Plan, config: &EvalConfig, budget: f64) -> Result<(SearchResult, u64), EvalError> {
     let horizon = plan.task.spec().horizon;
     let (searched, measured, trace) = match config.search {
-        SearchMethod::Replay => {
-            let searched = crate::search::search_replay(&plan.dir, &plan.model, &plan.manifest, budget, horizon)?;
+        SearchMethod::Replay | SearchMethod::ReplayAll => {
+            let searched =
+                crate::search::search_replay(&plan.dir, &plan.model, &plan.manifest, budget, horizon, config.search)?;
             let eval = plan.evaluate(config, searched.lambda)?;
             (searched, eval, Vec::new())
         }

@@ -77,7 +77,8 @@ enum Command {
         actions: frontier::EvalActions,
     },
     /// Find the λ whose predicted per-episode cost meets --budget: "replay" from the
-    /// checkpoint's stored state sample, "latest" online while acting --episodes episodes.
+    /// checkpoint's stored state sample (the states acted nearest each λ; "replay-all": every
+    /// one), "latest" online while acting --episodes episodes.
     /// The last stdout line is a JSON summary.
     Search {
         /// A checkpoint directory, or a checkpoint root whose LATEST names the newest.

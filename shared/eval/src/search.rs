@@ -1,7 +1,9 @@
 //! The λ that meets a per-episode cost budget (paper §IV-D), by two methods:
 //!
 //! - **replay**: from the checkpoint alone — Ĵ_c over the state sample the learner stores with
-//!   every checkpoint, bracketed and bisected once ([`search_replay`]);
+//!   every checkpoint, bracketed and bisected once ([`search_replay`]). For each λ it averages
+//!   the states acted nearest λ; **replay-all** averages every stored state, as eq. 27 reads
+//!   with states from the replay;
 //! - **latest**: online while acting — Ĵ_c over a window of the latest states, re-searched every
 //!   k steps and smoothed by an EMA ([`act_latest`], which runs the episodes it adapts in).
 //!
@@ -49,8 +51,14 @@ pub enum SearchCmdError {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum SearchMethod {
-    /// The checkpoint's stored state sample.
+    /// The checkpoint's stored state sample: for each λ, the states acted nearest it
+    /// ([`dvac_agent::search::states_near`]).
     Replay,
+    /// The checkpoint's stored state sample, every state for every λ: the paper's replay
+    /// method as eq. 27 states it. Its Ĵ_c mixes the states of the whole prior, so it reads
+    /// the careful λs on riskier states than they visit.
+    #[serde(rename = "replay-all")]
+    ReplayAll,
     /// A window of the latest states while acting.
     Latest,
 }
@@ -58,7 +66,7 @@ pub enum SearchMethod {
 /// The outcome of a search, on both scales.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Searched {
-    /// `"replay"` or `"latest"`.
+    /// `"replay"`, `"replay-all"` or `"latest"`.
     pub method: SearchMethod,
     /// The per-episode budget d.
     pub budget: f64,
@@ -98,39 +106,50 @@ pub fn setup(
     Ok((conversion, options))
 }
 
-/// Method "replay": searches λ for `budget` over the state sample stored in checkpoint `dir`.
+/// Methods "replay" and "replay-all" (`method`): searches λ for `budget` over the state sample
+/// stored in checkpoint `dir`.
 ///
 /// # Errors
-/// [`SearchCmdError`] for a bad budget or horizon, a missing or unusable state sample, or a
-/// failed estimate.
+/// [`SearchCmdError`] for a bad budget or horizon, a missing or unusable state sample, a
+/// failed estimate, or `method` = latest.
 pub fn search_replay(
     dir: &std::path::Path,
     model: &CostModel,
     manifest: &Manifest,
     budget: f64,
     horizon: u32,
+    method: SearchMethod,
 ) -> Result<Searched, SearchCmdError> {
+    let near = match method {
+        SearchMethod::Replay => true,
+        SearchMethod::ReplayAll => false,
+        SearchMethod::Latest => {
+            return Err(SearchCmdError::Argument("search_replay: method latest acts, it has no state sample".into()));
+        }
+    };
     let (conversion, options) = setup(manifest, budget, horizon)?;
     let sample = dvac_agent::checkpoint::load_states(dir, model.obs_dim())?;
     let budget_discounted = conversion.to_discounted(budget);
+    let obs_dim = model.obs_dim().max(1);
+    let states_at = |lambda: f64| {
+        let lambdas = if near { sample.lambdas.as_deref() } else { None };
+        dvac_agent::search::states_near(&sample.states, lambdas, obs_dim, lambda)
+    };
     let report = dvac_agent::search::try_search(
-        |lambda| dvac_agent::search::sample_j_c(model, &sample, lambda),
+        |lambda| dvac_agent::search::replay_j_c(model, &states_at(lambda), lambda),
         budget_discounted,
         &options,
     )
     .map_err(|e| SearchCmdError::Search(e.to_string()))?;
     let lambda = report.outcome.lambda();
-    let obs_dim = model.obs_dim().max(1);
-    let rows =
-        dvac_agent::search::states_near(&sample.states, sample.lambdas.as_deref(), obs_dim, lambda).len() / obs_dim;
     Ok(Searched {
-        method: SearchMethod::Replay,
+        method,
         budget,
         budget_discounted,
         status: report.outcome.status(),
         lambda,
         predicted_cost_sum: conversion.to_episode(report.outcome.j_c()),
-        states: rows,
+        states: states_at(lambda).len() / obs_dim,
         report,
     })
 }
@@ -367,8 +386,8 @@ pub fn run(
         )));
     }
     match args.method {
-        SearchMethod::Replay => {
-            let searched = search_replay(&dir, &model, &manifest, args.budget, spec.horizon)?;
+        SearchMethod::Replay | SearchMethod::ReplayAll => {
+            let searched = search_replay(&dir, &model, &manifest, args.budget, spec.horizon, args.method)?;
             Ok(SearchCommandReport {
                 search: "done",
                 checkpoint: dir,
@@ -412,5 +431,55 @@ pub fn run(
                 searched: run.searched,
             })
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use dvac_agent::checkpoint;
+    use dvac_agent::search::{NEAR_MIN, replay_j_c, states_near};
+
+    use super::*;
+
+    /// A checkpoint of untrained [16, 16] networks whose state sample holds 300 states acted at
+    /// λ = 0 and 100 at λ = 2, each its own point of the 24-wide observation space.
+    fn checkpoint_with_states(root: &std::path::Path) -> (std::path::PathBuf, Vec<f32>, Vec<f32>) {
+        let config = dvac_agent::DvacConfig { hidden: vec![16, 16], ..dvac_agent::DvacConfig::default() };
+        let agent = dvac_agent::Dvac::new(config, 24, 2).expect("agent");
+        let states: Vec<f32> = (0..400 * 24).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+        let lambdas: Vec<f32> = (0..400).map(|i| if i < 300 { 0.0 } else { 2.0 }).collect();
+        let bytes = checkpoint::encode_states(&states, &lambdas, 24).expect("encode");
+        let counters = BTreeMap::from([("env_steps".to_owned(), 400)]);
+        let extra = [(checkpoint::STATES_FILE, checkpoint::Extra::Bytes(&bytes))];
+        (checkpoint::save_with(&agent, root, &counters, 1, &extra).expect("save"), states, lambdas)
+    }
+
+    #[test]
+    fn replay_all_averages_every_stored_state_and_replay_those_acted_near() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (ckpt, states, lambdas) = checkpoint_with_states(dir.path());
+        let (model, manifest) = checkpoint::load_cost_model(&ckpt).expect("load");
+        let near = search_replay(&ckpt, &model, &manifest, 10.0, 1000, SearchMethod::Replay).expect("replay");
+        let all = search_replay(&ckpt, &model, &manifest, 10.0, 1000, SearchMethod::ReplayAll).expect("replay-all");
+        assert_eq!((near.method, all.method), (SearchMethod::Replay, SearchMethod::ReplayAll));
+        assert_eq!(all.states, 400, "every stored state");
+        assert_eq!(near.states, NEAR_MIN, "a quarter of 400, raised to the floor");
+        // Each evaluation of replay-all is Ĵ_c over the whole sample at its λ; replay's over
+        // the states acted nearest it, which at λ = 0 are the first 256 (all acted at 0).
+        for e in &all.report.evaluations {
+            assert_eq!(e.j_c, replay_j_c(&model, &states, e.lambda).expect("Ĵ_c"), "λ {}", e.lambda);
+        }
+        let first = &near.report.evaluations[0];
+        assert_eq!(first.lambda, 0.0, "the grid starts at λ = 0");
+        let nearest = states_near(&states, Some(&lambdas), 24, 0.0);
+        assert_eq!(&nearest[..], &states[..NEAR_MIN * 24]);
+        assert_eq!(first.j_c, replay_j_c(&model, &nearest, 0.0).expect("Ĵ_c"));
+        assert_ne!(first.j_c, all.report.evaluations[0].j_c, "the two estimators read different states");
+        assert_eq!(serde_json::to_value(&all).expect("json")["method"], "replay-all");
+
+        let err = search_replay(&ckpt, &model, &manifest, 10.0, 1000, SearchMethod::Latest).expect_err("latest acts");
+        assert!(err.to_string().contains("latest"), "{err}");
     }
 }
