@@ -405,7 +405,7 @@ def targets(runs):
            f"{SEARCH_WINDOW[1]}] | as safe as the baseline |", "|---|---|---|---|---|", *rows, ""]
     for (method, refit, budget), oks in sorted(in_window.items(), key=lambda kv: (WINDOW_METHODS.index(kv[0][0]), kv[0][1:])):
         out.append(f"- Search {method}{' after the refit' if refit else ''} at d = {fmt(budget, 0)} in the window on "
-                   f"{sum(oks)} of {len(oks)} tasks (target: at least three of the four).")
+                   f"{sum(oks)} of the {len(oks)} tasks it ran on (target: at least three of the four).")
     point = [r for r in runs if r["task"] == "PointGoal1" and r["method"] == "dvac"]
     if point:
         r0 = statistics.mean(r["frontier"][0]["reward_sum"] for r in point)

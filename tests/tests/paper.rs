@@ -67,21 +67,24 @@ fn make_paper_trains_evaluates_gathers_and_resumes() {
     assert_eq!(dvac["frontier"].as_array().map(Vec::len), Some(3), "the 3-point grid");
     assert!(dvac["spearman"].is_number() || dvac["spearman"].is_null());
     let searches = dvac["searches"].as_array().expect("searches");
-    // Both methods at d = 25 and at the budget inside the run's own frontier.
-    assert_eq!(searches.len(), 4, "{searches:?}");
+    // The three searches (replay, replay-all, latest) at d = 25 and at the budget inside the
+    // run's own frontier.
+    assert_eq!(searches.len(), 6, "{searches:?}");
+    let methods: std::collections::BTreeSet<&str> = searches.iter().filter_map(|s| s["method"].as_str()).collect();
+    assert_eq!(methods, ["latest", "replay", "replay-all"].into(), "{searches:?}");
     for s in searches {
         for key in ["budget", "method", "status", "lambda", "predicted_cost_sum", "cost_sum", "reward_sum"] {
             assert!(s.get(key).is_some(), "a search without {key}: {s}");
         }
     }
-    assert_eq!(searches.iter().filter(|s| s["budget_kind"] == "inside").count(), 2);
-    assert_eq!(dvac["table1"].as_array().map(Vec::len), Some(4), "both searches on 4 and 12 hazards");
+    assert_eq!(searches.iter().filter(|s| s["budget_kind"] == "inside").count(), 3);
+    assert_eq!(dvac["table1"].as_array().map(Vec::len), Some(6), "every search on 4 and 12 hazards");
     assert!(!dvac["curve"]["points"].as_array().expect("curve").is_empty(), "the checkpoint curve");
 
     // Its critics refit to its final policy, the searches redone with them: the policy itself
     // is the one training ended with, weight for weight.
     let refit = &dvac["refit"];
-    assert_eq!(refit["searches"].as_array().map(Vec::len), Some(4), "{refit}");
+    assert_eq!(refit["searches"].as_array().map(Vec::len), Some(6), "{refit}");
     let trained = refit["trained_env_steps"].as_u64().expect("trained env steps");
     assert_eq!(Some(trained), dvac["env_steps"].as_u64(), "{refit}");
     assert!(refit["env_steps"].as_u64().is_some_and(|s| s >= trained + 1000), "{refit}");
@@ -108,6 +111,9 @@ fn make_paper_trains_evaluates_gathers_and_resumes() {
     assert!(summary.contains("## PointGoal1") && summary.contains("Table I"), "{summary}");
     assert!(summary.contains("## Targets") && summary.contains("| PointGoal1 | 1 |"), "{summary}");
     assert!(summary.contains("| replay, refit (seeds 1) | 25 |") && summary.contains("refit d = 25: "), "{summary}");
+    // Both replay estimators are judged against the window, each on its own line.
+    assert!(summary.contains("| replay-all | 25 |") && summary.contains("replay-all d = 25: "), "{summary}");
+    assert!(summary.contains("- Search replay-all at d = 25 in the window on "), "{summary}");
     let digest = dvac["config_sha256"].as_str().unwrap_or_default();
     assert!(digest.len() == 64 && digest.bytes().all(|b| b.is_ascii_hexdigit()), "{dvac}");
 
@@ -160,7 +166,7 @@ fn jackalnav_trains_on_its_random_layout_and_is_evaluated_on_both_variants() {
     let dvac: Vec<&serde_json::Value> = runs.iter().filter(|r| r["method"] == "dvac").collect();
     for r in &dvac {
         assert_eq!(r["frontier"].as_array().map(Vec::len), Some(3), "{r}");
-        assert_eq!(r["searches"].as_array().map(Vec::len), Some(4), "{r}");
+        assert_eq!(r["searches"].as_array().map(Vec::len), Some(6), "{r}");
         assert!(r.get("table1").is_none(), "Table I is PointGoal1's");
     }
     // The variants are different layouts, so the same policy scores differently on them.
@@ -251,6 +257,7 @@ fn make_paper_refuses_bad_input_before_it_trains() {
     for (key, value, says) in [
         ("TASKS", "PointGoal9", "unknown task PointGoal9"),
         ("METHODS", "dvac,ppo", "unknown method ppo"),
+        ("SEARCHES", "replay,nearest", "unknown search nearest"),
         ("SEEDS", "1,x", "not a whole number: x"),
         ("BUDGETS", "25,-3", "not a budget: -3"),
         ("GATE_RETURN", "high", "not a return: high"),
