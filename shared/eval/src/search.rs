@@ -1,4 +1,5 @@
-//! The λ that meets a per-episode cost budget (paper §IV-D), by two methods:
+//! The λ that meets a per-episode cost budget (paper §IV-D), by two methods, the first with two
+//! estimators:
 //!
 //! - **replay**: from the checkpoint alone — Ĵ_c over the state sample the learner stores with
 //!   every checkpoint, bracketed and bisected once ([`search_replay`]). For each λ it averages
