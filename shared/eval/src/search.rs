@@ -52,8 +52,8 @@ pub enum SearchCmdError {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum SearchMethod {
-    /// The checkpoint's stored state sample: for each λ, the states acted nearest it
-    /// ([`dvac_agent::search::states_near`]).
+    /// The checkpoint's stored state sample: for each λ, the quarter of the states acted
+    /// nearest it.
     Replay,
     /// The checkpoint's stored state sample, every state for every λ: the paper's replay
     /// method as eq. 27 states it. Its Ĵ_c mixes the states of the whole prior, so it reads
