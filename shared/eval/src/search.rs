@@ -132,10 +132,9 @@ pub fn search_replay(
     let sample = dvac_agent::checkpoint::load_states(dir, model.obs_dim())?;
     let budget_discounted = conversion.to_discounted(budget);
     let obs_dim = model.obs_dim().max(1);
-    let states_at = |lambda: f64| {
-        let lambdas = if near { sample.lambdas.as_deref() } else { None };
-        dvac_agent::search::states_near(&sample.states, lambdas, obs_dim, lambda)
-    };
+    // Without acting λs, `states_near` keeps every state: that is replay-all.
+    let lambdas = if near { sample.lambdas.as_deref() } else { None };
+    let states_at = |lambda: f64| dvac_agent::search::states_near(&sample.states, lambdas, obs_dim, lambda);
     let report = dvac_agent::search::try_search(
         |lambda| dvac_agent::search::replay_j_c(model, &states_at(lambda), lambda),
         budget_discounted,
